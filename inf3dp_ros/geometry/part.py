@@ -1,0 +1,195 @@
+"""Loading a part: a triangle mesh (OBJ/STL/PLY/OFF/GLB via trimesh) or a point cloud with normals
+(``.xyz``/``.pts``/``.txt``: rows ``x y z nx ny nz``, normals of any non-zero length).
+
+The part is rotated so that the chosen ``up`` axis becomes +z, scaled to ``height_mm``, placed with its
+lowest point on the platform (z = 0) and centred over the origin in x and y. The normalised cube
+[-1, 1]^3 used by the networks is centred on the part's bounding box and leaves ``margin`` free space
+around the longest side.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from ..errors import InputError
+from ..plan import PartTransform
+
+MESH_SUFFIXES = {".obj", ".stl", ".ply", ".off", ".glb", ".gltf"}
+POINT_SUFFIXES = {".xyz", ".pts", ".txt", ".npts"}
+
+_UP = {
+    "z": np.eye(3),
+    "-z": np.diag([1.0, -1.0, -1.0]),
+    "y": np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]),  # y -> z, z -> -y
+    "-y": np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]),
+    "x": np.array([[0, 0, -1.0], [0, 1.0, 0], [1.0, 0, 0]]),
+    "-x": np.array([[0, 0, 1.0], [0, 1.0, 0], [-1.0, 0, 0]]),
+}
+
+
+@dataclass
+class PartConfig:
+    """How a model file becomes a part on the platform."""
+
+    height_mm: float = 150.0
+    """Physical height of the printed part (mm) after scaling."""
+    up: Literal["x", "y", "z", "-x", "-y", "-z"] = "z"
+    """Axis of the source file that points up on the platform."""
+    margin: float = 0.9
+    """The part's longest half-extent maps to this fraction of the normalised half-cube."""
+
+
+@dataclass
+class Part:
+    """A part in the part frame (mm) with its normalisation."""
+
+    kind: Literal["mesh", "points"]
+    source: str
+    transform: PartTransform
+    vertices_mm: np.ndarray | None = None  # (V, 3) mesh vertices in the part frame
+    faces: np.ndarray | None = None  # (F, 3)
+    points_mm: np.ndarray | None = None  # (N, 3) scan points in the part frame
+    normals: np.ndarray | None = None  # (N, 3) unit normals of the scan points
+    config: PartConfig = field(default_factory=PartConfig)
+
+    @property
+    def is_mesh(self) -> bool:
+        return self.kind == "mesh"
+
+    def vertices_n(self) -> np.ndarray:
+        return self.transform.to_normalized(self.vertices_mm)
+
+    def mesh_n(self):
+        """The mesh in normalised coordinates (trimesh.Trimesh, not processed)."""
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices_n(), self.faces, process=False)
+
+    def bounds_mm(self) -> np.ndarray:
+        p = self.vertices_mm if self.is_mesh else self.points_mm
+        return np.stack([p.min(0), p.max(0)])
+
+    def sample_surface(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` surface points (normalised coords) with unit outward normals."""
+        if self.is_mesh:
+            import trimesh
+
+            mesh = self.mesh_n()
+            pts, fid = trimesh.sample.sample_surface(mesh, n, seed=int(rng.integers(2**31)))
+            return np.asarray(pts), np.asarray(mesh.face_normals[fid])
+        idx = rng.integers(0, len(self.points_mm), size=n)
+        return self.transform.to_normalized(self.points_mm[idx]), self.normals[idx]
+
+
+def _fail(path: Path, why: str) -> InputError:
+    return InputError(f"{path}: {why}")
+
+
+def _load_mesh(path: Path):
+    import trimesh
+
+    try:
+        loaded = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as e:  # trimesh raises many exception types for broken files
+        raise _fail(path, f"cannot read the mesh ({type(e).__name__}: {e})") from e
+    if not hasattr(loaded, "faces") or loaded.faces is None or len(loaded.faces) == 0:
+        raise _fail(path, "the file holds no triangles (empty mesh)")
+    v = np.asarray(loaded.vertices, dtype=np.float64)
+    f = np.asarray(loaded.faces, dtype=np.int64)
+    if not np.isfinite(v).all():
+        raise _fail(path, f"{int((~np.isfinite(v)).any(1).sum())} vertices contain NaN or infinite coordinates")
+    # drop unreferenced vertices and degenerate faces
+    used = np.unique(f)
+    remap = -np.ones(len(v), dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    v, f = v[used], remap[f]
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    f = f[area > 1e-14 * max(1.0, float(np.ptp(v, axis=0).max()) ** 2)]
+    if len(f) == 0:
+        raise _fail(path, "all triangles are degenerate (zero area)")
+    return v, f
+
+
+def _load_points(path: Path):
+    try:
+        data = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except Exception as e:
+        raise _fail(path, f"cannot read the point cloud; expected rows 'x y z nx ny nz' ({e})") from e
+    if data.size == 0:
+        raise _fail(path, "the point cloud is empty")
+    if data.shape[1] != 6:
+        raise _fail(path, f"expected 6 columns 'x y z nx ny nz', found {data.shape[1]}")
+    if not np.isfinite(data).all():
+        raise _fail(path, f"{int((~np.isfinite(data)).any(1).sum())} rows contain NaN or infinite values")
+    p, n = data[:, :3], data[:, 3:]
+    nn = np.linalg.norm(n, axis=1)
+    if (nn < 1e-12).any():
+        raise _fail(path, f"{int((nn < 1e-12).sum())} points have a zero normal")
+    return p, n / nn[:, None]
+
+
+def load_part(path: str | Path, config: PartConfig | None = None) -> Part:
+    """Load and place a part. Raises :class:`InputError` with a clear message for bad input."""
+    cfg = config or PartConfig()
+    path = Path(path)
+    if not (cfg.height_mm > 0 and np.isfinite(cfg.height_mm)):
+        raise InputError(f"--height must be a positive number of millimetres, got {cfg.height_mm}")
+    if cfg.up not in _UP:
+        raise InputError(f"up axis must be one of {sorted(_UP)}, got {cfg.up!r}")
+    if not path.exists():
+        raise _fail(path, "no such file")
+    if not path.is_file():
+        raise _fail(path, "not a regular file")
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(1)
+    except OSError as e:
+        raise _fail(path, f"cannot open ({e.strerror})") from e
+    if not head:
+        raise _fail(path, "the file is empty")
+    suffix = path.suffix.lower()
+    if suffix in MESH_SUFFIXES:
+        kind = "mesh"
+        pts, faces = _load_mesh(path)
+        normals = None
+    elif suffix in POINT_SUFFIXES:
+        kind = "points"
+        pts, normals = _load_points(path)
+        faces = None
+    else:
+        raise _fail(path, f"unsupported file type '{suffix}'; use a mesh ({', '.join(sorted(MESH_SUFFIXES))}) "
+                          f"or a point cloud with normals ({', '.join(sorted(POINT_SUFFIXES))})")
+    R = _UP[cfg.up]
+    pts = pts @ R.T
+    if normals is not None:
+        normals = normals @ R.T
+    lo, hi = pts.min(0), pts.max(0)
+    ext = hi - lo
+    if ext.max() <= 0 or ext.min() <= 1e-9 * ext.max():
+        raise _fail(path, f"the model is degenerate: zero volume (extent {ext.tolist()})")
+    if kind == "mesh":
+        import trimesh
+
+        vol = abs(trimesh.Trimesh(pts, faces, process=False).volume)
+        if vol <= 1e-9 * float(np.prod(ext)):
+            # an open mesh can report a small volume; only reject flat ones
+            flat = np.linalg.svd(pts - pts.mean(0), compute_uv=False)
+            if flat[-1] <= 1e-9 * flat[0]:
+                raise _fail(path, "the mesh is flat (zero volume)")
+    if len(pts) < 4:
+        raise _fail(path, f"only {len(pts)} points; not a solid")
+    s = cfg.height_mm / ext[2]
+    offset = -np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), lo[2]]) * s
+    pmm = pts * s + offset
+    lo_mm, hi_mm = pmm.min(0), pmm.max(0)
+    center = 0.5 * (lo_mm + hi_mm)
+    scale = 0.5 * float((hi_mm - lo_mm).max()) / cfg.margin
+    tf = PartTransform(scale_mm=scale, center_mm=tuple(float(c) for c in center),
+                       source_to_part_scale=float(s), source_to_part_offset=tuple(float(o) for o in offset))
+    if kind == "mesh":
+        return Part("mesh", str(path), tf, vertices_mm=pmm, faces=faces, config=cfg)
+    return Part("points", str(path), tf, points_mm=pmm, normals=normals, config=cfg)
