@@ -1,0 +1,12 @@
+# State of the mock controller, published on /inf3dp/mock_hardware/execution at 50 Hz (simulated clock).
+std_msgs/Header header          # stamp on the simulated clock
+string state                    # "idle", "executing", "paused", "stopped" or "fault"
+string trajectory_id            # trajectory being executed ("" if none)
+uint32 chunks_received          # chunks of that trajectory accepted so far
+uint32 chunks_done              # chunks fully executed
+uint32 chunk_count              # chunks the trajectory has in total (0 if unknown)
+float64 progress                # executed fraction of the received trajectory time [0, 1]
+float64 sim_time                # simulated time since start-up (s)
+float64 speed                   # simulated seconds per wall-clock second
+uint32 underruns                # control cycles in which the queue ran dry while executing
+string message                  # why the controller stopped / faulted, or "" when all is well
