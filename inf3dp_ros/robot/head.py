@@ -1,0 +1,172 @@
+"""Geometry of the printing head in the tool frame, as points: what the motion stage checks for collisions.
+
+Tool frame: origin at the nozzle tip, +z the local printing direction (from the tip into the head), +x the
+self-rotation axis; millimetres. The extruder mesh (``robot/rect_nozzle.ply``) is already in this frame.
+
+The mount (see :mod:`inf3dp_ros.robot.description`): a 10 mm adapter plate (radius 40 mm) on the head top
+(z = 127 mm), the UR flange (``tool0``) on the adapter at z = 137 mm, flange axis coaxial with tool +z.
+Behind the flange the robot's last links are rigid or rotationally symmetric in this frame:
+
+* ``wrist_3_link`` -- the flange disc (radius 31.5 mm, 12 mm thick): rigid.
+* ``wrist_2_link`` -- the housing around the wrist-3 axis (a capsule coaxial with tool +z, radius 45 mm for the
+  UR5e, from the flange back to the wrist-2 axis at z = 137 + d6 mm): it rotates about tool +z only, so it is
+  rotationally symmetric and exact in this frame whatever wrist_3's angle.
+
+``extra_links`` adds geometry that depends on the wrist-3 angle, as the volume swept about tool +z:
+
+* ``wrist_1_link`` -- the housing around the wrist-2 axis (radius 45 mm, from the tool axis out to d5 mm at
+  z = 137 + d6 mm), swept over every wrist-3 angle: a disc of radius d5 + r (conservative).
+
+Links further up the arm (forearm, upper arm...) cannot be expressed in the tool frame; the trajectory stage
+checks them itself and moves the part placement (``T_base_part``) when they collide.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from .description import (
+    ADAPTER_MM,
+    ADAPTER_RADIUS_MM,
+    HEAD_TOP_MM,
+    MOUNT_MM,
+    NOZZLE_MESH,
+    get_robot,
+    sample_capsule_surface,
+)
+
+HEAD_LINKS: tuple[str, ...] = ("adapter", "wrist_3_link", "wrist_2_link")
+"""Parts included when ``include_links`` is true (besides the nozzle)."""
+EXTRA_LINKS: tuple[str, ...] = ("wrist_1_link",)
+"""Names accepted in :attr:`HeadConfig.extra_links`."""
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    """What :func:`head_points` samples."""
+
+    nozzle_mesh: str = str(NOZZLE_MESH)
+    """Extruder mesh in the tool frame (mm, tip at the origin, body along +z)."""
+    spacing_mm: float = 3.0
+    """Approximate distance between neighbouring surface samples (mm)."""
+    include_links: bool = True
+    """Add the adapter plate, the flange (wrist_3_link) and the wrist-3 housing (wrist_2_link)."""
+    extra_links: tuple[str, ...] = ()
+    """Further link geometry (see :data:`EXTRA_LINKS`), added when the whole-arm check finds it colliding."""
+    robot: str = "ur5e"
+    """Robot whose link dimensions are used (``ur5e``, ``ur5``, ``ur10``)."""
+
+
+def head_points(cfg: HeadConfig = HeadConfig()) -> np.ndarray:
+    """Surface samples of the head (nozzle + mounted links) in the tool frame: ``(N, 3)`` float64, mm.
+
+    Deterministic for a given config (cached). The returned array is a fresh copy.
+    """
+    cfg = HeadConfig(
+        nozzle_mesh=str(cfg.nozzle_mesh), spacing_mm=float(cfg.spacing_mm), include_links=bool(cfg.include_links),
+        extra_links=tuple(cfg.extra_links), robot=cfg.robot,
+    )
+    return np.array(_head_parts(cfg)[0], copy=True)
+
+
+def head_parts(cfg: HeadConfig = HeadConfig()) -> dict[str, np.ndarray]:
+    """The same samples split by part name (``nozzle``, ``adapter``, ``wrist_3_link``...)."""
+    cfg = HeadConfig(
+        nozzle_mesh=str(cfg.nozzle_mesh), spacing_mm=float(cfg.spacing_mm), include_links=bool(cfg.include_links),
+        extra_links=tuple(cfg.extra_links), robot=cfg.robot,
+    )
+    pts, labels, names = _head_parts(cfg)
+    return {n: pts[labels == i].copy() for i, n in enumerate(names)}
+
+
+@lru_cache(maxsize=16)
+def _nozzle_samples(path: str, spacing: float) -> np.ndarray:
+    import trimesh
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"nozzle mesh {p} not found")
+    mesh = trimesh.load(p, force="mesh")
+    if len(mesh.faces) == 0:
+        raise ValueError(f"nozzle mesh {p} has no faces")
+    import logging
+
+    count = max(64, int(np.ceil(2.0 * mesh.area / spacing**2)))
+    log = logging.getLogger("trimesh")
+    level = log.level
+    log.setLevel(logging.ERROR)  # sample_surface_even warns when it returns fewer points than asked
+    try:
+        # Poisson-disc-like samples: no two closer than 0.5 spacing, so gaps stay near `spacing`
+        pts, _ = trimesh.sample.sample_surface_even(mesh, count, radius=0.5 * spacing, seed=0)
+    finally:
+        log.setLevel(level)
+    # keep the mesh vertices too: the tip and the corners matter most
+    pts = np.concatenate([np.asarray(mesh.vertices, dtype=np.float64), np.asarray(pts, dtype=np.float64)])
+    return np.unique(np.round(pts, 6), axis=0)
+
+
+def _to_tool(p_tool0_m: np.ndarray) -> np.ndarray:
+    """Points given in tool0 (flange) coordinates, metres -> tool frame, mm."""
+    p = np.asarray(p_tool0_m) * 1e3
+    return p @ MOUNT_MM[:3, :3].T + MOUNT_MM[:3, 3]
+
+
+@lru_cache(maxsize=16)
+def _head_parts(cfg: HeadConfig) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    if cfg.spacing_mm <= 0 or not np.isfinite(cfg.spacing_mm):
+        raise ValueError(f"spacing_mm must be positive, got {cfg.spacing_mm}")
+    unknown = [n for n in cfg.extra_links if n not in EXTRA_LINKS]
+    if unknown:
+        raise ValueError(
+            f"unknown extra link(s) {unknown}: the head model can add {list(EXTRA_LINKS)}; links further up the "
+            "arm are handled by the part placement in the trajectory stage")
+    spec = get_robot(cfg.robot)
+    s = cfg.spacing_mm
+    parts: list[tuple[str, np.ndarray]] = [("nozzle", _nozzle_samples(cfg.nozzle_mesh, s))]
+    d5, d6 = spec.d[4], spec.d[5]
+    if cfg.include_links:
+        parts.append(("adapter", sample_capsule_surface((0, 0, HEAD_TOP_MM), (0, 0, HEAD_TOP_MM + ADAPTER_MM),
+                                                        ADAPTER_RADIUS_MM, s, "cylinder")))
+        for link in (6, 5):
+            for c in spec.link_capsules(link):
+                # capsule in DH frame `link`; frames 5 and 6 differ by Rz(q6) + Tz(d6), and each capsule is
+                # coaxial with z, so in tool0 coordinates it is q6-independent.
+                off = np.array([0, 0, -d6]) if link == 5 else np.zeros(3)
+                p = sample_capsule_surface(np.asarray(c.p0) + off, np.asarray(c.p1) + off, c.radius, s * 1e-3,
+                                           c.kind)
+                parts.append(("wrist_3_link" if link == 6 else "wrist_2_link", _to_tool(p)))
+    for name in cfg.extra_links:
+        if name == "wrist_1_link":
+            # housing around the wrist-2 axis: segment (0,0,0)-(0,d5,0) in DH frame 5 (independent of q5),
+            # swept about z5 (= tool axis) over the wrist-3 angle: every point within r of the disc
+            # {z5 = 0, rho <= d5}. Sample that solid's surface: two flat faces and a half-torus rim (metres).
+            (c,) = spec.link_capsules(4)
+            r, sm = c.radius, s * 1e-3
+            pts5 = []
+            for rho in np.arange(0.0, d5 + 1e-12, sm):
+                k = max(1, int(np.ceil(2 * np.pi * rho / sm)))
+                aa = np.linspace(0, 2 * np.pi, k, endpoint=False)
+                for zz in (-r, r):
+                    pts5.append(np.stack([rho * np.cos(aa), rho * np.sin(aa), np.full(k, zz)], 1))
+            for phi in np.linspace(-0.5 * np.pi, 0.5 * np.pi, max(3, int(np.ceil(np.pi * r / sm)) + 1)):
+                rho = d5 + r * np.cos(phi)
+                k = max(8, int(np.ceil(2 * np.pi * rho / sm)))
+                aa = np.linspace(0, 2 * np.pi, k, endpoint=False)
+                pts5.append(np.stack([rho * np.cos(aa), rho * np.sin(aa), np.full(k, r * np.sin(phi))], 1))
+            p5 = np.concatenate(pts5) + np.array([0, 0, -d6])  # frame 5 origin is d6 behind the flange (tool0)
+            parts.append(("wrist_1_link", _to_tool(p5)))
+    names: list[str] = []
+    pts, labels = [], []
+    for n, p in parts:
+        if n not in names:
+            names.append(n)
+        pts.append(np.asarray(p, dtype=np.float64))
+        labels.append(np.full(len(p), names.index(n), dtype=np.int64))
+    P = np.concatenate(pts)
+    L = np.concatenate(labels)
+    P.setflags(write=False)
+    return P, L, tuple(names)

@@ -1,0 +1,70 @@
+"""Head geometry in the tool frame (consumed by the motion stage's collision checks)."""
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from inf3dp_ros.robot.description import FLANGE_Z_MM, NOZZLE_MESH, get_robot
+from inf3dp_ros.robot.head import HeadConfig, head_parts, head_points
+
+
+def test_head_points_basic_shape_and_tip():
+    P = head_points()
+    assert P.dtype == np.float64 and P.ndim == 2 and P.shape[1] == 3
+    assert np.isfinite(P).all()
+    # the nozzle tip is at the origin, the head goes along +z
+    assert np.linalg.norm(P, axis=1).min() < 0.5
+    assert P[:, 2].min() > -1e-6
+    # a fresh copy each time (callers may modify it)
+    P[0] = 1e9
+    assert head_points()[0, 0] != 1e9
+
+
+def test_nozzle_samples_lie_on_and_cover_the_mesh():
+    mesh = trimesh.load(NOZZLE_MESH, force="mesh")
+    cfg = HeadConfig(include_links=False, spacing_mm=3.0)
+    P = head_points(cfg)
+    import igl
+
+    d2, _, _ = igl.point_mesh_squared_distance(P, np.asarray(mesh.vertices, float), np.asarray(mesh.faces))
+    assert np.sqrt(d2).max() < 1e-3
+    q, _ = trimesh.sample.sample_surface(mesh, 5000, seed=3)
+    gap, _ = cKDTree(P).query(q)
+    assert gap.max() < cfg.spacing_mm  # no hole wider than the spacing
+    assert len(head_points(HeadConfig(include_links=False, spacing_mm=6.0))) < len(P)
+
+
+def test_links_placed_by_the_mount():
+    spec = get_robot("ur5e")
+    parts = head_parts(HeadConfig())
+    assert set(parts) == {"nozzle", "adapter", "wrist_3_link", "wrist_2_link"}
+    fl = parts["wrist_3_link"]
+    assert fl[:, 2].min() == pytest.approx(FLANGE_Z_MM, abs=1e-6)
+    assert np.hypot(fl[:, 0], fl[:, 1]).max() == pytest.approx(31.5, abs=1e-6)
+    w2 = parts["wrist_2_link"]
+    rho = np.hypot(w2[:, 0], w2[:, 1])
+    assert rho.max() == pytest.approx(45.0, abs=1e-6)  # coaxial with tool +z
+    # the housing ends at the wrist-2 axis (d6 behind the flange) plus its radius
+    assert w2[:, 2].max() == pytest.approx(FLANGE_Z_MM + 1e3 * spec.d[5] + 45.0, abs=1e-6)
+    assert w2[:, 2].min() >= FLANGE_Z_MM - 1e-6  # nothing of the arm below the flange
+    ad = parts["adapter"]
+    assert ad[:, 2].min() == pytest.approx(127.0) and ad[:, 2].max() == pytest.approx(FLANGE_Z_MM)
+
+
+def test_extra_links_and_bad_names():
+    spec = get_robot("ur5e")
+    base = head_points()
+    more = head_parts(HeadConfig(extra_links=("wrist_1_link",)))
+    w1 = more["wrist_1_link"]
+    rho = np.hypot(w1[:, 0], w1[:, 1])
+    assert rho.max() == pytest.approx(1e3 * spec.d[4] + 45.0, rel=1e-3)
+    assert abs(w1[:, 2].mean() - (FLANGE_Z_MM + 1e3 * spec.d[5])) < 1.0
+    assert sum(len(v) for v in more.values()) > len(base)
+    with pytest.raises(ValueError, match="unknown extra link"):
+        head_points(HeadConfig(extra_links=("forearm_link",)))
+    with pytest.raises(ValueError, match="spacing"):
+        head_points(HeadConfig(spacing_mm=0.0))
+    # other robots use their own dimensions
+    ur10 = head_parts(HeadConfig(robot="ur10"))["wrist_2_link"]
+    assert ur10[:, 2].max() == pytest.approx(FLANGE_Z_MM + 1e3 * get_robot("ur10").d[5] + 48.0, abs=1e-6)
