@@ -1,0 +1,264 @@
+"""Trajectories for the controller: sampling at 500 Hz, chunking for streaming, command checks, UR5e FK.
+
+The robot stage writes ``trajectory.npz`` (``t`` s, ``q`` (M, 6) rad, ``flow`` mm^3/s, ...). For streaming,
+:func:`sample` resamples it on the controller's 2 ms grid and :func:`make_chunks` cuts it into chunks whose
+``time_from_start`` is relative to the chunk start: chunk k holds samples ``k*n .. k*n+n-1`` at
+``dt, 2 dt, ..., n dt``, so consecutive chunks join seamlessly when appended. Extrusion (flow, feed rate, on/off)
+is carried per sample, in SI units (m^3/s, m/s).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError, PlanError
+from .topics import CONTROL_RATE_HZ, JOINT_NAMES
+
+# UR5e (robot-facts.md): DH parameters (m) and the limits of the UR ROS descriptions.
+UR5E_DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
+UR5E_DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
+UR5E_DH_ALPHA = (np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0)
+UR5E_POS_LIMIT = np.array([2 * np.pi, 2 * np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * np.pi])
+UR5E_VEL_LIMIT = np.full(6, np.pi)
+FILAMENT_DIAMETER_M = 1.75e-3
+
+
+@dataclass
+class Limits:
+    """What the (mock) controller accepts."""
+
+    position: np.ndarray = field(default_factory=lambda: UR5E_POS_LIMIT.copy())
+    """|q_i| limit per joint (rad)."""
+    velocity: np.ndarray = field(default_factory=lambda: UR5E_VEL_LIMIT.copy())
+    """|qd_i| limit per joint (rad/s); a step between two points faster than this is a discontinuity."""
+    velocity_tolerance: float = 0.05
+    """Relative slack on the velocity limit (rounding of sampled trajectories)."""
+
+
+@dataclass
+class Sampled:
+    """A trajectory on the controller grid (SI units)."""
+
+    t: np.ndarray  # (M,) s, t[i] = i * dt
+    q: np.ndarray  # (M, 6) rad
+    qd: np.ndarray  # (M, 6) rad/s
+    flow: np.ndarray  # (M,) m^3/s
+    extruding: np.ndarray  # (M,) bool
+    dt: float
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1]) if len(self.t) else 0.0
+
+    @property
+    def feed_rate(self) -> np.ndarray:
+        """Filament feed rate (m/s) for a 1.75 mm filament."""
+        return self.flow / (np.pi * (FILAMENT_DIAMETER_M / 2) ** 2)
+
+
+def load_trajectory(path: str | Path) -> dict[str, np.ndarray]:
+    """Read a plan's ``trajectory.npz`` (or the file itself) and check it."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "trajectory.npz"
+    if not p.is_file():
+        raise PlanError(f"{p} missing: run `inf3dp trajectory` (or ~/compute_trajectory) first")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except Exception as e:
+        raise PlanError(f"cannot read {p}: {e}") from e
+    for k in ("t", "q"):
+        if k not in d:
+            raise PlanError(f"{p} has no '{k}' array")
+    t, q = np.asarray(d["t"], float), np.asarray(d["q"], float)
+    if t.ndim != 1 or q.shape != (len(t), 6) or len(t) < 2:
+        raise PlanError(f"{p}: expected t (M,) and q (M, 6) with M >= 2, got {t.shape} and {q.shape}")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
+        raise PlanError(f"{p}: t or q contains NaN/inf")
+    if np.any(np.diff(t) < 0):
+        raise PlanError(f"{p}: t is not non-decreasing")
+    d["t"], d["q"] = t, q
+    if "flow" not in d:
+        d["flow"] = np.zeros(len(t))
+    return d
+
+
+def sample(t: np.ndarray, q: np.ndarray, flow_mm3_s: np.ndarray | None = None,
+           rate_hz: float = CONTROL_RATE_HZ) -> Sampled:
+    """Resample (t, q, flow) on the grid ``0, dt, 2 dt, ...`` (linear interpolation; t starts at 0)."""
+    t = np.asarray(t, float) - float(t[0])
+    q = np.asarray(q, float)
+    dt = 1.0 / rate_hz
+    n = int(np.floor(t[-1] / dt + 1e-9)) + 1
+    ts = np.arange(n) * dt
+    # make t strictly increasing for interpolation (duplicate stamps: keep the last)
+    keep = np.r_[np.diff(t) > 0, True]
+    tk, qk = t[keep], q[keep]
+    if len(tk) == 1:
+        qs = np.repeat(qk, n, axis=0)
+    else:
+        qs = np.stack([np.interp(ts, tk, qk[:, j]) for j in range(6)], axis=1)
+    qd = np.zeros_like(qs)
+    if n > 1:
+        qd[1:] = np.diff(qs, axis=0) / dt
+        qd[0] = qd[1] if n > 1 else 0.0
+    if flow_mm3_s is None:
+        fs = np.zeros(n)
+    else:
+        f = np.asarray(flow_mm3_s, float)[keep]
+        # flow is piecewise constant per segment: take the value at the segment start (no interpolation
+        # across the on/off edges of travel moves)
+        idx = np.clip(np.searchsorted(tk, ts, side="right") - 1, 0, len(tk) - 1)
+        fs = np.maximum(f[idx], 0.0)
+    flow_si = fs * 1e-9
+    return Sampled(ts, qs, qd, flow_si, flow_si > 0, dt)
+
+
+def approach(q_from: np.ndarray, q_to: np.ndarray, rate_hz: float = CONTROL_RATE_HZ,
+             max_vel: float = 0.5) -> Sampled:
+    """Smooth (quintic) joint move from ``q_from`` to ``q_to`` with peak joint speed ``max_vel`` rad/s,
+    extruder off. Used to bring the robot to a trajectory's first point."""
+    q_from, q_to = np.asarray(q_from, float), np.asarray(q_to, float)
+    dq = q_to - q_from
+    dist = float(np.max(np.abs(dq)))
+    dur = max(1.875 * dist / max_vel, 0.1)  # peak of the quintic blend is 1.875 * mean speed
+    dt = 1.0 / rate_hz
+    n = int(np.ceil(dur / dt)) + 1
+    s = np.linspace(0.0, 1.0, n)
+    b = 10 * s**3 - 15 * s**4 + 6 * s**5
+    q = q_from + b[:, None] * dq
+    return sample(np.arange(n) * dt, q, None, rate_hz)
+
+
+def concat(a: Sampled, b: Sampled) -> Sampled:
+    """``a`` then ``b`` (b's first sample follows a's last one by one dt)."""
+    n = len(a.t) + len(b.t)
+    return Sampled(np.arange(n) * a.dt, np.vstack([a.q, b.q]), np.vstack([a.qd, b.qd]),
+                   np.r_[a.flow, b.flow], np.r_[a.extruding, b.extruding], a.dt)
+
+
+@dataclass
+class Chunk:
+    index: int
+    count: int
+    tfs: np.ndarray  # (n,) s, time from the chunk start
+    q: np.ndarray  # (n, 6)
+    qd: np.ndarray  # (n, 6)
+    flow: np.ndarray  # (n,) m^3/s
+    feed_rate: np.ndarray  # (n,) m/s
+    extruding: np.ndarray  # (n,) bool
+
+    @property
+    def duration(self) -> float:
+        return float(self.tfs[-1])
+
+
+def make_chunks(s: Sampled, chunk_s: float = 0.5) -> list[Chunk]:
+    """Cut ``s`` into chunks of ``chunk_s`` seconds (the last may be shorter)."""
+    if not chunk_s > 0:
+        raise InputError("chunk duration must be positive")
+    n = max(1, int(round(chunk_s / s.dt)))
+    m = len(s.t)
+    count = (m + n - 1) // n
+    feed = s.feed_rate
+    out = []
+    for k in range(count):
+        sl = slice(k * n, min(m, (k + 1) * n))
+        npts = sl.stop - sl.start
+        out.append(Chunk(k, count, (np.arange(npts) + 1) * s.dt, s.q[sl], s.qd[sl], s.flow[sl], feed[sl],
+                         s.extruding[sl]))
+    return out
+
+
+def check_points(q_prev: np.ndarray, q: np.ndarray, dt: np.ndarray, limits: Limits | None = None) -> str:
+    """Why the commanded points ``q`` (n, 6), reached at time steps ``dt`` (n,) after the previous point
+    ``q_prev``, must be refused; ``""`` if they are acceptable."""
+    lim = limits or Limits()
+    q = np.asarray(q, float)
+    if q.ndim != 2 or q.shape[1] != 6 or len(q) == 0:
+        return f"expected (n, 6) joint positions, got shape {q.shape}"
+    if not np.all(np.isfinite(q)):
+        i = int(np.argwhere(~np.isfinite(q))[0, 0])
+        return f"point {i} contains NaN/inf"
+    dt = np.asarray(dt, float)
+    if not np.all(np.isfinite(dt)) or np.any(dt <= 0):
+        return "time_from_start must be strictly increasing"
+    over = np.abs(q) > lim.position + 1e-9
+    if np.any(over):
+        i, j = (int(v) for v in np.argwhere(over)[0])
+        return (f"point {i}: {JOINT_NAMES[j]} = {q[i, j]:.4f} rad is beyond its limit "
+                f"±{lim.position[j]:.4f} rad")
+    prev = np.vstack([np.asarray(q_prev, float)[None, :], q[:-1]])
+    vel = np.abs(q - prev) / dt[:, None]
+    bad = vel > lim.velocity * (1 + lim.velocity_tolerance) + 1e-6
+    if np.any(bad):
+        i, j = (int(v) for v in np.argwhere(bad)[0])
+        what = "the current position" if i == 0 else f"point {i - 1}"
+        return (f"discontinuous command: point {i} moves {JOINT_NAMES[j]} by {abs(q[i, j] - prev[i, j]):.4f} rad "
+                f"in {dt[i] * 1e3:.1f} ms from {what} ({vel[i, j]:.2f} rad/s > limit {lim.velocity[j]:.2f} rad/s)")
+    return ""
+
+
+def ur5e_fk(q: np.ndarray) -> np.ndarray:
+    """Base -> tool0 transform (4, 4), metres, from the UR5e DH table. ``q`` (6,) or (N, 6) -> (..., 4, 4)."""
+    q = np.atleast_2d(np.asarray(q, float))
+    T = np.broadcast_to(np.eye(4), (len(q), 4, 4)).copy()
+    for i in range(6):
+        ct, st = np.cos(q[:, i]), np.sin(q[:, i])
+        ca, sa = np.cos(UR5E_DH_ALPHA[i]), np.sin(UR5E_DH_ALPHA[i])
+        A = np.zeros((len(q), 4, 4))
+        A[:, 0, 0], A[:, 0, 1], A[:, 0, 2], A[:, 0, 3] = ct, -st * ca, st * sa, UR5E_DH_A[i] * ct
+        A[:, 1, 0], A[:, 1, 1], A[:, 1, 2], A[:, 1, 3] = st, ct * ca, -ct * sa, UR5E_DH_A[i] * st
+        A[:, 2, 1], A[:, 2, 2], A[:, 2, 3] = sa, ca, UR5E_DH_D[i]
+        A[:, 3, 3] = 1.0
+        T = T @ A
+    return T[0] if T.shape[0] == 1 else T
+
+
+def rot_to_quat(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) -> quaternion (x, y, z, w) (ROS order)."""
+    m = np.asarray(R, float)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = np.sqrt(tr + 1.0) * 2
+        w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
+    elif m[1, 1] > m[2, 2]:
+        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
+    else:
+        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
+    return np.array([x, y, z, w])
+
+
+def ur5e_urdf() -> str:
+    """A UR5e URDF (kinematics and limits from the DH table; cylinder visuals) for ``/robot_description``.
+    Each joint origin is Tx(a_{i-1}) Rx(alpha_{i-1}) Tz(d_i) in DH order, axis z."""
+    names = JOINT_NAMES
+    eff = (150, 150, 150, 28, 28, 28)
+    links = ["base_link", "shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link",
+             "wrist_3_link"]
+    out = ['<?xml version="1.0"?>', '<robot name="ur5e">']
+    for ln in links + ["tool0"]:
+        out.append(f'  <link name="{ln}"><visual><geometry><cylinder radius="0.045" length="0.1"/></geometry>'
+                   f'</visual></link>' if ln != "tool0" else f'  <link name="{ln}"/>')
+    for i, jn in enumerate(names):
+        a = UR5E_DH_A[i - 1] if i > 0 else 0.0
+        al = UR5E_DH_ALPHA[i - 1] if i > 0 else 0.0
+        d = UR5E_DH_D[i]
+        out.append(
+            f'  <joint name="{jn}" type="revolute"><parent link="{links[i]}"/><child link="{links[i + 1]}"/>'
+            f'<origin xyz="{a} {-np.sin(al) * d:.10g} {np.cos(al) * d:.10g}" rpy="{al:.10g} 0 0"/>'
+            f'<axis xyz="0 0 1"/><limit lower="{-UR5E_POS_LIMIT[i]:.10g}" upper="{UR5E_POS_LIMIT[i]:.10g}" '
+            f'velocity="{UR5E_VEL_LIMIT[i]:.10g}" effort="{eff[i]}"/></joint>')
+    out.append(f'  <joint name="flange-tool0" type="fixed"><parent link="wrist_3_link"/><child link="tool0"/>'
+               f'<origin xyz="{UR5E_DH_A[5]} 0 0" rpy="{UR5E_DH_ALPHA[5]} 0 0"/></joint>')
+    out.append("</robot>")
+    return "\n".join(out) + "\n"

@@ -1,0 +1,43 @@
+"""Names, types and QoS of the suite's topics and services (one table shared by nodes, recorder and tests)."""
+
+from __future__ import annotations
+
+from .mcap_io import QosSpec
+
+JOINT_NAMES = (
+    "shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint",
+)
+CONTROL_RATE_HZ = 500.0
+"""The UR controller's cycle (robot-facts.md)."""
+
+PLANNER_NODE = "/inf3dp/planner"
+TRAJECTORY_NODE = "/inf3dp/trajectory"
+MOCK_HARDWARE_NODE = "/inf3dp/mock_hardware"
+RECORDER_NODE = "/inf3dp/recorder"
+
+JOINT_TRAJECTORY_TOPIC = "/scaled_joint_trajectory_controller/joint_trajectory"
+EXTRUSION_TRAJECTORY_TOPIC = "/inf3dp/extruder/trajectory"
+EXECUTION_TOPIC = MOCK_HARDWARE_NODE + "/execution"
+
+RELIABLE_DEEP = QosSpec(depth=1000)
+LATCHED = QosSpec(durability="transient_local", depth=1)
+DEFAULT = QosSpec(depth=10)
+STREAM = QosSpec(depth=100)
+
+# topic -> (type, QoS offered by the suite's publisher)
+SUITE_TOPICS: dict[str, tuple[str, QosSpec]] = {
+    "/joint_states": ("sensor_msgs/msg/JointState", RELIABLE_DEEP),
+    "/clock": ("rosgraph_msgs/msg/Clock", RELIABLE_DEEP),
+    JOINT_TRAJECTORY_TOPIC: ("trajectory_msgs/msg/JointTrajectory", STREAM),
+    EXTRUSION_TRAJECTORY_TOPIC: ("inf3dp_msgs/msg/ExtrusionTrajectory", STREAM),
+    "/inf3dp/extruder/command": ("inf3dp_msgs/msg/ExtruderCommand", RELIABLE_DEEP),
+    "/inf3dp/extruder/state": ("inf3dp_msgs/msg/ExtruderState", RELIABLE_DEEP),
+    "/inf3dp/tool_pose": ("geometry_msgs/msg/PoseStamped", RELIABLE_DEEP),
+    EXECUTION_TOPIC: ("inf3dp_msgs/msg/ExecutionState", RELIABLE_DEEP),
+    "/robot_description": ("std_msgs/msg/String", LATCHED),
+    PLANNER_NODE + "/progress": ("inf3dp_msgs/msg/Progress", STREAM),
+    TRAJECTORY_NODE + "/progress": ("inf3dp_msgs/msg/Progress", STREAM),
+    PLANNER_NODE + "/toolpath": ("geometry_msgs/msg/PoseArray", LATCHED),
+    PLANNER_NODE + "/toolpath_markers": ("visualization_msgs/msg/MarkerArray", LATCHED),
+    "/rosout": ("rcl_interfaces/msg/Log", QosSpec(depth=1000)),
+}
