@@ -9,4 +9,7 @@ float64 progress                # executed fraction of the received trajectory t
 float64 sim_time                # simulated time since start-up (s)
 float64 speed                   # simulated seconds per wall-clock second
 uint32 underruns                # control cycles in which the queue ran dry while executing
+uint64 joint_states_published   # /joint_states messages published since start-up (for loss checks)
+float64 max_lag                 # worst lag of the control loop behind its (speed-scaled) wall-clock schedule (s)
+uint32 refused_chunks           # trajectory chunks refused since start-up
 string message                  # why the controller stopped / faulted, or "" when all is well

@@ -1,0 +1,105 @@
+"""Shared rclpy helpers (imported only by code that runs ROS)."""
+
+from __future__ import annotations
+
+import importlib
+import os
+import time
+from typing import Any, Callable
+
+from inf3dp_ros.ros_io.mcap_io import QosSpec
+
+
+def check_ros_env() -> None:
+    """Default to localhost-only discovery (the project runs on loopback only)."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def import_type(name: str):
+    """``pkg/msg/Type`` / ``pkg/srv/Type`` / ``pkg/Type`` (msg) -> the generated Python class."""
+    from inf3dp_ros.errors import InputError
+
+    parts = name.strip().split("/")
+    if len(parts) == 2:
+        parts = [parts[0], "msg", parts[1]]
+    if len(parts) != 3 or parts[1] not in ("msg", "srv", "action"):
+        raise InputError(f"not a ROS interface type: {name!r} (expected pkg/msg/Type or pkg/srv/Type)")
+    try:
+        mod = importlib.import_module(f"{parts[0]}.{parts[1]}")
+        return getattr(mod, parts[2])
+    except (ImportError, AttributeError):
+        raise InputError(f"unknown interface type {name!r} (is its package installed?)") from None
+
+
+def qos_profile(spec: QosSpec):
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        depth=spec.depth,
+        history=HistoryPolicy.KEEP_ALL if spec.history == "keep_all" else HistoryPolicy.KEEP_LAST,
+        reliability=ReliabilityPolicy.BEST_EFFORT if spec.reliability == "best_effort" else ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if spec.durability == "transient_local" else DurabilityPolicy.VOLATILE,
+    )
+
+
+def spin_until(executor, predicate: Callable[[], bool], timeout: float, step: float = 0.02) -> bool:
+    """Spin ``executor`` with spin_once until ``predicate()`` or ``timeout`` s (faster than
+    spin_until_future_complete in rclpy 7)."""
+    end = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > end:
+            return False
+        executor.spin_once(timeout_sec=step)
+    return True
+
+
+def call_service(node, executor, srv_type, name: str, request, timeout: float = 30.0,
+                 wait: float = 10.0) -> Any:
+    """Call a service from a client node; raises TimeoutError with a clear message."""
+    cli = node.create_client(srv_type, name)
+    try:
+        if not spin_until(executor, lambda: cli.service_is_ready(), wait):
+            raise TimeoutError(f"service {name} is not available (waited {wait:.0f} s)")
+        fut = cli.call_async(request)
+        if not spin_until(executor, fut.done, timeout):
+            raise TimeoutError(f"service {name} did not answer within {timeout:.0f} s")
+        return fut.result()
+    finally:
+        node.destroy_client(cli)
+
+
+def stamp_from_ns(ns: int):
+    from builtin_interfaces.msg import Time
+
+    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+
+
+def ns_from_stamp(t) -> int:
+    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+
+
+def install_shutdown_signals(callback: Callable[[], None]) -> None:
+    """SIGINT/SIGTERM -> ``callback()`` (once)."""
+    import signal
+
+    done = {"v": False}
+
+    def handler(signum, frame):
+        if done["v"]:
+            return
+        done["v"] = True
+        callback()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def ros_args(argv: list[str] | None) -> tuple[list[str], list[str]]:
+    """Split ``argv`` into (our args, ROS args after --ros-args)."""
+    import sys
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--ros-args" in argv:
+        i = argv.index("--ros-args")
+        return argv[:i], argv[i:]
+    return argv, []

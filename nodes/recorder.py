@@ -1,0 +1,187 @@
+"""MCAP recorder node ``/inf3dp/recorder``: the suite's topics to one MCAP file in rosbag2's layout.
+
+Subscribes to every suite topic (``--all``: also to any other topic that appears) with raw (serialised)
+subscriptions and writes the CDR bytes as received, with ``ros2msg`` schemas, chunked and compressed
+(``inf3dp_ros.ros_io.mcap_io.BagWriter``). Chunks are closed every ``--flush-interval`` s, so a crash loses at
+most that much; SIGINT/SIGTERM finalise the file (summary + footer). ``--stats FILE`` writes a JSON summary on
+exit: per-topic counts and, for ``/joint_states``, gaps between consecutive header stamps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import struct
+import threading
+import time
+from pathlib import Path
+
+from inf3dp_ros.ros_io.mcap_io import BagWriter, QosSpec
+from inf3dp_ros.ros_io.topics import SUITE_TOPICS
+
+HELP = "record the suite's topics to MCAP"
+
+
+class StampGaps:
+    """Tracks header-stamp gaps of one topic from raw CDR (header first: int32 sec, uint32 nanosec)."""
+
+    def __init__(self, max_gap_s: float = 0.010):
+        self.max_gap_ns = int(max_gap_s * 1e9)
+        self.last = None
+        self.count = 0
+        self.gaps_over = 0
+        self.largest_gap_ns = 0
+        self.backwards = 0
+        self.first = None
+
+    def add(self, data: bytes) -> None:
+        if len(data) < 12:
+            return
+        sec, nsec = struct.unpack_from("<iI", data, 4)
+        ns = sec * 1_000_000_000 + nsec
+        if self.first is None:
+            self.first = ns
+        if self.last is not None:
+            d = ns - self.last
+            if d < 0:
+                self.backwards += 1
+            if d > self.largest_gap_ns:
+                self.largest_gap_ns = d
+            if d > self.max_gap_ns:
+                self.gaps_over += 1
+        self.last = ns
+        self.count += 1
+
+    def to_dict(self) -> dict:
+        span = ((self.last - self.first) * 1e-9) if self.count > 1 else 0.0
+        return {
+            "messages": self.count,
+            "stamp_span_s": span,
+            "rate_hz_on_stamps": (self.count - 1) / span if span > 0 else 0.0,
+            "largest_gap_ms": self.largest_gap_ns * 1e-6,
+            "gaps_over_10ms": self.gaps_over,
+            "stamps_backwards": self.backwards,
+        }
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", "-o", default="print.mcap", help="MCAP file to write (default print.mcap)")
+    p.add_argument("--topics", nargs="+", default=None, help="record only these topics (default: the suite's)")
+    p.add_argument("--all", action="store_true", help="also record any other topic that appears")
+    p.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd")
+    p.add_argument("--chunk-size", type=int, default=256 * 1024, help="chunk size in bytes (default 256 KiB)")
+    p.add_argument("--flush-interval", type=float, default=0.5,
+                   help="close the open chunk after this many seconds (bounds what a crash loses; default 0.5)")
+    p.add_argument("--stats", default=None, help="write a JSON summary here on exit")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from nodes.common import ros_args
+
+    ours, ros = ros_args(argv)
+    ap = argparse.ArgumentParser(prog="inf3dp-recorder", description=__doc__.split("\n")[0])
+    add_arguments(ap)
+    args = ap.parse_args(ours)
+    return run_node(args, ros)
+
+
+def run_node(args, ros: list[str]) -> int:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy
+    from rclpy.signals import SignalHandlerOptions
+
+    from nodes.common import check_ros_env, import_type, install_shutdown_signals, qos_profile
+
+    check_ros_env()
+    rclpy.init(args=["--ros-args", *ros[1:]] if ros else None, signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("recorder", namespace="/inf3dp")
+    log = node.get_logger()
+    out = Path(args.out)
+    writer = BagWriter(out, chunk_size=args.chunk_size, compression=args.compression,
+                       flush_interval_s=args.flush_interval)
+    gaps = {"/joint_states": StampGaps()}
+    subs = {}
+    lock = threading.Lock()
+
+    def subscribe(topic: str, type_name: str, qos: QosSpec) -> None:
+        if topic in subs:
+            return
+        try:
+            cls = import_type(type_name)
+        except Exception as e:
+            log.warning(f"not recording {topic}: {e}")
+            subs[topic] = None
+            return
+        writer.add_topic(topic, type_name, qos)
+        g = gaps.get(topic)
+
+        def cb(data, topic=topic, g=g):
+            now = time.time_ns()
+            with lock:
+                writer.write(topic, data, now)
+            if g is not None:
+                g.add(data)
+
+        # Subscribe reliable with a deep queue so that the recorder never drops what it can keep up with;
+        # transient-local topics are subscribed transient-local to receive the latched sample.
+        sub_qos = QosSpec(reliability=qos.reliability, durability=qos.durability, depth=max(qos.depth, 1000))
+        subs[topic] = node.create_subscription(cls, topic, cb, qos_profile(sub_qos), raw=True)
+
+    wanted = args.topics or list(SUITE_TOPICS)
+    for t in wanted:
+        if t in SUITE_TOPICS:
+            subscribe(t, *SUITE_TOPICS[t])
+
+    def discover() -> None:
+        for topic, types in node.get_topic_names_and_types():
+            if topic in subs or not types:
+                continue
+            if not args.all and topic not in wanted:
+                continue
+            durable = any(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                          for i in node.get_publishers_info_by_topic(topic))
+            subscribe(topic, types[0], QosSpec(durability="transient_local" if durable else "volatile",
+                                               depth=1 if durable else 100))
+
+    def tick() -> None:
+        with lock:
+            writer.maybe_flush()
+        discover()
+
+    node.create_timer(0.2, tick)
+    stop = threading.Event()
+    install_shutdown_signals(stop.set)
+    log.info(f"recording {len([s for s in subs.values() if s])} topics to {out}")
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    t0 = time.monotonic()
+    try:
+        while not stop.is_set() and rclpy.ok():
+            ex.spin_once(timeout_sec=0.1)
+    finally:
+        # drain what is already queued, then finalise
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end and rclpy.ok():
+            ex.spin_once(timeout_sec=0.02)
+        with lock:
+            writer.close()
+        wall = time.monotonic() - t0
+        stats = {
+            "file": str(out),
+            "wall_s": wall,
+            "bytes_written": out.stat().st_size if out.exists() else 0,
+            "payload_bytes": writer.bytes_in,
+            "topics": {t: s.count for t, s in writer.stats.items()},
+            "joint_states": gaps["/joint_states"].to_dict(),
+        }
+        if args.stats:
+            Path(args.stats).write_text(json.dumps(stats, indent=2))
+        log.info(f"closed {out}: {sum(stats['topics'].values())} messages")
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
