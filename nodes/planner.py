@@ -1,0 +1,317 @@
+"""Planner node ``/inf3dp/planner``: the library's planning stages as ROS 2 services.
+
+Services (``inf3dp_msgs/srv``), each request naming its plan directory and the stage's options (JSON, the
+library config's field names):
+
+- ``~/train_fields`` (``TrainFields``): model file (must lie under the ``model_root`` parameter), part height
+  (m) and up axis -> ``run_fields``;
+- ``~/generate_waypoints`` (``GenerateWaypoints``) -> ``run_toolpath``;
+- ``~/plan_motion`` (``PlanMotion``) -> ``run_motion``;
+- ``~/get_status`` (``GetStatus``) answers at once, also while a request runs; ``~/cancel`` (``std_srvs/Trigger``).
+
+One request runs at a time (a second one, for the same plan or another, is refused with the reason, so a plan
+is never written by two requests at once). Progress is published on ``~/progress``. Results are published with
+transient-local QoS: ``~/toolpath`` (``geometry_msgs/PoseArray``, metres, frame ``part``; after
+``plan_motion`` in print order with the tool orientations) and ``~/toolpath_markers``
+(``visualization_msgs/MarkerArray``: shell and infill polylines). Plans must lie under ``plan_root``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from inf3dp_ros.errors import InputError, PlanError
+
+MAX_MARKER_POINTS = 200_000
+
+
+def _quat_z_to(d: np.ndarray) -> np.ndarray:
+    """Quaternions (x, y, z, w) rotating +z onto the unit directions ``d`` (N, 3)."""
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(np.broadcast_to(z, d.shape), d)
+    w = 1.0 + d[:, 2]
+    q = np.column_stack([axis, w])
+    flip = w < 1e-9
+    q[flip] = [1.0, 0.0, 0.0, 0.0]
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def toolpath_arrays(plan_dir: Path) -> dict:
+    """Positions (m), orientations (x, y, z, w) and kinds of a plan's waypoints, in print order when the
+    motion stage ran."""
+    wp = np.load(plan_dir / "waypoints.npz")
+    pos = np.asarray(wp["position"], float)
+    kind = np.asarray(wp["kind"]) if "kind" in wp.files else np.zeros(len(pos), int)
+    curve = np.asarray(wp["curve"]) if "curve" in wp.files else np.zeros(len(pos), int)
+    travel = np.asarray(wp["travel_before"], bool) if "travel_before" in wp.files else np.zeros(len(pos), bool)
+    mot = plan_dir / "motion.npz"
+    if mot.is_file():
+        m = np.load(mot)
+        order = np.asarray(m["order"], int)
+        qwxyz = np.asarray(m["quaternion"], float)
+        quat = qwxyz[:, [1, 2, 3, 0]]
+        pos, kind, curve, travel = pos[order], kind[order], curve[order], travel[order]
+    else:
+        d = np.asarray(wp["direction"], float) if "direction" in wp.files else np.tile([0, 0, 1.0], (len(pos), 1))
+        quat = _quat_z_to(d)
+    return dict(position_m=pos * 1e-3, quat=quat, kind=kind, curve=curve, travel=travel)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from nodes.common import ros_args
+
+    ours, ros = ros_args(argv)
+    ap = argparse.ArgumentParser(prog="inf3dp-planner", description=__doc__.split("\n")[0])
+    ap.add_argument("--model-root", default=None, help="model files must lie under this (parameter model_root)")
+    ap.add_argument("--plan-root", default=None, help="plan directories must lie under this (parameter plan_root)")
+    args = ap.parse_args(ours)
+    return run_node(args, ros)
+
+
+def run_node(args, ros) -> int:
+    import rclpy
+    from geometry_msgs.msg import Point, Pose, PoseArray
+    from inf3dp_msgs.msg import Progress as ProgressMsg
+    from inf3dp_msgs.srv import GenerateWaypoints, GetStatus, PlanMotion, TrainFields
+    from rclpy.callback_groups import ReentrantCallbackGroup
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+    from std_msgs.msg import ColorRGBA
+    from std_srvs.srv import Trigger
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from inf3dp_ros.ros_io.options import build_config, parse_options
+    from inf3dp_ros.ros_io.topics import SUITE_TOPICS
+    from nodes.common import check_ros_env, install_shutdown_signals, qos_profile
+    from nodes.jobs import JobRunner, completed_stages, metrics_json, progress_msg, resolve_under
+
+    check_ros_env()
+    rclpy.init(args=["--ros-args", *ros[1:]] if ros else None, signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("planner", namespace="/inf3dp")
+    log = node.get_logger()
+    node.declare_parameter("model_root", args.model_root or str(Path.cwd()))
+    node.declare_parameter("plan_root", args.plan_root or str(Path.cwd()))
+    grp = ReentrantCallbackGroup()
+    q = lambda t: qos_profile(SUITE_TOPICS[t][1])  # noqa: E731
+    pub_prog = node.create_publisher(ProgressMsg, "~/progress", q("/inf3dp/planner/progress"))
+    pub_poses = node.create_publisher(PoseArray, "~/toolpath", q("/inf3dp/planner/toolpath"))
+    pub_markers = node.create_publisher(MarkerArray, "~/toolpath_markers", q("/inf3dp/planner/toolpath_markers"))
+    started = {"t": 0.0}
+
+    def publish_progress(d):
+        pub_prog.publish(progress_msg(d, node.get_clock().now().to_msg(), started["t"]))
+
+    jobs = JobRunner(publish_progress)
+
+    def publish_toolpath(plan_dir: Path) -> None:
+        a = toolpath_arrays(plan_dir)
+        stamp = node.get_clock().now().to_msg()
+        pa = PoseArray()
+        pa.header.stamp, pa.header.frame_id = stamp, "part"
+        poses = []
+        for p, qq in zip(a["position_m"], a["quat"]):
+            ps = Pose()
+            ps.position.x, ps.position.y, ps.position.z = float(p[0]), float(p[1]), float(p[2])
+            ps.orientation.x, ps.orientation.y, ps.orientation.z, ps.orientation.w = (float(v) for v in qq)
+            poses.append(ps)
+        pa.poses = poses
+        pub_poses.publish(pa)
+        ma = MarkerArray()
+        colors = {0: ColorRGBA(r=0.9, g=0.4, b=0.1, a=1.0), 1: ColorRGBA(r=0.2, g=0.5, b=0.9, a=1.0)}
+        # one LINE_LIST per kind (segments between consecutive printed points, travel moves left out)
+        pos, kind, travel = a["position_m"], a["kind"], a["travel"]
+        for k, name in ((0, "shell"), (1, "infill")):
+            seg = np.nonzero((kind[1:] == k) & (kind[:-1] == k) & ~travel[1:])[0]
+            seg = seg[: MAX_MARKER_POINTS // 2]
+            m = Marker()
+            m.header.stamp, m.header.frame_id = stamp, "part"
+            m.ns, m.id, m.type, m.action = name, k, Marker.LINE_LIST, Marker.ADD
+            m.pose.orientation.w = 1.0
+            m.scale.x = 0.0004
+            m.color = colors[k]
+            pts = np.empty((2 * len(seg), 3))
+            pts[0::2], pts[1::2] = pos[seg], pos[seg + 1]
+            m.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in pts]
+            ma.markers.append(m)
+        pub_markers.publish(ma)
+
+    def guarded(request: str, plan_dir_text: str, resp, work, must_exist: bool = True):
+        """Common request handling: path check, one job at a time, run, fill the response."""
+        t0 = time.monotonic()
+        resp.success = False
+        try:
+            plan_dir = resolve_under(plan_dir_text, node.get_parameter("plan_root").value, "plan_dir",
+                                     must_exist=must_exist)
+        except InputError as e:
+            resp.message = str(e)
+            return None
+        why = jobs.try_start(request, str(plan_dir))
+        if why:
+            resp.message = why
+            return None
+        started["t"] = time.monotonic()
+        ok, msg, res = jobs.run(lambda p: work(plan_dir, p))
+        resp.success, resp.message = ok, msg
+        resp.metrics_json = metrics_json(res)
+        resp.duration = time.monotonic() - t0
+        (log.info if ok else log.warning)(f"{request} on {plan_dir}: {msg}")
+        return res if ok else None
+
+    def handle_train(req, resp):
+        try:
+            model = resolve_under(req.model_path, node.get_parameter("model_root").value, "model_path",
+                                  must_exist=True)
+            if not model.is_file():
+                raise InputError(f"model_path {str(model)!r} is not a file")
+            options = parse_options(req.options_json)
+            if not np.isfinite(req.height) or req.height < 0:
+                raise InputError(f"height = {req.height} m must be a positive number of metres (0 = default)")
+            up = req.up or "z"
+            if up not in ("x", "y", "z", "-x", "-y", "-z"):
+                raise InputError(f"up = {req.up!r} must be one of x, y, z, -x, -y, -z")
+            from inf3dp_ros.fields import pipeline as fp
+
+            cfg_cls = getattr(fp, "FieldsConfig", None)
+            if cfg_cls is None:
+                from inf3dp_ros.fields.config import FieldsConfig as cfg_cls
+            preset = options.pop("preset", None)
+            base = None
+            if preset is not None:
+                from inf3dp_ros.fields.config import preset as make_preset
+
+                try:
+                    base = make_preset(preset)
+                except ValueError as e:
+                    raise InputError(str(e)) from None
+            cfg = build_config(cfg_cls, options, base=base)
+            import dataclasses
+
+            extra = {"up": up}
+            if req.height > 0:
+                extra["height_mm"] = float(req.height) * 1e3
+            cfg = dataclasses.replace(cfg, **extra)
+        except InputError as e:
+            resp.success, resp.message = False, str(e)
+            return resp
+        except ImportError as e:
+            resp.success, resp.message = False, f"the fields stage is not available: {e}"
+            return resp
+        resp.plan_dir = ""
+
+        def work(plan_dir, progress):
+            fp.run_fields(model, plan_dir, cfg, progress)
+            from inf3dp_ros.plan import Plan
+
+            return dict(Plan.load(plan_dir).stage("fields").get("metrics", {}))
+
+        res = guarded("train_fields", req.plan_dir, resp, work, must_exist=False)
+        if res is not None:
+            resp.plan_dir = str(resolve_under(req.plan_dir, node.get_parameter("plan_root").value, "plan_dir"))
+        return resp
+
+    def stage_handler(request: str, modname: str, fn: str, cfgname: str, after, needs: tuple[str, str, str]):
+        def handler(req, resp):
+            try:
+                options = parse_options(req.options_json)
+                # calls out of order are refused before anything runs
+                from inf3dp_ros.plan import Plan
+
+                pd = resolve_under(req.plan_dir, node.get_parameter("plan_root").value, "plan_dir",
+                                   must_exist=True)
+                plan = Plan.load(pd)
+                stage_name, fname, cmd = needs
+                if not plan.has_stage(stage_name) and not (pd / fname).exists():
+                    raise PlanError(f"the plan in {pd} has no {stage_name} stage yet ({fname} missing): "
+                                    f"call {cmd} first")
+                import importlib
+
+                mod = importlib.import_module(modname)
+                cfg = build_config(getattr(mod, cfgname), options)
+            except (InputError, PlanError) as e:
+                resp.success, resp.message = False, str(e)
+                return resp
+            except ImportError as e:
+                resp.success, resp.message = False, f"the {request} stage is not available: {e}"
+                return resp
+
+            def work(plan_dir, progress):
+                from inf3dp_ros.plan import Plan
+
+                plan = Plan.load(plan_dir)
+                metrics = getattr(mod, fn)(plan, cfg, progress) or {}
+                after(plan_dir)
+                return dict(metrics)
+
+            res = guarded(request, req.plan_dir, resp, work)
+            if res is not None:
+                try:
+                    resp.waypoint_count = int(len(np.load(Path(jobs.plan_dir) / (
+                        "motion.npz" if request == "plan_motion" else "waypoints.npz"))[
+                        "order" if request == "plan_motion" else "position"]))
+                except Exception:
+                    pass
+            return resp
+        return handler
+
+    def after_toolpath(plan_dir):
+        try:
+            publish_toolpath(plan_dir)
+        except Exception as e:
+            log.warning(f"could not publish the toolpath: {e}")
+
+    node.create_service(TrainFields, "~/train_fields", handle_train, callback_group=grp)
+    node.create_service(GenerateWaypoints, "~/generate_waypoints",
+                        stage_handler("generate_waypoints", "inf3dp_ros.toolpath.pipeline", "run_toolpath",
+                                      "ToolpathConfig", after_toolpath,
+                                      ("fields", "fields/sdf.pt", "~/train_fields")), callback_group=grp)
+    node.create_service(PlanMotion, "~/plan_motion",
+                        stage_handler("plan_motion", "inf3dp_ros.motion.pipeline", "run_motion", "MotionConfig",
+                                      after_toolpath, ("toolpath", "waypoints.npz", "~/generate_waypoints")),
+                        callback_group=grp)
+
+    def handle_status(req, resp):
+        st = jobs.status()
+        for k in ("busy", "request", "plan_dir", "stage", "state", "fraction", "elapsed", "message"):
+            setattr(resp, k, st[k])
+        pd = req.plan_dir or st["plan_dir"]
+        if pd:
+            try:
+                pd = str(resolve_under(pd, node.get_parameter("plan_root").value, "plan_dir"))
+            except InputError:
+                pd = ""
+        resp.completed_stages = completed_stages(pd) if pd else []
+        return resp
+
+    def handle_cancel(req, resp):
+        resp.message = jobs.cancel()
+        resp.success = resp.message != "nothing to cancel"
+        return resp
+
+    node.create_service(GetStatus, "~/get_status", handle_status, callback_group=grp)
+    node.create_service(Trigger, "~/cancel", handle_cancel, callback_group=grp)
+
+    stop = threading.Event()
+    install_shutdown_signals(stop.set)
+    ex = MultiThreadedExecutor(num_threads=4)
+    ex.add_node(node)
+    log.info(f"planner ready (model_root {node.get_parameter('model_root').value}, "
+             f"plan_root {node.get_parameter('plan_root').value})")
+    try:
+        while not stop.is_set() and rclpy.ok():
+            ex.spin_once(timeout_sec=0.1)
+    finally:
+        if jobs.busy:
+            jobs.cancel()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

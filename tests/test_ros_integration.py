@@ -1,0 +1,257 @@
+"""Multi-process integration of the node suite: mock hardware, trajectory node, planner and recorder each in
+their own process, services called from this (separate) process, rates measured, the MCAP read back with
+``rosbags`` and ``mcap_ros2``. Uses a pre-made tiny plan (no training) to keep CI short."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ros_fixtures import REPO, Client, NodeProc, make_tiny_plan, private_ros_env, ros_available
+
+pytestmark = [pytest.mark.ros, pytest.mark.skipif(not ros_available(), reason="rclpy / inf3dp_msgs not installed")]
+SPEED = 2.0
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory):
+    env = private_ros_env()
+    root = tmp_path_factory.mktemp("ros_suite")
+    plan = make_tiny_plan(root, duration_s=4.0)
+    models = root / "models"
+    models.mkdir()
+    (models / "broken.obj").write_text("this is not a mesh\n")
+    mcap = root / "print.mcap"
+    procs = {
+        "recorder": NodeProc("nodes.recorder", ["--out", str(mcap), "--stats", str(root / "rec.json")], root, env),
+        "mock": NodeProc("nodes.mock_hardware", ["--speed", str(SPEED)], root, env),
+        "trajectory": NodeProc("nodes.trajectory", ["--plan-root", str(root), "--wait-subscribers", "2"], root, env),
+        "planner": NodeProc("nodes.planner", ["--model-root", str(models), "--plan-root", str(root)], root, env),
+    }
+    procs["recorder"].start()
+    time.sleep(1.0)
+    for k in ("mock", "trajectory", "planner"):
+        procs[k].start()
+    client = Client()
+    yield dict(env=env, root=root, plan=plan, models=models, mcap=mcap, procs=procs, client=client)
+    client.close()
+    for p in procs.values():
+        p.stop()
+
+
+def test_pipeline_executes_and_records(suite):
+    from inf3dp_msgs.msg import ExecutionState
+    from inf3dp_msgs.srv import ComputeTrajectory, GetStatus
+    from sensor_msgs.msg import JointState
+
+    c: Client = suite["client"]
+    st = c.call(GetStatus, "/inf3dp/trajectory/get_status", plan_dir=str(suite["plan"]))
+    assert not st.busy and "trajectory" in list(st.completed_stages)
+
+    stamps, wall = [], []
+    execs = []
+    c.node.create_subscription(JointState, "/joint_states",
+                               lambda m: (stamps.append(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9),
+                                          wall.append(time.monotonic())), 1000)
+    c.node.create_subscription(ExecutionState, "/inf3dp/mock_hardware/execution", execs.append, 100)
+    assert c.spin_until(lambda: len(stamps) > 50, 20.0), "no /joint_states from the mock hardware"
+
+    t0 = time.monotonic()
+    r = c.call(ComputeTrajectory, "/inf3dp/trajectory/compute_trajectory", plan_dir=str(suite["plan"]),
+               options_json=json.dumps({"reuse_existing": True}), execute=True)
+    rtt = time.monotonic() - t0
+    assert r.success, r.message
+    assert r.trajectory_id and r.chunk_count >= 8 and r.point_count >= 2000
+    tid = r.trajectory_id
+
+    def finished():
+        return any(e.trajectory_id == tid and e.state == "idle" and e.chunks_done == r.chunk_count for e in execs)
+
+    assert c.spin_until(finished, 60.0), f"not executed; last state: {execs[-1] if execs else None}"
+    last = [e for e in execs if e.trajectory_id == tid][-1]
+    assert last.refused_chunks == 0 and last.message == ""
+    # moved along the plan: the final position is the trajectory's end point
+    d = np.load(suite["plan"] / "trajectory.npz")
+    q_end = d["q"][-1]
+    c.spin_for(0.3)
+    js = []
+    sub = c.node.create_subscription(JointState, "/joint_states", js.append, 10)
+    assert c.spin_until(lambda: len(js) > 0, 5.0)
+    c.node.destroy_subscription(sub)
+    assert np.allclose(np.array(js[-1].position), q_end, atol=1e-6)
+
+    # 500 Hz on the simulated clock (stamps), speed x 500 Hz on the wall clock
+    s = np.array(stamps)
+    assert np.all(np.diff(s) > 0)
+    rate = (len(s) - 1) / (s[-1] - s[0])
+    assert rate > 495.0
+    assert np.max(np.diff(s)) < 0.0021  # no stamp skipped in what this subscriber received
+    w = np.array(wall)
+    assert (len(w) - 1) / (w[-1] - w[0]) > 0.7 * 500 * SPEED
+    print(f"joint states: {rate:.1f} Hz on stamps, {(len(w) - 1) / (w[-1] - w[0]):.0f} Hz wall; "
+          f"compute_trajectory round trip {rtt * 1e3:.0f} ms")
+
+    # stop the recorder: SIGINT finalises the MCAP
+    rec = suite["procs"]["recorder"]
+    assert rec.stop() == 0, rec.text()
+    _check_recording(suite["mcap"], tid, r.chunk_count)
+    stats = json.loads((suite["root"] / "rec.json").read_text())
+    assert stats["joint_states"]["gaps_over_10ms"] == 0
+    assert stats["joint_states"]["largest_gap_ms"] <= 2.01
+    assert stats["joint_states"]["rate_hz_on_stamps"] > 495.0
+
+
+def _check_recording(path: Path, tid: str, chunk_count: int) -> None:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.highlevel import AnyReader
+
+    from inf3dp_ros.ros_io.mcap_io import is_finalised
+
+    assert is_finalised(path)
+    counts: dict[str, int] = {}
+    js_stamps = []
+    ext_ids = set()
+    with AnyReader([path]) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        assert types["/joint_states"] == "sensor_msgs/msg/JointState"
+        assert types["/scaled_joint_trajectory_controller/joint_trajectory"] == "trajectory_msgs/msg/JointTrajectory"
+        assert types["/inf3dp/extruder/trajectory"] == "inf3dp_msgs/msg/ExtrusionTrajectory"
+        for conn, _, raw in reader.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            if conn.topic == "/joint_states":
+                m = reader.deserialize(raw, conn.msgtype)
+                js_stamps.append(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)
+            elif conn.topic == "/inf3dp/extruder/trajectory":
+                ext_ids.add(reader.deserialize(raw, conn.msgtype).trajectory_id)
+    assert counts["/scaled_joint_trajectory_controller/joint_trajectory"] == chunk_count
+    assert tid in ext_ids
+    assert counts.get("/robot_description", 0) == 1
+    s = np.array(js_stamps)
+    assert len(s) > 1000 and np.max(np.diff(s)) <= 0.0021 and np.min(np.diff(s)) > 0
+    # the same file through mcap_ros2's decoder
+    n = 0
+    flows = []
+    with open(path, "rb") as f:
+        for schema, channel, message, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            n += 1
+            if channel.topic == "/inf3dp/extruder/state":
+                flows.append(msg.flow)
+    assert n == sum(counts.values())
+    assert max(flows) > 0  # the extruder ran (flows in m^3/s)
+    assert max(flows) < 1e-6
+
+
+def test_bad_requests_are_refused(suite):
+    from inf3dp_msgs.srv import ComputeTrajectory, GenerateWaypoints, GetStatus, PlanMotion, TrainFields
+
+    c: Client = suite["client"]
+    models, root = suite["models"], suite["root"]
+    P = "/inf3dp/planner/"
+    r = c.call(TrainFields, P + "train_fields", model_path=str(models / "missing.obj"), plan_dir="p1")
+    assert not r.success and "does not exist" in r.message
+    r = c.call(TrainFields, P + "train_fields", model_path=str(REPO / "examples/models/cow.obj"), plan_dir="p1")
+    assert not r.success and "outside the allowed root" in r.message
+    r = c.call(TrainFields, P + "train_fields", model_path=str(models / "../../../etc/passwd"), plan_dir="p1")
+    assert not r.success and "outside" in r.message
+    r = c.call(TrainFields, P + "train_fields", model_path=str(models / "broken.obj"), plan_dir="/tmp/elsewhere")
+    assert not r.success and "outside the allowed root" in r.message
+    r = c.call(TrainFields, P + "train_fields", model_path=str(models / "broken.obj"), plan_dir="p1",
+               height=float("nan"))
+    assert not r.success and "height" in r.message
+    r = c.call(TrainFields, P + "train_fields", model_path=str(models / "broken.obj"), plan_dir="p1", height=-0.05)
+    assert not r.success and "height" in r.message
+    r = c.call(TrainFields, P + "train_fields", model_path=str(models / "broken.obj"), plan_dir="p1",
+               options_json='{"seed": -3}')
+    assert not r.success and "negative" in r.message
+    r = c.call(TrainFields, P + "train_fields", model_path=str(models / "broken.obj"), plan_dir="p1",
+               options_json='{"no_such_option": 1}')
+    assert not r.success and "unknown option" in r.message
+    r = c.call(TrainFields, P + "train_fields", model_path=str(models / "broken.obj"), plan_dir="p1",
+               options_json='not json')
+    assert not r.success and "JSON" in r.message
+    # out of order: waypoints before fields
+    empty = root / "empty_plan"
+    empty.mkdir(exist_ok=True)
+    r = c.call(GenerateWaypoints, P + "generate_waypoints", plan_dir=str(empty))
+    assert not r.success and ("fields" in r.message or "plan" in r.message), r.message
+    r = c.call(PlanMotion, P + "plan_motion", plan_dir="no_such_plan")
+    assert not r.success and "does not exist" in r.message
+    r = c.call(ComputeTrajectory, "/inf3dp/trajectory/compute_trajectory", plan_dir=str(empty),
+               options_json='{"reuse_existing": true}')
+    assert not r.success and "plan" in r.message
+    r = c.call(ComputeTrajectory, "/inf3dp/trajectory/compute_trajectory", plan_dir="/etc")
+    assert not r.success and "outside" in r.message
+    # the node is still healthy and idle
+    st = c.call(GetStatus, P + "get_status")
+    assert not st.busy
+    assert all(p.alive() for k, p in suite["procs"].items() if k != "recorder")
+
+
+def test_mock_hardware_refuses_invalid_commands(suite):
+    from inf3dp_msgs.msg import ExecutionState
+    from sensor_msgs.msg import JointState
+    from std_srvs.srv import Trigger
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+    from builtin_interfaces.msg import Duration
+
+    from inf3dp_ros.ros_io.topics import JOINT_NAMES
+
+    c: Client = suite["client"]
+    execs, js = [], []
+    c.node.create_subscription(ExecutionState, "/inf3dp/mock_hardware/execution", execs.append, 100)
+    c.node.create_subscription(JointState, "/joint_states", js.append, 100)
+    pub = c.node.create_publisher(JointTrajectory, "/scaled_joint_trajectory_controller/joint_trajectory", 10)
+    assert c.spin_until(lambda: len(js) > 0 and pub.get_subscription_count() > 0, 10.0)
+    q0 = np.array(js[-1].position)
+
+    def send(points):
+        jt = JointTrajectory()
+        jt.header.stamp.sec = int(time.time())
+        jt.joint_names = list(JOINT_NAMES)
+        for i, q in enumerate(points):
+            p = JointTrajectoryPoint()
+            p.positions = [float(v) for v in q]
+            p.time_from_start = Duration(sec=0, nanosec=2_000_000 * (i + 1))
+            jt.points.append(p)
+        execs.clear()
+        pub.publish(jt)
+
+    def fault_with(word):
+        return c.spin_until(lambda: any(e.state == "fault" and word in e.message for e in execs), 10.0)
+
+    bad = np.tile(q0, (5, 1))
+    bad[2, 1] = math.nan
+    send(bad)
+    assert fault_with("NaN")
+    jump = np.tile(q0, (5, 1))
+    jump[3, 0] += 0.3
+    send(jump)
+    assert fault_with("discontinuous")
+    beyond = np.tile(q0, (5, 1))
+    beyond[:, 2] = q0[2]
+    send(np.vstack([np.tile(q0, (1, 1)), beyond]))  # valid: clears nothing yet (still continuous)
+    far = q0.copy()
+    far[2] = 3.3
+    send([q0 + (far - q0) * k / 400 for k in range(1, 401)])
+    assert fault_with("beyond its limit")
+    # the robot did not move while refusing
+    c.spin_for(0.2)
+    assert np.allclose(np.array(js[-1].position), q0, atol=1e-9)
+    # a valid trajectory from where it stands clears the fault; pause / resume / stop
+    send([q0 + np.r_[0.0005 * k, 0, 0, 0, 0, 0] for k in range(1, 1001)])
+    assert c.spin_until(lambda: any(e.state == "executing" for e in execs), 10.0)
+    r = c.call(Trigger, "/inf3dp/mock_hardware/pause")
+    assert r.success, r.message
+    c.spin_for(0.3)
+    p1 = np.array(js[-1].position)
+    c.spin_for(0.3)
+    assert np.allclose(np.array(js[-1].position), p1)
+    assert c.call(Trigger, "/inf3dp/mock_hardware/resume").success
+    assert c.call(Trigger, "/inf3dp/mock_hardware/stop").success
+    assert not c.call(Trigger, "/inf3dp/mock_hardware/resume").success
