@@ -286,7 +286,7 @@ def run_node(args, ros: list[str]) -> int:
 
     stop = threading.Event()
     install_shutdown_signals(stop.set)
-    stats = {"published": 0, "max_lag": 0.0}
+    stats = {"published": 0, "max_lag": 0.0, "sim0_ns": 0}
     dt = 1.0 / args.rate
     sub_ext = max(1, int(round(args.rate / 50)))
     sub_clock = max(1, int(round(args.rate / 100)))
@@ -328,7 +328,7 @@ def run_node(args, ros: list[str]) -> int:
                 e.chunks_received, e.chunks_done, e.chunk_count = ctl.chunks_received, ctl.chunks_done, ctl.chunk_count
                 e.underruns, e.refused_chunks, e.message = ctl.underruns, ctl.refused, ctl.message
             e.progress = ctl.progress
-            e.sim_time = sim_ns * 1e-9
+            e.sim_time = (sim_ns - stats["sim0_ns"]) * 1e-9
             e.speed = float(args.speed)
             e.joint_states_published = stats["published"]
             e.max_lag = stats["max_lag"]
@@ -338,6 +338,7 @@ def run_node(args, ros: list[str]) -> int:
         k = 0
         wall0 = time.monotonic()
         sim0_ns = time.time_ns()  # the simulated clock starts at the wall time of start-up
+        stats["sim0_ns"] = sim0_ns
         while not stop.is_set():
             due = wall0 + (k * dt) / args.speed
             now = time.monotonic()

@@ -1,0 +1,328 @@
+"""``inf3dp demo [MODEL] --out DIR``: the whole suite on one part, end to end, through the ROS services.
+
+Starts the recorder, the mock hardware, the trajectory node and the planner as separate processes (localhost
+discovery, a private ``ROS_DOMAIN_ID``), then calls ``~/train_fields``, ``~/generate_waypoints``,
+``~/plan_motion`` and ``~/compute_trajectory`` (execute) on the bundled example (default
+``examples/models/cheburashka.obj``, up = y, 50 mm tall, the CPU preset), prints their progress, waits for the
+mock hardware to execute the print, shuts everything down (SIGINT, recorder last) and writes
+``DIR/print.mcap``, the plan in ``DIR/plan/``, ``DIR/summary.json`` and ``DIR/summary.png``.
+``--from-plan PLAN`` skips the planning stages and executes an existing plan's ``trajectory.npz``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HELP = "run the whole suite (planner, trajectory, mock hardware, recorder) on the bundled example"
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_MODEL = REPO / "examples" / "models" / "cheburashka.obj"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", nargs="?", default=str(DEFAULT_MODEL), help="part (default: the bundled cheburashka)")
+    p.add_argument("--out", required=True, help="output directory (print.mcap, plan/, summary.json/.png)")
+    p.add_argument("--up", default="y", help="model axis that points up (default y, as for the bundled OBJs)")
+    p.add_argument("--height", type=float, default=50.0, help="part height in mm (default 50)")
+    p.add_argument("--speed", type=float, default=4.0,
+                   help="simulated seconds per wall second of the mock hardware (default 4; at most 20)")
+    p.add_argument("--fields-options", default='{"preset": "cpu"}', help="JSON options for ~/train_fields")
+    p.add_argument("--toolpath-options", default="{}", help="JSON options for ~/generate_waypoints")
+    p.add_argument("--motion-options", default="{}", help="JSON options for ~/plan_motion")
+    p.add_argument("--trajectory-options", default="{}", help="JSON options for ~/compute_trajectory")
+    p.add_argument("--from-plan", default=None, help="execute this existing plan (with trajectory.npz) instead")
+    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a random private one)")
+    p.add_argument("--timeout", type=float, default=1800.0, help="give up after this many seconds")
+
+
+class Demo:
+    def __init__(self, args):
+        self.args = args
+        self.out = Path(args.out).resolve()
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.timings: dict[str, float] = {}
+        self.results: dict[str, dict] = {}
+        self.t0 = time.monotonic()
+
+    def env(self) -> dict:
+        dom = self.args.domain_id if self.args.domain_id is not None else random.randint(101, 215)
+        os.environ["ROS_DOMAIN_ID"] = str(dom)
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+        return env
+
+    def start(self, name: str, module: str, argv: list[str], env: dict) -> None:
+        log = open(self.out / "logs" / f"{name}.log", "wb")
+        self.procs[name] = subprocess.Popen([sys.executable, "-m", module, *argv], env=env, cwd=REPO,
+                                            stdout=log, stderr=subprocess.STDOUT)
+        log.close()
+
+    def stop_all(self) -> None:
+        for name in ("planner", "trajectory", "mock"):
+            p = self.procs.get(name)
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for name in ("planner", "trajectory", "mock"):
+            self._wait(name)
+        time.sleep(0.3)
+        p = self.procs.get("recorder")
+        if p is not None and p.poll() is None:
+            p.send_signal(signal.SIGINT)
+        self._wait("recorder")
+
+    def _wait(self, name: str) -> None:
+        p = self.procs.get(name)
+        if p is None:
+            return
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
+def run(args) -> int:
+    from inf3dp_ros.errors import InputError
+
+    model = Path(args.model).resolve()
+    if args.from_plan is None and not model.is_file():
+        raise InputError(f"{model}: no such model file")
+    if not (0 < args.speed <= 20):
+        raise InputError("--speed must be in (0, 20]: beyond that the 500 Hz stream is not verified to be recorded")
+    if not args.height > 0:
+        raise InputError("--height must be positive (mm)")
+    demo = Demo(args)
+    out = demo.out
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "logs").mkdir(exist_ok=True)
+    plan_dir = out / "plan"
+    if args.from_plan:
+        src = Path(args.from_plan).resolve()
+        if not (src / "trajectory.npz").is_file():
+            raise InputError(f"{src} has no trajectory.npz")
+        if src != plan_dir:
+            if plan_dir.exists():
+                shutil.rmtree(plan_dir)
+            shutil.copytree(src, plan_dir)
+    mcap = out / "print.mcap"
+    env = demo.env()
+    print(f"demo: ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} (localhost only); logs in {out / 'logs'}", flush=True)
+    demo.start("recorder", "nodes.recorder", ["--out", str(mcap), "--stats", str(out / "recorder_stats.json")], env)
+    time.sleep(0.5)
+    demo.start("mock", "nodes.mock_hardware", ["--speed", str(args.speed)], env)
+    demo.start("trajectory", "nodes.trajectory", ["--plan-root", str(out), "--wait-subscribers", "2"], env)
+    demo.start("planner", "nodes.planner", ["--model-root", str(model.parent), "--plan-root", str(out)], env)
+    interrupted = {"v": False}
+    ok = False
+    try:
+        ok = _drive(demo, model, plan_dir, interrupted)
+    except KeyboardInterrupt:
+        print("\ndemo: interrupted; shutting down", file=sys.stderr)
+        interrupted["v"] = True
+    finally:
+        t = time.monotonic()
+        demo.stop_all()
+        demo.timings["shutdown"] = time.monotonic() - t
+        demo.timings["total"] = time.monotonic() - demo.t0
+        _summary(demo, plan_dir, mcap, ok)
+    return 0 if ok else 1
+
+
+def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
+    import rclpy
+    from inf3dp_msgs.msg import ExecutionState, Progress
+    from inf3dp_msgs.srv import ComputeTrajectory, GenerateWaypoints, PlanMotion, TrainFields
+    from rclpy.executors import SingleThreadedExecutor
+
+    from nodes.common import spin_until
+
+    args = demo.args
+    rclpy.init()
+    node = rclpy.create_node("inf3dp_demo")
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    last_print = {"t": 0.0, "key": None}
+
+    def on_progress(m):
+        now = time.monotonic()
+        key = (m.request, m.stage, m.state)
+        if key != last_print["key"] or now - last_print["t"] > 2.0 or m.state != "running":
+            last_print.update(t=now, key=key)
+            frac = f" {100 * m.fraction:5.1f}%" if m.total else ""
+            print(f"  [{m.request}] {m.stage}{frac} ({m.state}) {m.message}".rstrip(), flush=True)
+
+    execs = []
+    node.create_subscription(Progress, "/inf3dp/planner/progress", on_progress, 100)
+    node.create_subscription(Progress, "/inf3dp/trajectory/progress", on_progress, 100)
+    node.create_subscription(ExecutionState, "/inf3dp/mock_hardware/execution", lambda m: execs.append(m), 100)
+    deadline = demo.t0 + args.timeout
+    try:
+        t = time.monotonic()
+        clients = {}
+        for name, srv in (("/inf3dp/planner/train_fields", TrainFields),
+                          ("/inf3dp/planner/generate_waypoints", GenerateWaypoints),
+                          ("/inf3dp/planner/plan_motion", PlanMotion),
+                          ("/inf3dp/trajectory/compute_trajectory", ComputeTrajectory)):
+            clients[name] = (node.create_client(srv, name), srv)
+        if not spin_until(ex, lambda: all(c.service_is_ready() for c, _ in clients.values()) and execs, 60.0):
+            print("demo: the nodes did not come up within 60 s (see logs/)", file=sys.stderr)
+            return False
+        demo.timings["startup"] = time.monotonic() - t
+
+        def call(name, **fields):
+            cli, srv = clients[name]
+            req = srv.Request()
+            for k, v in fields.items():
+                setattr(req, k, v)
+            print(f"demo: {name}", flush=True)
+            t = time.monotonic()
+            fut = cli.call_async(req)
+            if not spin_until(ex, fut.done, max(1.0, deadline - time.monotonic())):
+                raise TimeoutError(f"{name} did not finish before the demo timeout")
+            r = fut.result()
+            stage = name.rsplit("/", 1)[1]
+            demo.timings[stage] = time.monotonic() - t
+            try:
+                metrics = json.loads(r.metrics_json or "{}")
+            except ValueError:
+                metrics = {}
+            demo.results[stage] = {"success": r.success, "message": r.message, "metrics": metrics}
+            print(f"demo: {stage}: {'ok' if r.success else 'FAILED'} in {demo.timings[stage]:.1f} s: {r.message}",
+                  flush=True)
+            return r
+
+        traj_opts = args.trajectory_options
+        if args.from_plan:
+            o = json.loads(traj_opts or "{}")
+            o["reuse_existing"] = True
+            traj_opts = json.dumps(o)
+        else:
+            r = call("/inf3dp/planner/train_fields", model_path=str(model), plan_dir=str(plan_dir),
+                     height=args.height * 1e-3, up=args.up, options_json=args.fields_options)
+            if not r.success:
+                return False
+            for name, opts in (("/inf3dp/planner/generate_waypoints", args.toolpath_options),
+                               ("/inf3dp/planner/plan_motion", args.motion_options)):
+                if not call(name, plan_dir=str(plan_dir), options_json=opts).success:
+                    return False
+        r = call("/inf3dp/trajectory/compute_trajectory", plan_dir=str(plan_dir), options_json=traj_opts,
+                 execute=True)
+        if not r.success:
+            return False
+        tid, n = r.trajectory_id, r.chunk_count
+        demo.results["execute"] = {"trajectory_id": tid, "chunks": n, "trajectory_duration_s": r.trajectory_duration,
+                                   "points": r.point_count, "speed": args.speed}
+        print(f"demo: executing {r.trajectory_duration:.1f} s of trajectory at {args.speed:g}x "
+              f"(~{r.trajectory_duration / args.speed:.0f} s)", flush=True)
+        t = time.monotonic()
+        last = {"p": -1.0}
+
+        def done():
+            mine = [e for e in execs[-5:] if e.trajectory_id == tid]
+            if mine and mine[-1].progress - last["p"] >= 0.1:
+                last["p"] = mine[-1].progress
+                print(f"  [execute] {100 * mine[-1].progress:5.1f}% (sim {mine[-1].sim_time:.1f} s)", flush=True)
+            if execs and execs[-1].state == "fault":
+                return True
+            return bool(mine) and mine[-1].state == "idle" and mine[-1].chunks_done >= n
+
+        spin_until(ex, done, max(1.0, deadline - time.monotonic()), 0.05)
+        demo.timings["execute"] = time.monotonic() - t
+        fin = execs[-1]
+        demo.results["execute"].update(state=fin.state, message=fin.message, underruns=int(fin.underruns),
+                                       refused_chunks=int(fin.refused_chunks),
+                                       joint_states_published=int(fin.joint_states_published),
+                                       max_lag_s=float(fin.max_lag))
+        ok = fin.state == "idle" and fin.trajectory_id == tid and fin.chunks_done >= n
+        print(f"demo: execution {'finished' if ok else 'FAILED: ' + fin.state + ' ' + fin.message}", flush=True)
+        return ok
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def _summary(demo: Demo, plan_dir: Path, mcap: Path, ok: bool) -> None:
+    from inf3dp_ros.plan import atomic_write_bytes
+    from inf3dp_ros.ros_io.mcap_io import is_finalised, scan
+
+    out = demo.out
+    s = {"success": ok, "model": str(demo.args.model), "plan_dir": str(plan_dir), "mcap": str(mcap),
+         "timings_s": demo.timings, "stages": demo.results}
+    try:
+        rec = json.loads((out / "recorder_stats.json").read_text())
+        s["recorder"] = rec
+    except (OSError, ValueError):
+        rec = None
+    if mcap.exists():
+        bag = scan(mcap)
+        s["mcap_finalised"] = is_finalised(mcap)
+        s["mcap_messages"] = {t: v.count for t, v in bag.topics.items()}
+        pub = demo.results.get("execute", {}).get("joint_states_published")
+        if rec is not None and pub:
+            js = rec["joint_states"]
+            expected = int(round(js["stamp_span_s"] * 500)) + 1 if js["messages"] else 0
+            s["joint_states_lost_in_recording"] = max(0, expected - js["messages"])
+    atomic_write_bytes(out / "summary.json", json.dumps(s, indent=2, default=str).encode())
+    try:
+        _picture(out / "summary.png", mcap, demo.timings)
+    except Exception as e:
+        print(f"demo: no summary picture ({e})", file=sys.stderr)
+    print(f"demo: {'done' if ok else 'FAILED'} in {demo.timings.get('total', 0):.0f} s; wrote {mcap}, {plan_dir}, "
+          f"{out / 'summary.json'}, {out / 'summary.png'}", flush=True)
+
+
+def _picture(path: Path, mcap: Path, timings: dict) -> None:
+    import struct
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from rclpy.serialization import deserialize_message
+    from inf3dp_msgs.msg import ExtruderState
+    from sensor_msgs.msg import JointState
+
+    from inf3dp_ros.ros_io.mcap_io import read_messages
+
+    t, q, te, fl = [], [], [], []
+    for m in read_messages(mcap, ["/joint_states", "/inf3dp/extruder/state"]):
+        if m.topic == "/joint_states":
+            sec, nsec = struct.unpack_from("<iI", m.data, 4)
+            if len(t) % 10 == 0 or True:
+                js = deserialize_message(m.data, JointState)
+                t.append(sec + nsec * 1e-9)
+                q.append(js.position)
+        else:
+            e = deserialize_message(m.data, ExtruderState)
+            te.append(e.header.stamp.sec + e.header.stamp.nanosec * 1e-9)
+            fl.append(e.flow * 1e9)
+    fig, ax = plt.subplots(3, 1, figsize=(10, 9))
+    if t:
+        t = np.array(t)
+        t0 = t[0]
+        ax[0].plot(t - t0, np.array(q))
+        ax[0].set_title("recorded /joint_states (simulated time)")
+        ax[0].set_ylabel("rad")
+        ax[0].legend(["pan", "lift", "elbow", "w1", "w2", "w3"], fontsize=7, ncol=6)
+        if te:
+            ax[1].plot(np.array(te) - t0, fl)
+        ax[1].set_ylabel("flow (mm³/s)")
+        ax[1].set_xlabel("simulated time (s)")
+        ax[1].set_title("extruder flow")
+    names = [k for k in timings if k not in ("total",)]
+    ax[2].barh(names, [timings[k] for k in names])
+    ax[2].set_xlabel("wall time (s)")
+    ax[2].set_title(f"demo wall time by stage (total {timings.get('total', 0):.0f} s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
