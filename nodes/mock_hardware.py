@@ -203,6 +203,8 @@ class MockController:
             self.volume += self.flow * self.dt
             if not self.queue and self.chunk_count and self.chunks_done >= self.chunk_count:
                 self.state = "idle"
+                self.flow = self.feed = 0.0
+                self.extruding = False
 
     @property
     def progress(self) -> float:

@@ -139,6 +139,7 @@ def run_node(args, ros) -> int:
         t_start = time.monotonic()
         sim_sent = 0.0
         n = len(chunks)
+        had_feedback = False
         progress.stage("execute", n)
         want = int(node.get_parameter("wait_subscribers").value)
         end = time.monotonic() + 15.0
@@ -153,6 +154,9 @@ def run_node(args, ros) -> int:
                 while not stream["cancel"].is_set():
                     ex = feedback["exec"]
                     fresh = ex is not None and time.monotonic() - feedback["exec_t"] < 2.0
+                    had_feedback = had_feedback or fresh
+                    if had_feedback and not fresh:
+                        raise RuntimeError("lost the controller's feedback (~/execution) for 2 s: stopped streaming")
                     if fresh and ex.state == "fault":
                         raise RuntimeError(f"controller fault: {ex.message}")
                     if fresh and ex.trajectory_id == traj_id:
@@ -195,6 +199,8 @@ def run_node(args, ros) -> int:
             while not stream["cancel"].is_set():
                 ex = feedback["exec"]
                 fresh = ex is not None and time.monotonic() - feedback["exec_t"] < 2.0
+                if had_feedback and not fresh:
+                    raise RuntimeError("lost the controller's feedback (~/execution) for 2 s before the end")
                 if not fresh and time.monotonic() - t_start > sim_sent + 2.0:
                     break
                 if fresh and ex.trajectory_id == traj_id and ex.chunks_done >= n:

@@ -1,0 +1,95 @@
+"""Faults: the mock hardware killed mid-print (the MCAP written so far is readable), the node restarted (the
+suite recovers), the recorder killed with SIGKILL (complete chunks readable, file recoverable)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import pytest
+
+from ros_fixtures import Client, NodeProc, make_tiny_plan, private_ros_env, ros_available
+
+pytestmark = [pytest.mark.ros, pytest.mark.skipif(not ros_available(), reason="rclpy / inf3dp_msgs not installed")]
+
+
+def test_kill_restart_and_crash_recovery(tmp_path):
+    from inf3dp_msgs.msg import ExecutionState
+    from inf3dp_msgs.srv import ComputeTrajectory, GetStatus
+    from rosbags.highlevel import AnyReader
+
+    from inf3dp_ros.ros_io.mcap_io import is_finalised, recover, scan
+
+    env = private_ros_env()
+    plan = make_tiny_plan(tmp_path, duration_s=10.0)
+    mcap = tmp_path / "print.mcap"
+    rec = NodeProc("nodes.recorder", ["--out", str(mcap), "--flush-interval", "0.25"], tmp_path, env).start()
+    mock = NodeProc("nodes.mock_hardware", ["--speed", "2"], tmp_path, env, name="mock1").start()
+    traj = NodeProc("nodes.trajectory", ["--plan-root", str(tmp_path), "--wait-subscribers", "2"], tmp_path,
+                    env).start()
+    c = Client()
+    try:
+        execs = []
+        c.node.create_subscription(ExecutionState, "/inf3dp/mock_hardware/execution", execs.append, 100)
+        assert c.spin_until(lambda: len(execs) > 5, 20.0)
+
+        def recording():
+            try:
+                return "/joint_states" in scan(mcap).topics
+            except Exception:
+                return False
+        assert c.spin_until(recording, 20.0), rec.text()  # the recorder is matched and writing
+        opts = json.dumps({"reuse_existing": True})
+        r = c.call(ComputeTrajectory, "/inf3dp/trajectory/compute_trajectory", plan_dir=str(plan),
+                   options_json=opts, execute=True)
+        assert r.success, r.message
+        tid = r.trajectory_id
+        assert c.spin_until(lambda: any(e.trajectory_id == tid and e.progress > 0.3 for e in execs), 30.0)
+
+        # 1. the mock hardware dies mid-print
+        mock.kill()
+        c.spin_for(1.0)
+        part = scan(mcap)  # the recorder is still writing: no footer yet, closed chunks readable
+        assert not part.finalised
+        assert part.topics["/joint_states"].count > 500
+        assert part.topics["/scaled_joint_trajectory_controller/joint_trajectory"].count >= 1
+        assert rec.alive() and traj.alive()
+        # the trajectory node notices (no controller feedback) and ends the stream; it stays responsive
+        st = c.call(GetStatus, "/inf3dp/trajectory/get_status")
+        assert st.request in ("execute", "compute_trajectory")
+
+        def stream_over():
+            s = c.call(GetStatus, "/inf3dp/trajectory/get_status")
+            return not s.busy
+        assert c.spin_until(stream_over, 30.0)
+        st = c.call(GetStatus, "/inf3dp/trajectory/get_status")
+        assert st.state == "failed" and "feedback" in st.message, st.message
+
+        # 2. restart the node: the suite recovers and executes the plan again
+        execs.clear()
+        mock2 = NodeProc("nodes.mock_hardware", ["--speed", "4"], tmp_path, env, name="mock2").start()
+        assert c.spin_until(lambda: len(execs) > 5, 20.0), mock2.text()
+        r2 = c.call(ComputeTrajectory, "/inf3dp/trajectory/compute_trajectory", plan_dir=str(plan),
+                    options_json=opts, execute=True)
+        assert r2.success, r2.message
+        assert c.spin_until(lambda: any(e.trajectory_id == r2.trajectory_id and e.state == "idle"
+                                        and e.chunks_done == r2.chunk_count for e in execs), 60.0)
+
+        # 3. the recorder is killed (SIGKILL: no chance to finalise)
+        c.spin_for(0.6)
+        rec.stop(sig=signal.SIGKILL)
+        crashed = scan(mcap)
+        assert not crashed.finalised
+        assert crashed.topics["/joint_states"].count > 2000
+        assert crashed.topics["/scaled_joint_trajectory_controller/joint_trajectory"].count >= r2.chunk_count
+        fixed = recover(mcap, tmp_path / "recovered.mcap")
+        assert is_finalised(tmp_path / "recovered.mcap")
+        assert fixed.message_count == crashed.message_count
+        with AnyReader([tmp_path / "recovered.mcap"]) as reader:
+            assert sum(1 for _ in reader.messages()) == crashed.message_count
+        mock2.stop()
+    finally:
+        c.close()
+        for p in (traj, mock, rec):
+            p.stop()
