@@ -255,3 +255,36 @@ def test_mock_hardware_refuses_invalid_commands(suite):
     assert c.call(Trigger, "/inf3dp/mock_hardware/resume").success
     assert c.call(Trigger, "/inf3dp/mock_hardware/stop").success
     assert not c.call(Trigger, "/inf3dp/mock_hardware/resume").success
+
+
+def test_second_call_while_running_is_refused(suite):
+    import shutil
+
+    from inf3dp_msgs.msg import Progress
+    from inf3dp_msgs.srv import GenerateWaypoints, GetStatus, TrainFields
+    from std_srvs.srv import Trigger
+
+    c: Client = suite["client"]
+    P = "/inf3dp/planner/"
+    model = suite["models"] / "cheburashka.obj"
+    shutil.copy(REPO / "examples/models/cheburashka.obj", model)
+    progress = []
+    c.node.create_subscription(Progress, P + "progress", progress.append, 100)
+    fut = c.call_async(TrainFields, P + "train_fields", model_path=str(model), plan_dir="busy_plan", height=0.04,
+                       up="y", options_json='{"preset": "cpu"}')
+    assert c.spin_until(lambda: c.call(GetStatus, P + "get_status").busy or fut.done(), 30.0)
+    assert not fut.done(), fut.result().message
+    t0 = time.monotonic()
+    st = c.call(GetStatus, P + "get_status")  # answers while the work runs
+    assert time.monotonic() - t0 < 2.0
+    assert st.busy and st.request == "train_fields" and st.state == "running"
+    r2 = c.call(TrainFields, P + "train_fields", model_path=str(model), plan_dir="busy_plan", height=0.04, up="y")
+    assert not r2.success and "busy" in r2.message
+    r3 = c.call(GenerateWaypoints, P + "generate_waypoints", plan_dir="busy_plan")
+    assert not r3.success
+    assert c.call(Trigger, P + "cancel").success
+    assert c.spin_until(fut.done, 120.0)
+    r = fut.result()
+    assert not r.success and "cancel" in r.message
+    assert any(p.request == "train_fields" for p in progress)
+    assert c.spin_until(lambda: not c.call(GetStatus, P + "get_status").busy, 10.0)
