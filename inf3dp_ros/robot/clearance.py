@@ -1,0 +1,321 @@
+"""Whole-arm clearance: every link and the extruder against the partly printed part and the platform.
+
+Model (part frame, mm):
+
+* **Material** deposited before waypoint ``k`` (motion order): one sphere per earlier waypoint ``j < k``,
+  centred half a bead height below the tip along the printing direction (``c_j = p_j - h_j/2 d_j``), radius
+  ``w_j/2`` (a bead of width ``w`` and height ``h <= w``, conservatively round).
+* **Robot**: surface samples of every link's capsules (:data:`~inf3dp_ros.robot.description.RobotSpec.capsules`)
+  and of the extruder + adapter, rigid in their DH frames, placed by FK and ``T_base_part``.
+* **Platform**: the plane z = 0 (every link except ``base_link``, which stands on it).
+
+The nozzle's own tip zone (tool z < ``tip_exclude_mm``) touches the bead it deposits and the layer below by
+design and is left out. Checking ~10^4 points at ~10^5 waypoints point by point would be slow, so points are
+grouped in clusters (per rigid body, ~``cluster_mm`` cells); a voxel grid stores for every cell the *first*
+print index whose material lies within ``cull_mm`` of it (a box minimum filter of the deposit-time grid), and a
+cluster is checked point by point only when material deposited before ``k`` may be within its radius plus the
+reporting distance. Surviving points get exact distances to the earlier beads (KD-tree, nearest 16, filtered by
+print index; if all 16 are later beads the clearance is reported as at least the 16th distance).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .description import LINK_NAMES, MOUNT_MM, RobotSpec, link_point_samples
+from .kinematics import dh_frames
+
+BODY_NAMES: tuple[str, ...] = LINK_NAMES + ("extruder",)
+"""Names used in clearance reports: the 7 links, then the extruder (nozzle + adapter, rigid with the flange)."""
+
+
+@dataclass
+class ClearanceConfig:
+    """Whole-arm clearance check settings."""
+
+    link_spacing_mm: float = 12.0
+    """Sample spacing on the link capsules (mm)."""
+    nozzle_spacing_mm: float = 4.0
+    """Sample spacing on the extruder and adapter (mm)."""
+    tip_exclude_mm: float = 3.0
+    """Extruder samples closer than this to the tip (tool z) are not checked against the material."""
+    report_mm: float = 5.0
+    """Clearances are computed exactly up to this distance; beyond it they are reported as >= report_mm."""
+    safety_mm: float = 0.0
+    """A clearance below this counts as a collision."""
+    grid_mm: float = 2.0
+    """Voxel size of the deposit-time grid used for culling."""
+    cluster_mm: float = 12.0
+    """Cluster cell size for culling (mm)."""
+    chunk: int = 1024
+    """Waypoints processed together."""
+
+
+@dataclass
+class ClearanceResult:
+    """Per-waypoint minimum clearance and the body that has it."""
+
+    clearance_mm: np.ndarray  # (N,) min over bodies of the clearance to earlier material / the platform
+    body: np.ndarray  # (N,) index into BODY_NAMES of the closest body
+    part_clearance_mm: np.ndarray  # (N,) to the printed material only
+    platform_clearance_mm: np.ndarray  # (N,) to the platform plane only
+    per_body_min_mm: dict[str, float]
+    collides: np.ndarray  # (N,) bool
+    colliding_bodies: dict[str, int]  # body -> number of waypoints where it collides
+
+    def summary(self) -> dict:
+        return {
+            "min_clearance_mm": float(np.min(self.clearance_mm)) if len(self.clearance_mm) else None,
+            "min_part_clearance_mm": float(np.min(self.part_clearance_mm)) if len(self.clearance_mm) else None,
+            "min_platform_clearance_mm": float(np.min(self.platform_clearance_mm)) if len(self.clearance_mm)
+            else None,
+            "colliding_waypoints": int(self.collides.sum()),
+            "colliding_bodies": self.colliding_bodies,
+            "per_body_min_clearance_mm": self.per_body_min_mm,
+        }
+
+
+class _Bodies:
+    """Sample points of every rigid body in its DH frame (mm), each with a radius, grouped in clusters.
+
+    Capsules are represented exactly-enough by spheres along their axis (point radius = capsule radius, axis
+    spacing <= radius); flat-ended parts and the extruder by surface samples (radius 0).
+    """
+
+    def __init__(self, spec: RobotSpec, cfg: ClearanceConfig, extruder_pts_mm: np.ndarray,
+                 extruder_tipzone: np.ndarray):
+        from .description import sample_capsule_surface
+
+        Minv = np.linalg.inv(MOUNT_MM)
+        ext6 = extruder_pts_mm @ Minv[:3, :3].T + Minv[:3, 3]  # tool frame -> DH frame 6 (tool0), mm
+        self.frame, self.body, self.centers, self.radii, self.points, self.prad, self.tipzone = ([] for _ in range(7))
+
+        def add_cluster(pts, prad, frame, body, tz=None):
+            ctr = pts.mean(0)
+            self.centers.append(ctr)
+            self.radii.append(float((np.linalg.norm(pts - ctr, axis=1) + prad).max()))
+            self.points.append(pts)
+            self.prad.append(prad)
+            self.tipzone.append(np.zeros(len(pts), bool) if tz is None else tz)
+            self.frame.append(frame)
+            self.body.append(body)
+
+        def add_cells(pts, prad, frame, body, tz=None):
+            cell = np.floor(pts / cfg.cluster_mm).astype(np.int64)
+            _, inv = np.unique(cell, axis=0, return_inverse=True)
+            inv = inv.reshape(-1)
+            for c in range(inv.max() + 1):
+                sel = inv == c
+                add_cluster(pts[sel], prad[sel], frame, body, None if tz is None else tz[sel])
+
+        for cap in spec.capsules:
+            p0, p1, r = np.asarray(cap.p0) * 1e3, np.asarray(cap.p1) * 1e3, cap.radius * 1e3
+            L = float(np.linalg.norm(p1 - p0))
+            if cap.kind == "cylinder":
+                sp = sample_capsule_surface(p0, p1, r, cfg.link_spacing_mm, "cylinder")
+                add_cells(sp, np.zeros(len(sp)), cap.link, cap.link)
+                continue
+            end = p1
+            if cap.kind == "half" and L > r:  # flat end at p1: spheres up to p1 - r, surface samples after
+                end = p0 + (p1 - p0) * (L - r) / L
+                sp = sample_capsule_surface(end, p1, r, cfg.link_spacing_mm, "cylinder")
+                add_cells(sp, np.zeros(len(sp)), cap.link, cap.link)
+            Le = float(np.linalg.norm(end - p0))
+            m = max(2, int(np.ceil(Le / min(r, cfg.link_spacing_mm))) + 1)
+            ax = p0 + np.linspace(0, 1, m)[:, None] * (end - p0)
+            for i in range(0, m, 6):
+                add_cluster(ax[i:i + 6], np.full(len(ax[i:i + 6]), r), cap.link, cap.link)
+        add_cells(ext6, np.zeros(len(ext6)), 6, 7, extruder_tipzone)
+        self.centers = np.asarray(self.centers)
+        self.radii = np.asarray(self.radii)
+        self.frame = np.asarray(self.frame)
+        self.body = np.asarray(self.body)
+
+
+class _EarlierBeads:
+    """Distances from points to the beads printed before a given index, exactly, one block at a time.
+
+    For the waypoints of block ``[s, e)``: a KD-tree over all beads before ``s`` (every one of them is earlier:
+    the nearest one is exact) and a KD-tree over the block's own beads, queried for the nearest ``K`` and
+    filtered by index (when all ``K`` are later, the last distance is a lower bound).
+    """
+
+    def __init__(self, centers: np.ndarray, rad: np.ndarray, s: int, e: int, ub: float, K: int = 16):
+        self.rad, self.s, self.ub = rad, s, ub
+        self.pre = cKDTree(centers[:s]) if s > 0 else None
+        self.blk = cKDTree(centers[s:e]) if e > s else None
+        self.K = max(1, min(K, e - s))
+        self.rmax = float(rad.max())
+
+    def clearance(self, x: np.ndarray, k_of: np.ndarray) -> np.ndarray:
+        """Lower bound (exact up to the bead-radius spread) of the clearance of ``x`` to beads ``< k_of``."""
+        out = np.full(len(x), np.inf)
+        if len(x) == 0:
+            return out
+        if self.pre is not None:
+            d, i = self.pre.query(x, k=1, distance_upper_bound=self.ub)
+            hit = np.isfinite(d)
+            out[hit] = d[hit] - self.rad[i[hit]]
+        if self.blk is None:
+            return out
+        d, i = self.blk.query(x, k=self.K, distance_upper_bound=self.ub)
+        d = d.reshape(len(x), self.K)
+        i = i.reshape(len(x), self.K)
+        hit = np.isfinite(d)
+        gi = self.s + np.minimum(i, self.blk.n - 1)
+        earlier = hit & (gi < k_of[:, None])
+        cl = np.where(earlier, d - self.rad[gi], np.inf).min(1)
+        # all K neighbours later: every earlier bead of the block lies beyond the K-th one
+        amb = ~np.isfinite(cl) & hit[:, -1]
+        cl[amb] = d[amb, -1] - self.rmax
+        return np.minimum(out, cl)
+
+
+def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, position_mm: np.ndarray,
+                    direction: np.ndarray, width_mm: np.ndarray, height_mm: np.ndarray,
+                    cfg: ClearanceConfig = ClearanceConfig(), extruder_pts_mm: np.ndarray | None = None,
+                    progress=None, k_of: np.ndarray | None = None) -> ClearanceResult:
+    """Clearance of the whole arm for the configurations ``q (M, 6)`` against the beads (waypoint arrays of
+    length N, in print order) and the platform.
+
+    ``k_of[m]`` is the number of beads already printed when the robot is at ``q[m]`` (default: ``q`` are the
+    waypoints themselves, ``k_of = arange(N)``; travel samples use the index of the next waypoint).
+    ``q`` rows that are NaN (unreachable) get NaN clearance.
+    """
+    from scipy.ndimage import minimum_filter
+
+    pos = np.asarray(position_mm, dtype=np.float64)
+    n = len(pos)
+    q = np.asarray(q, dtype=np.float64)
+    M = len(q)
+    k_of = np.arange(n) if k_of is None else np.asarray(k_of, dtype=np.int64)
+    if len(k_of) != M:
+        raise ValueError("k_of must have one entry per row of q")
+    if M > 1 and np.any(np.diff(k_of) < 0):
+        raise ValueError("k_of must be non-decreasing (rows of q in print order)")
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    w = np.asarray(width_mm, dtype=np.float64)
+    h = np.asarray(height_mm, dtype=np.float64)
+    centers = pos - 0.5 * h[:, None] * d
+    rad = 0.5 * w
+    if extruder_pts_mm is None:
+        from .head import HeadConfig, head_parts
+
+        hp = head_parts(HeadConfig(spacing_mm=cfg.nozzle_spacing_mm, include_links=True, robot=spec.name))
+        extruder_pts_mm = np.concatenate([hp["nozzle"], hp["adapter"]])
+    ext = np.asarray(extruder_pts_mm, dtype=np.float64)
+    bodies = _Bodies(spec, cfg, ext, ext[:, 2] < cfg.tip_exclude_mm)
+
+    # ---- deposit-time grid (first print index within reach of each voxel), then box-dilated for culling
+    g = cfg.grid_mm
+    rmax = float(rad.max()) if n else 0.0
+    cull = float(bodies.radii.max()) + cfg.report_mm + rmax + g
+    lo = centers.min(0) - cull - g
+    hi = centers.max(0) + cull + g
+    shape = np.ceil((hi - lo) / g).astype(int) + 1
+    big = np.iinfo(np.int64).max
+    if np.prod(shape) > 120e6:
+        raise ValueError(f"clearance grid too large ({shape}); raise ClearanceConfig.grid_mm")
+    T0 = np.full(shape, big, dtype=np.int64)
+    ijk = np.floor((centers - lo) / g).astype(np.int64)
+    np.minimum.at(T0, tuple(ijk.T), np.arange(n))
+    half = int(np.ceil(cull / g))
+    Tc = minimum_filter(T0, size=2 * half + 1, mode="constant", cval=big)
+    ub = cfg.report_mm + rmax + float(bodies.radii.max())
+    clear_part = np.full(M, np.inf)
+    clear_plat = np.full(M, np.inf)
+    body_part = np.full(M, -1)
+    body_plat = np.full(M, -1)
+    per_body = np.full(len(BODY_NAMES), np.inf)
+    collide_body = np.zeros((M, len(BODY_NAMES)), dtype=bool)
+    T_pb = np.linalg.inv(T_base_part).copy()
+    T_pb[:3, 3] *= 1e3  # base (m) -> part (mm) for points given in mm
+    R_pb = T_pb[:3, :3]
+    ncl = len(bodies.centers)
+    all_tip = np.array([tz.all() for tz in bodies.tipzone])
+    if progress is not None:
+        progress.stage("clearance", M)
+
+    def record(kk, vals, b, arr, who):
+        np.minimum.at(arr, kk, vals)
+        hit = vals <= arr[kk] + 1e-12
+        who[kk[hit]] = b
+        per_body[b] = min(per_body[b], float(vals.min()))
+        collide_body[kk[vals < cfg.safety_mm], b] = True
+
+    for r0 in range(0, M, cfg.chunk):
+        r1 = min(M, r0 + cfg.chunk)
+        kq = k_of[r0:r1]
+        qc = q[r0:r1]
+        fin = np.isfinite(qc).all(1)
+        F = dh_frames(spec, np.where(fin[:, None], qc, 0.0))  # (m, 7, 4, 4) metres
+        Rw = np.einsum("ij,mfjk->mfik", R_pb, F[:, :, :3, :3])  # part-frame rotation of each DH frame
+        tw = np.einsum("ij,mfj->mfi", R_pb, F[:, :, :3, 3] * 1e3) + T_pb[:3, 3]
+        Rc = Rw[:, bodies.frame]  # (m, C, 3, 3)
+        tc = tw[:, bodies.frame]
+        cc = np.einsum("mcij,cj->mci", Rc, bodies.centers) + tc  # cluster centres (m, C, 3)
+        kidx = kq[:, None]
+        # level 1: material deposited before k within `cull` of the cluster centre (deposit-time grid)?
+        vox = np.floor((cc - lo) / g).astype(np.int64)
+        inside = np.all((vox >= 0) & (vox < shape), axis=-1)
+        tfirst = np.full(vox.shape[:2], big, dtype=np.int64)
+        vi = vox[inside]
+        tfirst[inside] = Tc[vi[:, 0], vi[:, 1], vi[:, 2]]
+        near_mat = (tfirst < kidx) & fin[:, None] & ~all_tip[None]
+        # platform (base_link stands on it)
+        near_plat = (cc[..., 2] - bodies.radii[None] < cfg.report_mm) & fin[:, None] & (bodies.body[None] != 0)
+        ks = int(min(kq.min(), n))
+        eb = _EarlierBeads(centers, rad, ks, int(min(n, max(kq.max(), ks + 1))), ub)
+        # level 2: exact distance of the cluster centre to earlier beads, minus the cluster radius
+        rows, cols = np.nonzero(near_mat)
+        if len(rows):
+            dc = eb.clearance(cc[rows, cols], kq[rows]) - bodies.radii[cols]
+            keep = dc < cfg.report_mm
+            near_mat[rows[~keep], cols[~keep]] = False
+        for c in range(ncl):
+            rm = near_mat[:, c]
+            rp = near_plat[:, c]
+            sel = np.flatnonzero(rm | rp)
+            if len(sel) == 0:
+                continue
+            b = bodies.body[c]
+            p = np.einsum("mij,pj->mpi", Rc[sel, c], bodies.points[c]) + tc[sel, c][:, None, :]  # (r, P, 3)
+            kk_all = r0 + sel
+            kb = kq[sel]
+            tz = bodies.tipzone[c]
+            mp = rp[sel]
+            if mp.any():
+                zz = p[mp][..., 2]
+                zz = zz - bodies.prad[c][None]
+                if tz.any():
+                    zz = np.where(tz[None], np.inf, zz)
+                record(kk_all[mp], zz.min(1), b, clear_plat, body_plat)
+            mm = rm[sel]
+            if mm.any():
+                pts = p[mm][:, ~tz] if tz.any() else p[mm]
+                pr = bodies.prad[c][~tz] if tz.any() else bodies.prad[c]
+                kk = kk_all[mm]
+                cl = eb.clearance(pts.reshape(-1, 3), np.repeat(kb[mm], pts.shape[1])).reshape(pts.shape[:2])
+                cl = cl - pr[None]
+                record(kk, np.minimum(cl.min(1), cfg.report_mm), b, clear_part, body_part)
+        if progress is not None:
+            progress.update(r1 - r0)
+    clear_part = np.minimum(clear_part, cfg.report_mm)
+    clear_plat = np.minimum(clear_plat, cfg.report_mm)
+    fin_all = np.isfinite(q).all(1)
+    clear_part[~fin_all] = np.nan
+    clear_plat[~fin_all] = np.nan
+    clearance = np.fmin(clear_part, clear_plat)
+    body = np.where(clear_part <= clear_plat, body_part, body_plat)
+    collides = collide_body.any(1)
+    return ClearanceResult(
+        clearance_mm=clearance, body=body, part_clearance_mm=clear_part, platform_clearance_mm=clear_plat,
+        per_body_min_mm={BODY_NAMES[i]: float(min(per_body[i], cfg.report_mm)) for i in range(len(BODY_NAMES))},
+        collides=collides,
+        colliding_bodies={BODY_NAMES[i]: int(collide_body[:, i].sum()) for i in range(len(BODY_NAMES))
+                          if collide_body[:, i].any()},
+    )
