@@ -1,0 +1,53 @@
+"""`inf3dp trajectory DIR [--robot ur5e|ur5|ur10] [--speed MM_S]`: the UR joint trajectory with extrusion."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+HELP = ("place the part, solve the UR inverse kinematics along the print, time it at constant nozzle speed, "
+        "synchronise the extrusion and check the whole arm's clearance (adds trajectory.npz to a plan dir)")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("plan", metavar="DIR", help="plan directory with waypoints.npz and motion.npz")
+    p.add_argument("--robot", default="ur5e", choices=["ur5e", "ur5", "ur10"],
+                   help="robot model (default ur5e; ur5/ur10 come from example-robot-data)")
+    p.add_argument("--speed", type=float, default=20.0, metavar="MM_S",
+                   help="nozzle speed while extruding, mm/s (default 20)")
+    p.add_argument("--travel-speed", type=float, default=80.0, metavar="MM_S",
+                   help="nozzle speed on travel moves, mm/s (default 80)")
+    p.add_argument("--limit-mode", default="slow", choices=["slow", "toppra"],
+                   help="where joint limits bind: slow = highest feasible constant speed on that run (default); "
+                        "toppra = time-optimal varying speed")
+    p.add_argument("--place", type=float, nargs=3, metavar=("X_M", "Y_M", "YAW_DEG"), default=None,
+                   help="part placement in the robot base frame (default 0.45 0 0)")
+    p.add_argument("--no-search", action="store_true", help="keep the given placement even if it fails")
+    p.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args) -> int:
+    from ..cli import install_sigint_cancel
+    from ..errors import InputError
+    from ..plan import Plan
+    from ..progress import TqdmProgress
+    from .ik import Placement
+    from .pipeline import TrajectoryConfig, run_trajectory
+
+    if not (args.speed > 0) or not (args.travel_speed > 0):
+        raise InputError("--speed and --travel-speed must be positive")
+    plan = Plan.load(args.plan)
+    cfg = TrajectoryConfig(robot=args.robot, speed_mm_s=args.speed, travel_speed_mm_s=args.travel_speed,
+                           limit_mode=args.limit_mode, search_placement=not args.no_search,
+                           pictures=not args.no_pictures)
+    if args.place is not None:
+        cfg.placement = Placement(x_m=args.place[0], y_m=args.place[1], yaw_deg=args.place[2])
+    progress = TqdmProgress(disable=args.quiet)
+    install_sigint_cancel(progress)
+    m = run_trajectory(plan, cfg, progress)
+    keys = ("ok", "robot", "waypoints", "reachable_fraction", "unreachable_reasons", "placement", "branch",
+            "max_joint_step_rad", "min_clearance_mm", "colliding_waypoints", "colliding_bodies", "head_extra_links",
+            "limits_ok", "nozzle_speed_dev_max", "volume_rel_err", "print_duration_s")
+    print(json.dumps({k: m.get(k) for k in keys}, indent=2))
+    return 0 if m["ok"] else 3

@@ -1,0 +1,584 @@
+"""The trajectory stage: waypoints + tool orientations -> a timed UR joint trajectory with extrusion.
+
+``run_trajectory(plan, cfg, progress)`` reads ``waypoints.npz`` (toolpath) and ``motion.npz`` (print order and
+tool quaternions), places the part in front of the robot (searching a placement where every waypoint is
+reachable and the whole arm clears the print and the platform), solves the IK along the print, times every
+extrusion run at constant nozzle speed, adds travel moves (lift along the tool axis, transfer above the
+print, lower), synchronises the extrusion (flow = bead width x height x nozzle speed, zero on travel, with
+retract/prime), checks the clearance of every link and the extruder, and writes ``trajectory.npz``,
+pictures and metrics. See :mod:`inf3dp_ros.robot.description` for the frames.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from ..errors import InputError, PlanError
+from ..plan import Plan, atomic_savez
+from ..progress import Progress
+from .clearance import BODY_NAMES, ClearanceConfig, check_clearance
+from .description import JOINT_NAMES, get_robot
+from .ik import (
+    IKConfig,
+    Placement,
+    evaluate_branch,
+    flange_targets,
+    mount_m,
+    placement_candidates,
+    quat_to_rot,
+    rot_to_quat,
+    solve_path,
+    summarize_reasons,
+)
+from .kinematics import dh_frames, fk, ik_closed_form
+from .timing import JointLimits, time_segment
+
+HEAD_FEEDBACK_LINKS = ("wrist_1_link",)
+"""Links whose geometry can go back into the motion stage's head model (see robot/head.py)."""
+
+
+@dataclass
+class TrajectoryConfig:
+    """Settings of the trajectory stage (robot, speeds, limits, travel, extrusion, checks)."""
+
+    robot: Literal["ur5e", "ur5", "ur10"] = "ur5e"
+    """Robot model (UR5e: generated description; UR5/UR10: example-robot-data)."""
+    speed_mm_s: float = 20.0
+    """Nozzle speed while extruding (mm/s)."""
+    travel_speed_mm_s: float = 80.0
+    """Nozzle speed on travel moves (mm/s)."""
+    path_accel_mm_s2: float = 500.0
+    """Largest nozzle acceleration along the path (mm/s^2) in the speed ramps."""
+    path_jerk_mm_s3: float = 10000.0
+    """Largest nozzle jerk along the path (mm/s^3)."""
+    joint_velocity_scale: float = 1.0
+    """Fraction of the robot's joint velocity limits used."""
+    joint_accel_rad_s2: float = 8.0
+    """Joint acceleration limit (rad/s^2, every joint)."""
+    joint_jerk_rad_s3: float = 200.0
+    """Joint jerk limit (rad/s^3, every joint)."""
+    limit_mode: Literal["slow", "toppra"] = "slow"
+    """Where the joint limits do not allow the commanded speed on a run: ``slow`` runs it at the highest
+    feasible constant speed (constant flow, jerk bounded); ``toppra`` uses the time-optimal TOPP-RA speed
+    (faster, speed varies, jerk not bounded)."""
+    hop_mm: float = 2.0
+    """Lift along the tool axis at the start and end of every travel move (mm)."""
+    travel_clear_mm: float = 5.0
+    """Long travel moves pass this high above the material printed so far (mm)."""
+    travel_step_mm: float = 2.0
+    """Knot spacing on travel moves (mm)."""
+    max_gap_mm: float = 3.0
+    """Consecutive waypoints farther apart than this are joined by a travel move even without a flag."""
+    retract_mm3: float = 4.0
+    """Filament volume retracted at the end of every extrusion run and primed before the next (mm^3)."""
+    placement: Placement = field(default_factory=Placement)
+    """Default part placement in the robot base frame."""
+    search_placement: bool = True
+    """Search other placements when the default one leaves waypoints unreachable or colliding."""
+    ik: IKConfig = field(default_factory=IKConfig)
+    clearance: ClearanceConfig = field(default_factory=ClearanceConfig)
+    search_samples: int = 600
+    """Waypoints (evenly spread) used to score a placement during the search."""
+    pictures: bool = True
+    """Write PNG pictures."""
+
+
+# ------------------------------------------------------------------------------------------------
+# inputs
+
+@dataclass
+class PrintPath:
+    """The waypoints in print order."""
+
+    wp_index: np.ndarray  # (N,) index into waypoints.npz
+    position: np.ndarray  # (N, 3) mm
+    quat: np.ndarray  # (N, 4) w, x, y, z (tool -> part)
+    direction: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+    breaks: np.ndarray  # (N,) travel before this row
+
+
+def load_print_path(plan: Plan, max_gap_mm: float = 3.0) -> PrintPath:
+    """``waypoints.npz`` + ``motion.npz`` -> :class:`PrintPath` (PlanError when missing or inconsistent)."""
+    wf, mf = plan.path("waypoints.npz"), plan.path("motion.npz")
+    if not wf.is_file():
+        raise PlanError(f"{wf} missing: run `inf3dp toolpath {plan.root}` first")
+    if not mf.is_file():
+        raise PlanError(f"{mf} missing: run `inf3dp motion {plan.root}` first")
+    try:
+        W = dict(np.load(wf))
+        Mo = dict(np.load(mf))
+    except Exception as e:  # noqa: BLE001
+        raise PlanError(f"cannot read {wf} / {mf}: {e}") from e
+    for k in ("position", "width", "height", "travel_before"):
+        if k not in W:
+            raise PlanError(f"{wf} has no '{k}' array")
+    for k in ("order", "quaternion"):
+        if k not in Mo:
+            raise PlanError(f"{mf} has no '{k}' array")
+    pos = np.asarray(W["position"], dtype=np.float64)
+    n = len(pos)
+    order = np.asarray(Mo["order"], dtype=np.int64)
+    quat = np.asarray(Mo["quaternion"], dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] != 3 or n == 0:
+        raise PlanError(f"{wf}: position must be a non-empty (N, 3) array, got {pos.shape}")
+    if len(order) == 0 or order.min() < 0 or order.max() >= n:
+        raise PlanError(f"{mf}: order must index the {n} waypoints")
+    if quat.shape != (len(order), 4):
+        raise PlanError(f"{mf}: quaternion must be ({len(order)}, 4), got {quat.shape}")
+    qn = np.linalg.norm(quat, axis=1)
+    if not np.all(np.isfinite(quat)) or np.any(qn < 1e-6):
+        raise PlanError(f"{mf}: quaternions must be finite and non-zero")
+    if not np.all(np.isfinite(pos)):
+        raise PlanError(f"{wf}: positions contain NaN/inf")
+    width = np.asarray(W["width"], dtype=np.float64)[order]
+    height = np.asarray(W["height"], dtype=np.float64)[order]
+    if np.any(~np.isfinite(width)) or np.any(width <= 0) or np.any(~np.isfinite(height)) or np.any(height <= 0):
+        raise PlanError(f"{wf}: bead width and height must be positive")
+    p = pos[order]
+    R = quat_to_rot(quat)
+    direction = R[:, :, 2]
+    tb = np.asarray(W["travel_before"], dtype=bool)[order].copy()
+    jump = np.zeros(len(order), dtype=bool)
+    jump[1:] = (np.diff(order) != 1) | (np.linalg.norm(np.diff(p, axis=0), axis=1) > max_gap_mm)
+    breaks = tb | jump
+    breaks[0] = False
+    return PrintPath(order, p, quat / qn[:, None], direction, width, height, breaks)
+
+
+# ------------------------------------------------------------------------------------------------
+# placement + IK
+
+def _subsample(n: int, k: int) -> np.ndarray:
+    if n <= k:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, k).round().astype(np.int64))
+
+
+def _score_placement(spec, path: PrintPath, P: Placement, cfg: TrajectoryConfig, rows: np.ndarray | None):
+    """IK (+ clearance on ``rows``) for one placement: returns a dict with the chosen branch and scores."""
+    T = flange_targets(path.position, path.quat, P.matrix())
+    ik = solve_path(spec, T, cfg.ik, breaks=path.breaks)
+    order = sorted(ik.branch_scores, key=lambda d: (d["bad"], -round(d["elbow_z_m"], 2), -d["margin"]))
+    best = None
+    for cand in order[:4]:
+        if cand["bad"] > order[0]["bad"]:
+            break
+        if cand["branch"] != ik.branch:
+            ik = solve_path(spec, T, IKConfig(**{**asdict(cfg.ik), "branch": cand["branch"]}), breaks=path.breaks)
+        sel = rows if rows is not None else np.arange(len(T))
+        cr = check_clearance(spec, ik.q[sel], P.matrix(), path.position, path.direction, path.width, path.height,
+                             cfg.clearance, k_of=sel)
+        ncoll = int(cr.collides.sum())
+        mc = float(np.nanmin(cr.clearance_mm)) if np.isfinite(cr.clearance_mm).any() else -1e9
+        res = {"placement": P, "ik": ik, "clear": cr, "rows": sel, "bad": int((~ik.ok).sum()), "collisions": ncoll,
+               "min_clearance": mc}
+        key = (res["bad"], ncoll, -mc)
+        if best is None or key < best[0]:
+            best = (key, res)
+        if ncoll == 0:
+            break
+    return best[1]
+
+
+def choose_placement(spec, path: PrintPath, cfg: TrajectoryConfig, progress: Progress) -> dict:
+    rows = _subsample(len(path.position), cfg.search_samples)
+    first = _score_placement(spec, path, cfg.placement, cfg, rows)
+    tried = 1
+    best = first
+    if cfg.search_placement and (first["bad"] > 0 or first["collisions"] > 0):
+        cands = placement_candidates(cfg.placement, spec)[1:]
+        progress.stage("placement", len(cands))
+        for P in cands:
+            r = _score_placement(spec, path, P, cfg, rows)
+            tried += 1
+            if (r["bad"], r["collisions"], -r["min_clearance"]) < (best["bad"], best["collisions"],
+                                                                    -best["min_clearance"]):
+                best = r
+            progress.update(1, bad=best["bad"], collisions=best["collisions"])
+            if best["bad"] == 0 and best["collisions"] == 0:
+                break
+    best["tried"] = tried
+    best["default_ok"] = first["bad"] == 0 and first["collisions"] == 0
+    return best
+
+
+def _ik_branch_along(spec, T: np.ndarray, branch: int, q_ref: np.ndarray) -> np.ndarray:
+    """Closed-form IK of one branch along a short path, unwrapped continuously from ``q_ref``."""
+    Q, V = ik_closed_form(spec, T)
+    q = Q[:, branch].copy()
+    if not V[:, branch].all():
+        return np.full_like(q, np.nan)
+    seq = np.vstack([q_ref[None], q])
+    for j in (0, 1, 3, 5):
+        seq[:, j] = np.unwrap(seq[:, j])
+    # np.unwrap keeps the first element: shift so that seq[0] equals q_ref exactly
+    return seq[1:]
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        out = q0[None] + u[:, None] * (q1 - q0)[None]
+    else:
+        th = np.arccos(d)
+        out = (np.sin((1 - u) * th)[:, None] * q0 + np.sin(u * th)[:, None] * q1) / np.sin(th)
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def travel_path(p0, quat0, p1, quat1, z_safe: float, hop: float, step: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Cartesian legs (positions (n,3) mm, quats (n,4)) of a travel move: lift, (rise, transfer, descend), lower."""
+    z0 = quat_to_rot(quat0[None])[0][:, 2]
+    z1 = quat_to_rot(quat1[None])[0][:, 2]
+    a = p0 + hop * z0
+    b = p1 + hop * z1
+    pts = [p0, a]
+    if np.linalg.norm(b - a) > 3 * hop and z_safe > max(a[2], b[2]):
+        pts += [np.array([a[0], a[1], z_safe]), np.array([b[0], b[1], z_safe])]
+    pts += [b, p1]
+    legs = []
+    total = sum(float(np.linalg.norm(pts[i + 1] - pts[i])) for i in range(len(pts) - 1))
+    done = 0.0
+    for i in range(len(pts) - 1):
+        L = float(np.linalg.norm(pts[i + 1] - pts[i]))
+        if L < 1e-6:
+            continue
+        m = max(2, int(np.ceil(L / step)) + 1)
+        u = np.linspace(0, 1, m)
+        P = pts[i][None] + u[:, None] * (pts[i + 1] - pts[i])[None]
+        # orientation: rotate during the transfer legs, by arc-length fraction
+        f = (done + u * L) / max(total, 1e-9)
+        Q = _slerp(quat0, quat1, f)
+        legs.append((P, Q))
+        done += L
+    return legs
+
+
+# ------------------------------------------------------------------------------------------------
+# main entry point
+
+def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Progress | None = None) -> dict:
+    """Compute ``trajectory.npz`` for ``plan`` (see the module docstring); returns the metrics."""
+    cfg = cfg or TrajectoryConfig()
+    progress = progress or Progress()
+    if cfg.speed_mm_s <= 0 or cfg.travel_speed_mm_s <= 0 or not np.isfinite(cfg.speed_mm_s):
+        raise InputError("speeds must be positive")
+    spec = get_robot(cfg.robot)
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    path = load_print_path(plan, cfg.max_gap_mm)
+    n = len(path.position)
+    progress.stage("ik", 1)
+
+    # ---- placement + IK ----------------------------------------------------------------------
+    t0 = time.perf_counter()
+    sel = choose_placement(spec, path, cfg, progress)
+    P: Placement = sel["placement"]
+    T_bp = P.matrix()
+    ik = sel["ik"]
+    branch = ik.branch
+    timings["ik_placement"] = time.perf_counter() - t0
+    progress.stage("ik", 1)
+    progress.update(1, branch=branch, reachable=ik.reachable_fraction)
+    # Pinocchio check of the result (independent model): FK of the nozzle tip against the targets
+    pin_err = _pinocchio_check(cfg.robot, ik.q, path, T_bp)
+
+    # ---- segments ----------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    lim = JointLimits(v=np.asarray(spec.v_max) * cfg.joint_velocity_scale,
+                      a=np.full(6, cfg.joint_accel_rad_s2), j=np.full(6, cfg.joint_jerk_rad_s3))
+    starts = np.flatnonzero(np.r_[True, path.breaks[1:]])
+    ends = np.r_[starts[1:] - 1, n - 1]
+    q_all = ik.q
+    if not np.isfinite(q_all).all():
+        # unreachable waypoints: interpolate joint values over them so a trajectory can still be shown,
+        # but the metrics report them and the stage is marked as failed
+        q_all = _fill_nan(q_all)
+    rows = {k: [] for k in ("t", "q", "qd", "qdd", "flow", "waypoint", "sd", "retract")}
+    tcur = 0.0
+    peak = {"qd": np.zeros(6), "qdd": np.zeros(6), "qddd": np.zeros(6)}
+    speed_dev_cmd, speed_dev_run, slow_len, print_len = [], [], 0.0, 0.0
+    dense_speed = []  # (t, speed, extruding) for pictures
+    travel_q, travel_k = [], []
+    zmax_printed = -np.inf
+    extrude_time = travel_time = 0.0
+    vol_path = 0.0
+    progress.stage("timing", len(starts))
+    Mm = mount_m()
+    T_pb = np.linalg.inv(T_bp)
+    for r, (a, b) in enumerate(zip(starts, ends)):
+        idx = np.arange(a, b + 1)
+        pos = path.position[idx]
+        seg_len = np.r_[0.0, np.linalg.norm(np.diff(pos, axis=0), axis=1)]
+        s = np.cumsum(seg_len)
+        keep = np.r_[True, seg_len[1:] > 1e-6]
+        st = time_segment(s[keep], q_all[idx][keep], cfg.speed_mm_s, cfg.path_accel_mm_s2, cfg.path_jerk_mm_s3,
+                          lim, cfg.limit_mode)
+        t_k = np.interp(s, s[keep], st.t) if keep.sum() > 1 else np.zeros(len(s))
+        sd_k = np.interp(s, s[keep], st.sd) if keep.sum() > 1 else np.zeros(len(s))
+        qd_k = st.qd[np.cumsum(keep) - 1]
+        qdd_k = st.qdd[np.cumsum(keep) - 1]
+        wh = path.width[idx] * path.height[idx]
+        retract = np.zeros(len(idx))
+        retract[0] += cfg.retract_mm3  # prime before extruding
+        retract[-1] -= cfg.retract_mm3  # retract at the end of the run
+        first = 0 if (r == 0) else 1  # the first row of a run equals the last travel row: keep the run's
+        if r > 0:
+            _pop_last(rows)  # the travel's last row is this run's first row (same state): the run's row wins
+        for k, v in (("t", tcur + t_k), ("q", q_all[idx]), ("qd", qd_k), ("qdd", qdd_k), ("flow", wh * sd_k),
+                     ("waypoint", path.wp_index[idx]), ("sd", sd_k), ("retract", retract)):
+            rows[k].append(v)
+        del first
+        for k in peak:
+            peak[k] = np.maximum(peak[k], getattr(st, f"peak_{k}"))
+        if st.duration > 0:
+            # actual nozzle speed from FK along the timed spline, outside the ramps
+            from scipy.interpolate import CubicSpline, make_interp_spline
+
+            ss, qq = s[keep], q_all[idx][keep]
+            sp = CubicSpline(ss, qq, axis=0, bc_type="natural") if len(ss) >= 4 else make_interp_spline(
+                ss, qq, k=min(len(ss) - 1, 3), axis=0)
+            step = max(1, len(st.dense_t) // 20000)
+            td, sdn, sdd = st.dense_t[::step], st.dense_s[::step], st.dense_sd[::step]
+            tip = (T_pb @ fk(spec, sp(np.clip(sdn, 0, ss[-1]))) @ Mm)[:, :3, 3] * 1e3
+            vn = np.linalg.norm(np.diff(tip, axis=0), axis=1) / np.maximum(np.diff(td), 1e-12)
+            mid_sd = 0.5 * (sdd[1:] + sdd[:-1])
+            cruise = (sdd[1:] >= 0.999 * st.v_run) & (sdd[:-1] >= 0.999 * st.v_run)
+            if cruise.any():
+                speed_dev_cmd.append(float(np.abs(vn[cruise] / cfg.speed_mm_s - 1).max()))
+                speed_dev_run.append(float(np.abs(vn[cruise] / st.v_run - 1).max()))
+            dense_speed.append(np.column_stack([tcur + 0.5 * (td[1:] + td[:-1]), vn, mid_sd, np.ones(len(vn))]))
+            if st.v_run < cfg.speed_mm_s * 0.999:
+                slow_len += float(s[-1])
+            print_len += float(s[-1])
+        vol_path += float(np.sum(0.5 * (wh[1:] + wh[:-1]) * seg_len[1:]))
+        extrude_time += st.duration
+        tcur += st.duration
+        zmax_printed = max(zmax_printed, float(path.position[a:b + 1, 2].max()))
+        # ---- travel to the next run
+        if r + 1 < len(starts):
+            a2 = starts[r + 1]
+            legs = travel_path(path.position[b], path.quat[b], path.position[a2], path.quat[a2],
+                               zmax_printed + cfg.travel_clear_mm, cfg.hop_mm, cfg.travel_step_mm)
+            q_prev = q_all[b]
+            for li, (LP, LQ) in enumerate(legs):
+                Tf = flange_targets(LP, LQ, T_bp)
+                ql = _ik_branch_along(spec, Tf, branch, q_prev)
+                if li == len(legs) - 1:
+                    ql[-1] = q_all[a2]  # land exactly on the next run's configuration
+                if not np.isfinite(ql).all():
+                    ql = _joint_line(q_prev, q_all[a2] if li == len(legs) - 1 else q_prev, len(LP))
+                    ql[0] = q_prev
+                ql[0] = q_prev
+                sl = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(LP, axis=0), axis=1))]
+                stt = time_segment(sl, ql, cfg.travel_speed_mm_s, cfg.path_accel_mm_s2, cfg.path_jerk_mm_s3, lim,
+                                   "slow")
+                for k in peak:
+                    peak[k] = np.maximum(peak[k], getattr(stt, f"peak_{k}"))
+                m = len(sl)
+                for k, v in (("t", tcur + stt.t[1:]), ("q", ql[1:]), ("qd", stt.qd[1:]), ("qdd", stt.qdd[1:]),
+                             ("flow", np.zeros(m - 1)), ("waypoint", np.full(m - 1, -1)), ("sd", stt.sd[1:]),
+                             ("retract", np.zeros(m - 1))):
+                    rows[k].append(v)
+                if stt.duration > 0:
+                    dense_speed.append(np.column_stack([tcur + stt.dense_t, stt.dense_sd, stt.dense_sd,
+                                                        np.zeros(len(stt.dense_t))]))
+                travel_q.append(ql[1:-1])
+                travel_k.append(np.full(max(0, m - 2), a2))
+                tcur += stt.duration
+                travel_time += stt.duration
+                q_prev = ql[-1]
+        progress.update(1)
+    out = {k: np.concatenate(v) if v else np.zeros(0) for k, v in rows.items()}
+    timings["timing"] = time.perf_counter() - t0
+
+    # ---- extrusion ---------------------------------------------------------------------------
+    t = out["t"]
+    flow = out["flow"]
+    ext = out["waypoint"] >= 0
+    dt = np.diff(t)
+    both = ext[1:] & ext[:-1] & (dt > 0)
+    # only integrate within runs (between two rows of the same run; a travel row sits between runs)
+    vol_flow = float(np.sum(0.5 * (flow[1:] + flow[:-1]) * dt * both))
+    e_axis = np.r_[0.0, np.cumsum(0.5 * (flow[1:] + flow[:-1]) * dt * both)] + np.cumsum(out["retract"])
+
+    # ---- clearance (waypoints + travel knots) ---------------------------------------------------
+    t0 = time.perf_counter()
+    cr = check_clearance(spec, ik.q, T_bp, path.position, path.direction, path.width, path.height, cfg.clearance,
+                         progress=progress)
+    if travel_q and sum(len(x) for x in travel_q):
+        tq = np.concatenate(travel_q)
+        tk = np.concatenate(travel_k)
+        ctr = check_clearance(spec, tq, T_bp, path.position, path.direction, path.width, path.height,
+                              cfg.clearance, k_of=tk)
+    else:
+        ctr = None
+    timings["clearance"] = time.perf_counter() - t0
+
+    # ---- metrics -----------------------------------------------------------------------------
+    reasons = summarize_reasons(ik.reason)
+    feedback_links = [b for b in HEAD_FEEDBACK_LINKS if cr.colliding_bodies.get(b, 0) > 0]
+    vel_lim = lim.v
+    metrics = {
+        "robot": cfg.robot,
+        "waypoints": n,
+        "extrusion_runs": int(len(starts)),
+        "rows": int(len(t)),
+        "placement": asdict(P),
+        "placement_default_ok": bool(sel["default_ok"]),
+        "placements_tried": int(sel["tried"]),
+        "branch": int(branch),
+        "reachable_fraction": ik.reachable_fraction,
+        "unreachable_waypoints": int((~ik.ok).sum()),
+        "unreachable_reasons": reasons,
+        "unreachable_first": path.wp_index[~ik.ok][:50].tolist(),
+        "max_joint_step_rad": float(ik.step.max()) if n else 0.0,
+        "min_wrist_margin": float(np.nanmin(ik.margins["wrist"])),
+        "min_elbow_margin": float(np.nanmin(ik.margins["elbow"])),
+        "ik_max_pos_err_m": float(np.nanmax(np.where(np.isfinite(ik.pos_err_m), ik.pos_err_m, np.nan)))
+        if np.isfinite(ik.pos_err_m).any() else None,
+        "pinocchio_max_tip_err_mm": pin_err,
+        "peak_qd": peak["qd"].tolist(),
+        "peak_qdd": peak["qdd"].tolist(),
+        "peak_qddd": peak["qddd"].tolist(),
+        "limit_qd": vel_lim.tolist(),
+        "limit_qdd": lim.a.tolist(),
+        "limit_qddd": lim.j.tolist(),
+        "limits_ok": bool(np.all(peak["qd"] <= vel_lim * 1.001) and np.all(peak["qdd"] <= lim.a * 1.001)
+                          and np.all(peak["qddd"] <= lim.j * 1.001)),
+        "speed_mm_s": cfg.speed_mm_s,
+        "nozzle_speed_dev_max": max(speed_dev_cmd) if speed_dev_cmd else None,
+        "nozzle_speed_dev_vs_run_max": max(speed_dev_run) if speed_dev_run else None,
+        "slowed_length_fraction": slow_len / print_len if print_len > 0 else 0.0,
+        "extruded_volume_mm3": vol_flow,
+        "path_volume_mm3": vol_path,
+        "volume_rel_err": (vol_flow - vol_path) / vol_path if vol_path > 0 else 0.0,
+        "print_duration_s": float(t[-1]) if len(t) else 0.0,
+        "extruding_time_s": extrude_time,
+        "travel_time_s": travel_time,
+        **cr.summary(),
+        "travel_min_clearance_mm": float(np.nanmin(ctr.clearance_mm)) if ctr is not None else None,
+        "travel_colliding_samples": int(ctr.collides.sum()) if ctr is not None else 0,
+        "travel_colliding_bodies": ctr.colliding_bodies if ctr is not None else {},
+        "head_extra_links": feedback_links,
+    }
+    metrics["ok"] = bool(metrics["unreachable_waypoints"] == 0 and metrics["colliding_waypoints"] == 0
+                         and metrics["limits_ok"])
+
+    # ---- outputs -----------------------------------------------------------------------------
+    T_bp_m = T_bp.copy()
+    atomic_savez(
+        plan.path("trajectory.npz"),
+        t=t, q=out["q"], qd=out["qd"], qdd=out["qdd"], joint_names=np.array(JOINT_NAMES),
+        flow=flow, waypoint=out["waypoint"].astype(np.int64), T_base_part=T_bp_m,
+        nozzle_speed=out["sd"], retract=out["retract"], e=e_axis,
+        wp_order=path.wp_index, wp_q=ik.q, wp_clearance_mm=cr.clearance_mm, wp_body=cr.body,
+        wp_ik_reason=ik.reason, body_names=np.array(BODY_NAMES), robot=np.array(cfg.robot),
+    )
+    files = ["trajectory.npz"]
+    if cfg.pictures:
+        t0 = time.perf_counter()
+        files += _pictures(plan, out, dense_speed, cfg, lim)
+        timings["pictures"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+    plan.meta["robot_feedback"] = {
+        "head_extra_links": feedback_links,
+        "colliding_waypoints": path.wp_index[cr.collides][:1000].tolist(),
+        "colliding_bodies": cr.colliding_bodies,
+        "note": "HeadConfig(extra_links=head_extra_links) adds these links to the motion stage's head model",
+    }
+    cfg_d = asdict(cfg)
+    plan.record_stage("trajectory", config=cfg_d, metrics=metrics, timings=timings, files=files)
+    progress.close_stage()
+    return metrics
+
+
+def _pop_last(rows: dict) -> None:
+    for k in rows:
+        if rows[k]:
+            rows[k][-1] = rows[k][-1][:-1]
+
+
+def _fill_nan(q: np.ndarray) -> np.ndarray:
+    q = q.copy()
+    good = np.isfinite(q).all(1)
+    if not good.any():
+        raise PlanError("no waypoint is reachable by the robot at any placement tried")
+    idx = np.arange(len(q))
+    for j in range(6):
+        q[:, j] = np.interp(idx, idx[good], q[good, j])
+    return q
+
+
+def _joint_line(q0, q1, m):
+    u = np.linspace(0, 1, m)[:, None]
+    return q0[None] + u * (q1 - q0)[None]
+
+
+def _pinocchio_check(robot: str, q: np.ndarray, path: PrintPath, T_bp: np.ndarray, k: int = 400) -> float | None:
+    """Nozzle-tip position error (mm) of Pinocchio's FK at a spread of waypoints against the targets."""
+    try:
+        from .model import load_model, pin_fk
+    except ImportError:  # pragma: no cover
+        return None
+    rows = _subsample(len(q), k)
+    rows = rows[np.isfinite(q[rows]).all(1)]
+    if len(rows) == 0:
+        return None
+    pm = load_model(robot)
+    T = pin_fk(pm, q[rows], "nozzle_tip")
+    tip_part = (np.linalg.inv(T_bp) @ T)[:, :3, 3] * 1e3
+    return float(np.linalg.norm(tip_part - path.position[rows], axis=1).max())
+
+
+def _pictures(plan: Plan, out: dict, dense_speed: list, cfg: TrajectoryConfig, lim: JointLimits) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t, q, qd = out["t"], out["q"], out["qd"]
+    step = max(1, len(t) // 20000)
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    for j, name in enumerate(JOINT_NAMES):
+        ax[0].plot(t[::step], q[::step, j], lw=0.8, label=name.replace("_joint", ""))
+        ax[1].plot(t[::step], qd[::step, j], lw=0.8)
+    ax[0].set_ylabel("q [rad]")
+    ax[1].set_ylabel(f"qd [rad/s] (limit {lim.v.min():.2f})")
+    ax[1].set_xlabel("t [s]")
+    ax[0].legend(fontsize=7, ncol=6, loc="upper right")
+    ax[0].set_title(f"{cfg.robot} joint trajectory ({len(t)} rows)")
+    fig.tight_layout()
+    f1 = "trajectory_joints.png"
+    fig.savefig(plan.path(f1), dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    if dense_speed:
+        D = np.concatenate(dense_speed)
+        st = max(1, len(D) // 40000)
+        D = D[::st]
+        e = D[:, 3] > 0
+        ax[0].plot(D[e, 0], D[e, 1], ".", ms=1, color="C0", label="nozzle speed, extruding (FK)")
+        ax[0].plot(D[~e, 0], D[~e, 1], ".", ms=1, color="C1", label="travel")
+    ax[0].axhline(cfg.speed_mm_s, color="k", ls="--", lw=0.6, label="command")
+    ax[0].set_ylabel("speed [mm/s]")
+    ax[0].legend(fontsize=7, loc="upper right")
+    ax[1].plot(t[::step], out["flow"][::step], lw=0.8, color="C2")
+    ax[1].set_ylabel("flow [mm$^3$/s]")
+    ax[1].set_xlabel("t [s]")
+    fig.tight_layout()
+    f2 = "trajectory_speed_flow.png"
+    fig.savefig(plan.path(f2), dpi=110)
+    plt.close(fig)
+    return [f1, f2]
+
+
+__all__ = ["TrajectoryConfig", "run_trajectory", "load_print_path", "PrintPath", "rot_to_quat", "evaluate_branch",
+           "dh_frames"]
