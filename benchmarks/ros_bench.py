@@ -112,8 +112,10 @@ def bench_stream(tmp: Path, duration: float, speed: float) -> None:
           f"(target >= 495); stamp gaps max {gap_s.max():.2f} ms, >10 ms: {int((gap_s > 10).sum())} (target 0)")
     print(f"  log-time (wall, at the recorder) gaps p50 {pct(gap_l, 50):.2f} ms, p99 {pct(gap_l, 99):.2f} ms, "
           f"max {gap_l.max():.1f} ms, >10 ms: {int((gap_l > 10).sum())}")
-    print(f"  lost between publisher and recorder over the recorded span: {expected - len(st)} (target 0); "
-          f"published in total {published} (the ones before the recorder matched are not counted)")
+    rec_stats = json.loads((tmp / "rec.json").read_text())["joint_states"]
+    print(f"  lost between publisher and recorder over the recorded span: {expected - len(st)} by stamps, "
+          f"{rec_stats['lost_by_sequence_number']} by DDS sequence numbers (target 0); published in total "
+          f"{published} (the ones before the recorder matched are not counted)")
 
 
 def bench_mcap_write(tmp: Path, n: int = 50_000) -> None:

@@ -104,8 +104,15 @@ def run_node(args, ros) -> int:
     pub_markers = node.create_publisher(MarkerArray, "~/toolpath_markers", q("/inf3dp/planner/toolpath_markers"))
     started = {"t": 0.0}
 
-    def publish_progress(d):
-        pub_prog.publish(progress_msg(d, node.get_clock().now().to_msg(), started["t"]))
+    closing = {"v": False}
+
+    def publish_progress(d: dict) -> None:
+        if closing["v"]:
+            return
+        try:
+            pub_prog.publish(progress_msg(d, node.get_clock().now().to_msg(), started["t"]))
+        except Exception:  # the node is being destroyed
+            pass
 
     jobs = JobRunner(publish_progress)
 
@@ -308,6 +315,10 @@ def run_node(args, ros) -> int:
     finally:
         if jobs.busy:
             jobs.cancel()
+            end = time.monotonic() + 20.0  # let the stage stop at its next progress update
+            while jobs.busy and time.monotonic() < end:
+                time.sleep(0.05)
+        closing["v"] = True
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -4,7 +4,9 @@ Subscribes to every suite topic (``--all``: also to any other topic that appears
 subscriptions and writes the CDR bytes as received, with ``ros2msg`` schemas, chunked and compressed
 (``inf3dp_ros.ros_io.mcap_io.BagWriter``). Chunks are closed every ``--flush-interval`` s, so a crash loses at
 most that much; SIGINT/SIGTERM finalise the file (summary + footer). ``--stats FILE`` writes a JSON summary on
-exit: per-topic counts and, for ``/joint_states``, gaps between consecutive header stamps.
+exit: per-topic counts and, for ``/joint_states``, gaps between consecutive header stamps and messages lost
+(gaps in the publisher's sequence numbers). As rosbag2 does, the log time of a message is its reception time
+and the publish time its send time (both from the middleware).
 """
 
 from __future__ import annotations
@@ -33,8 +35,14 @@ class StampGaps:
         self.largest_gap_ns = 0
         self.backwards = 0
         self.first = None
+        self.last_seq = None
+        self.lost = 0
 
-    def add(self, data: bytes) -> None:
+    def add(self, data: bytes, seq: int | None = None) -> None:
+        if seq is not None:
+            if self.last_seq is not None and seq > self.last_seq + 1:
+                self.lost += seq - self.last_seq - 1
+            self.last_seq = seq  # a smaller number: a new publisher (node restarted)
         if len(data) < 12:
             return
         sec, nsec = struct.unpack_from("<iI", data, 4)
@@ -61,6 +69,7 @@ class StampGaps:
             "largest_gap_ms": self.largest_gap_ns * 1e-6,
             "gaps_over_10ms": self.gaps_over,
             "stamps_backwards": self.backwards,
+            "lost_by_sequence_number": self.lost,
         }
 
 
@@ -116,12 +125,14 @@ def run_node(args, ros: list[str]) -> int:
         writer.add_topic(topic, type_name, qos)
         g = gaps.get(topic)
 
-        def cb(data, topic=topic, g=g):
-            now = time.time_ns()
+        def cb(data, info, topic=topic, g=g):
+            # like rosbag2: log time = reception time (taken by the middleware), publish time = send time
+            recv = info.get("received_timestamp") or time.time_ns()
+            sent = info.get("source_timestamp") or recv
             with lock:
-                writer.write(topic, data, now)
+                writer.write(topic, data, recv, sent)
             if g is not None:
-                g.add(data)
+                g.add(data, info.get("publication_sequence_number"))
 
         # Subscribe reliable with a deep queue so that the recorder never drops what it can keep up with;
         # transient-local topics are subscribed transient-local to receive the latched sample.

@@ -126,8 +126,15 @@ def run_node(args, ros) -> int:
 
     started = {"t": 0.0}
 
+    closing = {"v": False}
+
     def publish_progress(d: dict) -> None:
-        pub_prog.publish(progress_msg(d, node.get_clock().now().to_msg(), started["t"]))
+        if closing["v"]:
+            return
+        try:
+            pub_prog.publish(progress_msg(d, node.get_clock().now().to_msg(), started["t"]))
+        except Exception:  # the node is being destroyed
+            pass
 
     jobs = JobRunner(publish_progress)
     stream = {"thread": None, "cancel": threading.Event(), "id": "", "state": "idle", "message": ""}
@@ -311,6 +318,10 @@ def run_node(args, ros) -> int:
         stream["cancel"].set()
         if jobs.busy:
             jobs.cancel()
+            end = time.monotonic() + 20.0  # let the stage stop at its next progress update
+            while jobs.busy and time.monotonic() < end:
+                time.sleep(0.05)
+        closing["v"] = True
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -102,6 +102,7 @@ def test_pipeline_executes_and_records(suite):
     _check_recording(suite["mcap"], tid, r.chunk_count)
     stats = json.loads((suite["root"] / "rec.json").read_text())
     assert stats["joint_states"]["gaps_over_10ms"] == 0
+    assert stats["joint_states"]["lost_by_sequence_number"] == 0
     assert stats["joint_states"]["largest_gap_ms"] <= 2.01
     assert stats["joint_states"]["rate_hz_on_stamps"] > 495.0
 
