@@ -161,16 +161,25 @@ class _EarlierBeads:
             out[hit] = d[hit] - self.rad[i[hit]]
         if self.blk is None:
             return out
-        d, i = self.blk.query(x, k=self.K, distance_upper_bound=self.ub)
-        d = d.reshape(len(x), self.K)
-        i = i.reshape(len(x), self.K)
-        hit = np.isfinite(d)
-        gi = self.s + np.minimum(i, self.blk.n - 1)
-        earlier = hit & (gi < k_of[:, None])
-        cl = np.where(earlier, d - self.rad[gi], np.inf).min(1)
-        # all K neighbours later: every earlier bead of the block lies beyond the K-th one
-        amb = ~np.isfinite(cl) & hit[:, -1]
-        cl[amb] = d[amb, -1] - self.rmax
+        cl = np.full(len(x), np.inf)
+        todo = np.arange(len(x))
+        for kq in (self.K, 8 * self.K):
+            kq = min(kq, self.blk.n)
+            d, i = self.blk.query(x[todo], k=kq, distance_upper_bound=self.ub)
+            d = d.reshape(len(todo), kq)
+            i = i.reshape(len(todo), kq)
+            hit = np.isfinite(d)
+            gi = self.s + np.minimum(i, self.blk.n - 1)
+            earlier = hit & (gi < k_of[todo, None])
+            c = np.where(earlier, d - self.rad[gi], np.inf).min(1)
+            cl[todo] = c
+            # all kq neighbours later (and the block has more beads): every earlier bead of the block lies
+            # beyond the last one -> a lower bound, refined by the larger query
+            amb = ~np.isfinite(c) & hit[:, -1] & (kq < self.blk.n)
+            cl[todo[amb]] = d[amb, -1] - self.rmax
+            todo = todo[amb]
+            if len(todo) == 0:
+                break
         return np.minimum(out, cl)
 
 

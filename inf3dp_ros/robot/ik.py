@@ -269,13 +269,17 @@ class Placement:
 
 
 def placement_candidates(default: Placement, spec: RobotSpec) -> list[Placement]:
-    """The default first, then a grid of radii, angles around the base and part yaws."""
+    """The default first, then radii around the base (near the default's first, then a fixed set scaled by
+    the robot's reach), angles around the base and part yaws."""
     cands = [default]
     r0 = float(np.hypot(default.x_m, default.y_m))
-    for dr in (0.0, -0.05, 0.05, -0.1, 0.1, -0.15, 0.15):
-        r = r0 + dr * spec.reach_m / 0.85
-        if r <= 0.2:
+    k = spec.reach_m / 0.85
+    radii = [r0 + dr for dr in (0.0, -0.05, 0.05, -0.1, 0.1)] + [k * r for r in (0.4, 0.5, 0.35, 0.55, 0.6, 0.3)]
+    seen = []
+    for r in radii:
+        if r <= 0.2 * k or r > 0.8 * spec.reach_m or any(abs(r - x) < 0.02 for x in seen):
             continue
+        seen.append(r)
         for ang in (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0):
             for yaw in (0.0, 90.0, 180.0, 270.0):
                 a = np.radians(ang) + np.arctan2(default.y_m, default.x_m)

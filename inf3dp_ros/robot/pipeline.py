@@ -166,8 +166,8 @@ def _score_placement(spec, path: PrintPath, P: Placement, cfg: TrajectoryConfig,
     ik = solve_path(spec, T, cfg.ik, breaks=path.breaks)
     order = sorted(ik.branch_scores, key=lambda d: (d["bad"], -round(d["elbow_z_m"], 2), -d["margin"]))
     best = None
-    for cand in order[:4]:
-        if cand["bad"] > order[0]["bad"]:
+    for ci, cand in enumerate(order[:4]):
+        if cand["bad"] > order[0]["bad"] or (ci > 0 and cand["bad"] > 0):
             break
         if cand["branch"] != ik.branch:
             ik = solve_path(spec, T, IKConfig(**{**asdict(cfg.ik), "branch": cand["branch"]}), breaks=path.breaks)

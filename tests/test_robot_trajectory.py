@@ -1,0 +1,167 @@
+"""The trajectory stage end to end on synthetic plans, timing, extrusion and whole-arm clearance."""
+
+import json
+
+import numpy as np
+import pytest
+
+from inf3dp_ros.errors import PlanError
+from inf3dp_ros.plan import Plan
+from inf3dp_ros.robot.clearance import ClearanceConfig, check_clearance
+from inf3dp_ros.robot.description import get_robot
+from inf3dp_ros.robot.ik import Placement, mount_m
+from inf3dp_ros.robot.kinematics import fk
+from inf3dp_ros.robot.pipeline import TrajectoryConfig, run_trajectory
+from inf3dp_ros.robot.synthetic import helix_path, layered_cylinder, write_plan
+from inf3dp_ros.robot.timing import JointLimits, time_segment
+
+
+@pytest.fixture(scope="module")
+def cylinder_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("traj")
+    wp = layered_cylinder(radius_mm=20.0, layers=4, rings=2, spacing_mm=1.0)
+    plan = write_plan(d, wp, xaxis="fixed")
+    m = run_trajectory(plan, TrajectoryConfig(speed_mm_s=25.0))
+    return plan, wp, m
+
+
+def test_trajectory_meets_the_targets(cylinder_run):
+    plan, wp, m = cylinder_run
+    assert m["ok"]
+    assert m["reachable_fraction"] == 1.0 and m["placement_default_ok"]
+    assert m["colliding_waypoints"] == 0 and m["travel_colliding_samples"] == 0
+    assert m["min_clearance_mm"] > 0
+    assert m["limits_ok"]
+    assert m["nozzle_speed_dev_max"] < 0.02
+    assert abs(m["volume_rel_err"]) < 0.01
+    # the path integral is sum(width * height * length) over the extrusion runs
+    runs = np.split(np.arange(len(wp["position"])), np.flatnonzero(wp["travel_before"]))
+    L = sum(np.linalg.norm(np.diff(wp["position"][r], axis=0), axis=1).sum() for r in runs if len(r) > 1)
+    assert m["path_volume_mm3"] == pytest.approx(L * 1.2 * 0.8, rel=1e-9)
+    st = json.loads(plan.path("plan.json").read_text())["stages"]["trajectory"]
+    assert st["files"][0] == "trajectory.npz" and st["config"]["speed_mm_s"] == 25.0
+    assert plan.path("trajectory_joints.png").is_file() and plan.path("trajectory_speed_flow.png").is_file()
+
+
+def test_trajectory_file_contents(cylinder_run):
+    plan, wp, m = cylinder_run
+    z = np.load(plan.path("trajectory.npz"))
+    t, q, qd, flow, w = z["t"], z["q"], z["qd"], z["flow"], z["waypoint"]
+    M = len(t)
+    assert q.shape == (M, 6) and qd.shape == (M, 6) and z["qdd"].shape == (M, 6)
+    assert list(z["joint_names"])[0] == "shoulder_pan_joint" and len(z["joint_names"]) == 6
+    assert np.all(np.diff(t) > 0)
+    assert z["T_base_part"].shape == (4, 4) and abs(z["T_base_part"][0, 3] - 0.45) < 1e-12  # metres
+    assert np.all(flow[w < 0] == 0) and np.all(flow >= 0)
+    assert (w >= 0).sum() == len(wp["position"])  # every waypoint appears once
+    assert set(w[w >= 0]) == set(range(len(wp["position"])))
+    # joints move continuously (no branch flip) and the nozzle tip hits the waypoints
+    assert np.abs(np.diff(q, axis=0)).max() < 0.1
+    spec = get_robot("ur5e")
+    rows = np.flatnonzero(w >= 0)
+    tip = (np.linalg.inv(z["T_base_part"]) @ fk(spec, q[rows]) @ mount_m())[:, :3, 3] * 1e3
+    np.testing.assert_allclose(tip, wp["position"][w[rows]], atol=1e-6)
+    # steady flow = width * height * speed
+    assert np.max(flow) == pytest.approx(1.2 * 0.8 * 25.0, rel=1e-3)
+    # retract at each run end, prime before each run: the extruder axis returns to the integral of the flow
+    assert np.sum(z["retract"]) == pytest.approx(0.0)
+    assert z["e"][-1] == pytest.approx(m["extruded_volume_mm3"], rel=1e-9)
+
+
+def test_missing_inputs_are_reported(tmp_path):
+    wp = helix_path(turns=1)
+    plan = write_plan(tmp_path / "p", wp)
+    plan.path("motion.npz").unlink()
+    with pytest.raises(PlanError, match="inf3dp motion"):
+        run_trajectory(Plan.load(tmp_path / "p"))
+    plan.path("waypoints.npz").unlink()
+    with pytest.raises(PlanError, match="inf3dp toolpath"):
+        run_trajectory(Plan.load(tmp_path / "p"))
+
+
+def test_bad_quaternions_rejected(tmp_path):
+    wp = helix_path(turns=1)
+    plan = write_plan(tmp_path / "p", wp)
+    z = dict(np.load(plan.path("motion.npz")))
+    z["quaternion"][3] = 0.0
+    np.savez(plan.path("motion.npz"), **z)
+    with pytest.raises(PlanError, match="quaternion"):
+        run_trajectory(plan)
+
+
+def test_placement_search_moves_an_unreachable_part(tmp_path):
+    wp = helix_path(radius_mm=15.0, turns=1.5, spacing_mm=1.5)
+    plan = write_plan(tmp_path / "p", wp, xaxis="fixed")
+    cfg = TrajectoryConfig(placement=Placement(1.2, 0.0, 0.0, 0.0), search_samples=60, pictures=False)
+    m = run_trajectory(plan, cfg)
+    assert not m["placement_default_ok"] and m["placements_tried"] > 1
+    assert m["reachable_fraction"] == 1.0 and m["colliding_waypoints"] == 0
+    assert np.hypot(m["placement"]["x_m"], m["placement"]["y_m"]) < 0.8
+
+
+def test_constant_speed_profile_and_joint_limits():
+    spec = get_robot("ur5e")
+    t = np.linspace(0, 2 * np.pi, 600)
+    pos = np.stack([30 * np.cos(t), 30 * np.sin(t), np.full_like(t, 5.0)], 1)
+    from inf3dp_ros.robot.ik import flange_targets, solve_path
+
+    quat = np.tile([1.0, 0, 0, 0], (len(t), 1))
+    ik = solve_path(spec, flange_targets(pos, quat, Placement().matrix()))
+    s = np.r_[0, np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))]
+    lim = JointLimits(np.full(6, np.pi), np.full(6, 8.0), np.full(6, 200.0))
+    st = time_segment(s, ik.q, 30.0, 500.0, 1e4, lim)
+    assert st.mode == "ruckig" and st.v_run == pytest.approx(30.0)
+    cruise = st.dense_sd >= 0.999 * 30.0
+    assert cruise.mean() > 0.9 and np.all(st.dense_sd <= 30.0 + 1e-9)
+    assert np.all(st.peak_qd <= lim.v) and np.all(st.peak_qdd <= lim.a) and np.all(st.peak_qddd <= lim.j)
+    assert st.duration == pytest.approx(s[-1] / 30.0, rel=0.05)
+    # a tight joint velocity limit slows the whole run to a feasible constant speed
+    slow = time_segment(s, ik.q, 30.0, 500.0, 1e4, JointLimits(np.full(6, 0.05), lim.a, lim.j), "slow")
+    assert slow.v_run < 30.0 and np.all(slow.peak_qd <= 0.05 + 1e-9)
+    # ... or TOPP-RA gives a feasible, varying speed
+    tp = time_segment(s, ik.q, 30.0, 500.0, 1e4, JointLimits(np.full(6, 0.05), lim.a, lim.j), "toppra")
+    assert tp.mode == "toppra" and np.all(tp.peak_qd <= 0.05 * 1.02)
+
+
+def test_clearance_distance_and_collisions():
+    """Beads along a vertical line beside the wrist: the wrist_2 housing clearance is the analytic distance."""
+    spec = get_robot("ur5e")
+    q = np.array([[0.3, -1.6, 1.7, -1.67, -1.57, 0.2]])
+    T_tool = fk(spec, q)[0] @ np.linalg.inv(mount_m())  # tool frame in the base (= part) frame, metres
+    R, o = T_tool[:3, :3], T_tool[:3, 3] * 1e3
+    side = R[:, 0] if abs(R[2, 0]) < 0.9 else R[:, 1]
+    side = -side  # the nozzle head is wider towards +y; use -x of the tool
+    zs = np.arange(170.0, 270.0, 1.0)  # along the tool axis, above the adapter (tool z 127..137)
+    pts = o + zs[:, None] * R[:, 2] + 50.0 * side
+    n = len(pts)
+    d = np.tile([0, 0, 1.0], (n, 1))
+    w = np.full(n, 1.0)
+    h = np.full(n, 1e-6)
+    cfg = ClearanceConfig(report_mm=8.0)
+    # lift everything off the platform
+    T_bp = np.eye(4)
+    T_bp[2, 3] = -1.0  # part frame 1 m above the base: platform far below
+    pts_part = pts + np.array([0, 0, 1000.0])
+    r = check_clearance(spec, q, T_bp, pts_part, d, w, h, cfg, k_of=np.array([n]))
+    assert r.per_body_min_mm["wrist_2_link"] == pytest.approx(50.0 - 45.0 - 0.5, abs=0.15)
+    assert r.body[0] == 5 and not r.collides[0]
+    # nothing printed yet: no material clearance below the report distance
+    r0 = check_clearance(spec, q, T_bp, pts_part, d, w, h, cfg, k_of=np.array([0]))
+    assert r0.part_clearance_mm[0] == pytest.approx(8.0)
+    # move the beads into the housing: a collision of wrist_2_link
+    r2 = check_clearance(spec, q, T_bp, pts_part - 10.0 * side, d, w, h, cfg, k_of=np.array([n]))
+    assert r2.collides[0] and "wrist_2_link" in r2.colliding_bodies
+
+
+def test_platform_collision_is_reported_and_fed_back(tmp_path):
+    # a steeply tilted helix at a placement where some arm link dips below the platform or hits the print
+    wp = helix_path(radius_mm=30.0, turns=1.0, tilt_deg=75.0, spacing_mm=2.0)
+    plan = write_plan(tmp_path / "p", wp, xaxis="fixed")
+    cfg = TrajectoryConfig(search_placement=False, pictures=False)
+    m = run_trajectory(plan, cfg)
+    assert not m["ok"]
+    assert m["colliding_waypoints"] > 0 or m["unreachable_waypoints"] > 0
+    fb = Plan.load(tmp_path / "p").meta["robot_feedback"]
+    assert set(fb["head_extra_links"]) <= {"wrist_1_link"}
+    if m["colliding_waypoints"]:
+        assert fb["colliding_bodies"] and len(fb["colliding_waypoints"]) > 0
