@@ -1,0 +1,245 @@
+"""ROS-free helpers of the node suite: message definitions, MCAP writing/reading/recovery, 500 Hz sampling and
+chunking, command checks, UR5e FK, request options; the mock controller's state machine."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pytest
+
+from inf3dp_ros.errors import InputError
+from inf3dp_ros.ros_io import mcap_io, msgdefs, options, stream
+
+
+def _cdr_joint_states(n: int):
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    JS, H, T = (ts.types[k] for k in ("sensor_msgs/msg/JointState", "std_msgs/msg/Header", "builtin_interfaces/msg/Time"))
+    out = []
+    for i in range(n):
+        m = JS(header=H(stamp=T(sec=i // 500, nanosec=(i % 500) * 2_000_000), frame_id=""), name=["a"] * 6,
+               position=np.full(6, 0.001 * i), velocity=np.zeros(0), effort=np.zeros(0))
+        out.append(ts.serialize_cdr(m, "sensor_msgs/msg/JointState"))
+    return out
+
+
+def test_message_definition_is_rosbag2_style():
+    d = msgdefs.message_definition("sensor_msgs/msg/JointState")
+    parts = d.split("=" * 80 + "\n")
+    assert "float64[] position" in parts[0]
+    heads = [p.split("\n", 1)[0] for p in parts[1:]]
+    assert heads == ["MSG: std_msgs/Header", "MSG: builtin_interfaces/Time"]
+    ma = msgdefs.message_definition("visualization_msgs/msg/MarkerArray")
+    assert "MSG: geometry_msgs/Pose" in ma and ma.count("MSG: std_msgs/Header") == 1
+    assert msgdefs.type_hash("sensor_msgs/msg/JointState").startswith("RIHS01_")
+    with pytest.raises(InputError):
+        msgdefs.message_definition("no_pkg/msg/Nothing")
+
+
+def test_mcap_roundtrip_rosbags_and_mcap_ros2(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.highlevel import AnyReader
+
+    f = tmp_path / "a.mcap"
+    datas = _cdr_joint_states(3000)
+    with mcap_io.BagWriter(f, chunk_size=16 * 1024) as w:
+        w.add_topic("/joint_states", "sensor_msgs/msg/JointState", mcap_io.QosSpec(depth=1000))
+        w.add_topic("/robot_description", "std_msgs/msg/String", mcap_io.QosSpec(durability="transient_local", depth=1))
+        for i, d in enumerate(datas):
+            w.write("/joint_states", d, 10**18 + i * 2_000_000)
+    assert mcap_io.is_finalised(f)
+    with AnyReader([f]) as r:
+        conn = [c for c in r.connections if c.topic == "/joint_states"][0]
+        msgs = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages()]
+        qos = [c for c in r.connections if c.topic == "/robot_description"][0].ext.offered_qos_profiles[0]
+    assert len(msgs) == 3000 and conn.msgtype == "sensor_msgs/msg/JointState"
+    assert msgs[-1].position[0] == pytest.approx(2.999)
+    assert qos.durability.name == "TRANSIENT_LOCAL"
+    with open(f, "rb") as fh:
+        dec = [m for _, _, _, m in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages()]
+    assert len(dec) == 3000 and dec[10].header.stamp.nanosec == 20_000_000
+    s = mcap_io.scan(f)
+    assert s.finalised and not s.truncated and s.topics["/joint_states"].count == 3000
+
+
+def test_mcap_truncated_file_is_readable_and_recoverable(tmp_path):
+    from rosbags.highlevel import AnyReader
+
+    f = tmp_path / "crash.mcap"
+    w = mcap_io.BagWriter(f, chunk_size=8 * 1024)
+    w.add_topic("/joint_states", "sensor_msgs/msg/JointState")
+    for i, d in enumerate(_cdr_joint_states(2000)):
+        w.write("/joint_states", d, 10**18 + i * 2_000_000)
+    w.flush()
+    # simulate a crash: no close(); plus a half-written record at the end
+    with open(f, "ab") as fh:
+        fh.write(b"\x06\xff\xff\x00\x00")
+    s = mcap_io.scan(f)
+    assert not s.finalised and s.truncated and s.topics["/joint_states"].count == 2000
+    with pytest.raises(Exception):
+        with AnyReader([f]):
+            pass
+    fixed = mcap_io.recover(f, tmp_path / "fixed.mcap")
+    assert fixed.finalised and fixed.message_count == 2000
+    with AnyReader([tmp_path / "fixed.mcap"]) as r:
+        assert sum(1 for _ in r.messages()) == 2000
+    # a cut in the middle of a chunk keeps every complete chunk before it
+    data = f.read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: len(data) // 2])
+    cut = mcap_io.scan(tmp_path / "cut.mcap")
+    assert cut.truncated and 0 < cut.message_count < 2000
+
+
+def test_qos_yaml_roundtrip():
+    q = mcap_io.QosSpec(reliability="best_effort", durability="transient_local", depth=5)
+    assert mcap_io.QosSpec.from_yaml(q.to_yaml()) == q
+    humble = "- history: 3\n  depth: 0\n  reliability: 1\n  durability: 1\n"
+    assert mcap_io.QosSpec.from_yaml(humble).durability == "transient_local"
+
+
+def test_sampling_and_chunks_are_seamless():
+    t = np.array([0.0, 0.5, 1.0, 1.5, 2.013])
+    q = np.outer(t, np.ones(6)) * 0.1
+    flow = np.array([1.0, 1.0, 0.0, 2.0, 2.0])
+    s = stream.sample(t, q, flow)
+    assert s.dt == pytest.approx(0.002)
+    assert np.allclose(np.diff(s.t), 0.002) and s.t[-1] <= 2.013
+    assert np.allclose(s.q[:, 0], 0.1 * s.t)
+    assert np.all(s.flow[(s.t >= 1.0) & (s.t < 1.5)] == 0.0) and s.flow[0] == pytest.approx(1e-9)
+    assert np.array_equal(s.extruding, s.flow > 0)
+    chunks = stream.make_chunks(s, 0.5)
+    assert sum(len(c.tfs) for c in chunks) == len(s.t)
+    assert all(c.count == len(chunks) for c in chunks)
+    assert np.allclose(chunks[0].tfs[:2], [0.002, 0.004])
+    joined = np.vstack([c.q for c in chunks])
+    assert np.array_equal(joined, s.q)
+    area = np.pi * (stream.FILAMENT_DIAMETER_M / 2) ** 2
+    assert chunks[0].feed_rate[0] == pytest.approx(1e-9 / area)
+    a = stream.approach(np.zeros(6), np.full(6, 0.5), max_vel=0.5)
+    assert np.allclose(a.q[0], 0) and np.allclose(a.q[-1], 0.5)
+    assert np.max(np.abs(np.diff(a.q, axis=0))) / a.dt <= 0.5 + 1e-6
+    assert stream.check_points(np.zeros(6), a.q[1:], np.full(len(a.q) - 1, a.dt)) == ""
+
+
+def test_command_checks():
+    q = np.zeros((4, 6))
+    dt = np.full(4, 0.002)
+    assert stream.check_points(np.zeros(6), q, dt) == ""
+    bad = q.copy()
+    bad[1, 3] = math.nan
+    assert "NaN" in stream.check_points(np.zeros(6), bad, dt)
+    bad = q.copy()
+    bad[2, 2] = 3.2
+    assert "beyond its limit" in stream.check_points(np.zeros(6), bad, dt)
+    bad = q.copy()
+    bad[0, 0] = 0.05  # 25 rad/s from the current position
+    assert "discontinuous" in stream.check_points(np.zeros(6), bad, dt)
+    assert "strictly increasing" in stream.check_points(np.zeros(6), q, np.array([0.002, 0.0, 0.002, 0.002]))
+
+
+def test_ur5e_fk_matches_dh_table():
+    T = stream.ur5e_fk(np.zeros(6))
+    # at q = 0: x = a2 + a3, y = -(d4 + d6), z = d1 - d5
+    assert np.allclose(T[:3, 3], [-0.425 - 0.3922, -(0.1333 + 0.0996), 0.1625 - 0.0997], atol=1e-12)
+    q = np.array([0.3, -1.2, 1.1, -0.4, 0.7, 0.2])
+    T = stream.ur5e_fk(q)
+    assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+    quat = stream.rot_to_quat(T[:3, :3])
+    x, y, z, w = quat
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    assert np.allclose(R, T[:3, :3], atol=1e-12)
+    assert "<robot" in stream.ur5e_urdf() and stream.ur5e_urdf().count("revolute") == 6
+
+
+@dataclasses.dataclass
+class _Inner:
+    steps: int = 10
+    lr: float = 1e-3
+
+
+@dataclasses.dataclass
+class _Cfg:
+    speed_mm_s: float = 20.0
+    mode: Literal["a", "b"] = "a"
+    flag: bool = False
+    offset: float = -1.0
+    inner: _Inner = dataclasses.field(default_factory=_Inner)
+
+
+def test_options_are_checked():
+    c = options.build_config(_Cfg, options.parse_options('{"speed_mm_s": 10, "inner": {"steps": 5}, "offset": -3}'))
+    assert c.speed_mm_s == 10.0 and c.inner.steps == 5 and c.inner.lr == 1e-3 and c.offset == -3
+    for text, word in (('{"speed_mm_s": -1}', "negative"), ('{"speed_mm_s": NaN}', "finite"),
+                       ('{"nope": 1}', "unknown option"), ('{"mode": "c"}', "not one of"),
+                       ('{"inner": {"steps": 1.5}}', "integer"), ('{"flag": 1}', "true or false"),
+                       ('[1]', "JSON object"), ("{", "JSON"), ('{"inner": 3}', "object")):
+        with pytest.raises(InputError, match=word):
+            options.build_config(_Cfg, options.parse_options(text))
+    assert options.parse_options("") == {}
+
+
+def test_mock_controller_state_machine():
+    pytest.importorskip("trajectory_msgs.msg")
+    pytest.importorskip("inf3dp_msgs.msg")
+    from builtin_interfaces.msg import Duration
+    from inf3dp_msgs.msg import ExtrusionTrajectory
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from inf3dp_ros.ros_io.topics import JOINT_NAMES
+    from nodes.mock_hardware import HOME_Q, MockController
+
+    ctl = MockController()
+    q0 = np.array(HOME_Q)
+
+    def chunk(points, sec, idx, count, names=JOINT_NAMES):
+        jt = JointTrajectory()
+        jt.header.stamp.sec = sec
+        jt.joint_names = list(names)
+        e = ExtrusionTrajectory()
+        e.header.stamp.sec = sec
+        e.trajectory_id, e.chunk_index, e.chunk_count = "t1", idx, count
+        for i, q in enumerate(points):
+            p = JointTrajectoryPoint()
+            p.positions = [float(v) for v in q]
+            p.time_from_start = Duration(sec=0, nanosec=2_000_000 * (i + 1))
+            jt.points.append(p)
+        e.flow = [1e-9] * len(points)
+        e.feed_rate = [1e-4] * len(points)
+        e.extruding = [True] * len(points)
+        return jt, e
+
+    path = [q0 + np.r_[0.001 * k, 0, 0, 0, 0, 0] for k in range(1, 21)]
+    j1, e1 = chunk(path[:10], 1, 0, 2)
+    j2, e2 = chunk(path[10:], 2, 1, 2)
+    ctl.add_extrusion(e1)
+    ctl.add_extrusion(e2)
+    assert ctl.add_chunk(j1) == "" and ctl.add_chunk(j2) == ""
+    assert ctl.state == "executing" and ctl.traj_id == "t1"
+    for _ in range(5):
+        ctl.step()
+    assert np.allclose(ctl.q, path[4]) and ctl.extruding and ctl.flow == pytest.approx(1e-9)
+    assert ctl.pause() == "" and ctl.state == "paused"
+    ctl.step()
+    assert np.allclose(ctl.q, path[4]) and not ctl.extruding
+    assert ctl.resume() == ""
+    for _ in range(30):
+        ctl.step()
+    assert ctl.state == "idle" and np.allclose(ctl.q, path[-1]) and ctl.chunks_done == 2
+    assert ctl.progress == pytest.approx(1.0)
+    assert ctl.filament_fed == pytest.approx(20 * 1e-4 * 0.002)
+    # permuted joint names are reordered; unknown names refused
+    perm = list(reversed(JOINT_NAMES))
+    j3, e3 = chunk([np.array(path[-1])[::-1]], 3, 0, 1, names=perm)
+    assert ctl.add_chunk(j3) == ""
+    j4, _ = chunk([path[-1]], 4, 0, 1, names=["a", "b", "c", "d", "e", "f"])
+    assert "joint_names" in ctl.add_chunk(j4) and ctl.state == "fault"
+    # an empty trajectory stops
+    assert ctl.add_chunk(JointTrajectory()) == "" and ctl.state == "stopped"
