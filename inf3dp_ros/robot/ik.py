@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .description import MOUNT_MM, RobotSpec
-from .kinematics import dh_frames, dls_polish, ik_closed_form, pose_error, singularity_margins
+from .kinematics import dh_frames, dls_polish, ik_closed_form, pose_error
 
 WRAP_JOINTS = (0, 1, 3, 5)  # joints whose closed-form angle can jump by 2 pi along a path
 
@@ -180,7 +180,15 @@ def _steps(q: np.ndarray, breaks: np.ndarray | None) -> np.ndarray:
     return st
 
 
-def evaluate_branch(spec: RobotSpec, Qb: np.ndarray, Vb: np.ndarray, cfg: IKConfig, breaks=None, home=None):
+def shoulder_margin(spec: RobotSpec, T_flange: np.ndarray) -> np.ndarray:
+    """Branch-independent shoulder singularity margin of flange poses (see ``singularity_margins``)."""
+    p05 = T_flange[:, :3, 3] - spec.d[5] * T_flange[:, :3, 2]
+    r2 = p05[:, 0] ** 2 + p05[:, 1] ** 2
+    return np.sqrt(np.maximum(r2 - spec.d[3] ** 2, 0.0)) / spec.reach_m
+
+
+def evaluate_branch(spec: RobotSpec, Qb: np.ndarray, Vb: np.ndarray, cfg: IKConfig, breaks=None, home=None,
+                    shoulder: np.ndarray | None = None):
     """Unwrap/fit one branch's solutions and classify every waypoint; returns ``(q, reason, step, margins)``."""
     lo, hi = np.asarray(spec.q_lower), np.asarray(spec.q_upper)
     q = np.where(Vb[:, None], Qb, np.nan)
@@ -191,8 +199,8 @@ def evaluate_branch(spec: RobotSpec, Qb: np.ndarray, Vb: np.ndarray, cfg: IKConf
     lim = np.zeros(len(q), dtype=bool)
     lim[fin] = ((q[fin] < lo - 1e-9) | (q[fin] > hi + 1e-9)).any(1)
     reason[lim] |= 2
-    qq = np.where(fin[:, None], q, 0.0)
-    m = singularity_margins(spec, qq)
+    m = {"wrist": np.abs(np.sin(q[:, 4])), "elbow": np.abs(np.sin(q[:, 2])),
+         "shoulder": np.full(len(q), np.inf) if shoulder is None else shoulder}
     sing = fin & ((m["wrist"] < cfg.min_wrist_margin) | (m["elbow"] < cfg.min_elbow_margin)
                   | (m["shoulder"] < cfg.min_shoulder_margin))
     reason[sing] |= 4
@@ -216,8 +224,9 @@ def solve_path(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig = IKConfig()
     branches = range(8) if cfg.branch is None else [int(cfg.branch)]
     best = None
     scores = []
+    sh = shoulder_margin(spec, T_flange)
     for b in branches:
-        q, reason, step, m = evaluate_branch(spec, Q[:, b], V[:, b], cfg, breaks, home)
+        q, reason, step, m = evaluate_branch(spec, Q[:, b], V[:, b], cfg, breaks, home, sh)
         n_bad = int((reason != 0).sum())
         fin = np.isfinite(q).all(1)
         margin = min(float(m["wrist"][fin].min()), float(m["elbow"][fin].min()) * 2) if fin.any() else -1.0

@@ -123,9 +123,16 @@ def ik_closed_form(spec: RobotSpec, T: np.ndarray) -> tuple[np.ndarray, np.ndarr
             num = (-R[:, 0, 1] * s1 + R[:, 1, 1] * co1) / s5s
             den = (R[:, 0, 0] * s1 - R[:, 1, 0] * co1) / s5s
             t6 = np.arctan2(num, den)
-            # T14 = T01^-1 T06 T56^-1 T45^-1
-            Fi = _partial_T14(spec, T, t1, t5, t6)
-            p14 = Fi[:, :3, 3]
+            # T14 = T01^-1 T06 T46^-1, written out element-wise (R46^T p46 = (-d5 s6, -d5 c6, d6),
+            # R46^T e_x = (c5 c6, -c5 s6, -s5)); only its position p14 and x axis x14 are needed
+            c5, c6, s6 = np.cos(t5), np.cos(t6), np.sin(t6)
+            v = np.stack([-d5 * s6, -d5 * c6, np.full(n, d6)], 1)
+            pA = p - np.einsum("nij,nj->ni", R, v)
+            pA[:, 2] -= d1
+            u = np.stack([c5 * c6, -c5 * s6, -s5], 1)
+            xA = np.einsum("nij,nj->ni", R, u)
+            p14 = np.stack([co1 * pA[:, 0] + s1 * pA[:, 1], pA[:, 2], s1 * pA[:, 0] - co1 * pA[:, 1]], 1)
+            x14 = np.stack([co1 * xA[:, 0] + s1 * xA[:, 1], xA[:, 2], s1 * xA[:, 0] - co1 * xA[:, 1]], 1)
             # frames 1..3 share the joint-2 axis (z1): the arm is a planar 2-link chain in frame 1's xy plane
             pxy2 = p14[:, 0] ** 2 + p14[:, 1] ** 2
             c3 = (pxy2 - a2**2 - a3**2) / (2 * a2 * a3)
@@ -134,7 +141,7 @@ def ik_closed_form(spec: RobotSpec, T: np.ndarray) -> tuple[np.ndarray, np.ndarr
             for i3, sg3 in enumerate((1.0, -1.0)):
                 t3 = sg3 * a3c
                 t2 = np.arctan2(p14[:, 1], p14[:, 0]) - np.arctan2(a3 * np.sin(t3), a2 + a3 * np.cos(t3))
-                t4 = _theta4(Fi, t2, t3)
+                t4 = _theta4(x14, t2, t3)
                 q = np.stack([t1, t2, t3, t4, t5, t6], axis=-1)
                 q = (q + np.pi) % (2 * np.pi) - np.pi
                 Q[:, i1, i5, i3] = np.where(ok3[:, None], q, np.nan)
@@ -142,49 +149,11 @@ def ik_closed_form(spec: RobotSpec, T: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return Q.reshape(n, 8, 6), V.reshape(n, 8)
 
 
-def _tf(theta, d, a, alpha):
-    n = theta.shape[0]
-    ct, st = np.cos(theta), np.sin(theta)
-    ca, sa = np.cos(alpha), np.sin(alpha)
-    A = np.zeros((n, 4, 4))
-    A[:, 0, 0] = ct
-    A[:, 0, 1] = -st * ca
-    A[:, 0, 2] = st * sa
-    A[:, 0, 3] = a * ct
-    A[:, 1, 0] = st
-    A[:, 1, 1] = ct * ca
-    A[:, 1, 2] = -ct * sa
-    A[:, 1, 3] = a * st
-    A[:, 2, 1] = sa
-    A[:, 2, 2] = ca
-    A[:, 2, 3] = d
-    A[:, 3, 3] = 1.0
-    return A
-
-
-def _inv(T):
-    Ti = np.zeros_like(T)
-    Rt = np.swapaxes(T[:, :3, :3], -1, -2)
-    Ti[:, :3, :3] = Rt
-    Ti[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
-    Ti[:, 3, 3] = 1.0
-    return Ti
-
-
-def _partial_T14(spec, T, t1, t5, t6):
-    d, a, al = spec.d, spec.a, spec.alpha
-    T01 = _tf(t1, d[0], a[0], al[0])
-    T45 = _tf(t5, d[4], a[4], al[4])
-    T56 = _tf(t6, d[5], a[5], al[5])
-    return _inv(T01) @ T @ _inv(T45 @ T56)
-
-
-def _theta4(T14, t2, t3):
+def _theta4(x, t2, t3):
     # T14 = T12 T23 T34 with T12 T23 a rotation by (t2 + t3) about z (alpha2 = alpha3 = 0) plus translation;
     # the rotation part of T34 is Rz(t4) Rx(pi/2), so x-axis of T34 = (cos t4, sin t4, 0) in frame 3.
     t23 = t2 + t3
     c, s = np.cos(t23), np.sin(t23)
-    x = T14[:, :3, 0]
     x3x = c * x[:, 0] + s * x[:, 1]
     x3y = -s * x[:, 0] + c * x[:, 1]
     return np.arctan2(x3y, x3x)
