@@ -68,3 +68,15 @@ def test_extra_links_and_bad_names():
     # other robots use their own dimensions
     ur10 = head_parts(HeadConfig(robot="ur10"))["wrist_2_link"]
     assert ur10[:, 2].max() == pytest.approx(FLANGE_Z_MM + 1e3 * get_robot("ur10").d[5] + 48.0, abs=1e-6)
+
+
+def test_head_config_for_plan_reads_the_feedback(tmp_path):
+    from inf3dp_ros.plan import PartTransform, Plan
+    from inf3dp_ros.robot.head import head_config_for_plan
+
+    plan = Plan.create(tmp_path / "p", "x", PartTransform(1.0, (0, 0, 0)), 10.0, "mesh")
+    assert head_config_for_plan(plan).extra_links == ()
+    plan.meta["robot_feedback"] = {"head_extra_links": ["wrist_1_link", "forearm_link"]}
+    cfg = head_config_for_plan(plan, HeadConfig(spacing_mm=5.0))
+    assert cfg.extra_links == ("wrist_1_link",) and cfg.spacing_mm == 5.0
+    assert len(head_points(cfg)) > len(head_points(HeadConfig(spacing_mm=5.0)))

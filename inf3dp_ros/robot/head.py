@@ -170,3 +170,15 @@ def _head_parts(cfg: HeadConfig) -> tuple[np.ndarray, np.ndarray, tuple[str, ...
     L = np.concatenate(labels)
     P.setflags(write=False)
     return P, L, tuple(names)
+
+
+def head_config_for_plan(plan, base: HeadConfig | None = None) -> HeadConfig:
+    """The head model the motion stage should use for ``plan``: ``base`` (default :class:`HeadConfig`) plus
+    the links the trajectory stage's whole-arm check found colliding (``plan.json`` -> ``robot_feedback`` ->
+    ``head_extra_links``), so that re-running ``inf3dp motion`` fixes the plan instead of only flagging it."""
+    base = base or HeadConfig()
+    fb = plan.meta.get("robot_feedback", {}) if hasattr(plan, "meta") else {}
+    extra = tuple(dict.fromkeys(tuple(base.extra_links) + tuple(fb.get("head_extra_links", ()))))
+    extra = tuple(n for n in extra if n in EXTRA_LINKS)
+    return HeadConfig(nozzle_mesh=base.nozzle_mesh, spacing_mm=base.spacing_mm, include_links=base.include_links,
+                      extra_links=extra, robot=base.robot)
