@@ -78,10 +78,10 @@ class ScalarField(nn.Module):
         return self.net(x).reshape(-1)
 
     def value_and_grad(self, x: torch.Tensor, create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        """Value (N,) and gradient (N, 3) at ``x`` (treated as a leaf). With ``create_graph`` the result
-        stays differentiable w.r.t. the weights (for losses on the gradient)."""
+        """Value (N,) and gradient (N, 3) at ``x``. With ``create_graph`` the result stays differentiable
+        (w.r.t. the weights, and w.r.t. ``x`` when ``x`` requires grad)."""
         with torch.enable_grad():
-            xg = x.detach().requires_grad_(True)
+            xg = x if x.requires_grad else x.detach().requires_grad_(True)
             y = self.forward(xg)
             (g,) = torch.autograd.grad(y.sum(), xg, create_graph=create_graph)
         if not create_graph:

@@ -1,0 +1,75 @@
+"""`inf3dp fields MODEL --height MM --out DIR`: train the SDF, guidance and infill fields of a part."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+HELP = "train the SDF, guidance and infill fields of a part (mesh or point cloud with normals) into a plan dir"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", help="triangle mesh (.obj/.stl/.ply/.off) or point cloud 'x y z nx ny nz' (.xyz/.pts/.txt)")
+    p.add_argument("--out", required=True, help="plan directory to create")
+    p.add_argument("--height", type=float, default=150.0, help="physical part height in mm (default 150)")
+    p.add_argument("--up", default="z", choices=["x", "y", "z", "-x", "-y", "-z"],
+                   help="axis of the model file that points up on the platform (default z)")
+    p.add_argument("--preset", default="cpu", choices=["cpu", "paper"],
+                   help="cpu: fast 4x128 networks for a few CPU cores (default); paper: 5x256, meant for CUDA")
+    p.add_argument("--infill", default="cross", choices=["none", "cross", "diamond", "hex"], help="infill pattern")
+    p.add_argument("--density", default="constant", choices=["constant", "feature"],
+                   help="infill density: constant, or denser where the local feature size is small")
+    p.add_argument("--sdf-steps", type=int, default=None, help="override the SDF training steps")
+    p.add_argument("--guidance-steps", type=int, default=None,
+                   help="override the steps of each guidance phase (warm-up, stage 1, stage 2)")
+    p.add_argument("--infill-steps", type=int, default=None, help="override the steps per infill field")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:N]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing plan directory's fields")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def build_config(args):
+    from dataclasses import replace
+
+    from .config import preset
+
+    cfg = preset(args.preset, height_mm=args.height, up=args.up, device=args.device, seed=args.seed,
+                 pictures=not args.no_pictures)
+    cfg.infill = replace(cfg.infill, pattern=args.infill, density=args.density)
+    if args.sdf_steps is not None:
+        cfg.sdf = replace(cfg.sdf, steps=args.sdf_steps)
+    if args.guidance_steps is not None:
+        n = args.guidance_steps
+        cfg.guidance = replace(cfg.guidance, warmup_steps=n, stage1_steps=n, stage2_steps=n)
+    if args.infill_steps is not None:
+        cfg.infill = replace(cfg.infill, steps=args.infill_steps)
+    return cfg
+
+
+def run(args) -> int:
+    from ..cli import install_sigint_cancel
+    from ..errors import InputError
+    from ..progress import TqdmProgress
+    from .pipeline import run_fields
+
+    out = Path(args.out)
+    if (out / "plan.json").exists() and not args.overwrite:
+        raise InputError(f"{out} already holds a plan; pass --overwrite to retrain its fields, or choose another --out")
+    for name in ("sdf_steps", "guidance_steps", "infill_steps"):
+        v = getattr(args, name)
+        if v is not None and v < (1 if name == "sdf_steps" else 0):
+            raise InputError(f"--{name.replace('_', '-')} must be {'positive' if name == 'sdf_steps' else 'non-negative'}, got {v}")
+    cfg = build_config(args)
+    progress = TqdmProgress(disable=args.quiet)
+    install_sigint_cancel(progress)
+    plan = run_fields(args.model, out, cfg, progress)
+    st = plan.stage("fields")
+    m, t = st["metrics"], st["timings_s"]
+    summary = {"plan": str(out), "timings_s": {k: round(v, 2) for k, v in t.items()}, "sdf": m["sdf"],
+               "guidance": {k: m["guidance"][k] for k in ("support_free_ratio", "singular_points",
+                                                          "grad_norm_p1", "grad_norm_p99")}}
+    print(json.dumps(summary, indent=2))
+    return 0

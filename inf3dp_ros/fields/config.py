@@ -1,0 +1,153 @@
+"""Typed configuration of the fields stage, with the ``cpu`` (fast, default here) and ``paper`` presets."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Literal
+
+from .siren import SirenConfig
+
+
+@dataclass
+class SDFConfig:
+    """Training of the SDF φ (paper §4.1)."""
+
+    net: SirenConfig = field(default_factory=lambda: SirenConfig(width=128, depth=4))
+    steps: int = 2000
+    """Optimisation steps."""
+    lr: float = 5e-4
+    """Initial Adam learning rate (cosine decay to ``lr_min``)."""
+    lr_min: float = 1e-5
+    surface_batch: int = 6000
+    """Surface points per step."""
+    space_batch: int = 6000
+    """Off-surface points per step (half near the surface, half uniform in the cube)."""
+    supervised: bool = True
+    """For mesh inputs, supervise off-surface points with exact signed distances (winding-number sign)."""
+    w_dist: float = 3000.0
+    """Weight of |φ| on the surface."""
+    w_normal: float = 100.0
+    """Weight of 1 - cos(∇φ, n) on the surface."""
+    w_offsurface: float = 100.0
+    """Weight of exp(-γ|φ|) off the surface (unsupervised inputs only)."""
+    gamma: float = 100.0
+    w_supervised: float = 3000.0
+    """Weight of |φ - d| at supervised off-surface points (mesh inputs)."""
+    w_eikonal: float = 50.0
+    w_laplacian: float = 0.1
+    """Weight of (Δφ)^2, decayed linearly to zero over ``laplacian_until`` of training."""
+    laplacian_until: float = 0.3
+    laplacian_batch: int = 1000
+    near_sigma: tuple[float, ...] = (0.002, 0.01, 0.05)
+    """Std-devs (normalised units) of the Gaussian offsets that make near-surface samples."""
+    pool_surface: int = 250_000
+    pool_space: int = 250_000
+
+
+@dataclass
+class GuidanceConfig:
+    """Two-stage guidance field g (paper §4.2)."""
+
+    net: SirenConfig = field(default_factory=lambda: SirenConfig(width=128, depth=4, omega0=3.0, omega_hidden=30.0))
+    """A low first-layer frequency: g is meant to be smooth."""
+    height_steps: int = 100
+    """Pre-training steps fitting g to the height z."""
+    warmup_steps: int = 300
+    stage1_steps: int = 300
+    stage2_steps: int = 400
+    lr: float = 1e-4
+    surface_points: int = 20_000
+    """Size of the surface point pool (curvature directions are computed once on it)."""
+    interior_points: int = 20_000
+    batch: int = 4000
+    support_free_angle_deg: float = 40.0
+    """α: a printing direction is support-free when |d·n| <= sin α."""
+    k_sf: float = 30.0
+    base_height_mm: float = 5.0
+    """Height h of the bottom band Ω_b where ∇g is pushed towards +z (Neumann base condition)."""
+    w_base: float = 10.0
+    w_curvature: float = 1.0
+    """Warm-up: alignment of ∇g with the minimum principal curvature direction (sign-free)."""
+    w_smooth_surface: float = 1e-3
+    """Stage 1: Dirichlet energy of the projected gradient v_T along the surface."""
+    fd_eps: float = 0.01
+    """Finite-difference step (normalised units) of the surface Dirichlet energy."""
+    w_sf: float = 1.0
+    """Stage 1: relaxed support-free term σ(k_SF(|ĝ·n| - sin α))."""
+    w_keep_curvature: float = 0.3
+    """Stage 1: keeps the warm-up's curvature alignment as a weak prior (0 disables)."""
+    w_smooth_interior: float = 1.0
+    """Stage 2: Dirichlet term ∫_Ω |∇g|^2."""
+    w_align: float = 2.0
+    """Stage 2: alignment 1 - <∇g, v_T> with the stage-1 tangent field at the surface."""
+    singularity_eps: float = 1e-2
+    """A surface point is singular when |v_T| < eps · median |v_T|."""
+
+
+@dataclass
+class InfillConfig:
+    """Infill fields ψ_k (paper §4.3)."""
+
+    pattern: Literal["none", "cross", "diamond", "hex"] = "cross"
+    density: Literal["constant", "feature"] = "constant"
+    """ρ constant, or larger (denser infill) where the local feature size is small."""
+    net: SirenConfig = field(default_factory=lambda: SirenConfig(width=64, depth=3, omega0=5.0, omega_hidden=30.0))
+    steps: int = 300
+    lr: float = 1e-4
+    batch: int = 4000
+    interior_points: int = 30_000
+    d_ref: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    """Reference direction for the infill orientation."""
+    beta_deg: float = 0.0
+    """Rotation of the first infill field around ∇g (the others follow the pattern's angles)."""
+    rho: float = 1.0
+    """Target |∇ψ| (normalised units); infill spacing = Δv / ρ."""
+    feature_gain: float = 1.0
+    """Variable density: ρ(x) = rho · (1 + gain · (1 - lfs(x)/max lfs))."""
+    w_density: float = 10.0
+    w_sf: float = 1.0
+    w_ref: float = 20.0
+    w_smooth: float = 1e-3
+
+    def betas(self) -> list[float]:
+        base = self.beta_deg
+        return {"none": [], "cross": [base, base + 90.0], "diamond": [base + 45.0, base - 45.0],
+                "hex": [base, base + 60.0, base + 120.0]}[self.pattern]
+
+
+@dataclass
+class FieldsConfig:
+    """Everything the fields stage needs."""
+
+    preset: Literal["cpu", "paper"] = "cpu"
+    height_mm: float = 150.0
+    up: Literal["x", "y", "z", "-x", "-y", "-z"] = "z"
+    device: str = "auto"
+    seed: int = 0
+    sdf: SDFConfig = field(default_factory=SDFConfig)
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    infill: InfillConfig = field(default_factory=InfillConfig)
+    pictures: bool = True
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def preset(name: Literal["cpu", "paper"], **overrides) -> FieldsConfig:
+    """The ``cpu`` preset (4×128 SDF, short schedules: minutes on 2 cores) or the ``paper`` preset
+    (5×256 SIRENs and the paper's schedules; meant for a CUDA GPU)."""
+    if name == "cpu":
+        cfg = FieldsConfig(preset="cpu")
+    elif name == "paper":
+        big = lambda **kw: SirenConfig(width=256, depth=5, **kw)  # noqa: E731
+        cfg = FieldsConfig(
+            preset="paper",
+            sdf=SDFConfig(net=big(), steps=80_000, lr=1e-4, lr_min=1e-4, surface_batch=2000, space_batch=20_000,
+                          w_eikonal=10.0, pool_surface=1_000_000, pool_space=1_000_000),
+            guidance=GuidanceConfig(net=big(omega0=3.0), warmup_steps=500, stage1_steps=1000, stage2_steps=1000,
+                                    surface_points=100_000, interior_points=100_000, batch=5000),
+            infill=InfillConfig(net=big(omega0=5.0), steps=1000, batch=10_000, interior_points=100_000),
+        )
+    else:
+        raise ValueError(f"unknown preset {name!r}; use 'cpu' or 'paper'")
+    return replace(cfg, **overrides) if overrides else cfg

@@ -1,0 +1,226 @@
+"""Guidance field g (paper §4.2): curvature warm-up, stage 1 on the surface, stage 2 in the interior.
+
+* pre-training: g fitted to the height z (a monotone start, as the authors' code does);
+* warm-up: ∇g aligned (sign-free) with the minimum principal curvature direction of the SDF's level set
+  (weighted by the local anisotropy of the curvature, since the direction is arbitrary at umbilics),
+  plus the base Neumann condition ∇g ∥ +z in the bottom band Ω_b;
+* stage 1 (surface only): Dirichlet energy of the projected gradient v_T = P∇g along the surface,
+  the relaxed support-free term σ(k_SF(|ĝ·n| - sin α)), the base condition, and a scale term that keeps
+  the mean |v_T| at 1 (the energy is otherwise minimised by shrinking g);
+* stage 2 (interior + surface): Dirichlet smoothness ∫_Ω |∇g|^2 and alignment 1 - <∇g, v_T^(1)> with the
+  stage-1 tangent field on the surface, plus the base condition.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..progress import Progress
+from . import diffops
+from .config import GuidanceConfig
+from .siren import ScalarField, Siren
+
+
+@dataclass
+class GuidanceData:
+    """Fixed sample pools (normalised coordinates) and SDF-derived quantities on them."""
+
+    surf: torch.Tensor  # (S, 3) surface points
+    n: torch.Tensor  # (S, 3) unit normals ∇φ/|∇φ|
+    dmin: torch.Tensor  # (S, 3) minimum principal curvature direction
+    dconf: torch.Tensor  # (S,) confidence of dmin: anisotropy |k_max - k_min| / (|k_max| + |k_min|)
+    interior: torch.Tensor  # (I, 3) points with φ < 0
+    base: torch.Tensor  # (B, 3) points of Ω_b (surface and interior, z below the band height)
+
+    @classmethod
+    def build(cls, sdf: ScalarField, surface_pts: np.ndarray, interior_pts: np.ndarray, base_z_n: float,
+              device, chunk: int = 20_000) -> "GuidanceData":
+        ns, dms, confs = [], [], []
+        for i in range(0, len(surface_pts), chunk):
+            x = torch.as_tensor(surface_pts[i:i + chunk], dtype=torch.float32, device=device)
+            _, g = sdf.value_and_grad(x)
+            H = sdf.hessian(x)
+            ns.append(diffops.normalize(g))
+            kmin, kmax, dmin, _ = diffops.principal_directions(g, H)
+            dms.append(dmin)
+            confs.append((kmax - kmin).abs() / (kmax.abs() + kmin.abs()).clamp_min(1e-6))
+        surf = torch.as_tensor(surface_pts, dtype=torch.float32, device=device)
+        interior = torch.as_tensor(interior_pts, dtype=torch.float32, device=device)
+        allp = torch.cat([surf, interior])
+        base = allp[allp[:, 2] < base_z_n]
+        if len(base) < 16:  # very thin band: take the lowest points
+            base = allp[allp[:, 2].argsort()[:256]]
+        return cls(surf, torch.cat(ns), torch.cat(dms), torch.cat(confs).clamp(0, 1), interior, base)
+
+
+def _sample(n_total: int, batch: int, gen: torch.Generator, device) -> torch.Tensor:
+    return torch.randint(0, n_total, (min(batch, n_total),), device=device, generator=gen)
+
+
+def projected_gradient(g_field: ScalarField, x: torch.Tensor, n: torch.Tensor):
+    """∇g and v_T = P∇g at ``x`` for unit normals ``n``, differentiable w.r.t. the weights."""
+    x = x.requires_grad_(True)
+    gr = diffops.gradient(g_field(x), x)
+    return gr, gr - (gr * n).sum(-1, keepdim=True) * n
+
+
+def surface_dirichlet_fd(g_field: ScalarField, sdf: ScalarField, x: torch.Tensor, n: torch.Tensor,
+                         eps: float, gen: torch.Generator):
+    """Dirichlet energy |∇_S v_T|^2 of the projected gradient, by a finite difference along a random
+    tangent direction t: |v_T(x + eps t) - v_T(x)|^2 / eps^2, times 2 (the mean over unit tangent
+    directions of |D_t v|^2 is half the squared Frobenius norm on a 2-D tangent plane). Needs only first
+    derivatives of g, which is several times cheaper on the CPU than the Hessian. Returns (∇g, v_T, energy)."""
+    r = torch.randn(x.shape, device=x.device, dtype=x.dtype, generator=gen)
+    t = diffops.normalize(diffops.tangent_projection(r, n))
+    x2 = x + eps * t
+    with torch.no_grad():
+        _, g2 = sdf.value_and_grad(x2)
+        n2 = diffops.normalize(g2)
+    gr, v = projected_gradient(g_field, x.clone(), n)
+    _, v2 = projected_gradient(g_field, x2.clone(), n2)
+    return gr, v, 2.0 * ((v2 - v) ** 2).sum(-1) / eps ** 2
+
+
+def base_term(g_field: ScalarField, xb: torch.Tensor) -> torch.Tensor:
+    """Neumann base condition: mean (1 - <ĝ, z>) over Ω_b."""
+    xb = xb.requires_grad_(True)
+    gr = diffops.gradient(g_field(xb), xb)
+    return (1 - diffops.normalize(gr)[:, 2]).mean()
+
+
+def support_free_sigmoid(d: torch.Tensor, n: torch.Tensor, sin_a: float, k: float) -> torch.Tensor:
+    """Relaxed support-free term σ(k(|d̂·n| - sin α)) per point."""
+    return torch.sigmoid(k * ((diffops.normalize(d) * n).sum(-1).abs() - sin_a))
+
+
+def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, device, seed: int = 0,
+                   progress: Progress | None = None):
+    """Train g through the three phases. Returns ``(field, history)``."""
+    progress = progress or Progress()
+    torch.manual_seed(seed)
+    gen = torch.Generator(device=device).manual_seed(seed + 1)
+    g_field = ScalarField(Siren(cfg.net)).to(device)
+    sin_a = math.sin(math.radians(cfg.support_free_angle_deg))
+    history: dict[str, list[float]] = {}
+
+    def run(name: str, steps: int, loss_fn, params_field: ScalarField):
+        opt = torch.optim.Adam(params_field.parameters(), lr=cfg.lr)
+        progress.stage(f"guidance:{name}", steps)
+        for step in range(steps):
+            terms = loss_fn()
+            loss = sum(terms.values())
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params_field.parameters(), 1.0)
+            opt.step()
+            history.setdefault(f"{name}/total", []).append(loss.item())
+            for k, v in terms.items():
+                history.setdefault(f"{name}/{k}", []).append(v.item())
+            if step % 10 == 0 or step == steps - 1:
+                progress.update(step + 1 - progress.done, loss=loss.item())
+        progress.close_stage()
+
+    allp = torch.cat([data.surf, data.interior])
+
+    def height_loss():
+        i = _sample(len(allp), cfg.batch, gen, device)
+        x = allp[i].clone().requires_grad_(True)
+        y = g_field(x)
+        gr = diffops.gradient(y, x)
+        ez = torch.zeros_like(gr)
+        ez[:, 2] = 1.0
+        return {"value": ((y - x[:, 2]) ** 2).mean(), "gradient": ((gr - ez) ** 2).sum(-1).mean()}
+
+    run("height", cfg.height_steps, height_loss, g_field)
+
+    def warmup_loss():
+        i = _sample(len(data.surf), cfg.batch, gen, device)
+        xs = data.surf[i].clone().requires_grad_(True)
+        gr = diffops.gradient(g_field(xs), xs)
+        align = data.dconf[i] * (1 - (diffops.normalize(gr) * data.dmin[i]).sum(-1) ** 2)
+        xb = data.base[_sample(len(data.base), cfg.batch // 4, gen, device)].clone()
+        return {"base": cfg.w_base * base_term(g_field, xb), "curvature": cfg.w_curvature * align.mean()}
+
+    run("warmup", cfg.warmup_steps, warmup_loss, g_field)
+
+    def stage1_loss():
+        i = _sample(len(data.surf), cfg.batch, gen, device)
+        gr, v, energy = surface_dirichlet_fd(g_field, sdf, data.surf[i], data.n[i], cfg.fd_eps, gen)
+        vnorm = v.norm(dim=-1)
+        terms = {
+            "smooth": cfg.w_smooth_surface * energy.mean(),
+            "support_free": cfg.w_sf * support_free_sigmoid(gr, data.n[i], sin_a, cfg.k_sf).mean(),
+            "scale": (vnorm.mean() - 1.0) ** 2,
+        }
+        if cfg.w_keep_curvature > 0:
+            terms["curvature"] = cfg.w_keep_curvature * (
+                data.dconf[i] * (1 - (diffops.normalize(gr) * data.dmin[i]).sum(-1) ** 2)).mean()
+        xb = data.base[_sample(len(data.base), cfg.batch // 4, gen, device)].clone()
+        terms["base"] = cfg.w_base * base_term(g_field, xb)
+        return terms
+
+    run("stage1", cfg.stage1_steps, stage1_loss, g_field)
+
+    # targets for stage 2: the stage-1 tangent field on the surface
+    g1 = copy.deepcopy(g_field).eval()
+    vt1 = []
+    for j in range(0, len(data.surf), 20_000):
+        _, gr = g1.value_and_grad(data.surf[j:j + 20_000])
+        n = data.n[j:j + 20_000]
+        vt1.append(gr - (gr * n).sum(-1, keepdim=True) * n)
+    vt1 = torch.cat(vt1)
+
+    def stage2_loss():
+        i = _sample(len(data.surf), cfg.batch, gen, device)
+        xs = data.surf[i].clone().requires_grad_(True)
+        gs = diffops.gradient(g_field(xs), xs)
+        k = _sample(len(data.interior), cfg.batch, gen, device)
+        xi = data.interior[k].clone().requires_grad_(True)
+        gi = diffops.gradient(g_field(xi), xi)
+        xb = data.base[_sample(len(data.base), cfg.batch // 4, gen, device)].clone()
+        return {
+            "smooth": cfg.w_smooth_interior * (gi ** 2).sum(-1).mean(),
+            "align": cfg.w_align * (1 - (gs * vt1[i]).sum(-1)).mean(),
+            "base": cfg.w_base * base_term(g_field, xb),
+        }
+
+    run("stage2", cfg.stage2_steps, stage2_loss, g_field)
+    g_field.eval()
+    return g_field, history
+
+
+def guidance_metrics(g_field: ScalarField, data: GuidanceData, cfg: GuidanceConfig) -> dict:
+    """Support-free ratio of ∇g on the surface, singularity count, |∇g| range, g range."""
+    sin_a = math.sin(math.radians(cfg.support_free_angle_deg))
+    vs, gs, vals = [], [], []
+    for j in range(0, len(data.surf), 20_000):
+        val, gr = g_field.value_and_grad(data.surf[j:j + 20_000])
+        vs.append(gr)
+        vals.append(val)
+    gr = torch.cat(vs)
+    n = data.n
+    cosn = (diffops.normalize(gr) * n).sum(-1).abs()
+    vt = (gr - (gr * n).sum(-1, keepdim=True) * n).norm(dim=-1)
+    gi = torch.cat([g_field.value_and_grad(data.interior[j:j + 20_000])[1] for j in range(0, len(data.interior), 20_000)])
+    gnorm = torch.cat([gr.norm(dim=-1), gi.norm(dim=-1)])
+    ival = torch.cat([g_field(data.interior[j:j + 20_000]).detach() for j in range(0, len(data.interior), 20_000)])
+    allv = torch.cat([torch.cat(vals), ival])
+    med = float(vt.median())
+    p1, p99 = (float(torch.quantile(gnorm, q)) for q in (0.01, 0.99))
+    return {
+        "support_free_ratio": float((cosn <= sin_a).float().mean()),
+        "singular_points": int((vt < cfg.singularity_eps * med).sum()),
+        "singular_fraction": float((vt < cfg.singularity_eps * med).float().mean()),
+        "surface_points": int(len(vt)),
+        "grad_norm_p1": p1,
+        "grad_norm_p99": p99,
+        "grad_norm_ratio_p99_p1": p99 / max(p1, 1e-12),
+        "g_min": float(allv.min()),
+        "g_max": float(allv.max()),
+        "base_alignment_mean_cos": float(diffops.normalize(torch.cat([g_field.value_and_grad(data.base[j:j + 20_000])[1] for j in range(0, len(data.base), 20_000)]))[:, 2].mean()),
+    }

@@ -1,0 +1,168 @@
+"""The fields stage end to end: load the part, train φ, g and ψ_k, measure, save, draw.
+
+    from inf3dp_ros.fields.config import preset
+    from inf3dp_ros.fields.pipeline import run_fields
+    plan = run_fields("examples/models/cow.obj", "out/cow", preset("cpu", height_mm=80, up="y"))
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..device import pick_device
+from ..errors import InputError
+from ..geometry.part import Part, PartConfig, load_part
+from ..plan import Plan
+from ..progress import Progress
+from . import pictures
+from .config import FieldsConfig
+from .guidance import GuidanceData, guidance_metrics, train_guidance
+from .infill import train_infill
+from .io import save_field
+from .sdf import evaluate, exact_signed_distance, train_sdf
+
+
+def _validate(cfg: FieldsConfig) -> None:
+    checks = {
+        "height_mm": cfg.height_mm,
+        "sdf.steps": cfg.sdf.steps,
+        "guidance.batch": cfg.guidance.batch,
+        "infill.rho": cfg.infill.rho,
+    }
+    for name, v in checks.items():
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise InputError(f"{name} must be a positive finite number, got {v!r}")
+    for name in ("warmup_steps", "stage1_steps", "stage2_steps"):
+        v = getattr(cfg.guidance, name)
+        if not (isinstance(v, int) and v >= 0):
+            raise InputError(f"guidance.{name} must be a non-negative integer, got {v!r}")
+
+
+def sample_interior(sdf_field, n: int, rng: np.random.Generator, max_rounds: int = 50) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` uniform points of the cube with φ < 0, and their φ."""
+    pts, phis = [], []
+    have = 0
+    for _ in range(max_rounds):
+        q = rng.uniform(-1, 1, size=(max(4 * n, 50_000), 3))
+        phi = evaluate(sdf_field, q)
+        keep = phi < 0
+        pts.append(q[keep])
+        phis.append(phi[keep])
+        have += int(keep.sum())
+        if have >= n:
+            break
+    if have == 0:
+        raise InputError("the trained SDF has no interior (φ < 0 nowhere): the input is not a solid")
+    p, f = np.concatenate(pts)[:n], np.concatenate(phis)[:n]
+    return p, f
+
+
+def sdf_metrics(part: Part, sdf_field, rng: np.random.Generator, grid_res: int = 64) -> dict:
+    """Fit error in mm: mean / p99 |φ| on the input surface; sign agreement with the winding-number sign on a
+    grid (mesh inputs, points farther than 1 mm from the surface)."""
+    s = part.transform.scale_mm
+    m: dict = {}
+    if part.is_mesh:
+        sp, _ = part.sample_surface(50_000, rng)
+        e = np.abs(evaluate(sdf_field, sp)) * s
+        m.update(surface_error_mean_mm=float(e.mean()), surface_error_p99_mm=float(np.percentile(e, 99)),
+                 surface_error_max_mm=float(e.max()))
+        ax = np.linspace(-1, 1, grid_res)
+        G = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
+        d = exact_signed_distance(part.vertices_n(), part.faces, G)
+        far = np.abs(d) * s > 1.0
+        phi = evaluate(sdf_field, G)
+        m.update(sign_agreement=float(np.mean(np.sign(phi[far]) == np.sign(d[far]))),
+                 sign_grid_points=int(far.sum()), sign_grid_res=grid_res)
+    else:
+        e = np.abs(evaluate(sdf_field, part.transform.to_normalized(part.points_mm))) * s
+        m.update(input_points_distance_mean_mm=float(e.mean()),
+                 input_points_distance_p99_mm=float(np.percentile(e, 99)),
+                 input_points_distance_max_mm=float(e.max()))
+    return m
+
+
+def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None = None,
+               progress: Progress | None = None) -> Plan:
+    """Train every field of ``model`` into the plan directory ``out_dir``; returns the :class:`Plan`."""
+    cfg = cfg or FieldsConfig()
+    progress = progress or Progress()
+    _validate(cfg)
+    part = load_part(model, PartConfig(height_mm=cfg.height_mm, up=cfg.up))
+    device = pick_device(cfg.device)
+    rng = np.random.default_rng(cfg.seed)
+    timings: dict[str, float] = {}
+    plan = Plan.create(out_dir, source=str(Path(model).resolve()), transform=part.transform,
+                       height_mm=cfg.height_mm, input_kind=part.kind)
+    fdir = plan.path("fields")
+    fdir.mkdir(exist_ok=True)
+    tf = part.transform
+
+    t = time.perf_counter()
+    sdf_field, sdf_hist = train_sdf(part, cfg.sdf, device, cfg.seed, progress)
+    timings["sdf"] = time.perf_counter() - t
+    save_field(fdir / "sdf.pt", sdf_field, kind="sdf")
+    t = time.perf_counter()
+    metrics = {"sdf": sdf_metrics(part, sdf_field, rng)}
+    timings["sdf_metrics"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    gc = cfg.guidance
+    surf, _ = part.sample_surface(gc.surface_points, rng)
+    interior, phi_int = sample_interior(sdf_field, max(gc.interior_points, cfg.infill.interior_points), rng)
+    base_z_n = (gc.base_height_mm - tf.center_mm[2]) / tf.scale_mm
+    gdata = GuidanceData.build(sdf_field, surf, interior[: gc.interior_points], base_z_n, device)
+    timings["guidance_data"] = time.perf_counter() - t
+    t = time.perf_counter()
+    g_field, g_hist = train_guidance(sdf_field, gdata, gc, device, cfg.seed, progress)
+    timings["guidance"] = time.perf_counter() - t
+    metrics["guidance"] = guidance_metrics(g_field, gdata, gc)
+    save_field(fdir / "guidance.pt", g_field, kind="guidance",
+               extra={"g_min": metrics["guidance"]["g_min"], "g_max": metrics["guidance"]["g_max"]})
+
+    histories = {"sdf": sdf_hist}
+    for k in ("height", "warmup", "stage1", "stage2"):
+        histories[f"guidance {k}"] = {n.split("/", 1)[1]: v for n, v in g_hist.items() if n.startswith(k + "/")}
+
+    files = ["fields/sdf.pt", "fields/guidance.pt"]
+    if cfg.infill.pattern != "none":
+        t = time.perf_counter()
+        it = torch.as_tensor(interior, dtype=torch.float32, device=device)
+        pt = torch.as_tensor(phi_int, dtype=torch.float32, device=device)
+        psis, i_hist, i_metrics = train_infill(
+            g_field, it, pt, cfg.infill, device, cfg.seed, progress,
+            sin_alpha=math.sin(math.radians(gc.support_free_angle_deg)), k_sf=gc.k_sf)
+        timings["infill"] = time.perf_counter() - t
+        for k, (psi, h) in enumerate(zip(psis, i_hist)):
+            save_field(fdir / f"infill_{k}.pt", psi, kind="infill",
+                       extra={"beta_deg": cfg.infill.betas()[k], "rho": cfg.infill.rho, "density": cfg.infill.density})
+            files.append(f"fields/infill_{k}.pt")
+            histories[f"infill {k}"] = h
+        metrics["infill"] = i_metrics
+
+    if cfg.pictures:
+        t = time.perf_counter()
+        ev = lambda p: evaluate(sdf_field, tf.to_normalized(p)) * tf.scale_mm  # noqa: E731
+        pictures.sdf_slices(plan.path("sdf_slices.png"), ev, tf, part.bounds_mm())
+        gvals = evaluate(g_field, gdata.surf.cpu().numpy())
+        pictures.guidance_surface(plan.path("guidance_surface.png"), tf.to_mm(gdata.surf.cpu().numpy()), gvals)
+        _, gr = g_field.value_and_grad(gdata.surf)
+        cosn = (torch.nn.functional.normalize(gr, dim=-1) * gdata.n).sum(-1).abs().clamp(0, 1)
+        ang = np.degrees(np.arccos(cosn.cpu().numpy()))
+        pictures.support_free_histogram(plan.path("support_free_hist.png"), ang, gc.support_free_angle_deg)
+        pictures.training_curves(plan.path("training_curves.png"), histories)
+        files += ["sdf_slices.png", "guidance_surface.png", "support_free_hist.png", "training_curves.png"]
+        timings["pictures"] = time.perf_counter() - t
+
+    metrics["loss_final"] = {name: {k: v[-1] for k, v in h.items() if v and not k.startswith("_")}
+                             for name, h in histories.items()}
+    timings["total"] = sum(v for k, v in timings.items())
+    plan.record_stage("fields", config={**asdict(cfg), "device": str(device)}, metrics=metrics, timings=timings,
+                      files=files)
+    return plan

@@ -1,0 +1,149 @@
+"""SDF φ of the part (paper §4.1): training data and the training loop.
+
+Mesh inputs: surface samples with face normals, plus off-surface samples whose exact signed distance comes
+from libigl with a fast-winding-number sign (so open meshes such as the Stanford bunny work); the paper's
+terms (surface distance, normal alignment, eikonal, Laplacian) are combined with that supervision.
+Point clouds: the paper's unsupervised losses (surface, normal, off-surface exp(-γ|φ|), eikonal, Laplacian).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..geometry.part import Part
+from ..progress import Progress
+from . import diffops
+from .config import SDFConfig
+from .siren import ScalarField, Siren
+
+
+def exact_signed_distance(mesh_v: np.ndarray, mesh_f: np.ndarray, q: np.ndarray, chunk: int = 200_000) -> np.ndarray:
+    """Signed distance (negative inside) from query points to a possibly open mesh (winding-number sign)."""
+    import igl
+
+    v = np.ascontiguousarray(mesh_v, dtype=np.float64)
+    f = np.ascontiguousarray(mesh_f, dtype=np.int64)
+    out = np.empty(len(q))
+    for i in range(0, len(q), chunk):
+        s, *_ = igl.signed_distance(np.ascontiguousarray(q[i:i + chunk], dtype=np.float64), v, f,
+                                    sign_type=igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+        out[i:i + chunk] = s
+    return out
+
+
+@dataclass
+class SDFData:
+    """Fixed pools of training samples (normalised coordinates), mini-batched during training."""
+
+    surf_p: torch.Tensor
+    surf_n: torch.Tensor
+    space_p: torch.Tensor
+    space_d: torch.Tensor | None  # exact signed distances (supervised) or None
+
+    @classmethod
+    def build(cls, part: Part, cfg: SDFConfig, rng: np.random.Generator, device) -> "SDFData":
+        sp, sn = part.sample_surface(cfg.pool_surface, rng)
+        n_uniform = cfg.pool_space // 2
+        n_near = cfg.pool_space - n_uniform
+        base, _ = part.sample_surface(n_near, rng)
+        sig = np.asarray(cfg.near_sigma)[rng.integers(0, len(cfg.near_sigma), size=n_near)]
+        near = base + rng.normal(size=base.shape) * sig[:, None]
+        uni = rng.uniform(-1, 1, size=(n_uniform, 3))
+        space = np.clip(np.concatenate([near, uni]), -1, 1)
+        d = None
+        if part.is_mesh and cfg.supervised:
+            d = exact_signed_distance(part.vertices_n(), part.faces, space)
+        elif not part.is_mesh:
+            # unsupervised: keep off-surface points that are not too close to the scan (reference: > 0.02)
+            from scipy.spatial import cKDTree
+
+            dist, _ = cKDTree(sp).query(space, k=1)
+            space = space[dist > 0.02]
+        t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
+        return cls(t(sp), t(sn), t(space), None if d is None else t(d))
+
+
+def sdf_loss(field: ScalarField, data: SDFData, cfg: SDFConfig, frac: float, gen: torch.Generator):
+    """One step's loss terms as a dict of named, weighted terms (their sum is the loss)."""
+    dev = data.surf_p.device
+    i_s = torch.randint(0, len(data.surf_p), (cfg.surface_batch,), device=dev, generator=gen)
+    i_o = torch.randint(0, len(data.space_p), (cfg.space_batch,), device=dev, generator=gen)
+    xs = data.surf_p[i_s].requires_grad_(True)
+    xo = data.space_p[i_o].requires_grad_(True)
+    x = torch.cat([xs, xo])
+    y = field(x)
+    g = diffops.gradient(y, x)
+    ys, yo = y[: len(xs)], y[len(xs):]
+    gs = g[: len(xs)]
+    terms = {
+        "surface": cfg.w_dist * ys.abs().mean(),
+        "normal": cfg.w_normal * (1 - torch.nn.functional.cosine_similarity(gs, data.surf_n[i_s], dim=-1)).mean(),
+        "eikonal": cfg.w_eikonal * (g.norm(dim=-1) - 1).abs().mean(),
+    }
+    if data.space_d is not None:
+        terms["supervised"] = cfg.w_supervised * (yo - data.space_d[i_o]).abs().mean()
+    else:
+        terms["offsurface"] = cfg.w_offsurface * torch.exp(-cfg.gamma * yo.abs()).mean()
+    if cfg.w_laplacian > 0 and frac < cfg.laplacian_until:
+        m = min(cfg.laplacian_batch, len(xo))
+        xl = data.space_p[i_o[:m]].requires_grad_(True)
+        lap = diffops.laplacian(field(xl), xl)
+        terms["laplacian"] = cfg.w_laplacian * (1 - frac / cfg.laplacian_until) * (lap ** 2).mean()
+    return terms
+
+
+def train_sdf(part: Part, cfg: SDFConfig, device, seed: int = 0, progress: Progress | None = None):
+    """Train φ. Returns ``(field, history)`` where history maps term name -> list of values per step."""
+    progress = progress or Progress()
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    t0 = time.perf_counter()
+    data = SDFData.build(part, cfg, rng, device)
+    t_data = time.perf_counter() - t0
+    field = ScalarField(Siren(cfg.net)).to(device)
+    opt = torch.optim.Adam(field.parameters(), lr=cfg.lr)
+    gen = torch.Generator(device=device).manual_seed(seed)
+    history: dict[str, list[float]] = {"total": []}
+    progress.stage("sdf", cfg.steps)
+    for step in range(cfg.steps):
+        frac = step / max(1, cfg.steps)
+        lr = cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * frac))
+        for pg in opt.param_groups:
+            pg["lr"] = lr
+        terms = sdf_loss(field, data, cfg, frac, gen)
+        loss = sum(terms.values())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(field.parameters(), 1.0)
+        opt.step()
+        history["total"].append(loss.item())
+        for k, v in terms.items():
+            history.setdefault(k, []).append(v.item())
+        if step % 10 == 0 or step == cfg.steps - 1:
+            progress.update(step + 1 - progress.done, loss=loss.item())
+    progress.close_stage()
+    field.eval()
+    history["_data_s"] = [t_data]
+    return field, history
+
+
+def evaluate(field: ScalarField, x: np.ndarray, batch: int = 100_000, grad: bool = False):
+    """φ (and optionally ∇φ) at normalised points, as numpy."""
+    dev = next(field.parameters()).device
+    vals, grads = [], []
+    for i in range(0, len(x), batch):
+        xb = torch.as_tensor(x[i:i + batch], dtype=torch.float32, device=dev)
+        if grad:
+            v, g = field.value_and_grad(xb)
+            grads.append(g.cpu().numpy())
+        else:
+            with torch.no_grad():
+                v = field(xb)
+        vals.append(v.detach().cpu().numpy())
+    v = np.concatenate(vals).astype(np.float64)
+    return (v, np.concatenate(grads).astype(np.float64)) if grad else v
