@@ -1,0 +1,64 @@
+"""`inf3dp toolpath DIR`: shell and infill waypoints from the plan's fields."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+HELP = "shell and infill waypoints from field intersections (writes DIR/waypoints.npz)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("plan", metavar="DIR", help="plan directory made by `inf3dp fields`")
+    p.add_argument("--spacing", type=float, default=None, metavar="MM",
+                   help="waypoint spacing Δl along each curve in mm (default 1.0)")
+    p.add_argument("--layer-height", type=float, default=None, metavar="MM",
+                   help="target layer height in mm (default 0.6)")
+    p.add_argument("--bead-width", type=float, default=None, metavar="MM",
+                   help="bead width in mm: shell width, infill line distance and inset (default 1.0)")
+    p.add_argument("--infill", dest="infill", action="store_true", default=True,
+                   help="also make infill curves (default)")
+    p.add_argument("--no-infill", dest="infill", action="store_false", help="shell curves only")
+    p.add_argument("--csv", action="store_true", help="also write DIR/waypoints.csv (header row)")
+    p.add_argument("--max-waypoints", type=int, default=None, metavar="N",
+                   help="refuse when the estimated waypoint count is larger (default 5,000,000)")
+    p.add_argument("--grid", type=int, default=None, metavar="CELLS",
+                   help="marching-cubes grid cells across the normalised cube (default 128)")
+    p.add_argument("--precision", choices=["auto", "float32", "float64"], default=None,
+                   help="field evaluation precision (default auto: float32 for networks, float64 for analytic fields)")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:N]")
+    p.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def build_config(args):
+    from .config import ToolpathConfig
+
+    cfg = ToolpathConfig(infill=args.infill, csv=args.csv, pictures=not args.no_pictures, device=args.device)
+    for opt, name in (("spacing", "spacing_mm"), ("layer_height", "layer_height_mm"),
+                      ("bead_width", "bead_width_mm"), ("max_waypoints", "max_waypoints"),
+                      ("grid", "grid_resolution"), ("precision", "precision")):
+        v = getattr(args, opt)
+        if v is not None:
+            setattr(cfg, name, v)
+    cfg.validate()
+    return cfg
+
+
+def run(args) -> int:
+    from ..cli import install_sigint_cancel
+    from ..plan import Plan
+    from ..progress import TqdmProgress
+    from .pipeline import run_toolpath
+
+    cfg = build_config(args)
+    plan = Plan.load(args.plan)
+    progress = TqdmProgress(disable=args.quiet)
+    install_sigint_cancel(progress)
+    m = run_toolpath(plan, cfg, progress)
+    progress.close_stage()
+    keys = ("waypoints", "shell_waypoints", "infill_waypoints", "curves", "layers", "inserted_singular_levels",
+            "residual_max_mm", "spacing_within_5pct_of_target", "height_min_mm", "height_max_mm",
+            "waypoints_per_s", "notes")
+    print(json.dumps({"plan": str(plan.root), **{k: m[k] for k in keys if k in m}}, indent=2))
+    return 0

@@ -1,0 +1,101 @@
+"""Configuration of the toolpath stage (paper §5.2)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass
+class ToolpathConfig:
+    """How shell and infill curves are extracted, projected, resampled and ordered.
+
+    Lengths are in millimetres of the part frame; tolerances marked *normalised* are in units of the
+    normalised cube [-1, 1]^3 (1 unit = ``PartTransform.scale_mm`` mm).
+    """
+
+    spacing_mm: float = 1.0
+    """Target distance Δl between consecutive waypoints along a curve (mm)."""
+    layer_height_mm: float = 0.6
+    """Target layer height (mm); the iso-value step of g is this times the median ‖∇g‖ on the part."""
+    bead_width_mm: float = 1.0
+    """Nominal bead width (mm): the width of shell beads, the default infill line distance and inset."""
+    infill: bool = True
+    """Also generate infill curves {g = u, ψ = v, φ < -inset} from the plan's infill fields."""
+    infill_spacing_mm: float | None = None
+    """Distance between neighbouring infill lines (mm); ``None``: ``bead_width_mm`` (solid infill)."""
+    infill_inset_mm: float | None = None
+    """Infill curves stop where φ = -inset (mm) so they meet the inner edge of the shell bead;
+    ``None``: ``bead_width_mm``."""
+    infill_alternate: bool = True
+    """With several infill fields, layer k uses field k mod K (a crossing pattern); otherwise every
+    layer uses every field."""
+    grid_resolution: int = 128
+    """Grid cells across the normalised cube (2 units) for the marching-cubes candidates; the grid is
+    cropped to the part's bounding box. Only the candidates' topology depends on it: the projection
+    makes the waypoints exact."""
+    infill_grid_resolution: int | None = None
+    """Grid cells across the cube for the infill layers' marching cubes of g; ``None``: half of
+    ``grid_resolution`` (infill lines are smooth, the projection makes them exact)."""
+    min_curve_mm: float = 2.0
+    """Curves shorter than this (mm) are dropped as tiny loops / slivers."""
+    singular_threshold: float = 0.3
+    """Shell vertices where ‖∇g projected on the surface‖ / ‖∇g‖ is below this are singular (the
+    layer is tangent to the surface: tops of branches, bottoms, saddles)."""
+    insert_singular_levels: bool = True
+    """At a local maximum/minimum of g on the surface that the regular layers leave uncovered by more
+    than half a layer, add a local layer (only in that cap) so the cap is neither gouged nor collapsed."""
+    tolerance: float = 1e-7
+    """Projection stops when every waypoint is within this distance (normalised, first order
+    |c|/‖∇c‖) of each constraint surface."""
+    max_projection_iters: int = 25
+    """Augmented-Lagrangian iterations per projection at most."""
+    penalty: float = 1e4
+    """Augmented-Lagrangian penalty ρ (normalised units)."""
+    spacing_tolerance: float = 0.01
+    """Resampling + projection repeat for a curve until all its spacings are within this fraction of
+    the curve's uniform spacing."""
+    max_resample_rounds: int = 6
+    """At most this many resampling + projection rounds."""
+    max_waypoints: int = 5_000_000
+    """Refuse (before the expensive work) when the estimated waypoint count is larger."""
+    precision: Literal["auto", "float32", "float64"] = "auto"
+    """Floating point type of the field evaluations (positions and the solver are float64).
+    ``auto``: float32 for trained networks (2x faster on a CPU, residuals still reach ~1e-7),
+    float64 for analytic fields."""
+    device: str = "auto"
+    """Torch device for the field evaluations: ``auto`` (CUDA when present), ``cpu``, ``cuda``..."""
+    batch_size: int = 32768
+    """Points per field evaluation batch (bounds the memory of autograd)."""
+    pictures: bool = True
+    """Write PNG pictures into the plan directory."""
+    csv: bool = False
+    """Also write ``waypoints.csv`` (header row, one row per waypoint)."""
+
+    def validate(self) -> None:
+        from ..errors import InputError
+
+        for name in ("spacing_mm", "layer_height_mm", "bead_width_mm", "min_curve_mm", "tolerance", "penalty"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):
+                raise InputError(f"toolpath option {name} must be a positive number, got {v!r}")
+        for name in ("infill_spacing_mm", "infill_inset_mm"):
+            v = getattr(self, name)
+            if v is not None and not (v >= 0 and v == v and v != float("inf")):
+                raise InputError(f"toolpath option {name} must be >= 0, got {v!r}")
+        if self.infill_spacing_mm is not None and self.infill_spacing_mm <= 0:
+            raise InputError("toolpath option infill_spacing_mm must be positive")
+        if int(self.grid_resolution) < 8:
+            raise InputError(f"grid_resolution must be >= 8, got {self.grid_resolution}")
+        if int(self.max_waypoints) < 1:
+            raise InputError(f"max_waypoints must be >= 1, got {self.max_waypoints}")
+        if self.precision not in ("auto", "float32", "float64"):
+            raise InputError(f"precision must be auto, float32 or float64, got {self.precision!r}")
+
+    @property
+    def infill_spacing(self) -> float:
+        return float(self.bead_width_mm if self.infill_spacing_mm is None else self.infill_spacing_mm)
+
+    @property
+    def infill_inset(self) -> float:
+        return float(self.bead_width_mm if self.infill_inset_mm is None else self.infill_inset_mm)

@@ -1,0 +1,612 @@
+"""Waypoints from field intersections (paper §5.2), on fields given directly.
+
+Shell curves  L_u  = {g = u, φ = 0};  infill curves  L_uv = {g = u, ψ = v, φ < -inset}.
+
+1. Grid candidates: marching cubes of φ (shell) or of g = u (infill layer), the second field at the
+   mesh vertices, marching triangles per iso-value, chaining into oriented polylines.
+2. Projection (augmented Lagrangian, :mod:`.project`) of every candidate onto both constraints; ends
+   of clipped infill lines onto the clip surface as well (three constraints).
+3. Arc-length resampling at Δl and re-projection, repeated until every curve is uniformly spaced.
+4. Ordering (:mod:`.order`), per-waypoint direction ∇g/‖∇g‖, normal, bead height Δu/‖∇g‖ and width.
+
+Everything but the ordering is vectorised; the field evaluations run in torch batches (CPU or CUDA).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field as dc_field
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..plan import PartTransform
+from .config import ToolpathConfig
+from .grid import (Grid, Polylines, chain_segments, contour_segments, eval_values, eval_values_grads,
+                   marching_cubes, prepare_field)
+from .order import order_curves
+from .project import project
+from .resample import resample, spacings
+
+COARSE_RES = 48
+
+
+@dataclass
+class Toolpath:
+    """Ordered waypoints (part frame, mm) and what was measured while making them."""
+
+    position: np.ndarray  # (N, 3) mm
+    direction: np.ndarray  # (N, 3) unit ∇g/‖∇g‖
+    normal: np.ndarray  # (N, 3) unit ∇φ/‖∇φ‖ (outward surface normal on the shell)
+    tangent: np.ndarray  # (N, 3) unit curve tangent in print order
+    kind: np.ndarray  # (N,) 0 shell, 1 infill
+    layer: np.ndarray  # (N,) layer index (increasing g)
+    curve: np.ndarray  # (N,) curve index in print order
+    width: np.ndarray  # (N,) bead width mm
+    height: np.ndarray  # (N,) bead height mm
+    travel_before: np.ndarray  # (N,) bool: extrusion off between the previous row and this one
+    g: np.ndarray  # (N,) guidance value
+    residual: np.ndarray  # (N,) projection residual (normalised)
+    levels: np.ndarray  # (L,) iso-value of each layer
+    singular_points: np.ndarray  # (S, 3) mm: centres of singular clusters on the shell
+    metrics: dict = dc_field(default_factory=dict)
+    timings: dict = dc_field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.position)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays stored in ``waypoints.npz``."""
+        return {k: getattr(self, k) for k in ("position", "direction", "normal", "tangent", "kind", "layer",
+                                             "curve", "width", "height", "travel_before", "g", "residual",
+                                             "levels", "singular_points")}
+
+
+@dataclass
+class _Group:
+    """Curves to refine against one set of constraints."""
+
+    polys: Polylines
+    kind: int
+    fields2: list  # [g, second]
+    targets: np.ndarray  # (C, 2) per curve
+    field3: object | None = None  # clip field (φ) for clipped ends
+    target3: float = 0.0
+    level: np.ndarray | None = None  # (C,) layer index
+    dv: np.ndarray | None = None  # (C,) infill line step in ψ (for the width)
+    # filled by refinement
+    grads: np.ndarray | None = None  # (M, 2, 3)
+    residual: np.ndarray | None = None
+
+
+def _progress_stage(progress, name, total):
+    if progress is not None:
+        progress.stage(name, total)
+
+
+def _progress_update(progress, n=1, **info):
+    if progress is not None:
+        progress.update(n, **info)
+
+
+def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransform, cfg: ToolpathConfig,
+                      progress=None, levels: np.ndarray | None = None) -> Toolpath:
+    """Shell (and infill) waypoints for the fields ``sdf`` (φ), ``guidance`` (g) and ``infills`` (ψ_k),
+    all :class:`~inf3dp_ros.fields.siren.ScalarField` modules in normalised coordinates.
+
+    ``levels`` overrides the iso-values of g (otherwise chosen from ``cfg.layer_height_mm``).
+    Raises :class:`InputError` for unusable fields/options or when the estimated waypoint count is
+    above ``cfg.max_waypoints``.
+    """
+    from ..device import pick_device
+
+    cfg.validate()
+    T: dict[str, float] = {}
+    t_all = time.perf_counter()
+    dev = pick_device(None if cfg.device == "auto" else cfg.device)
+    prec = cfg.precision
+    if prec == "auto":
+        nets = [f for f in [sdf, guidance, *(infills or [])] if any(True for _ in f.parameters())]
+        prec = "float32" if nets else "float64"
+    dtype = torch.float64 if prec == "float64" else torch.float32
+    scale = float(transform.scale_mm)
+    bs = int(cfg.batch_size)
+    phi = prepare_field(sdf, dtype, dev)
+    gf = prepare_field(guidance, dtype, dev)
+    use_infill = bool(cfg.infill and infills)
+    psis = [prepare_field(p, dtype, dev) for p in (infills or [])] if use_infill else []
+    spacing_n = cfg.spacing_mm / scale
+    inset_n = cfg.infill_inset / scale
+    min_len_n = cfg.min_curve_mm / scale
+    proj_kw = dict(dtype=dtype, device=dev, tol=cfg.tolerance, max_iter=cfg.max_projection_iters,
+                   rho=cfg.penalty, batch=bs, progress=progress)
+
+    # ---- 1. coarse grid: bounds and the up-front size estimate ------------------------------------
+    t0 = time.perf_counter()
+    _progress_stage(progress, "toolpath: grid", 4)
+    coarse = Grid(np.full(3, -1.0), 2.0 / (COARSE_RES - 1), (COARSE_RES,) * 3)
+    phc = coarse.sample(phi, dtype, dev, bs, progress)
+    if not np.isfinite(phc).all():
+        raise InputError("the SDF field returns NaN/inf values")
+    if not (phc < 0).any():
+        raise InputError("the SDF has no interior inside the normalised cube: nothing to print")
+    if not (phc > 0).any():
+        raise InputError("the SDF is negative everywhere in the normalised cube: no surface")
+    near = phc < 2 * coarse.h * math.sqrt(3)
+    ii = np.argwhere(near)
+    h = 2.0 / int(cfg.grid_resolution)
+    lo = np.maximum(coarse.lo + coarse.h * ii.min(0) - 2 * h, -1.0 - 2 * h)
+    hi = np.minimum(coarse.lo + coarse.h * ii.max(0) + 2 * h, 1.0 + 2 * h)
+    shape = tuple(int(v) for v in np.ceil((hi - lo) / h).astype(int) + 1)
+    grid = Grid(lo, h, shape)
+    # estimate: shell ≈ area / (layer height · Δl), infill ≈ volume / (layer · line distance · Δl)
+    cv, cf = marching_cubes(phc, 0.0, coarse)
+    area_mm2 = 0.5 * np.linalg.norm(np.cross(cv[cf[:, 1]] - cv[cf[:, 0]], cv[cf[:, 2]] - cv[cf[:, 0]]),
+                                    axis=1).sum() * scale ** 2 if len(cf) else 0.0
+    vol_mm3 = float((phc < 0).sum()) * (coarse.h * scale) ** 3
+    est_shell = area_mm2 / (cfg.layer_height_mm * cfg.spacing_mm)
+    est_infill = vol_mm3 / (cfg.layer_height_mm * cfg.infill_spacing * cfg.spacing_mm) if use_infill else 0.0
+    if cfg.infill_alternate is False and use_infill:
+        est_infill *= len(psis)
+    estimate = int(est_shell + est_infill)
+    if estimate > cfg.max_waypoints:
+        raise InputError(
+            f"the toolpath would have about {estimate:,} waypoints ({int(est_shell):,} shell, "
+            f"{int(est_infill):,} infill) for spacing {cfg.spacing_mm} mm and layer height "
+            f"{cfg.layer_height_mm} mm, more than max_waypoints = {cfg.max_waypoints:,}; "
+            "use a larger spacing / layer height or raise the limit")
+    _progress_update(progress, 1, estimate=estimate)
+
+    # ---- 2. fine grid and the shell mesh -----------------------------------------------------------
+    nlev = max(1, min(3, int(np.round(np.log2(max(1.0, cfg.grid_resolution / 20.0))))))
+    phg, n_exact = grid.sample_band(phi, dtype, dev, bs, progress, levels=nlev, band_cells=1.25)
+    _progress_update(progress, 1)
+    verts, faces = marching_cubes(phg, 0.0, grid)
+    if len(faces) == 0:
+        raise InputError("marching cubes found no surface of the SDF (is the part smaller than a grid cell?)")
+    gv, ggv = eval_values_grads(gf, verts, dtype, dev, bs)
+    _, gphv = eval_values_grads(phi, verts, dtype, dev, bs)
+    if not (np.isfinite(gv).all() and np.isfinite(ggv).all()):
+        raise InputError("the guidance field returns NaN/inf values on the surface")
+    gn = np.linalg.norm(ggv, axis=1)
+    gnorm_med = float(np.median(gn))
+    if not gnorm_med > 1e-9:
+        raise InputError("the guidance field is constant on the surface (‖∇g‖ = 0): no layers")
+    if use_infill:
+        ires = int(cfg.infill_grid_resolution or max(16, int(cfg.grid_resolution) // 2))
+        hi_ = grid.lo + h * (np.array(grid.shape) - 1)
+        ih = 2.0 / ires
+        igrid = Grid(grid.lo, ih, tuple(int(v) for v in np.ceil((hi_ - grid.lo) / ih).astype(int) + 1))
+        ggrid = igrid.sample(gf, dtype, dev, bs, progress)
+        iphg = grid.interpolate(phg, igrid.points()).reshape(igrid.shape)
+    else:
+        ggrid = igrid = iphg = None
+    _progress_update(progress, 2)
+    T["grid"] = time.perf_counter() - t0
+
+    # ---- 3. iso-values -----------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    gmin, gmax = float(gv.min()), float(gv.max())
+    if ggrid is not None:
+        inside = iphg < 0
+        if inside.any():
+            gmin, gmax = min(gmin, float(ggrid[inside].min())), max(gmax, float(ggrid[inside].max()))
+    du0 = cfg.layer_height_mm / scale * gnorm_med
+    if levels is None:
+        K = max(1, int(round((gmax - gmin) / du0)))
+        du = (gmax - gmin) / K
+        reg_levels = gmin + (np.arange(K) + 0.5) * du
+    else:
+        reg_levels = np.unique(np.asarray(levels, dtype=np.float64))
+        du = float(np.median(np.diff(reg_levels))) if len(reg_levels) > 1 else du0
+    layer_du = np.full(len(reg_levels), du)
+    nrm = gphv / np.maximum(np.linalg.norm(gphv, axis=1, keepdims=True), 1e-12)
+    tang = ggv - (ggv * nrm).sum(1, keepdims=True) * nrm
+    ratio = np.linalg.norm(tang, axis=1) / np.maximum(gn, 1e-12)
+    clusters = _singular_clusters(verts, faces, gv, ratio < cfg.singular_threshold)
+    ins_levels, ins_du, ins_caps = [], [], []
+    if cfg.insert_singular_levels and levels is None and len(reg_levels):
+        for cl in clusters:
+            if cl["type"] not in ("max", "min"):
+                continue
+            gs = cl["g"]
+            if cl["type"] == "max":
+                below = reg_levels[reg_levels < gs]
+                if len(below) == 0:
+                    continue
+                top = below.max() + 0.5 * du
+                cap = gs - top
+                if cap <= 0.25 * du:
+                    continue
+                u_ins = top + 0.5 * cap
+            else:
+                above = reg_levels[reg_levels > gs]
+                if len(above) == 0:
+                    continue
+                bot = above.min() - 0.5 * du
+                cap = bot - gs
+                if cap <= 0.25 * du:
+                    continue
+                u_ins = bot - 0.5 * cap
+            capmask = _cap_component(faces, len(verts), gv, u_ins, cl["seed"], cl["type"] == "max")
+            ins_levels.append(u_ins)
+            ins_du.append(cap)
+            ins_caps.append(capmask)
+    all_levels = np.concatenate([reg_levels, np.array(ins_levels, dtype=np.float64)])
+    all_du = np.concatenate([layer_du, np.array(ins_du, dtype=np.float64)])
+    is_ins = np.concatenate([np.zeros(len(reg_levels), bool), np.ones(len(ins_levels), bool)])
+    cap_of = np.concatenate([np.full(len(reg_levels), -1), np.arange(len(ins_levels))])
+    srt = np.argsort(all_levels, kind="stable")
+    all_levels, all_du, is_ins, cap_of = all_levels[srt], all_du[srt], is_ins[srt], cap_of[srt]
+    T["levels"] = time.perf_counter() - t0
+
+    # ---- 4. shell candidates -----------------------------------------------------------------------
+    t0 = time.perf_counter()
+    _progress_stage(progress, "toolpath: candidates", 1 + (len(reg_levels) if use_infill else 0))
+
+    def shell_keep(tri, k):
+        keep = np.ones(len(tri), dtype=bool)
+        ci = cap_of[k]
+        for c in np.unique(ci[ci >= 0]):
+            sel = ci == c
+            keep[sel] = ins_caps[c][faces[tri[sel]]].any(axis=1)
+        return keep
+
+    seg = contour_segments(verts, faces, gv, all_levels, tri_keep=shell_keep if len(ins_levels) else None)
+    shell = chain_segments(seg)
+    n_shell_cand = shell.count
+    shell = shell.select(shell.lengths() >= min_len_n) if shell.count else shell
+    dropped_tiny = n_shell_cand - shell.count
+    groups = []
+    if shell.count:
+        groups.append(_Group(shell, 0, [gf, phi], np.column_stack([all_levels[shell.level],
+                                                                    np.zeros(shell.count)]),
+                             level=shell.level.copy()))
+    _progress_update(progress, 1, shell_curves=shell.count)
+
+    # ---- 5. infill candidates ----------------------------------------------------------------------
+    n_infill_cand = 0
+    if use_infill:
+        inside_nodes = igrid.points()[(iphg < -inset_n).ravel()] if (iphg < -inset_n).any() else np.zeros((0, 3))
+        rng = np.random.default_rng(0)
+        vinfo = []
+        for p in psis:
+            if len(inside_nodes) == 0:
+                vinfo.append(None)
+                continue
+            smp = inside_nodes[rng.choice(len(inside_nodes), size=min(20000, len(inside_nodes)), replace=False)]
+            pv, pg = eval_values_grads(p, smp, dtype, dev, bs)
+            gm = float(np.median(np.linalg.norm(pg, axis=1)))
+            if not (gm > 1e-9 and np.isfinite(pv).all()):
+                raise InputError("an infill field is constant or not finite inside the part")
+            dv = cfg.infill_spacing / scale * gm
+            m0, m1 = int(np.floor(pv.min() / dv)) - 2, int(np.ceil(pv.max() / dv)) + 2
+            vinfo.append((dv, (np.arange(m0, m1 + 1) + 0.5) * dv))
+        ih = igrid.h
+        gmag = np.sqrt(sum(gd ** 2 for gd in np.gradient(ggrid, ih))) if min(ggrid.shape) > 1 else np.ones(1)
+        band = 1.5 * ih * max(float(gmag.max()), 1e-6)
+        phi_ok = iphg < -inset_n + 2 * ih
+        for k in np.nonzero(~is_ins)[0]:
+            u = all_levels[k]
+            which = [int(k) % len(psis)] if cfg.infill_alternate else list(range(len(psis)))
+            sel = phi_ok & (np.abs(ggrid - u) < band)
+            if not sel.any():
+                _progress_update(progress, 1)
+                continue
+            idx = np.argwhere(sel)
+            a = np.maximum(idx.min(0) - 1, 0)
+            b = np.minimum(idx.max(0) + 2, np.array(igrid.shape))
+            sub = Grid(igrid.lo + ih * a, ih, tuple(int(v) for v in (b - a)))
+            gsub = ggrid[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
+            msk = phi_ok[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
+            lv, lf = marching_cubes(gsub, float(u), sub, mask=msk)
+            if len(lf) == 0:
+                _progress_update(progress, 1)
+                continue
+            clipv = grid.interpolate(phg, lv) + inset_n
+            for j in which:
+                if vinfo[j] is None:
+                    continue
+                dv, vlev = vinfo[j]
+                pv = eval_values(psis[j], lv, dtype, dev, bs)
+                s = contour_segments(lv, lf, pv, vlev, clip=clipv)
+                pl = chain_segments(s)
+                if pl.count == 0:
+                    continue
+                n_infill_cand += pl.count
+                pl = pl.select(pl.lengths() >= min_len_n)
+                if pl.count == 0:
+                    continue
+                groups.append(_Group(pl, 1, [gf, psis[j]], np.column_stack([np.full(pl.count, u),
+                                                                           vlev[pl.level]]),
+                                     field3=phi, target3=-inset_n, level=np.full(pl.count, k),
+                                     dv=np.full(pl.count, dv)))
+            _progress_update(progress, 1)
+    T["candidates"] = time.perf_counter() - t0
+
+    # ---- 6. projection + resampling ----------------------------------------------------------------
+    t0 = time.perf_counter()
+    total_cand = sum(g.polys.offsets[-1] for g in groups)
+    _progress_stage(progress, "toolpath: projection", max(1, len(groups)))
+    stats = {"rounds": 0, "dropped_unprojectable": 0, "dropped_short": 0, "iters": []}
+    for grp in groups:
+        _refine(grp, spacing_n, min_len_n, cfg, proj_kw, stats)
+        _progress_update(progress, 1, waypoints=int(sum(g.polys.offsets[-1] for g in groups)))
+    groups = [g for g in groups if g.polys.count]
+    T["projection"] = time.perf_counter() - t0
+
+    # ---- 7. order and per-waypoint attributes -------------------------------------------------------
+    t0 = time.perf_counter()
+    _progress_stage(progress, "toolpath: order", 1)
+    if not groups:
+        raise InputError("the fields give no toolpath: no iso-curve of g on the part is longer than "
+                         f"min_curve_mm = {cfg.min_curve_mm} mm")
+    P = np.concatenate([g.polys.points for g in groups])
+    offs = [np.zeros(1, np.int64)]
+    base = 0
+    for g in groups:
+        offs.append(g.polys.offsets[1:] + base)
+        base += g.polys.offsets[-1]
+    offsets = np.concatenate(offs)
+    closed = np.concatenate([g.polys.closed for g in groups])
+    clevel = np.concatenate([g.level for g in groups])
+    ckind = np.concatenate([np.full(g.polys.count, g.kind) for g in groups])
+    cdv = np.concatenate([g.dv if g.dv is not None else np.zeros(g.polys.count) for g in groups])
+    G = np.concatenate([g.grads for g in groups])  # (M, 2, 3)
+    R = np.concatenate([g.residual for g in groups])
+    if len(P) > cfg.max_waypoints:
+        raise InputError(f"the toolpath has {len(P):,} waypoints, more than max_waypoints = "
+                         f"{cfg.max_waypoints:,} (the estimate was {estimate:,})")
+    index, coffs, csrc = order_curves(P, offsets, closed, clevel, ckind, progress)
+    N = len(index)
+    ccount = np.diff(coffs)
+    curve = np.repeat(np.arange(len(csrc)), ccount)
+    src_curve = csrc[curve]
+    pos_n = P[index]
+    kind = ckind[src_curve].astype(np.int8)
+    layer = clevel[src_curve].astype(np.int32)
+    dgrad = G[index, 0]
+    gnorm = np.linalg.norm(dgrad, axis=1)
+    direction = dgrad / np.maximum(gnorm, 1e-12)[:, None]
+    normal = np.empty((N, 3))
+    sh = kind == 0
+    normal[sh] = G[index[sh], 1]
+    if (~sh).any():
+        _, gp = eval_values_grads(phi, pos_n[~sh], dtype, dev, bs)
+        normal[~sh] = gp
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    height = all_du[layer] / np.maximum(gnorm, 1e-12) * scale
+    width = np.full(N, float(cfg.bead_width_mm))
+    if (~sh).any():
+        pn = np.linalg.norm(G[index[~sh], 1], axis=1)
+        w = cdv[src_curve[~sh]] / np.maximum(pn, 1e-12) * scale
+        width[~sh] = np.clip(w, 0.5 * cfg.bead_width_mm, 2.0 * cfg.bead_width_mm)
+    travel = np.zeros(N, dtype=bool)
+    travel[coffs[:-1]] = True
+    tangent = _tangents(pos_n, coffs)
+    gval = all_levels[layer]
+    position = transform.to_mm(pos_n)
+    T["order"] = time.perf_counter() - t0
+    T["total"] = time.perf_counter() - t_all
+
+    # ---- metrics --------------------------------------------------------------------------------------
+    d, cid = spacings(pos_n, coffs, np.zeros(len(csrc), bool))
+    d_mm = d * scale
+    dev_dl = np.abs(d_mm / cfg.spacing_mm - 1.0)
+    cmean = np.bincount(cid, weights=d_mm, minlength=len(csrc)) / np.maximum(np.bincount(cid, minlength=len(csrc)), 1)
+    dev_own = np.abs(d_mm / np.maximum(cmean[cid], 1e-12) - 1.0)
+    res = R[index]
+    its = np.concatenate(stats["iters"]) if stats["iters"] else np.zeros(1)
+    n_sh, n_in = int(sh.sum()), int((~sh).sum())
+    metrics = {
+        "waypoints": int(N), "shell_waypoints": n_sh, "infill_waypoints": n_in,
+        "estimated_waypoints": int(estimate),
+        "curves": int(len(csrc)), "shell_curves": int((ckind[csrc] == 0).sum()),
+        "infill_curves": int((ckind[csrc] == 1).sum()),
+        "layers": int(len(np.unique(layer))), "iso_values": int(len(all_levels)),
+        "inserted_singular_levels": int(len(ins_levels)), "singular_clusters": int(len(clusters)),
+        "layer_step_g": float(du), "grad_g_median_surface": gnorm_med,
+        "candidate_points": int(total_cand),
+        "shell_candidate_curves": int(n_shell_cand), "infill_candidate_curves": int(n_infill_cand),
+        "dropped_tiny_curves": int(dropped_tiny), "dropped_short_after_projection": int(stats["dropped_short"]),
+        "dropped_unprojectable_curves": int(stats["dropped_unprojectable"]),
+        "resample_rounds": int(stats["rounds"]),
+        "projection_iterations_mean": float(its.mean()), "projection_iterations_max": int(its.max()),
+        "residual_max_normalised": float(res.max()) if N else 0.0,
+        "residual_p99_normalised": float(np.percentile(res, 99)) if N else 0.0,
+        "residual_max_mm": float(res.max() * scale) if N else 0.0,
+        "spacing_mean_mm": float(d_mm.mean()) if len(d) else 0.0,
+        "spacing_within_5pct_of_target": float((dev_dl <= 0.05).mean()) if len(d) else 1.0,
+        "spacing_within_1pct_of_curve_uniform": float((dev_own <= 0.01).mean()) if len(d) else 1.0,
+        "spacing_max_deviation_of_curve_uniform": float(dev_own.max()) if len(d) else 0.0,
+        "height_min_mm": float(height.min()) if N else 0.0, "height_max_mm": float(height.max()) if N else 0.0,
+        "height_p1_mm": float(np.percentile(height, 1)) if N else 0.0,
+        "height_p99_mm": float(np.percentile(height, 99)) if N else 0.0,
+        "width_min_mm": float(width.min()) if N else 0.0, "width_max_mm": float(width.max()) if N else 0.0,
+        "travel_moves": int(travel.sum()),
+        "grid_shape": list(grid.shape), "grid_cell_mm": float(h * scale),
+        "grid_exact_sdf_evaluations": int(n_exact),
+        "waypoints_per_s": float(N / max(T["total"], 1e-9)), "precision": prec,
+    }
+    sing_pts = transform.to_mm(np.array([c["center"] for c in clusters])) if clusters else np.zeros((0, 3))
+    return Toolpath(position, direction, normal, tangent, kind, layer, curve.astype(np.int32), width, height,
+                    travel, gval, res, all_levels, sing_pts, metrics, T)
+
+
+def _tangents(p: np.ndarray, coffs: np.ndarray) -> np.ndarray:
+    N = len(p)
+    t = np.zeros((N, 3))
+    if N == 0:
+        return t
+    nxt = np.minimum(np.arange(N) + 1, N - 1)
+    prv = np.maximum(np.arange(N) - 1, 0)
+    first = np.zeros(N, bool)
+    first[coffs[:-1]] = True
+    last = np.zeros(N, bool)
+    last[coffs[1:] - 1] = True
+    nxt[last] = np.nonzero(last)[0]
+    prv[first] = np.nonzero(first)[0]
+    t = p[nxt] - p[prv]
+    return t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+
+
+def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig, proj_kw: dict, stats: dict):
+    """Resample the grid candidates at Δl and project them; repeat for the curves whose projected
+    spacing is not uniform yet (within ``cfg.spacing_tolerance``)."""
+    polys = grp.polys
+    targets = grp.targets
+    level = grp.level
+    dv = grp.dv
+    bad_tol = max(1e3 * cfg.tolerance, 1e-4)
+
+    def proj(pl: Polylines, tg: np.ndarray):
+        cid = pl.curve_of_point()
+        x = pl.points
+        tgt = tg[cid]
+        end3 = np.zeros(len(x), dtype=bool)
+        if grp.field3 is not None and pl.count:
+            end3[pl.offsets[:-1][pl.start_clip]] = True
+            end3[pl.offsets[1:][pl.end_clip] - 1] = True
+        out = np.empty_like(x)
+        grads = np.empty((len(x), 2, 3))
+        resid = np.empty(len(x))
+        r2 = project(grp.fields2, tgt[~end3], x[~end3], **proj_kw)
+        out[~end3], grads[~end3], resid[~end3] = r2.x, r2.grads, r2.residual
+        stats["iters"].append(r2.iterations)
+        if end3.any():
+            t3 = np.column_stack([tgt[end3], np.full(int(end3.sum()), grp.target3)])
+            r3 = project(grp.fields2 + [grp.field3], t3, x[end3], **proj_kw)
+            out[end3], grads[end3], resid[end3] = r3.x, r3.grads[:, :2], r3.residual
+            stats["iters"].append(r3.iterations)
+        return out, grads, resid
+
+    def drop_bad(pl, grads, resid, tg, lev, dvv):
+        cid = pl.curve_of_point()
+        bad = np.zeros(pl.count, dtype=bool)
+        np.logical_or.at(bad, cid, ~(resid < bad_tol))
+        stats["dropped_unprojectable"] += int(bad.sum())
+        keep = ~bad
+        pm = np.repeat(keep, pl.sizes())
+        pl2 = pl.select(keep)
+        return pl2, grads[pm], resid[pm], tg[keep], lev[keep], (dvv[keep] if dvv is not None else None)
+
+    done_parts = []
+    todo = polys
+    for rnd in range(cfg.max_resample_rounds):
+        if todo.count == 0:
+            break
+        stats["rounds"] = max(stats["rounds"], rnd + 1)
+        rp, ro = resample(todo.points, todo.offsets, todo.closed, spacing_n)
+        cand = Polylines(rp, ro, todo.closed, todo.level, todo.start_clip, todo.end_clip)
+        pts, grads, resid = proj(cand, targets)
+        cand = Polylines(pts, ro, todo.closed, todo.level, todo.start_clip, todo.end_clip)
+        cand, grads, resid, targets, level, dv = drop_bad(cand, grads, resid, targets, level, dv)
+        if rnd == 0 and cand.count:
+            keep = cand.lengths() >= min_len_n
+            stats["dropped_short"] += int((~keep).sum())
+            pm = np.repeat(keep, cand.sizes())
+            cand, grads, resid = cand.select(keep), grads[pm], resid[pm]
+            targets, level = targets[keep], level[keep]
+            dv = dv[keep] if dv is not None else None
+        if cand.count == 0:
+            todo = cand
+            break
+        d, cid = spacings(cand.points, cand.offsets, cand.closed)
+        L = np.bincount(cid, weights=d, minlength=cand.count)
+        n = np.maximum(np.bincount(cid, minlength=cand.count), 1)
+        devn = np.abs(d / np.maximum((L / n)[cid], 1e-300) - 1.0)
+        worst = np.zeros(cand.count)
+        np.maximum.at(worst, cid, devn)
+        # uniform, and as many segments as the projected (true) length asks for
+        nseg = np.where(cand.closed, cand.sizes(), cand.sizes() - 1)
+        want = np.maximum(1, np.rint(L / spacing_n)).astype(np.int64)
+        want = np.where(cand.closed, np.maximum(want, 3), want)
+        ok = (worst <= cfg.spacing_tolerance) & (nseg == want)
+        if rnd == cfg.max_resample_rounds - 1:
+            ok[:] = True
+        pm = np.repeat(ok, cand.sizes())
+        done_parts.append((cand.select(ok), grads[pm], resid[pm], targets[ok], level[ok],
+                           dv[ok] if dv is not None else None))
+        todo = cand.select(~ok)
+        targets, level = targets[~ok], level[~ok]
+        dv = dv[~ok] if dv is not None else None
+    if not done_parts:
+        grp.polys = Polylines.empty()
+        grp.grads, grp.residual = np.zeros((0, 2, 3)), np.zeros(0)
+        grp.targets, grp.level = np.zeros((0, 2)), np.zeros(0, np.int64)
+        grp.dv = None if grp.dv is None else np.zeros(0)
+        return
+    grp.polys = Polylines.concat([p[0] for p in done_parts])
+    grp.grads = np.concatenate([p[1] for p in done_parts])
+    grp.residual = np.concatenate([p[2] for p in done_parts])
+    grp.targets = np.concatenate([p[3] for p in done_parts])
+    grp.level = np.concatenate([p[4] for p in done_parts])
+    grp.dv = np.concatenate([p[5] for p in done_parts]) if grp.dv is not None else None
+    # Polylines.concat drops empty parts; keep attribute arrays aligned with it
+    if grp.polys.count != len(grp.level):
+        raise AssertionError("internal: curve attributes out of step")
+
+
+# --------------------------------------------------------------------------------------------------
+# singular regions
+# --------------------------------------------------------------------------------------------------
+def _mesh_edges(faces: np.ndarray) -> np.ndarray:
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.sort(e, axis=1)
+    return np.unique(e, axis=0)
+
+
+def _singular_clusters(verts, faces, g, singular) -> list[dict]:
+    """Connected clusters of singular vertices with their type (max / min / saddle) and centre."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if not singular.any():
+        return []
+    E = _mesh_edges(faces)
+    V = len(verts)
+    inner = singular[E[:, 0]] & singular[E[:, 1]]
+    Ei = E[inner]
+    A = coo_matrix((np.ones(len(Ei)), (Ei[:, 0], Ei[:, 1])), shape=(V, V))
+    _, lab = connected_components(A, directed=False)
+    sv = np.nonzero(singular)[0]
+    out = []
+    # ring: edges from a singular vertex to a non-singular one
+    ring = singular[E[:, 0]] ^ singular[E[:, 1]]
+    Er = E[ring]
+    inside_v = np.where(singular[Er[:, 0]], Er[:, 0], Er[:, 1])
+    outside_v = np.where(singular[Er[:, 0]], Er[:, 1], Er[:, 0])
+    for c in np.unique(lab[sv]):
+        members = sv[lab[sv] == c]
+        if len(members) < 1:
+            continue
+        rmask = lab[inside_v] == c
+        nb = outside_v[rmask]
+        gmax, gmin = g[members].max(), g[members].min()
+        if len(nb) == 0:
+            typ = "max"
+        elif (g[nb] < gmax).all():
+            typ = "max"
+        elif (g[nb] > gmin).all():
+            typ = "min"
+        else:
+            typ = "saddle"
+        seed = members[np.argmax(g[members])] if typ == "max" else members[np.argmin(g[members])]
+        out.append({"type": typ, "g": float(gmax if typ == "max" else gmin), "seed": int(seed),
+                    "center": verts[members].mean(0), "size": int(len(members))})
+    return out
+
+
+def _cap_component(faces, V, g, u, seed, upper: bool) -> np.ndarray:
+    """Vertex mask of the connected region {g > u} (or {g < u}) of the mesh that contains ``seed``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    m = g > u if upper else g < u
+    E = _mesh_edges(faces)
+    Ei = E[m[E[:, 0]] & m[E[:, 1]]]
+    A = coo_matrix((np.ones(len(Ei)), (Ei[:, 0], Ei[:, 1])), shape=(V, V))
+    _, lab = connected_components(A, directed=False)
+    return m & (lab == lab[seed])

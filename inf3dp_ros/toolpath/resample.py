@@ -1,0 +1,73 @@
+"""Arc-length resampling of many polylines at once (vectorised)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def resample(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray, spacing: float | np.ndarray,
+             min_points_closed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Uniform arc-length resampling: curve c gets ``n_c = max(1, round(L_c / spacing))`` equal
+    segments of length ``L_c / n_c``. Closed curves return ``n_c`` points (the closing segment is
+    implied), open curves ``n_c + 1`` points including both ends. Returns (points, offsets)."""
+    C = len(offsets) - 1
+    if C == 0:
+        return np.zeros((0, 3)), np.zeros(1, np.int64)
+    sizes = np.diff(offsets)
+    closed = np.asarray(closed, dtype=bool)
+    ext = sizes + closed.astype(np.int64)
+    ext_off = np.concatenate([[0], np.cumsum(ext)])
+    total = int(ext_off[-1])
+    local = np.arange(total) - np.repeat(ext_off[:-1], ext)
+    src = np.repeat(offsets[:-1], ext) + local
+    wrap = local >= np.repeat(sizes, ext)
+    src[wrap] = np.repeat(offsets[:-1], ext)[wrap]
+    P = points[src]
+    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    if C > 1:
+        seg[ext_off[1:-1] - 1] = 0.0  # no length between curves
+    S = np.concatenate([[0.0], np.cumsum(seg)])
+    s0 = S[ext_off[:-1]]
+    L = S[ext_off[1:] - 1] - s0
+    sp = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (C,))
+    nseg = np.maximum(1, np.rint(L / sp)).astype(np.int64)
+    nseg = np.where(closed, np.maximum(nseg, min_points_closed), nseg)
+    npts = np.where(closed, nseg, nseg + 1)
+    new_off = np.concatenate([[0], np.cumsum(npts)])
+    cid = np.repeat(np.arange(C), npts)
+    j = np.arange(int(new_off[-1])) - new_off[:-1][cid]
+    t = s0[cid] + j * (L[cid] / nseg[cid])
+    idx = np.searchsorted(S, t, side="right") - 1
+    lo = ext_off[:-1][cid]
+    hi = np.maximum(lo, ext_off[1:][cid] - 2)
+    idx = np.clip(idx, lo, hi)
+    nxt = np.minimum(idx + 1, ext_off[1:][cid] - 1)
+    d = S[nxt] - S[idx]
+    frac = np.clip(np.where(d > 0, (t - S[idx]) / np.where(d > 0, d, 1.0), 0.0), 0.0, 1.0)
+    out = P[idx] + frac[:, None] * (P[nxt] - P[idx])
+    # open curves keep their exact end points
+    op = np.nonzero(~closed)[0]
+    if len(op):
+        out[new_off[1:][op] - 1] = P[ext_off[1:][op] - 1]
+        out[new_off[:-1][op]] = P[ext_off[:-1][op]]
+    return out, new_off
+
+
+def spacings(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Consecutive distances within each curve (closing segment included for closed curves) and the
+    curve index of each distance."""
+    C = len(offsets) - 1
+    if C == 0 or len(points) == 0:
+        return np.zeros(0), np.zeros(0, np.int64)
+    sizes = np.diff(offsets)
+    d = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    cid_pt = np.repeat(np.arange(C), sizes)
+    within = cid_pt[1:] == cid_pt[:-1]
+    dist = d[within]
+    cid = cid_pt[1:][within]
+    cl = np.nonzero(closed & (sizes > 1))[0]
+    if len(cl):
+        dc = np.linalg.norm(points[offsets[1:][cl] - 1] - points[offsets[:-1][cl]], axis=1)
+        dist = np.concatenate([dist, dc])
+        cid = np.concatenate([cid, cl])
+    return dist, cid

@@ -1,0 +1,243 @@
+"""Toolpath stage on analytic fields, where the exact curves are known."""
+
+import numpy as np
+import pytest
+import torch
+
+from inf3dp_ros.errors import InputError
+from inf3dp_ros.fields.analytic import CylinderSDF, LinearField, RadialField, SphereSDF
+from inf3dp_ros.fields.siren import ScalarField
+from inf3dp_ros.plan import PartTransform
+from inf3dp_ros.toolpath import ToolpathConfig, generate_toolpath
+from inf3dp_ros.toolpath.grid import Segments, chain_segments
+from inf3dp_ros.toolpath.project import project
+from inf3dp_ros.toolpath.resample import resample
+
+SCALE = 50.0
+TR = PartTransform(scale_mm=SCALE, center_mm=(0.0, 0.0, 25.0))
+
+
+class TwoSpheres(ScalarField):
+    """Union of two disjoint spheres of different heights (the lower top is a local max of g = z)."""
+
+    def __init__(self):
+        super().__init__()
+        # g range [-0.4, 0.4]; with 3 mm layers (13 layers) the lower top z = 0.3015 sits 0.4 of a
+        # layer above the top of the nearest regular bead
+        self.a = SphereSDF(0.35, (-0.45, 0.0, -0.0485))
+        self.b = SphereSDF(0.40, (0.45, 0.0, 0.0))
+
+    def forward(self, x):
+        return torch.minimum(self.a(x), self.b(x))
+
+
+def _cfg(**kw):
+    base = dict(spacing_mm=1.0, layer_height_mm=1.0, grid_resolution=48, infill=False, pictures=False)
+    base.update(kw)
+    return ToolpathConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def sphere_tp():
+    return generate_toolpath(SphereSDF(0.5), LinearField((0, 0, 1)), [], TR, _cfg())
+
+
+def _curve_slices(tp):
+    starts = np.nonzero(tp.travel_before)[0]
+    return [slice(a, b) for a, b in zip(starts, list(starts[1:]) + [len(tp)])]
+
+
+def test_sphere_shell_on_both_surfaces(sphere_tp):
+    tp = sphere_tp
+    p = TR.to_normalized(tp.position)
+    assert len(tp) > 1000 and (tp.kind == 0).all()
+    assert np.abs(np.linalg.norm(p, axis=1) - 0.5).max() < 1e-6  # on φ = 0
+    assert np.abs(p[:, 2] - tp.g).max() < 1e-6  # on g = u
+    assert tp.residual.max() < 1e-6
+    # one loop per layer, each layer at its own iso-value, layers printed in increasing g
+    assert tp.metrics["shell_curves"] == tp.metrics["layers"]
+    assert np.all(np.diff(tp.g) >= 0)
+    assert np.all(np.diff(tp.layer) >= 0)
+
+
+def test_sphere_spacing_uniform_and_counts(sphere_tp):
+    tp = sphere_tp
+    within = []
+    for sl in _curve_slices(tp):
+        P = tp.position[sl]
+        d = np.linalg.norm(np.diff(P, axis=0), axis=1)
+        assert np.allclose(P[0], P[-1])  # closed loop printed back to its start
+        assert np.abs(d / d.mean() - 1).max() < 0.01  # uniform along the curve
+        # count matches the exact circle length
+        u = tp.g[sl.start]
+        L = 2 * np.pi * np.sqrt(0.25 - u * u) * SCALE
+        assert len(d) == max(3, int(np.rint(L / 1.0)))
+        within.append(np.abs(d / 1.0 - 1) <= 0.05)
+    within = np.concatenate(within)
+    assert within.mean() >= 0.99
+    assert tp.metrics["spacing_within_5pct_of_target"] >= 0.99
+
+
+def test_sphere_ordering_direction_and_seams(sphere_tp):
+    tp = sphere_tp
+    p = TR.to_normalized(tp.position)
+    # travel moves exactly at curve starts
+    assert tp.travel_before[0]
+    assert tp.travel_before.sum() == tp.metrics["curves"]
+    assert np.all(np.diff(tp.curve)[~tp.travel_before[1:]] == 0)
+    # direction = ∇g / ‖∇g‖ = +z, normal = outward radial
+    assert np.abs(tp.direction - [0, 0, 1]).max() < 1e-6
+    assert np.abs(tp.normal - p / np.linalg.norm(p, axis=1, keepdims=True)).max() < 1e-3
+    # counter-clockwise about ∇g: the tangent follows ∇g × n
+    t_exact = np.cross(tp.direction, tp.normal)
+    t_exact /= np.linalg.norm(t_exact, axis=1, keepdims=True)
+    ccw = np.einsum("ij,ij->i", tp.tangent, t_exact)
+    assert (ccw > 0.99).mean() > 0.999
+    # seams aligned: every loop starts at (nearly) the same azimuth as the previous one
+    starts = np.nonzero(tp.travel_before)[0]
+    az = np.arctan2(p[starts, 1], p[starts, 0])
+    jump = np.abs(np.angle(np.exp(1j * np.diff(az))))
+    r = np.hypot(p[starts, 0], p[starts, 1]) * SCALE
+    assert np.all(jump * r[1:] < 2.0)  # less than 2 mm of arc between consecutive seams
+    # bead height = Δu / ‖∇g‖ (‖∇g‖ = 1): the layer step in mm
+    assert np.allclose(tp.height, tp.metrics["layer_step_g"] * SCALE)
+
+
+def test_cylinder_radial_guidance_and_base():
+    """Cylinder standing on its base with a radial g: shell curves are circles on the side wall and
+    arcs on the flat top/bottom; curves touching the base rim must not break anything."""
+    sdf, g = CylinderSDF(0.4, -0.5, 0.5), RadialField((0.0, 0.0, -1.2))
+    tp = generate_toolpath(sdf, g, [], TR, _cfg(grid_resolution=48, layer_height_mm=1.5))
+    p = TR.to_normalized(tp.position)
+    with torch.no_grad():
+        phi = sdf(torch.as_tensor(p)).numpy()
+        gv = g(torch.as_tensor(p)).numpy()
+    assert len(tp) > 500
+    assert np.abs(phi).max() < 1e-6 and np.abs(gv - tp.g).max() < 1e-6
+    side = np.abs(np.hypot(p[:, 0], p[:, 1]) - 0.4) < 1e-6
+    # on the side wall the exact curve is z = c_z + sqrt(u² - R²)
+    z_exact = -1.2 + np.sqrt(tp.g[side] ** 2 - 0.16)
+    assert np.abs(p[side, 2] - z_exact).max() < 1e-6
+    assert side.mean() > 0.5
+    assert tp.metrics["spacing_within_5pct_of_target"] >= 0.95
+
+
+def test_infill_lines_clipped_and_exact():
+    sdf, g = SphereSDF(0.5), LinearField((0, 0, 1))
+    psi = [LinearField((1, 0, 0)), LinearField((0, 1, 0))]
+    cfg = _cfg(infill=True, layer_height_mm=2.0, bead_width_mm=1.0, infill_spacing_mm=2.0, grid_resolution=48)
+    tp = generate_toolpath(sdf, g, psi, TR, cfg)
+    p = TR.to_normalized(tp.position)
+    inf = tp.kind == 1
+    assert inf.sum() > 1000 and (~inf).sum() > 500
+    inset = cfg.infill_inset / SCALE
+    r = np.linalg.norm(p[inf], axis=1)
+    assert r.max() < 0.5 - inset + 1e-6  # inside, off the shell bead
+    assert np.abs(p[inf, 2] - tp.g[inf]).max() < 1e-6
+    for sl in _curve_slices(tp):
+        if tp.kind[sl.start] != 1:
+            continue
+        P = p[sl]
+        lay = tp.layer[sl.start]
+        # alternate fields per layer: lines along y (ψ = x) on even layers, along x on odd layers
+        const = P[:, 0] if lay % 2 == 0 else P[:, 1]
+        assert np.ptp(const) < 1e-6
+        # line positions on the ψ grid (v + 0.5) Δv, Δv = infill spacing in normalised units
+        k = const[0] / (2.0 / SCALE) - 0.5
+        assert abs(k - np.rint(k)) < 1e-4
+        # both ends on the inset surface φ = -inset
+        assert abs(np.linalg.norm(P[0]) - (0.5 - inset)) < 1e-6
+        assert abs(np.linalg.norm(P[-1]) - (0.5 - inset)) < 1e-6
+    np.testing.assert_allclose(tp.width[inf], 2.0, rtol=1e-6)  # line distance (clipped to 2 × bead)
+    # infill comes after the shell within a layer
+    for L in np.unique(tp.layer)[:5]:
+        rows = np.nonzero(tp.layer == L)[0]
+        k = tp.kind[rows]
+        assert np.all(np.diff(k) >= 0)
+
+
+def test_singular_cap_gets_local_layer():
+    g = LinearField((0, 0, 1))
+    tp = generate_toolpath(TwoSpheres(), g, [], TR, _cfg(layer_height_mm=3.0, grid_resolution=64))
+    assert tp.metrics["singular_clusters"] >= 3
+    m = tp.metrics
+    p = TR.to_normalized(tp.position)
+    assert m["inserted_singular_levels"] == 1
+    du = m["layer_step_g"]
+    # the local level lies in the cap of the lower sphere only, above its highest regular layer
+    extra = [L for L in np.unique(tp.layer) if tp.levels[L] > 0.3015 - 0.5 * du and tp.levels[L] < 0.3015]
+    assert len(extra) == 1
+    rows = tp.layer == extra[0]
+    assert np.all(p[rows, 0] < 0)
+    # its bead height is the cap thickness (between a quarter and half a layer): nothing collapses
+    assert 0.25 * du * SCALE <= tp.height[rows].min() <= 0.5 * du * SCALE
+    assert tp.height.min() >= 0.25 * du * SCALE - 1e-9
+    # the cap of the lower sphere is covered to within half a layer + a quarter
+    top_a = p[p[:, 0] < 0][:, 2].max()
+    assert 0.3015 - top_a < 0.5 * du
+    assert np.abs(np.linalg.norm(p - np.where(p[:, :1] < 0, [-0.45, 0, -0.0485], [0.45, 0, 0]), axis=1)
+                  - np.where(p[:, 0] < 0, 0.35, 0.40)).max() < 1e-6
+
+
+def test_degenerate_levels_no_crash():
+    sdf, g = SphereSDF(0.5), LinearField((0, 0, 1))
+    # tangential contact at the top, a level above the part, a tiny loop, a regular level
+    levels = np.array([0.5, 0.7, 0.49999, 0.0])
+    tp = generate_toolpath(sdf, g, [], TR, _cfg(), levels=levels)
+    assert set(np.round(tp.g, 6)) == {0.0}
+    assert tp.metrics["curves"] == 1
+    # no intersection at all
+    with pytest.raises(InputError, match="no toolpath"):
+        generate_toolpath(sdf, g, [], TR, _cfg(), levels=np.array([0.8, 0.9]))
+
+
+def test_bad_fields_refused():
+    g = LinearField((0, 0, 1))
+    with pytest.raises(InputError, match="no interior"):
+        generate_toolpath(SphereSDF(0.3, (5.0, 5.0, 5.0)), g, [], TR, _cfg())
+    with pytest.raises(InputError, match="constant"):
+        generate_toolpath(SphereSDF(0.5), LinearField((0, 0, 0), 0.3), [], TR, _cfg())
+    with pytest.raises(InputError, match="spacing_mm"):
+        generate_toolpath(SphereSDF(0.5), g, [], TR, _cfg(spacing_mm=-1.0))
+
+
+def test_too_many_waypoints_refused_up_front():
+    with pytest.raises(InputError, match=r"about [\d,]+ waypoints.*max_waypoints = 1,000"):
+        generate_toolpath(SphereSDF(0.5), LinearField((0, 0, 1)), [], TR, _cfg(max_waypoints=1000))
+
+
+def test_projection_converges_fast_and_survives_parallel_gradients():
+    sdf, g = SphereSDF(0.5), LinearField((0, 0, 1))
+    rng = np.random.default_rng(1)
+    x0 = rng.normal(size=(2000, 3))
+    x0 = 0.5 * x0 / np.linalg.norm(x0, axis=1, keepdims=True) + 0.01 * rng.normal(size=(2000, 3))
+    x0[:, 2] = np.clip(x0[:, 2], -0.4, 0.4)
+    u = np.round(x0[:, 2], 2)
+    r = project([g, sdf], np.column_stack([u, np.zeros(len(u))]), x0, dtype=torch.float64,
+                device=torch.device("cpu"), tol=1e-10)
+    assert r.converged.all() and r.iterations.max() <= 10
+    assert np.abs(np.linalg.norm(r.x, axis=1) - 0.5).max() < 1e-9
+    assert np.abs(r.x[:, 2] - u).max() < 1e-9
+    # closest point: the projection keeps the azimuth of the start point
+    assert np.abs(np.angle(np.exp(1j * (np.arctan2(r.x[:, 1], r.x[:, 0]) - np.arctan2(x0[:, 1], x0[:, 0]))))).max() < 1e-6
+    # tangential contact (∇g ∥ ∇φ at the pole): finite result, no NaN
+    r2 = project([g, sdf], np.array([[0.5, 0.0]]), np.array([[0.0, 0.0, 0.49]]), dtype=torch.float64,
+                 device=torch.device("cpu"), max_iter=10)
+    assert np.isfinite(r2.x).all()
+
+
+def test_resample_uniform_and_chain_orientation():
+    t = np.linspace(0, 2 * np.pi, 37)[:-1] ** 1.3 / (2 * np.pi) ** 0.3  # uneven parameter
+    P = np.column_stack([np.cos(t), np.sin(t), np.zeros_like(t)])
+    out, off = resample(P, np.array([0, len(P)]), np.array([True]), 0.1)
+    d = np.linalg.norm(np.diff(np.vstack([out, out[:1]]), axis=0), axis=1)
+    assert off[-1] == len(out) and np.abs(d / d.mean() - 1).max() < 0.05
+    # a loop given as shuffled oriented segments chains back in order and is closed
+    n = 10
+    perm = np.random.default_rng(0).permutation(n)
+    seg = Segments(np.arange(n)[:, None] * np.ones(3), np.zeros(n, np.int64), np.zeros(n, bool),
+                   perm, (perm + 1) % n, np.zeros(n, np.int64))
+    pl = chain_segments(seg)
+    assert pl.count == 1 and pl.closed[0]
+    seq = pl.points[:, 0].astype(int)
+    assert np.all((np.diff(seq) % n) == 1)
