@@ -1,0 +1,53 @@
+"""`inf3dp motion DIR`: partition, sequence and collision-free quaternion field for a plan directory."""
+
+from __future__ import annotations
+
+HELP = "plan collision-free print motion (partition, sequence T, quaternion field) -> DIR/motion.npz"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("plan_dir", metavar="DIR", help="plan directory with fields/ and waypoints.npz")
+    p.add_argument("--epochs", type=int, help="epochs per refinement iteration (default 40)")
+    p.add_argument("--max-refinements", type=int, help="partition refinements before T = g (default 6)")
+    p.add_argument("--grid-mm", type=float, help="voxel size of the field grid (default 1.0)")
+    p.add_argument("--head-spacing-mm", type=float, help="spacing of head samples (default 3.0)")
+    p.add_argument("--no-links", action="store_true", help="nozzle only, without the robot's last links")
+    p.add_argument("--seed", type=int, help="random seed (default 0)")
+    p.add_argument("--device", help="torch device: auto, cpu, cuda")
+    p.add_argument("--no-pictures", action="store_true", help="do not write the PNG pictures")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args) -> int:
+    import json
+    from dataclasses import replace
+
+    from ..cli import install_sigint_cancel
+    from ..plan import Plan
+    from ..progress import TqdmProgress
+    from .config import MotionConfig
+    from .pipeline import run_motion
+
+    cfg = MotionConfig()
+    over = {"epochs": args.epochs, "max_refinements": args.max_refinements, "grid_mm": args.grid_mm,
+            "head_spacing_mm": args.head_spacing_mm, "seed": args.seed, "device": args.device}
+    cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None})
+    if args.no_links:
+        cfg = replace(cfg, head_include_links=False)
+    if args.no_pictures:
+        cfg = replace(cfg, pictures=False)
+    from ..errors import InputError
+
+    if cfg.epochs < 1 or cfg.grid_mm <= 0 or cfg.head_spacing_mm <= 0 or cfg.max_refinements < 0:
+        raise InputError("--epochs must be >= 1, --grid-mm and --head-spacing-mm > 0, --max-refinements >= 0")
+    plan = Plan.load(args.plan_dir)
+    progress = TqdmProgress(disable=args.quiet)
+    install_sigint_cancel(progress)
+    m = run_motion(plan, cfg, progress)
+    keys = ["waypoints", "colliding_before", "colliding_after", "iterations", "regions", "jumps",
+            "support_free_ratio", "lpd_change_deg_per_mm", "self_rotation_change_deg_per_mm", "final_order"]
+    print(json.dumps({k: m[k] for k in keys}, indent=1))
+    if not m["collision_free"]:
+        print(f"inf3dp motion: {m['colliding_after']} waypoints still collide (marked in motion.npz 'collides')")
+        return 3
+    return 0

@@ -1,0 +1,89 @@
+"""Configuration of the motion stage."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class MotionConfig:
+    """Settings of ``inf3dp motion`` (paper §4.4 and §5.1; reference settings noted where they differ)."""
+
+    # printing head
+    head_spacing_mm: float = 3.0
+    """Spacing of the head's surface samples (mm)."""
+    head_include_links: bool = True
+    """Include the robot's last links/flange in the head model (when the robot stage provides them)."""
+    tip_clearance_mm: float = 0.5
+    """Head points closer than this to the tip along +z (the orifice touching the bead it lays) are not checked."""
+    cluster_mm: float = 10.0
+    """Cell size of the head-point clusters used for conservative culling (mm)."""
+
+    # fields on a grid
+    grid_mm: float = 1.0
+    """Voxel size of the cached SDF / guidance grid (mm)."""
+
+    # partition and sequence
+    edge_factor: float = 2.0
+    """Regions of consecutive layers are joined when closer than edge_factor x mean layer height."""
+    connect_radius_mm: float | None = None
+    """Waypoints of one layer closer than this are one region (None: from spacing and width)."""
+    seq_width: int = 256
+    """Hidden width of the partition MLP (x, g) -> l."""
+    seq_steps: int = 400
+    """Adam steps of the partition MLP (lr seq_lr, cross-entropy)."""
+    seq_lr: float = 1e-3
+    """Learning rate of the partition MLP."""
+
+    # quaternion field
+    q_width: int = 128
+    """Hidden width of the quaternion SIREN 3 -> 4 (reference: 256)."""
+    q_depth: int = 4
+    """Linear layers of the quaternion SIREN (reference: 5)."""
+    q_omega0: float = 8.0
+    """First-layer frequency of the quaternion SIREN (reference: 30; lower gives a smoother frame)."""
+    q_lr: float = 2e-4
+    """Adam learning rate of the quaternion field."""
+    warmup_steps: int = 300
+    """Warm-up steps aligning R(q)·z with grad g (and R(q)·x with world x made orthogonal)."""
+    epochs: int = 40
+    """Epochs per refinement iteration; every epoch ends with an exact check of every waypoint."""
+    steps_per_epoch: int = 15
+    """Optimiser steps per epoch."""
+    min_epochs: int = 1
+    """Epochs trained before stopping at zero collisions (after warm-up the check runs at once)."""
+    patience: int = 8
+    """Refine the partition after this many epochs without fewer colliding waypoints."""
+    batch_waypoints: int = 4096
+    """Waypoints per step for the support-free and smoothness terms."""
+    batch_smooth: int = 1024
+    """Waypoints per step for the smoothness terms (autograd Jacobians)."""
+    batch_pairs: int = 2048
+    """(waypoint, head cluster) pairs near printed material per step for the collision term."""
+    w_coll: float = 1.0
+    """Weight of the collision term: mean penetration depth (mm) of the sampled head points."""
+    w_sf: float = 1.0
+    """Weight of the support-free term sigmoid(k_SF (|LPD·n| - sin alpha)) over shell waypoints."""
+    sf_angle_deg: float = 40.0
+    """Support-free angle alpha (PLA: 40 degrees)."""
+    k_sf: float = 30.0
+    """Steepness k_SF of the support-free sigmoid."""
+    w_smooth_lpd: float = 0.02
+    """Weight of |grad (R(q)·z)|^2 (per normalised unit)."""
+    w_smooth_rot: float = 0.02
+    """Weight of |grad (R(q)·x)|^2 (per normalised unit)."""
+    w_align: float = 0.0
+    """Optional weight keeping the LPD near grad g after warm-up (not in the paper; 0 = off)."""
+
+    # refinement
+    max_refinements: int = 6
+    """Partition refinements before falling back to the order T = g."""
+
+    check_chunk: int = 2048
+    """Waypoints per chunk of the exact check."""
+    pictures: bool = True
+    """Write the PNG pictures."""
+    seed: int = 0
+    """Random seed (training is deterministic for a given seed and thread count)."""
+    device: str = "auto"
+    """Torch device: auto, cpu, cuda, cuda:N."""

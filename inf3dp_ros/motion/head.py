@@ -1,0 +1,92 @@
+"""The printing head M_e as points in the tool frame, grouped into clusters for fast culling.
+
+The geometry comes from ``inf3dp_ros.robot.head.head_points`` (shared with the robot stage) when it is
+available; otherwise the nozzle mesh ``robot/rect_nozzle.ply`` is sampled here (same frame: mm, tip at the
+origin, +z = local printing direction into the head, +x = self-rotation axis).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_NOZZLE = REPO_ROOT / "robot" / "rect_nozzle.ply"
+
+
+def nozzle_points(mesh_path: str | Path = DEFAULT_NOZZLE, spacing_mm: float = 3.0, seed: int = 0) -> np.ndarray:
+    """Points (N, 3) mm on the nozzle mesh surface, about ``spacing_mm`` apart (fallback sampler)."""
+    import trimesh
+
+    p = Path(mesh_path)
+    if not p.is_file():
+        raise InputError(f"nozzle mesh {p} not found")
+    mesh = trimesh.load(p, force="mesh")
+    n = max(64, int(mesh.area / (spacing_mm ** 2)))
+    pts, _ = trimesh.sample.sample_surface_even(mesh, n, radius=0.7 * spacing_mm, seed=seed)
+    return np.vstack([np.asarray(pts, dtype=np.float64), mesh.vertices[mesh.vertices[:, 2] < 3.0]])
+
+
+def load_head_points(spacing_mm: float = 3.0, include_links: bool = True) -> tuple[np.ndarray, str]:
+    """Head points (N, 3) in the tool frame (mm) and a word on where they came from."""
+    try:
+        from ..robot.head import HeadConfig, head_points  # the robot stage's shared model
+    except ImportError:
+        return nozzle_points(spacing_mm=spacing_mm), "nozzle mesh (motion-stage sampler)"
+    pts = head_points(HeadConfig(spacing_mm=spacing_mm, include_links=include_links))
+    return np.asarray(pts, dtype=np.float64), "inf3dp_ros.robot.head.head_points"
+
+
+@dataclass
+class HeadClusters:
+    """Head points grouped into spatial clusters (tool frame, mm).
+
+    ``points[k, j]`` is point j of cluster k (padded; ``valid`` marks real points); ``center[k]`` and
+    ``radius[k]`` bound cluster k (every valid point lies within ``radius`` of ``center``).
+    """
+
+    points: np.ndarray  # (K, P, 3)
+    valid: np.ndarray  # (K, P) bool
+    center: np.ndarray  # (K, 3)
+    radius: np.ndarray  # (K,)
+
+    @property
+    def n_points(self) -> int:
+        return int(self.valid.sum())
+
+    def all_points(self) -> np.ndarray:
+        return self.points[self.valid]
+
+    @classmethod
+    def build(cls, pts: np.ndarray, cell_mm: float = 10.0, tip_clearance_mm: float = 0.5) -> "HeadClusters":
+        """Cluster ``pts`` by cubic cells of ``cell_mm``. Points closer than ``tip_clearance_mm`` to the
+        tip along +z (the orifice that touches the bead it deposits) are left out."""
+        pts = np.asarray(pts, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.isfinite(pts).all():
+            raise InputError("head points must be a non-empty finite (N, 3) array")
+        pts = pts[pts[:, 2] >= tip_clearance_mm]
+        if len(pts) == 0:
+            raise InputError("no head points left above the tip clearance")
+        key = np.floor(pts / cell_mm).astype(np.int64)
+        _, inv = np.unique(key, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        K = inv.max() + 1
+        counts = np.bincount(inv, minlength=K)
+        P = counts.max()
+        order = np.argsort(inv, kind="stable")
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = np.empty(len(pts), dtype=np.int64)
+        slot[order] = np.arange(len(pts)) - starts[inv[order]]
+        points = np.zeros((K, P, 3))
+        valid = np.zeros((K, P), dtype=bool)
+        points[inv, slot] = pts
+        valid[inv, slot] = True
+        center = np.stack([pts[inv == k].mean(0) for k in range(K)])
+        radius = np.array([np.linalg.norm(pts[inv == k] - center[k], axis=1).max() for k in range(K)])
+        # padded slots repeat the cluster centre (harmless, masked by ``valid``)
+        points[~valid] = np.repeat(center[:, None, :], P, axis=1)[~valid]
+        return cls(points, valid, center, radius + 1e-6)

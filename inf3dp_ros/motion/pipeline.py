@@ -1,0 +1,366 @@
+"""The motion stage: partition -> sequence T -> quaternion field q, refined until no waypoint collides.
+
+:func:`plan_motion` works on in-memory inputs (fields + waypoints; the tests use analytic fields);
+:func:`run_motion` is the stage entry point on a plan directory (reads ``fields/`` and ``waypoints.npz``,
+writes ``motion.npz``, pictures and the ``motion`` entry of ``plan.json``).
+
+The loop (paper §4.4): warm up q on grad g; per refinement iteration train l on the current partition,
+then train q epoch by epoch, each epoch ending with the exact check of every waypoint; stop at zero
+colliding waypoints. If collisions remain (no progress for ``patience`` epochs or the epochs are used up),
+cut the partition right above the layers of the waypoints that hit material of an earlier region lying
+above them (that material then prints after them) and repeat. When no new cut helps or after
+``max_refinements``, fall back to T = g (layer by layer); if that still collides, the colliding waypoints
+are reported and marked in ``collides`` -- never hidden.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..errors import InputError, PlanError
+from ..plan import PartTransform, Plan, atomic_savez
+from ..progress import Progress
+from .config import MotionConfig
+from .grid import FieldGrid, eval_field_grad
+from .head import HeadClusters, load_head_points
+from .partition import Decomposition, PartitionGraph, band_thresholds, build_graph, chains, decompose
+from .qfield import MotionTrainer
+from .quat import quat_axes
+from .sequence import ChainField, Sequence, build_sequence
+from .tvsdf import CheckResult, exact_check
+
+REQUIRED = ("position", "direction", "kind", "layer")
+
+
+@dataclass
+class MotionInputs:
+    """Everything the motion stage needs, in memory."""
+
+    sdf: Any  # ScalarField on normalised coords (normalised distance units)
+    guidance: Any  # ScalarField on normalised coords
+    transform: PartTransform
+    waypoints: dict[str, np.ndarray]
+    head_points_mm: np.ndarray | None = None  # tool frame; None: the shared head model
+    head_source: str = ""
+
+
+@dataclass
+class MotionResult:
+    order: np.ndarray
+    quaternion: np.ndarray  # (N, 4) in print order
+    region: np.ndarray  # (N,) in print order
+    collides: np.ndarray  # (N,) in print order
+    metrics: dict
+    timings: dict
+    history: list = field(default_factory=list)  # per epoch: (iteration, epoch, colliding, rate)
+    extra: dict = field(default_factory=dict)
+
+
+def validate_waypoints(wp: dict) -> dict[str, np.ndarray]:
+    missing = [k for k in REQUIRED if k not in wp]
+    if missing:
+        raise InputError(f"waypoints are missing {', '.join(missing)}")
+    out = {k: np.asarray(v) for k, v in wp.items()}
+    N = len(out["position"])
+    if N == 0:
+        raise InputError("there are no waypoints")
+    for k, v in out.items():
+        if len(v) != N:
+            raise InputError(f"waypoint array '{k}' has {len(v)} rows, position has {N}")
+    for k in ("position", "direction"):
+        if out[k].ndim != 2 or out[k].shape[1] != 3 or not np.isfinite(out[k]).all():
+            raise InputError(f"waypoint array '{k}' must be finite (N, 3)")
+    n = np.linalg.norm(out["direction"], axis=1)
+    if (n < 1e-9).any():
+        raise InputError(f"{int((n < 1e-9).sum())} waypoints have a zero printing direction")
+    out["direction"] = out["direction"] / n[:, None]
+    out.setdefault("height", np.ones(N))
+    out.setdefault("width", np.ones(N))
+    return out
+
+
+def _angle_rate(order_pos, vec, jump_mm):
+    """deg per mm of a unit vector field along consecutive (non-jump) moves of the print order."""
+    d = np.linalg.norm(np.diff(order_pos, axis=0), axis=1)
+    ok = (d > 1e-9) & (d < jump_mm)
+    if not ok.any():
+        return 0.0
+    c = np.clip((vec[1:] * vec[:-1]).sum(1), -1, 1)
+    ang = np.degrees(np.arccos(c))
+    return float(ang[ok].sum() / d[ok].sum())
+
+
+class MotionProblem:
+    """The motion stage's state: :meth:`setup` (head, grid, partition, chain field, q trainer), then
+    :meth:`solve` (the refinement loop). Tests use the parts separately."""
+
+    def __init__(self, inp: MotionInputs, cfg: MotionConfig | None = None, progress: Progress | None = None):
+        self.inp, self.cfg, self.progress = inp, cfg or MotionConfig(), progress or Progress()
+        self.timings: dict[str, float] = {}
+        self.history: list[tuple[int, int, int, float]] = []
+        self.t0 = time.perf_counter()
+        self.n_checks = 0
+
+    def tic(self):
+        self._t = time.perf_counter()
+
+    def toc(self, name):
+        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - self._t
+
+    def sequence_for(self, dec: Decomposition, mode: str) -> tuple[Sequence, np.ndarray]:
+        """The sequence of a decomposition (``mode="height"``: T = g, one region)."""
+        seq = build_sequence(self.grid, self.chain_field, self.wp_chain, self.graph.layer_rank, self.gp,
+                             band_thresholds(self.graph, dec.cuts), dec.cuts,
+                             cull_radius_mm=float(self.head.radius.max()), slack_g=self.slack_g, mode=mode)
+        return seq, seq.wp_label
+
+    def check(self, Q: torch.Tensor) -> CheckResult:
+        self.tic()
+        r = exact_check(torch.as_tensor(self.P, dtype=torch.float32), Q, self.trainer.Tp, self.trainer.lp,
+                        self.trainer.gp, self.grid, self.seq, self.head, chunk=self.cfg.check_chunk,
+                        above_slack_g=self.slack_g, progress=self.progress)
+        self.toc("exact_check")
+        self.n_checks += 1
+        return r
+
+    def setup(self) -> "MotionProblem":
+        cfg, inp, progress = self.cfg, self.inp, self.progress
+        torch.manual_seed(cfg.seed)
+        self.wp = wp = validate_waypoints(inp.waypoints)
+        self.P = wp["position"].astype(np.float64)
+        self.N = N = len(self.P)
+        tr = inp.transform
+        # head
+        self.tic()
+        if inp.head_points_mm is not None:
+            hp, src = np.asarray(inp.head_points_mm, dtype=np.float64), inp.head_source or "given"
+        else:
+            hp, src = load_head_points(cfg.head_spacing_mm, cfg.head_include_links)
+        self.head = HeadClusters.build(hp, cell_mm=cfg.cluster_mm, tip_clearance_mm=cfg.tip_clearance_mm)
+        self.toc("head")
+        # fields on the grid
+        progress.stage("motion: field grid", 3)
+        self.tic()
+        from ..device import pick_device
+
+        dev = pick_device(None if cfg.device == "auto" else cfg.device)
+        sdf, gf = inp.sdf.to(dev), inp.guidance.to(dev)
+        w = float(np.max(wp["width"])) if len(wp["width"]) else 1.0
+        self.grid = FieldGrid.build(sdf, gf, tr, self.P.min(0) - w, self.P.max(0) + w, h=cfg.grid_mm,
+                                    margin_mm=3.0 + 2 * cfg.grid_mm, device=dev, progress=progress)
+        sdf, gf = inp.sdf.to("cpu"), inp.guidance.to("cpu")
+        with torch.no_grad():
+            _, gp, _ = self.grid.sample(torch.as_tensor(self.P, dtype=torch.float32))
+        self.gp = gp.double().numpy()
+        shell = np.asarray(wp["kind"]) == 0
+        normal = np.zeros((N, 3))
+        if shell.any():
+            _, gphi = eval_field_grad(sdf, tr.to_normalized(self.P[shell]))
+            normal[shell] = gphi / np.maximum(np.linalg.norm(gphi, axis=1, keepdims=True), 1e-12)
+        self.toc("grid")
+        # partition graph
+        self.tic()
+        self.graph = build_graph(self.P, wp["layer"], self.gp, wp["height"], wp["width"], cfg.edge_factor,
+                                 cfg.connect_radius_mm)
+        lg = self.graph.layer_g
+        self.slack_g = 0.5 * float(np.median(np.diff(lg))) if len(lg) > 1 else 1e-3
+        self.base = chains(self.graph)
+        self.wp_chain = self.base[0][self.graph.node]
+        self.toc("partition")
+        progress.stage("motion: partition field", 1)
+        self.tic()
+        self.chain_field = ChainField.train(self.grid, tr, self.P, self.gp, self.wp_chain, len(self.base[1]),
+                                            self.slack_g, width=cfg.seq_width, steps=cfg.seq_steps,
+                                            lr=cfg.seq_lr, seed=cfg.seed, progress=progress)
+        self.toc("sequence")
+        progress.update(1, chains=len(self.base[1]), accuracy=self.chain_field.accuracy)
+        # quaternion field
+        self.trainer = MotionTrainer(cfg, self.P, tr.to_normalized(self.P), wp["direction"], shell, normal,
+                                     self.grid, self.head, seed=cfg.seed)
+        self.shell, self.normal, self.head_src = shell, normal, src
+        return self
+
+    def solve(self) -> MotionResult:
+        cfg, progress, wp, N = self.cfg, self.progress, self.wp, self.N
+        shell, normal, src = self.shell, self.normal, self.head_src
+        progress.stage("motion: warm-up", cfg.warmup_steps)
+        self.tic()
+        self.trainer.warmup(cfg.warmup_steps, progress)
+        self.toc("warmup")
+
+        cuts: set[int] = set()
+        mode = "partition"
+        tried_height = False
+        dec = decompose(self.graph, cuts, self.base)
+        initial_regions = dec.n_regions
+        colliding_before = None
+        iteration = 0
+        best = None
+        seq_acc = []
+        total_epochs = 0
+        while True:
+            progress.stage(f"motion: sequence (iteration {iteration}, {mode})", 1)
+            self.tic()
+            self.seq, lab = self.sequence_for(dec, mode)
+            seq_acc.append(self.seq.accuracy)
+            self.toc("sequence")
+            progress.update(1, regions=self.seq.n_regions, accuracy=self.seq.accuracy)
+            Tp = self.seq.T(self.gp, lab)
+            self.trainer.set_sequence(self.seq, Tp, lab, self.gp)
+            progress.stage(f"motion: q field (iteration {iteration})", cfg.epochs)
+            Q = self.trainer.predict()
+            chk = self.check(Q)
+            self.trainer.check = chk
+            if colliding_before is None:
+                colliding_before = chk.n_colliding
+            self.history.append((iteration, 0, chk.n_colliding, chk.n_colliding / N))
+            best_it = (chk.n_colliding, Q.clone(), chk)
+            stall = 0
+            for ep in range(1, cfg.epochs + 1):
+                if chk.n_colliding == 0 and ep > cfg.min_epochs:
+                    break
+                self.tic()
+                terms = self.trainer.train_steps(cfg.steps_per_epoch, progress)
+                self.toc("train")
+                total_epochs += 1
+                Q = self.trainer.predict()
+                chk = self.check(Q)
+                self.trainer.check = chk
+                self.history.append((iteration, ep, chk.n_colliding, chk.n_colliding / N))
+                progress.update(1, colliding=chk.n_colliding, **{k: round(v, 4) for k, v in terms.items()})
+                if chk.n_colliding < best_it[0]:
+                    best_it, stall = (chk.n_colliding, Q.clone(), chk), 0
+                else:
+                    stall += 1
+                if best_it[0] == 0 or stall >= cfg.patience:
+                    break
+            n_col, Q, chk = best_it
+            if best is None or n_col < best["n"] or n_col == 0:
+                best = {"n": n_col, "Q": Q, "chk": chk, "dec": dec, "mode": mode, "seq": self.seq, "lab": lab,
+                        "Tp": Tp}
+            if n_col == 0:
+                break
+            # refinement
+            new_cuts = set(cuts)
+            if mode == "partition":
+                rows = np.flatnonzero(chk.collides & chk.foreign_above)
+                new_cuts |= set((self.graph.layer_rank[rows] + 1).tolist())
+                new_cuts = {c for c in new_cuts if 0 < c < self.graph.n_layers}
+            iteration += 1
+            if mode == "partition" and new_cuts != cuts and iteration <= cfg.max_refinements:
+                cuts = new_cuts
+                dec = decompose(self.graph, cuts, self.base)
+                continue
+            if mode == "partition":
+                mode = "height"
+                tried_height = True
+                dec = decompose(self.graph, range(1, self.graph.n_layers), self.base)
+                continue
+            break  # T = g still collides: report and mark
+        # final state
+        Q, chk, dec, mode = best["Q"], best["chk"], best["dec"], best["mode"]
+        node_region = dec.node_region[self.graph.node]
+        order = np.lexsort((np.arange(N), self.graph.layer_rank, node_region))
+        q = Q.numpy().astype(np.float64)
+        q = q / np.linalg.norm(q, axis=1, keepdims=True)
+        q[q[:, 0] < 0] *= -1
+        z, xa = quat_axes(torch.as_tensor(q))
+        z, xa = z.numpy(), xa.numpy()
+        # metrics
+        P_o = self.P[order]
+        conn = float(cfg.connect_radius_mm or 0) or 0.0
+        jump_mm = max(5.0, 2.0 * conn, 3.0 * float(np.median(wp["width"])))
+        steps = np.linalg.norm(np.diff(P_o, axis=0), axis=1)
+        jumps = int((steps > jump_mm).sum())
+        sin_a = np.sin(np.radians(cfg.sf_angle_deg))
+        sf_final = float((np.abs((z[shell] * normal[shell]).sum(1)) <= sin_a + 1e-9).mean()) if shell.any() else 1.0
+        d0 = wp["direction"]
+        sf_init = float((np.abs((d0[shell] * normal[shell]).sum(1)) <= sin_a + 1e-9).mean()) if shell.any() else 1.0
+        dev_deg = np.degrees(np.arccos(np.clip((z * d0).sum(1), -1, 1)))
+        metrics = {
+            "waypoints": N,
+            "shell_waypoints": int(shell.sum()),
+            "head_points": self.head.n_points,
+            "head_source": src,
+            "colliding_before": int(colliding_before),
+            "colliding_after": int(chk.n_colliding),
+            "colliding_platform_after": int(chk.platform.sum()),
+            "collision_free": bool(chk.n_colliding == 0),
+            "iterations": int(iteration),
+            "epochs": int(total_epochs),
+            "exact_checks": int(self.n_checks),
+            "final_order": "partition" if mode == "partition" else "T = g (layer by layer)",
+            "tried_height_order": bool(tried_height),
+            "cuts": int(len(dec.cuts)),
+            "regions_initial": int(initial_regions),
+            "regions": int(dec.n_regions),
+            "region_changes": int((np.diff(node_region[order]) != 0).sum()),
+            "jumps": jumps,
+            "jump_threshold_mm": jump_mm,
+            "jump_length_mm": float(steps[steps > jump_mm].sum()),
+            "graph_nodes": self.graph.n_nodes,
+            "graph_edges": self.graph.n_edges,
+            "layers": self.graph.n_layers,
+            "sequence_accuracy": float(best["seq"].accuracy),
+            "support_free_ratio": sf_final,
+            "support_free_ratio_grad_g": sf_init,
+            "lpd_change_deg_per_mm": _angle_rate(P_o, z[order], jump_mm),
+            "self_rotation_change_deg_per_mm": _angle_rate(P_o, xa[order], jump_mm),
+            "lpd_change_deg_per_mm_grad_g": _angle_rate(P_o, d0[order], jump_mm),
+            "lpd_deviation_from_grad_g_deg_mean": float(dev_deg.mean()),
+            "lpd_deviation_from_grad_g_deg_max": float(dev_deg.max()),
+            "grid_mm": cfg.grid_mm,
+            "grid_shape": list(self.grid.shape),
+        }
+        self.timings["total"] = time.perf_counter() - self.t0
+        extra = {"normal": normal, "shell": shell, "direction": d0, "q_unordered": q, "Tp": best["Tp"],
+                 "lab": best["lab"], "seq": best["seq"], "grid": self.grid, "head": self.head, "check": chk}
+        return MotionResult(order=order, quaternion=q[order], region=node_region[order],
+                            collides=chk.collides[order], metrics=metrics, timings=self.timings,
+                            history=self.history, extra=extra)
+
+
+def plan_motion(inp: MotionInputs, cfg: MotionConfig | None = None, progress: Progress | None = None) -> MotionResult:
+    """Run the motion stage on in-memory inputs."""
+    return MotionProblem(inp, cfg, progress).setup().solve()
+
+
+def load_inputs(plan: Plan) -> MotionInputs:
+    f = plan.path("waypoints.npz")
+    if not f.is_file():
+        raise PlanError(f"the plan in {plan.root} has no waypoints.npz; run `inf3dp toolpath` first")
+    try:
+        with np.load(f) as z:
+            wp = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 - any unreadable archive
+        raise PlanError(f"cannot read {f}: {e}") from e
+    return MotionInputs(sdf=plan.field("sdf"), guidance=plan.field("guidance"), transform=plan.transform,
+                        waypoints=wp)
+
+
+def run_motion(plan: Plan, cfg: MotionConfig | None = None, progress: Progress | None = None) -> dict:
+    """Stage entry point: ``DIR/waypoints.npz`` + fields -> ``DIR/motion.npz``, pictures, plan.json metrics."""
+    cfg = cfg or MotionConfig()
+    progress = progress or Progress()
+    inp = load_inputs(plan)
+    res = plan_motion(inp, cfg, progress)
+    atomic_savez(plan.path("motion.npz"), order=res.order.astype(np.int64), quaternion=res.quaternion,
+                 region=res.region.astype(np.int64), collides=res.collides,
+                 history=np.asarray(res.history, dtype=np.float64))
+    files = ["motion.npz"]
+    if cfg.pictures:
+        from .pictures import write_pictures
+
+        progress.stage("motion: pictures", 1)
+        t = time.perf_counter()
+        files += write_pictures(plan.root, inp, res, cfg)
+        res.timings["pictures"] = time.perf_counter() - t
+        progress.update(1)
+    progress.close_stage()
+    plan.record_stage("motion", config=asdict(cfg), metrics=res.metrics, timings=res.timings, files=files)
+    return res.metrics

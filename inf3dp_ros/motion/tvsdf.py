@@ -1,0 +1,137 @@
+"""Time-varying SDF phi_T(p, x) (paper §5.1, Algorithm 1) and the exact collision check.
+
+A point x is *printed* when the print has reached waypoint p iff it is material (phi(x) < 0, labelled by
+the partition field) and T(x) < T(p). The platform (z < 0 mm) is an obstacle at every time. phi_T is
+negative exactly on printed material or below the platform, so its sign is the predicate itself; its
+magnitude follows Algorithm 1: min(-phi, d_k) over the top surfaces of the printed regions in
+B(p, x) = {l(x) <= k <= l(p)} that are exposed above x (checked with the projected point
+x + 2 d_k grad g/|grad g|), with d_k = (g_k - g(x)) / |grad g(x)| and g_k the top of region k printed so far.
+
+The exact check tests every head point of every waypoint (no sampling) against the predicate, after a
+conservative cluster cull (a cluster is skipped only when no material with T < T(p) lies within its
+bounding sphere and the sphere is above the platform).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .grid import FieldGrid
+from .head import HeadClusters
+from .quat import quat_to_matrix
+from .sequence import Sequence
+
+
+def printed_mask(x: torch.Tensor, lp: torch.Tensor, gp: torch.Tensor, grid: FieldGrid, seq: Sequence):
+    """Printed material at x when the print is at a waypoint with label lp and guidance gp:
+    phi(x) < 0 and T(x) < T(p), compared lexicographically on (l, g)."""
+    phi, g, gg = grid.sample(x)
+    lx = seq.label_at(x)
+    printed = (phi < 0) & (lx >= 0) & ((lx < lp) | ((lx == lp) & (g < gp)))
+    return printed, phi, g, gg, lx
+
+
+def tv_sdf(x: torch.Tensor, lp: torch.Tensor, gp: torch.Tensor, grid: FieldGrid, seq: Sequence,
+           platform: bool = True) -> torch.Tensor:
+    """phi_T(p, x) in mm at points ``x`` (..., 3) for waypoints with label ``lp`` and guidance value ``gp``
+    (broadcast to x's leading shape). Differentiable w.r.t. x."""
+    printed, phi, g, gg, lx = printed_mask(x, lp, gp, grid, seq)
+    gn = gg.norm(dim=-1).clamp_min(1e-9)
+    cur = phi
+    if printed.any():
+        ks = torch.unique(torch.cat([lx[printed].reshape(-1), lp.expand_as(lx)[printed].reshape(-1)]))
+        lpb = lp.expand_as(lx)
+        gpb = gp.expand_as(g)
+        for k in ks.tolist():
+            m = printed & (lx <= k) & (lpb >= k)
+            if not m.any():
+                continue
+            gk = torch.where(lpb == k, gpb, torch.full_like(g, float(seq.region_gmax[k])))
+            dk = (gk - g) / gn
+            cand = m & (dk > 0) & (dk < -cur)
+            if not cand.any():
+                continue
+            xp = x + (2.0 * dk.detach().clamp_min(0))[..., None] * gg.detach() / gn.detach()[..., None]
+            pr_proj, *_ = printed_mask(xp, lpb, gpb, grid, seq)
+            upd = cand & ~pr_proj
+            cur = torch.where(upd, -dk, cur)
+        cur = torch.where(printed, torch.minimum(cur, torch.full_like(cur, -1e-6)), cur)
+    # unprinted material: positive (distance above the current top surface where that is meaningful)
+    inside_unprinted = (phi < 0) & ~printed
+    above = ((g - gp.expand_as(g)) / gn).clamp_min(1e-6)
+    out = torch.where(printed, cur, torch.where(inside_unprinted, above, phi))
+    if platform:
+        out = torch.minimum(out, x[..., 2].to(out.dtype))
+    return out
+
+
+@dataclass
+class CheckResult:
+    collides: np.ndarray  # (N,) bool
+    n_points: np.ndarray  # (N,) colliding head points per waypoint
+    platform: np.ndarray  # (N,) some point below the platform
+    foreign_above: np.ndarray  # (N,) hits material of an earlier region lying above the waypoint's layer
+    near_wp: np.ndarray  # (K,) waypoint of each near (not culled) head cluster
+    near_cluster: np.ndarray  # (K,) cluster index
+    near_colliding: np.ndarray  # (K,) bool: that cluster collides
+
+    @property
+    def n_colliding(self) -> int:
+        return int(self.collides.sum())
+
+
+def exact_check(P: torch.Tensor, Q: torch.Tensor, Tp: torch.Tensor, lp: torch.Tensor, gp: torch.Tensor,
+                grid: FieldGrid, seq: Sequence, head: HeadClusters, chunk: int = 2048,
+                above_slack_g: float = 0.0, progress=None) -> CheckResult:
+    """Check every head point of every waypoint. P (N, 3) mm, Q (N, 4) quaternions, Tp (N,) float64 (for
+    the cull), lp/gp (N,) label and guidance value of each waypoint."""
+    N = len(P)
+    centers = torch.as_tensor(head.center, dtype=torch.float32)
+    radius = torch.as_tensor(head.radius, dtype=torch.float32)
+    pts = torch.as_tensor(head.points, dtype=torch.float32)
+    valid = torch.as_tensor(head.valid)
+    lo = torch.as_tensor(grid.origin, dtype=torch.float32)
+    hi = torch.as_tensor(grid.upper, dtype=torch.float32)
+    collides = np.zeros(N, dtype=bool)
+    npts = np.zeros(N, dtype=np.int64)
+    plat = np.zeros(N, dtype=bool)
+    foreign = np.zeros(N, dtype=bool)
+    near_w, near_c, near_col = [], [], []
+    with torch.no_grad():
+        for s in range(0, N, chunk):
+            e = min(N, s + chunk)
+            R = quat_to_matrix(Q[s:e].float())
+            p = P[s:e].float()
+            C = torch.einsum("nij,kj->nki", R, centers) + p[:, None]  # (n, K, 3)
+            # clusters whose sphere misses the grid box cannot touch material (all of it is inside the box)
+            off = torch.clamp(torch.maximum(lo - C, C - hi), min=0)
+            off2 = off[..., 0] * off[..., 0] + off[..., 1] * off[..., 1] + off[..., 2] * off[..., 2]
+            near = ((off2 < radius[None] ** 2) & (seq.min_T_near(C) < Tp[s:e, None])) | (C[..., 2] - radius[None] < 0)
+            wi, ci = torch.nonzero(near, as_tuple=True)
+            if len(wi) == 0:
+                continue
+            X = torch.einsum("mij,mpj->mpi", R[wi], pts[ci]) + p[wi][:, None]  # (m, P, 3)
+            pr, phi, g, gg, lx = printed_mask(X, lp[s:e][wi][:, None], gp[s:e][wi][:, None], grid, seq)
+            below = X[..., 2] < 0
+            hit = (pr | below) & valid[ci]
+            hit_pair = hit.any(1)
+            wg = wi + s
+            cnt = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wi, hit.sum(1))
+            npts[s:e] += cnt.numpy()
+            collides[s:e] |= cnt.numpy() > 0
+            pb = torch.zeros(e - s, dtype=torch.bool).index_put_((wi,), (below & valid[ci]).any(1), accumulate=True)
+            plat[s:e] |= pb.numpy()
+            fa = pr & valid[ci] & (lx != lp[s:e][wi][:, None]) & (g > gp[s:e][wi][:, None] + above_slack_g)
+            fb = torch.zeros(e - s, dtype=torch.bool).index_put_((wi,), fa.any(1), accumulate=True)
+            foreign[s:e] |= fb.numpy()
+            near_w.append(wg.numpy())
+            near_c.append(ci.numpy())
+            near_col.append(hit_pair.numpy())
+            if progress is not None:
+                progress.check()
+    cat = (lambda a, dt: np.concatenate(a) if a else np.zeros(0, dtype=dt))
+    return CheckResult(collides, npts, plat, foreign, cat(near_w, np.int64), cat(near_c, np.int64),
+                       cat(near_col, bool))
