@@ -47,7 +47,8 @@ class ToolpathConfig:
     than half a layer, add a local layer (only in that cap) so the cap is neither gouged nor collapsed."""
     tolerance: float = 1e-7
     """Projection stops when every waypoint is within this distance (normalised, first order
-    |c|/‖∇c‖) of each constraint surface."""
+    |c|/‖∇c‖) of each constraint surface. With float32 evaluations it is at least 3e-6 (the
+    rounding noise of a float32 network)."""
     max_projection_iters: int = 25
     """Augmented-Lagrangian iterations per projection at most."""
     penalty: float = 1e4

@@ -31,6 +31,7 @@ from .project import project
 from .resample import resample, spacings
 
 COARSE_RES = 48
+FLOAT32_TOL_FLOOR = 3e-6  # normalised; 0.25 µm on a 150 mm part
 
 
 @dataclass
@@ -120,7 +121,9 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
     spacing_n = cfg.spacing_mm / scale
     inset_n = cfg.infill_inset / scale
     min_len_n = cfg.min_curve_mm / scale
-    proj_kw = dict(dtype=dtype, device=dev, tol=cfg.tolerance, max_iter=cfg.max_projection_iters,
+    # float32 network outputs carry ~1e-6 rounding noise: a tighter tolerance only burns iterations
+    tol = max(cfg.tolerance, FLOAT32_TOL_FLOOR) if dtype == torch.float32 else cfg.tolerance
+    proj_kw = dict(dtype=dtype, device=dev, tol=tol, max_iter=cfg.max_projection_iters,
                    rho=cfg.penalty, batch=bs, progress=progress)
 
     # ---- 1. coarse grid: bounds and the up-front size estimate ------------------------------------
@@ -429,6 +432,7 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
         "grid_shape": list(grid.shape), "grid_cell_mm": float(h * scale),
         "grid_exact_sdf_evaluations": int(n_exact),
         "waypoints_per_s": float(N / max(T["total"], 1e-9)), "precision": prec,
+        "projection_tolerance_normalised": float(tol),
     }
     sing_pts = transform.to_mm(np.array([c["center"] for c in clusters])) if clusters else np.zeros((0, 3))
     return Toolpath(position, direction, normal, tangent, kind, layer, curve.astype(np.int32), width, height,
