@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="MCAP file written by the recorder (or by ros2 bag record -s mcap)")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
     p.add_argument("--topics", nargs="+", default=None, help="replay only these topics")
-    p.add_argument("--wait", type=float, default=1.0, help="seconds to let subscribers connect before playing")
+    p.add_argument("--wait", type=float, default=1.0, help="wait up to this many seconds for each topic to have a subscriber before playing (default 1)")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -50,7 +50,10 @@ def run(args) -> int:
                 qos = QosSpec(qos.reliability, qos.durability, qos.history, max(qos.depth, 100)
                               if qos.durability != "transient_local" else qos.depth)
                 pubs[m.topic] = node.create_publisher(import_type(m.type_name), m.topic, qos_profile(qos))
-        time.sleep(args.wait)
+        # give subscribers time to connect: until every topic has one, at most --wait seconds
+        end = time.monotonic() + args.wait
+        while time.monotonic() < end and not all(p.get_subscription_count() > 0 for p in pubs.values()):
+            time.sleep(0.05)
         t_log0 = None
         wall0 = time.monotonic()
         n = 0

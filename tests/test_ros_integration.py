@@ -289,3 +289,84 @@ def test_second_call_while_running_is_refused(suite):
     assert not r.success and "cancel" in r.message
     assert any(p.request == "train_fields" for p in progress)
     assert c.spin_until(lambda: not c.call(GetStatus, P + "get_status").busy, 10.0)
+
+
+def _inf3dp(env, *argv, timeout=60):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "inf3dp_ros.cli", *argv], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_shell_commands(suite):
+    env = suite["env"]
+    r = _inf3dp(env, "call", "/inf3dp/trajectory/get_status", "inf3dp_msgs/srv/GetStatus",
+                f"{{plan_dir: {suite['plan']}}}")
+    assert r.returncode == 0, r.stderr
+    assert "busy: false" in r.stdout and "trajectory" in r.stdout
+    r = _inf3dp(env, "call", "/inf3dp/trajectory/get_status", "inf3dp_msgs/srv/GetStatus", "{no_field: 1}")
+    assert r.returncode != 0 and "no field" in r.stderr
+    r = _inf3dp(env, "call", "/nope/service", "std_srvs/srv/Trigger", "{}", "--wait", "2")
+    assert r.returncode != 0 and "not available" in r.stderr
+    r = _inf3dp(env, "echo", "/inf3dp/mock_hardware/execution", "--once", "--timeout", "20")
+    assert r.returncode == 0, r.stderr
+    assert "state:" in r.stdout and "joint_states_published" in r.stdout
+    r = _inf3dp(env, "echo", "/robot_description", "--once", "--timeout", "20")
+    assert r.returncode == 0 and "<robot" in r.stdout, r.stderr
+    r = _inf3dp(env, "topics", "-t")
+    assert r.returncode == 0
+    assert "/joint_states [sensor_msgs/msg/JointState]" in r.stdout
+    assert "/scaled_joint_trajectory_controller/joint_trajectory [trajectory_msgs/msg/JointTrajectory]" in r.stdout
+
+
+def test_replay_republishes_with_timing(tmp_path):
+    """Replay in a domain of its own: a recorded stream comes back with its spacing (rate 2 -> half)."""
+    import os
+
+    import numpy as np
+    from rosbags.typesys import Stores, get_typestore
+    from std_msgs.msg import String
+
+    from inf3dp_ros.ros_io.mcap_io import BagWriter, QosSpec
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    f = tmp_path / "r.mcap"
+    with BagWriter(f) as w:
+        w.add_topic("/chatter", "std_msgs/msg/String", QosSpec(depth=100))
+        w.add_topic("/latched", "std_msgs/msg/String", QosSpec(durability="transient_local", depth=1))
+        w.write("/latched", ts.serialize_cdr(ts.types["std_msgs/msg/String"](data="kept"), "std_msgs/msg/String"),
+                10**18)
+        for i in range(20):
+            w.write("/chatter", ts.serialize_cdr(ts.types["std_msgs/msg/String"](data=f"m{i}"),
+                                                 "std_msgs/msg/String"), 10**18 + i * 100_000_000)
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str((int(env.get("ROS_DOMAIN_ID", "40")) + 17) % 200 + 1)
+    import subprocess
+    import sys
+
+    # the subscriber runs in its own process too, on the replay's domain
+    sub = subprocess.Popen([sys.executable, "-c", (
+        "import rclpy,time,sys\n"
+        "from rclpy.qos import QoSProfile, DurabilityPolicy\n"
+        "from std_msgs.msg import String\n"
+        "rclpy.init(); n=rclpy.create_node('rsub'); got=[]; lat=[]\n"
+        "n.create_subscription(String,'/chatter',lambda m: got.append((time.monotonic(),m.data)),100)\n"
+        "n.create_subscription(String,'/latched',lambda m: lat.append(m.data),"
+        "QoSProfile(depth=1,durability=DurabilityPolicy.TRANSIENT_LOCAL))\n"
+        "end=time.monotonic()+25\n"
+        "while time.monotonic()<end and len(got)<20: rclpy.spin_once(n,timeout_sec=0.05)\n"
+        "end=time.monotonic()+3\n"
+        "while time.monotonic()<end and not lat: rclpy.spin_once(n,timeout_sec=0.05)\n"
+        "print(len(got), got[-1][0]-got[0][0] if got else -1, got[0][1] if got else '', lat)\n")],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)
+    r = subprocess.run([sys.executable, "-m", "inf3dp_ros.cli", "replay", str(f), "--rate", "2", "--wait", "20"],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    out, err = sub.communicate(timeout=40)
+    n, span, first, lat = out.split(" ", 3)
+    assert int(n) == 20, err
+    assert first == "m0"
+    assert 0.75 < float(span) < 1.4  # 1.9 s recorded, replayed at 2x
+    assert "kept" in lat
