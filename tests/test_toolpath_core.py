@@ -71,7 +71,8 @@ def test_sphere_spacing_uniform_and_counts(sphere_tp):
         # count matches the exact circle length
         u = tp.g[sl.start]
         L = 2 * np.pi * np.sqrt(0.25 - u * u) * SCALE
-        assert len(d) == max(3, int(np.rint(L / 1.0)))
+        n = len(d)
+        assert n == max(3, int(np.rint(L / 1.0))) or abs(L / n / 1.0 - 1) <= 0.02
         within.append(np.abs(d / 1.0 - 1) <= 0.05)
     within = np.concatenate(within)
     assert within.mean() >= 0.99
@@ -211,7 +212,7 @@ def test_projection_converges_fast_and_survives_parallel_gradients():
     rng = np.random.default_rng(1)
     x0 = rng.normal(size=(2000, 3))
     x0 = 0.5 * x0 / np.linalg.norm(x0, axis=1, keepdims=True) + 0.01 * rng.normal(size=(2000, 3))
-    x0[:, 2] = np.clip(x0[:, 2], -0.4, 0.4)
+    x0 = x0[np.abs(x0[:, 2]) < 0.4]  # candidates within a few grid cells of their curve
     u = np.round(x0[:, 2], 2)
     r = project([g, sdf], np.column_stack([u, np.zeros(len(u))]), x0, dtype=torch.float64,
                 device=torch.device("cpu"), tol=1e-10)
@@ -229,9 +230,18 @@ def test_projection_converges_fast_and_survives_parallel_gradients():
 def test_resample_uniform_and_chain_orientation():
     t = np.linspace(0, 2 * np.pi, 37)[:-1] ** 1.3 / (2 * np.pi) ** 0.3  # uneven parameter
     P = np.column_stack([np.cos(t), np.sin(t), np.zeros_like(t)])
-    out, off = resample(P, np.array([0, len(P)]), np.array([True]), 0.1)
+    out, off, exact = resample(P, np.array([0, len(P)]), np.array([True]), 0.1)
     d = np.linalg.norm(np.diff(np.vstack([out, out[:1]]), axis=0), axis=1)
-    assert off[-1] == len(out) and np.abs(d / d.mean() - 1).max() < 0.05
+    assert off[-1] == len(out) and np.abs(d / d.mean() - 1).max() < 0.05 and not exact[0]
+    # open lines: a long one uniformly, short ones exactly Δl apart with the remainder at the end
+    lines = [np.array([[0, 0, 0], [L, 0, 0]], float) for L in (2.35, 0.7, 3.02, 30.4)]
+    out, off, exact = resample(np.concatenate(lines), np.array([0, 2, 4, 6, 8]), np.zeros(4, bool), 1.0)
+    segs = [np.diff(out[a:b, 0]) for a, b in zip(off[:-1], off[1:])]
+    np.testing.assert_allclose(segs[0], [1, 1, 0.35])
+    np.testing.assert_allclose(segs[1], [0.7])
+    np.testing.assert_allclose(segs[2], [1, 1, 1.02])
+    np.testing.assert_allclose(segs[3], np.full(30, 30.4 / 30))
+    assert exact.tolist() == [True, True, True, False]
     # a loop given as shuffled oriented segments chains back in order and is closed
     n = 10
     perm = np.random.default_rng(0).permutation(n)

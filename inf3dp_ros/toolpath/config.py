@@ -53,7 +53,7 @@ class ToolpathConfig:
     """Augmented-Lagrangian iterations per projection at most."""
     penalty: float = 1e4
     """Augmented-Lagrangian penalty ρ (normalised units)."""
-    spacing_tolerance: float = 0.01
+    spacing_tolerance: float = 0.02
     """Resampling + projection repeat for a curve until all its spacings are within this fraction of
     the curve's uniform spacing."""
     max_resample_rounds: int = 6

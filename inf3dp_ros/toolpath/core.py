@@ -291,6 +291,7 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
         gmag = np.sqrt(sum(gd ** 2 for gd in np.gradient(ggrid, ih))) if min(ggrid.shape) > 1 else np.ones(1)
         band = 1.5 * ih * max(float(gmag.max()), 1e-6)
         phi_ok = iphg < -inset_n + 2 * ih
+        acc: dict[int, list] = {j: [] for j in range(len(psis))}
         for k in np.nonzero(~is_ins)[0]:
             u = all_levels[k]
             which = [int(k) % len(psis)] if cfg.infill_alternate else list(range(len(psis)))
@@ -322,11 +323,16 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
                 pl = pl.select(pl.lengths() >= min_len_n)
                 if pl.count == 0:
                     continue
-                groups.append(_Group(pl, 1, [gf, psis[j]], np.column_stack([np.full(pl.count, u),
-                                                                           vlev[pl.level]]),
-                                     field3=phi, target3=-inset_n, level=np.full(pl.count, k),
-                                     dv=np.full(pl.count, dv)))
+                acc[j].append((pl, np.column_stack([np.full(pl.count, u), vlev[pl.level]]),
+                               np.full(pl.count, k), np.full(pl.count, dv)))
             _progress_update(progress, 1)
+        # one group per infill field: every layer's curves are projected together (few, big batches)
+        for j, parts in acc.items():
+            if parts:
+                groups.append(_Group(Polylines.concat([q[0] for q in parts]), 1, [gf, psis[j]],
+                                     np.concatenate([q[1] for q in parts]), field3=phi, target3=-inset_n,
+                                     level=np.concatenate([q[2] for q in parts]),
+                                     dv=np.concatenate([q[3] for q in parts])))
     T["candidates"] = time.perf_counter() - t0
 
     # ---- 6. projection + resampling ----------------------------------------------------------------
@@ -486,7 +492,7 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
             stats["iters"].append(r3.iterations)
         return out, grads, resid
 
-    def drop_bad(pl, grads, resid, tg, lev, dvv):
+    def drop_bad(pl, grads, resid, tg, lev, dvv, ex):
         cid = pl.curve_of_point()
         bad = np.zeros(pl.count, dtype=bool)
         np.logical_or.at(bad, cid, ~(resid < bad_tol))
@@ -494,7 +500,7 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
         keep = ~bad
         pm = np.repeat(keep, pl.sizes())
         pl2 = pl.select(keep)
-        return pl2, grads[pm], resid[pm], tg[keep], lev[keep], (dvv[keep] if dvv is not None else None)
+        return pl2, grads[pm], resid[pm], tg[keep], lev[keep], (dvv[keep] if dvv is not None else None), ex[keep]
 
     done_parts = []
     todo = polys
@@ -502,17 +508,17 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
         if todo.count == 0:
             break
         stats["rounds"] = max(stats["rounds"], rnd + 1)
-        rp, ro = resample(todo.points, todo.offsets, todo.closed, spacing_n)
+        rp, ro, exact = resample(todo.points, todo.offsets, todo.closed, spacing_n)
         cand = Polylines(rp, ro, todo.closed, todo.level, todo.start_clip, todo.end_clip)
         pts, grads, resid = proj(cand, targets)
         cand = Polylines(pts, ro, todo.closed, todo.level, todo.start_clip, todo.end_clip)
-        cand, grads, resid, targets, level, dv = drop_bad(cand, grads, resid, targets, level, dv)
+        cand, grads, resid, targets, level, dv, exact = drop_bad(cand, grads, resid, targets, level, dv, exact)
         if rnd == 0 and cand.count:
             keep = cand.lengths() >= min_len_n
             stats["dropped_short"] += int((~keep).sum())
             pm = np.repeat(keep, cand.sizes())
             cand, grads, resid = cand.select(keep), grads[pm], resid[pm]
-            targets, level = targets[keep], level[keep]
+            targets, level, exact = targets[keep], level[keep], exact[keep]
             dv = dv[keep] if dv is not None else None
         if cand.count == 0:
             todo = cand
@@ -520,14 +526,25 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
         d, cid = spacings(cand.points, cand.offsets, cand.closed)
         L = np.bincount(cid, weights=d, minlength=cand.count)
         n = np.maximum(np.bincount(cid, minlength=cand.count), 1)
-        devn = np.abs(d / np.maximum((L / n)[cid], 1e-300) - 1.0)
+        # uniform curves: every spacing vs L/n; exact-spacing curves: every spacing but the last vs Δl,
+        # the last one no longer than Δl (+5 %)
+        ref = np.where(exact[cid], spacing_n, (L / n)[cid])
+        devn = np.abs(d / np.maximum(ref, 1e-300) - 1.0)
+        lastseg = np.zeros(len(d), dtype=bool)
+        if len(d):
+            lastseg[np.r_[np.nonzero(np.diff(cid))[0], len(cid) - 1]] = True
+        lx = exact[cid] & lastseg
+        devn[lx] = np.where(d[lx] <= 1.05 * spacing_n, 0.0, 1.0)
         worst = np.zeros(cand.count)
         np.maximum.at(worst, cid, devn)
         # uniform, and as many segments as the projected (true) length asks for
         nseg = np.where(cand.closed, cand.sizes(), cand.sizes() - 1)
         want = np.maximum(1, np.rint(L / spacing_n)).astype(np.int64)
         want = np.where(cand.closed, np.maximum(want, 3), want)
-        ok = (worst <= cfg.spacing_tolerance) & (nseg == want)
+        # a long curve whose count is off by one is still within 2 % of Δl: accept it
+        cur_dev = np.abs(L / np.maximum(nseg, 1) / spacing_n - 1.0)
+        best_dev = np.abs(L / want / spacing_n - 1.0)
+        ok = (worst <= cfg.spacing_tolerance) & ((nseg == want) | (cur_dev <= np.maximum(best_dev, 0.02)) | exact)
         if rnd == cfg.max_resample_rounds - 1:
             ok[:] = True
         pm = np.repeat(ok, cand.sizes())
@@ -535,6 +552,7 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
                            dv[ok] if dv is not None else None))
         todo = cand.select(~ok)
         targets, level = targets[~ok], level[~ok]
+        exact = exact[~ok]
         dv = dv[~ok] if dv is not None else None
     if not done_parts:
         grp.polys = Polylines.empty()

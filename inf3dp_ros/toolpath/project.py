@@ -97,13 +97,22 @@ def project(fields: list, targets: np.ndarray, x0: np.ndarray, *, dtype: torch.d
             with torch.no_grad():
                 vq = torch.stack([f(xa.to(dtype)).reshape(-1) for f in fields], dim=1).double()
             rq = ((vq - tt[act]).abs() / gn[keep]).amax(dim=1)
+            rq = torch.where(torch.isfinite(rq), rq, torch.full_like(rq, float("inf")))
             ok = rq < tol
+            # stalled points (noise floor, non-smooth spots) stop after a few iterations
+            stalled = (rq > 0.7 * res[keep]) & (it >= 3)
             if bool(ok.any()):
                 ia = act[ok]
                 x[ia], vals_out[ia], grads_out[ia], res_out[ia] = xa[ok], vq[ok], J[ok], rq[ok]
                 it_out[ia] = it + 1
                 conv_out[ia] = True
             nk = ~ok
+            st = nk & stalled
+            if bool(st.any()):
+                ia = act[st]
+                x[ia], vals_out[ia], grads_out[ia], res_out[ia] = xa[st], vq[st], J[st], rq[st]
+                it_out[ia] = it + 1
+                nk = nk & ~stalled
             if it + 1 == max_iter or not bool(nk.any()):
                 if bool(nk.any()):
                     ia = act[nk]

@@ -6,13 +6,19 @@ import numpy as np
 
 
 def resample(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray, spacing: float | np.ndarray,
-             min_points_closed: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """Uniform arc-length resampling: curve c gets ``n_c = max(1, round(L_c / spacing))`` equal
-    segments of length ``L_c / n_c``. Closed curves return ``n_c`` points (the closing segment is
-    implied), open curves ``n_c + 1`` points including both ends. Returns (points, offsets)."""
+             min_points_closed: int = 3, exact_below: float = 10.0,
+             merge_tol: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Arc-length resampling.
+
+    Closed curves and open curves of at least ``exact_below`` spacings get ``n = round(L / spacing)``
+    equal segments of length ``L / n`` (within ±5 % of the spacing once ``n >= 10``); closed curves
+    return ``n`` points (the closing segment is implied), open ones ``n + 1`` including both ends.
+    Shorter open curves (infill lines near the wall) get points exactly ``spacing`` apart from their
+    start and keep their end point: only the last segment is shorter (or up to ``merge_tol`` longer).
+    Returns (points, offsets, exact) with ``exact`` (C,) flagging the curves sampled the second way."""
     C = len(offsets) - 1
     if C == 0:
-        return np.zeros((0, 3)), np.zeros(1, np.int64)
+        return np.zeros((0, 3)), np.zeros(1, np.int64), np.zeros(0, bool)
     sizes = np.diff(offsets)
     closed = np.asarray(closed, dtype=bool)
     ext = sizes + closed.astype(np.int64)
@@ -32,11 +38,20 @@ def resample(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray, spacin
     sp = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (C,))
     nseg = np.maximum(1, np.rint(L / sp)).astype(np.int64)
     nseg = np.where(closed, np.maximum(nseg, min_points_closed), nseg)
+    exact = (~closed) & (L < exact_below * sp)
+    nfull = np.floor(L / sp).astype(np.int64)
+    rem = L - nfull * sp
+    merge = exact & (nfull >= 1) & (rem < merge_tol * sp)
     npts = np.where(closed, nseg, nseg + 1)
+    npts = np.where(exact, np.where(merge, nfull + 1, nfull + 2), npts)
     new_off = np.concatenate([[0], np.cumsum(npts)])
     cid = np.repeat(np.arange(C), npts)
     j = np.arange(int(new_off[-1])) - new_off[:-1][cid]
-    t = s0[cid] + j * (L[cid] / nseg[cid])
+    step = np.where(exact, sp, L / nseg)
+    t = s0[cid] + np.minimum(j * step[cid], L[cid])
+    ex = exact[cid]
+    last = j == (npts[cid] - 1)
+    t[ex & last] = (s0 + L)[cid][ex & last]
     idx = np.searchsorted(S, t, side="right") - 1
     lo = ext_off[:-1][cid]
     hi = np.maximum(lo, ext_off[1:][cid] - 2)
@@ -50,7 +65,7 @@ def resample(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray, spacin
     if len(op):
         out[new_off[1:][op] - 1] = P[ext_off[1:][op] - 1]
         out[new_off[:-1][op]] = P[ext_off[:-1][op]]
-    return out, new_off
+    return out, new_off, exact
 
 
 def spacings(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
