@@ -139,6 +139,12 @@ def bunny_proxy(root: Path, layer_mm: float = 1.0, spacing_mm: float = 1.0, heig
             ctr = Q.mean(0)
             flip = ((Q - ctr) * nrm).sum(1) < 0
             nrm[flip] *= -1
+            # a smooth orientation field: average the normal over +-10 mm along the contour (closed curve)
+            from scipy.ndimage import uniform_filter1d
+
+            nrm = uniform_filter1d(nrm, size=min(21, len(nrm)), axis=0, mode="wrap")
+            nrm[:, 2] = 0.0
+            nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-9)
             frac = min(1.0, k / max(len(zs) - 1, 1))
             tilt = np.radians(max_tilt_deg) * np.sin(np.pi * frac)  # tilted most in the middle of the part
             d = np.cos(tilt) * np.array([0, 0, 1.0]) + np.sin(tilt) * nrm

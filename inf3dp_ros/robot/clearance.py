@@ -135,6 +135,24 @@ class _Bodies:
         self.body = np.asarray(self.body)
 
 
+_CACHE: dict = {}
+
+
+def _digest(a: np.ndarray) -> str:
+    import hashlib
+
+    return hashlib.sha1(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+
+def _cached(key, make):
+    """A tiny cache (the placement search checks the same beads many times)."""
+    if key not in _CACHE:
+        if len(_CACHE) > 6:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = make()
+    return _CACHE[key]
+
+
 class _EarlierBeads:
     """Distances from points to the beads printed before a given index, exactly, one block at a time.
 
@@ -217,7 +235,8 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         hp = head_parts(HeadConfig(spacing_mm=cfg.nozzle_spacing_mm, include_links=True, robot=spec.name))
         extruder_pts_mm = np.concatenate([hp["nozzle"], hp["adapter"]])
     ext = np.asarray(extruder_pts_mm, dtype=np.float64)
-    bodies = _Bodies(spec, cfg, ext, ext[:, 2] < cfg.tip_exclude_mm)
+    bkey = ("bodies", spec.name, cfg.link_spacing_mm, cfg.cluster_mm, cfg.tip_exclude_mm, _digest(ext))
+    bodies = _cached(bkey, lambda: _Bodies(spec, cfg, ext, ext[:, 2] < cfg.tip_exclude_mm))
 
     # ---- deposit-time grid (first print index within reach of each voxel), then box-dilated for culling
     g = cfg.grid_mm
@@ -229,11 +248,15 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     big = np.iinfo(np.int64).max
     if np.prod(shape) > 120e6:
         raise ValueError(f"clearance grid too large ({shape}); raise ClearanceConfig.grid_mm")
-    T0 = np.full(shape, big, dtype=np.int64)
-    ijk = np.floor((centers - lo) / g).astype(np.int64)
-    np.minimum.at(T0, tuple(ijk.T), np.arange(n))
-    half = int(np.ceil(cull / g))
-    Tc = minimum_filter(T0, size=2 * half + 1, mode="constant", cval=big)
+
+    def build_grid():
+        T0 = np.full(shape, big, dtype=np.int64)
+        ijk = np.floor((centers - lo) / g).astype(np.int64)
+        np.minimum.at(T0, tuple(ijk.T), np.arange(n))
+        half = int(np.ceil(cull / g))
+        return minimum_filter(T0, size=2 * half + 1, mode="constant", cval=big)
+
+    Tc = _cached(("grid", _digest(centers), g, cull), build_grid)
     ub = cfg.report_mm + rmax + float(bodies.radii.max())
     clear_part = np.full(M, np.inf)
     clear_plat = np.full(M, np.inf)
@@ -256,8 +279,13 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         per_body[b] = min(per_body[b], float(vals.min()))
         collide_body[kk[vals < cfg.safety_mm], b] = True
 
-    for r0 in range(0, M, cfg.chunk):
-        r1 = min(M, r0 + cfg.chunk)
+    # chunks of at most `chunk` rows whose print indices span at most `chunk` beads (small block trees)
+    bounds = [0]
+    while bounds[-1] < M:
+        r0 = bounds[-1]
+        r1 = min(M, r0 + cfg.chunk, int(np.searchsorted(k_of, k_of[r0] + cfg.chunk, side="left")))
+        bounds.append(max(r1, r0 + 1))
+    for r0, r1 in zip(bounds[:-1], bounds[1:]):
         kq = k_of[r0:r1]
         qc = q[r0:r1]
         fin = np.isfinite(qc).all(1)

@@ -81,6 +81,8 @@ class TrajectoryConfig:
     """Search other placements when the default one leaves waypoints unreachable or colliding."""
     ik: IKConfig = field(default_factory=IKConfig)
     clearance: ClearanceConfig = field(default_factory=ClearanceConfig)
+    max_placements: int = 60
+    """Placements tried at most by the search (besides the default)."""
     search_samples: int = 600
     """Waypoints (evenly spread) used to score a placement during the search."""
     pictures: bool = True
@@ -160,29 +162,37 @@ def _subsample(n: int, k: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, k).round().astype(np.int64))
 
 
-def _score_placement(spec, path: PrintPath, P: Placement, cfg: TrajectoryConfig, rows: np.ndarray | None):
+def _score_placement(spec, path: PrintPath, P: Placement, cfg: TrajectoryConfig, rows: np.ndarray | None,
+                     max_branches: int = 3):
     """IK (+ clearance on ``rows``) for one placement: returns a dict with the chosen branch and scores."""
     T = flange_targets(path.position, path.quat, P.matrix())
     ik = solve_path(spec, T, cfg.ik, breaks=path.breaks)
-    order = sorted(ik.branch_scores, key=lambda d: (d["bad"], -round(d["elbow_z_m"], 2), -d["margin"]))
+    # candidate branches: elbow up first (keeps the arm off the platform and the part), then fewest bad
+    # waypoints, then singularity margin; the whole-arm check on `rows` decides among the first few
+    order = sorted(ik.branch_scores, key=lambda d: (-round(d["elbow_z_m"] / 0.05), d["bad"], -d["margin"]))
     best = None
-    for ci, cand in enumerate(order[:4]):
-        if cand["bad"] > order[0]["bad"] or (ci > 0 and cand["bad"] > 0):
-            break
+    for cand in order[:max_branches]:
+        if cand["bad"] >= len(T):
+            continue
         if cand["branch"] != ik.branch:
-            ik = solve_path(spec, T, IKConfig(**{**asdict(cfg.ik), "branch": cand["branch"]}), breaks=path.breaks)
+            ikb = solve_path(spec, T, IKConfig(**{**asdict(cfg.ik), "branch": cand["branch"]}), breaks=path.breaks)
+        else:
+            ikb = ik
         sel = rows if rows is not None else np.arange(len(T))
-        cr = check_clearance(spec, ik.q[sel], P.matrix(), path.position, path.direction, path.width, path.height,
+        cr = check_clearance(spec, ikb.q[sel], P.matrix(), path.position, path.direction, path.width, path.height,
                              cfg.clearance, k_of=sel)
         ncoll = int(cr.collides.sum())
         mc = float(np.nanmin(cr.clearance_mm)) if np.isfinite(cr.clearance_mm).any() else -1e9
-        res = {"placement": P, "ik": ik, "clear": cr, "rows": sel, "bad": int((~ik.ok).sum()), "collisions": ncoll,
+        res = {"placement": P, "ik": ikb, "clear": cr, "rows": sel, "bad": int((~ikb.ok).sum()), "collisions": ncoll,
                "min_clearance": mc}
-        key = (res["bad"], ncoll, -mc)
+        key = (res["bad"] + ncoll, -mc)
         if best is None or key < best[0]:
             best = (key, res)
-        if ncoll == 0:
+        if ncoll == 0 and res["bad"] == 0:
             break
+    if best is None:  # nothing reachable at all
+        return {"placement": P, "ik": ik, "clear": None, "rows": rows, "bad": int((~ik.ok).sum()),
+                "collisions": 0, "min_clearance": -1e9}
     return best[1]
 
 
@@ -192,13 +202,13 @@ def choose_placement(spec, path: PrintPath, cfg: TrajectoryConfig, progress: Pro
     tried = 1
     best = first
     if cfg.search_placement and (first["bad"] > 0 or first["collisions"] > 0):
-        cands = placement_candidates(cfg.placement, spec)[1:]
+        cands = placement_candidates(cfg.placement, spec)[1:1 + cfg.max_placements]
         progress.stage("placement", len(cands))
         for P in cands:
             r = _score_placement(spec, path, P, cfg, rows)
             tried += 1
-            if (r["bad"], r["collisions"], -r["min_clearance"]) < (best["bad"], best["collisions"],
-                                                                    -best["min_clearance"]):
+            if (r["bad"] + r["collisions"], -r["min_clearance"]) < (best["bad"] + best["collisions"],
+                                                                     -best["min_clearance"]):
                 best = r
             progress.update(1, bad=best["bad"], collisions=best["collisions"])
             if best["bad"] == 0 and best["collisions"] == 0:
