@@ -165,3 +165,18 @@ def test_platform_collision_is_reported_and_fed_back(tmp_path):
     assert set(fb["head_extra_links"]) <= {"wrist_1_link"}
     if m["colliding_waypoints"]:
         assert fb["colliding_bodies"] and len(fb["colliding_waypoints"]) > 0
+
+
+def test_cli_with_another_robot(tmp_path):
+    from inf3dp_ros.cli import main
+
+    wp = helix_path(radius_mm=15.0, turns=1.0, spacing_mm=1.5)
+    write_plan(tmp_path / "p", wp, xaxis="fixed")
+    rc = main(["trajectory", str(tmp_path / "p"), "--robot", "ur10", "--speed", "15", "--no-pictures", "--quiet"])
+    assert rc == 0
+    z = np.load(tmp_path / "p" / "trajectory.npz")
+    assert str(z["robot"]) == "ur10"
+    m = Plan.load(tmp_path / "p").stage("trajectory")["metrics"]
+    assert m["robot"] == "ur10" and m["reachable_fraction"] == 1.0 and m["pinocchio_max_tip_err_mm"] < 1e-6
+    assert main(["trajectory", str(tmp_path / "p"), "--speed", "-1"]) == 2
+    assert main(["trajectory", str(tmp_path / "nope")]) == 2
