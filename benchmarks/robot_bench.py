@@ -105,7 +105,7 @@ def bench_ik(n: int) -> dict:
 
 
 def bunny_proxy(root: Path, layer_mm: float = 1.0, spacing_mm: float = 1.0, height_mm: float = 80.0,
-                max_tilt_deg: float = 30.0):
+                max_tilt_deg: float = 30.0, smooth_mm: int = 41):
     import trimesh
 
     from inf3dp_ros.geometry.part import PartConfig, load_part
@@ -139,10 +139,10 @@ def bunny_proxy(root: Path, layer_mm: float = 1.0, spacing_mm: float = 1.0, heig
             ctr = Q.mean(0)
             flip = ((Q - ctr) * nrm).sum(1) < 0
             nrm[flip] *= -1
-            # a smooth orientation field: average the normal over +-10 mm along the contour (closed curve)
+            # a smooth orientation field: average the normal over +-smooth_mm/2 along the contour (closed curve)
             from scipy.ndimage import uniform_filter1d
 
-            nrm = uniform_filter1d(nrm, size=min(21, len(nrm)), axis=0, mode="wrap")
+            nrm = uniform_filter1d(nrm, size=min(smooth_mm, len(nrm)), axis=0, mode="wrap")
             nrm[:, 2] = 0.0
             nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-9)
             frac = min(1.0, k / max(len(zs) - 1, 1))
@@ -164,7 +164,7 @@ def bunny_proxy(root: Path, layer_mm: float = 1.0, spacing_mm: float = 1.0, heig
     return write_plan(root, wp, xaxis="fixed")
 
 
-def bench_trajectory(plan_dir: str | None, speed: float) -> dict:
+def bench_trajectory(plan_dir: str | None, speed: float, smooth_mm: int = 41) -> dict:
     from inf3dp_ros.plan import Plan
     from inf3dp_ros.robot.pipeline import TrajectoryConfig, run_trajectory
 
@@ -175,12 +175,13 @@ def bench_trajectory(plan_dir: str | None, speed: float) -> dict:
         source = str(plan_dir)
     else:
         t0 = time.perf_counter()
-        plan = bunny_proxy(tmp / "plan")
+        plan = bunny_proxy(tmp / "plan", smooth_mm=smooth_mm)
         source = f"bunny proxy (built in {time.perf_counter() - t0:.1f} s)"
     t0 = time.perf_counter()
     m = run_trajectory(plan, TrajectoryConfig(speed_mm_s=speed))
     wall = time.perf_counter() - t0
-    keys = ["waypoints", "extrusion_runs", "placement", "placement_default_ok", "branch", "reachable_fraction",
+    keys = ["waypoints", "extrusion_runs", "slowed_runs_by_limit", "min_run_speed_mm_s",
+            "nozzle_speed_dev_max_unslowed_runs", "nozzle_speed_dev_vs_run_max", "placement", "placement_default_ok", "branch", "reachable_fraction",
             "unreachable_reasons", "max_joint_step_rad", "min_wrist_margin", "peak_qd", "peak_qdd", "peak_qddd",
             "limit_qd", "limit_qdd", "limit_qddd", "limits_ok", "nozzle_speed_dev_max", "slowed_length_fraction",
             "volume_rel_err", "print_duration_s", "extruding_time_s", "travel_time_s", "min_clearance_mm",
@@ -197,6 +198,8 @@ def main() -> int:
     ap.add_argument("--poses", type=int, default=1_000_000)
     ap.add_argument("--plan", default=None, help="plan directory to time (default: the bunny proxy)")
     ap.add_argument("--speed", type=float, default=20.0)
+    ap.add_argument("--smooth", type=int, default=41,
+                    help="bunny proxy: window (samples, 1 mm each) smoothing the tool tilt along each contour")
     ap.add_argument("--skip-ik", action="store_true")
     ap.add_argument("--skip-trajectory", action="store_true")
     a = ap.parse_args()
@@ -205,7 +208,7 @@ def main() -> int:
         res["ik"] = bench_ik(a.poses)
         print(json.dumps({"ik": res["ik"]}, indent=2), flush=True)
     if not a.skip_trajectory:
-        res["trajectory"] = bench_trajectory(a.plan, a.speed)
+        res["trajectory"] = bench_trajectory(a.plan, a.speed, a.smooth)
         print(json.dumps({"trajectory": res["trajectory"]}, indent=2, default=str), flush=True)
     return 0
 

@@ -315,6 +315,9 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     tcur = 0.0
     peak = {"qd": np.zeros(6), "qdd": np.zeros(6), "qddd": np.zeros(6)}
     speed_dev_cmd, speed_dev_run, slow_len, print_len = [], [], 0.0, 0.0
+    speed_dev_full: list[float] = []  # runs at the commanded speed only
+    run_speeds: list[float] = []
+    binding: dict[str, int] = {}  # runs slowed by the joint limits, by the limit that bound
     dense_speed = []  # (t, speed, extruding) for pictures
     travel_q, travel_k = [], []
     zmax_printed = -np.inf
@@ -362,13 +365,18 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             mid_sd = 0.5 * (sdd[1:] + sdd[:-1])
             cruise = (sdd[1:] >= 0.999 * st.v_run) & (sdd[:-1] >= 0.999 * st.v_run)
             if cruise.any():
+                if st.v_run >= cfg.speed_mm_s * 0.999:
+                    speed_dev_full.append(float(np.abs(vn[cruise] / cfg.speed_mm_s - 1).max()))
                 speed_dev_cmd.append(float(np.abs(vn[cruise] / cfg.speed_mm_s - 1).max()))
                 speed_dev_run.append(float(np.abs(vn[cruise] / st.v_run - 1).max()))
             dense_speed.append(np.column_stack([tcur + 0.5 * (td[1:] + td[:-1]), vn, mid_sd, np.ones(len(vn))]))
             if st.v_run < cfg.speed_mm_s * 0.999:
                 slow_len += float(s[-1])
+                binding[st.binding or "other"] = binding.get(st.binding or "other", 0) + 1
             print_len += float(s[-1])
         vol_path += float(np.sum(0.5 * (wh[1:] + wh[:-1]) * seg_len[1:]))
+        if st.duration > 0:
+            run_speeds.append(st.v_run)
         extrude_time += st.duration
         tcur += st.duration
         zmax_printed = max(zmax_printed, float(path.position[a:b + 1, 2].max()))
@@ -466,7 +474,10 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "speed_mm_s": cfg.speed_mm_s,
         "nozzle_speed_dev_max": max(speed_dev_cmd) if speed_dev_cmd else None,
         "nozzle_speed_dev_vs_run_max": max(speed_dev_run) if speed_dev_run else None,
+        "nozzle_speed_dev_max_unslowed_runs": max(speed_dev_full) if speed_dev_full else None,
         "slowed_length_fraction": slow_len / print_len if print_len > 0 else 0.0,
+        "slowed_runs_by_limit": binding,
+        "min_run_speed_mm_s": float(min(run_speeds)) if run_speeds else None,
         "extruded_volume_mm3": vol_flow,
         "path_volume_mm3": vol_path,
         "volume_rel_err": (vol_flow - vol_path) / vol_path if vol_path > 0 else 0.0,

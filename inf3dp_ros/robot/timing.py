@@ -49,6 +49,7 @@ class SegmentTiming:
     dense_t: np.ndarray  # dense samples (for speed checks)
     dense_s: np.ndarray
     dense_sd: np.ndarray
+    binding: str = ""  # the joint limit that lowered the cruise speed ("" = none)
 
 
 def _spline(s: np.ndarray, q: np.ndarray):
@@ -83,12 +84,15 @@ def time_segment(s: np.ndarray, q: np.ndarray, v_cmd: float, a_path: float, j_pa
     d2 = np.abs(sp(ss, 2)) if len(s) >= 3 else np.zeros_like(d1)
     d3 = np.abs(sp(ss, 3)) if len(s) >= 4 else np.zeros_like(d1)
     tiny = 1e-12
-    v_bound = min(
-        float(np.min(lim.v / np.maximum(d1, tiny))) * safety,
-        float(np.min(np.sqrt(lim.a / np.maximum(d2, tiny)))) * 0.8,
-        float(np.min(np.cbrt(lim.j / np.maximum(d3, tiny)))) * 0.8,
-    )
-    v_run = min(v_cmd, v_bound)
+    bounds = {
+        "velocity": float(np.min(lim.v / np.maximum(d1, tiny))) * safety,
+        "acceleration": float(np.min(np.sqrt(lim.a / np.maximum(d2, tiny)))) * 0.8,
+        "jerk": float(np.min(np.cbrt(lim.j / np.maximum(d3, tiny)))) * 0.8,
+    }
+    binding = min(bounds, key=bounds.get)
+    v_run = min(v_cmd, bounds[binding])
+    if v_run >= v_cmd:
+        binding = ""
     mode = "ruckig"
     if v_run < v_cmd * (1 - 1e-6) and limit_mode == "toppra":
         try:
@@ -123,7 +127,7 @@ def time_segment(s: np.ndarray, q: np.ndarray, v_cmd: float, a_path: float, j_pa
     S = np.array([traj.at_time(float(t)) for t in td])[:, :, 0]
     sdd_fd = np.gradient(S[:, 2], td) if nd > 2 else np.zeros(len(td))
     peaks = _peaks(sp, S[:, 0], S[:, 1], S[:, 2], sdd_fd, len(s))
-    return SegmentTiming(t_k, sd_k, q.copy(), qd, qdd, T, v_run, mode, *peaks, td, S[:, 0], S[:, 1])
+    return SegmentTiming(t_k, sd_k, q.copy(), qd, qdd, T, v_run, mode, *peaks, td, S[:, 0], S[:, 1], binding)
 
 
 def _peaks(sp, s, sd, sdd, sddd, nknots):
@@ -193,4 +197,4 @@ def _toppra_segment(s0, q, sp, v_cmd, a_path, lim: JointLimits, dense_dt, safety
     qdd = (sp(s0, 2) if len(s0) >= 3 else 0.0) * sd_k[:, None] ** 2 + sp(s0, 1) * sdd_k[:, None]
     sddd = np.gradient(Sdd, td)
     peaks = _peaks(sp, S, Sd, Sdd, sddd, len(s0))
-    return SegmentTiming(t_k, sd_k, q.copy(), qd, qdd, T, float(Sd.max()), "toppra", *peaks, td, S, Sd)
+    return SegmentTiming(t_k, sd_k, q.copy(), qd, qdd, T, float(Sd.max()), "toppra", *peaks, td, S, Sd, "toppra")
