@@ -67,7 +67,7 @@ def test_sphere_spacing_uniform_and_counts(sphere_tp):
         P = tp.position[sl]
         d = np.linalg.norm(np.diff(P, axis=0), axis=1)
         assert np.allclose(P[0], P[-1])  # closed loop printed back to its start
-        assert np.abs(d / d.mean() - 1).max() < 0.01  # uniform along the curve
+        assert np.abs(d / d.mean() - 1).max() <= ToolpathConfig().spacing_tolerance  # uniform along the curve
         # count matches the exact circle length
         u = tp.g[sl.start]
         L = 2 * np.pi * np.sqrt(0.25 - u * u) * SCALE

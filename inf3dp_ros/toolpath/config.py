@@ -53,10 +53,13 @@ class ToolpathConfig:
     """Augmented-Lagrangian iterations per projection at most."""
     penalty: float = 1e4
     """Augmented-Lagrangian penalty ρ (normalised units)."""
-    spacing_tolerance: float = 0.02
+    spacing_tolerance: float = 0.03
     """Resampling + projection repeat for a curve until all its spacings are within this fraction of
     the curve's uniform spacing."""
-    max_resample_rounds: int = 6
+    preproject_ratio: float = 1.0
+    """Project the grid candidates before the first resampling when there are fewer of them than
+    this times the expected waypoints (then the resampling starts from on-curve polylines)."""
+    max_resample_rounds: int = 4
     """At most this many resampling + projection rounds."""
     max_waypoints: int = 5_000_000
     """Refuse (before the expensive work) when the estimated waypoint count is larger."""

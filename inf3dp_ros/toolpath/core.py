@@ -208,7 +208,8 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
     nrm = gphv / np.maximum(np.linalg.norm(gphv, axis=1, keepdims=True), 1e-12)
     tang = ggv - (ggv * nrm).sum(1, keepdims=True) * nrm
     ratio = np.linalg.norm(tang, axis=1) / np.maximum(gn, 1e-12)
-    clusters = _singular_clusters(verts, faces, gv, ratio < cfg.singular_threshold)
+    edges = _mesh_edges(faces)
+    clusters = _singular_clusters(verts, edges, gv, ratio < cfg.singular_threshold)
     ins_levels, ins_du, ins_caps = [], [], []
     if cfg.insert_singular_levels and levels is None and len(reg_levels):
         for cl in clusters:
@@ -233,7 +234,7 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
                 if cap <= 0.25 * du:
                     continue
                 u_ins = bot - 0.5 * cap
-            capmask = _cap_component(faces, len(verts), gv, u_ins, cl["seed"], cl["type"] == "max")
+            capmask = _cap_component(edges, len(verts), gv, u_ins, cl["seed"], cl["type"] == "max")
             ins_levels.append(u_ins)
             ins_du.append(cap)
             ins_caps.append(capmask)
@@ -421,7 +422,8 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
         "shell_candidate_curves": int(n_shell_cand), "infill_candidate_curves": int(n_infill_cand),
         "dropped_tiny_curves": int(dropped_tiny), "dropped_short_after_projection": int(stats["dropped_short"]),
         "dropped_unprojectable_curves": int(stats["dropped_unprojectable"]),
-        "resample_rounds": int(stats["rounds"]),
+        "resample_rounds": int(stats["rounds"]), "preprojected_candidates": int(stats.get("preprojected", 0)),
+        "projected_points": int(stats.get("projected", 0)),
         "projection_iterations_mean": float(its.mean()), "projection_iterations_max": int(its.max()),
         "residual_max_normalised": float(res.max()) if N else 0.0,
         "residual_p99_normalised": float(np.percentile(res, 99)) if N else 0.0,
@@ -479,6 +481,7 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
         if grp.field3 is not None and pl.count:
             end3[pl.offsets[:-1][pl.start_clip]] = True
             end3[pl.offsets[1:][pl.end_clip] - 1] = True
+        stats["projected"] = stats.get("projected", 0) + len(x)
         out = np.empty_like(x)
         grads = np.empty((len(x), 2, 3))
         resid = np.empty(len(x))
@@ -502,6 +505,12 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
         pl2 = pl.select(keep)
         return pl2, grads[pm], resid[pm], tg[keep], lev[keep], (dvv[keep] if dvv is not None else None), ex[keep]
 
+    # candidates sparser than the waypoints: project them first, so that the resampling runs on an
+    # on-curve polyline and one round usually suffices (cheap: fewer candidates than waypoints)
+    if polys.count and polys.offsets[-1] < cfg.preproject_ratio * polys.lengths().sum() / spacing_n:
+        pts, _, _ = proj(polys, targets)
+        polys = Polylines(pts, polys.offsets, polys.closed, polys.level, polys.start_clip, polys.end_clip)
+        stats["preprojected"] = stats.get("preprojected", 0) + int(polys.offsets[-1])
     done_parts = []
     todo = polys
     for rnd in range(cfg.max_resample_rounds):
@@ -577,17 +586,18 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
 def _mesh_edges(faces: np.ndarray) -> np.ndarray:
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     e = np.sort(e, axis=1)
-    return np.unique(e, axis=0)
+    key = np.unique(e[:, 0] * (int(faces.max()) + 1) + e[:, 1])
+    n = int(faces.max()) + 1
+    return np.column_stack([key // n, key % n])
 
 
-def _singular_clusters(verts, faces, g, singular) -> list[dict]:
+def _singular_clusters(verts, E, g, singular) -> list[dict]:
     """Connected clusters of singular vertices with their type (max / min / saddle) and centre."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     if not singular.any():
         return []
-    E = _mesh_edges(faces)
     V = len(verts)
     inner = singular[E[:, 0]] & singular[E[:, 1]]
     Ei = E[inner]
@@ -621,13 +631,12 @@ def _singular_clusters(verts, faces, g, singular) -> list[dict]:
     return out
 
 
-def _cap_component(faces, V, g, u, seed, upper: bool) -> np.ndarray:
+def _cap_component(E, V, g, u, seed, upper: bool) -> np.ndarray:
     """Vertex mask of the connected region {g > u} (or {g < u}) of the mesh that contains ``seed``."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     m = g > u if upper else g < u
-    E = _mesh_edges(faces)
     Ei = E[m[E[:, 0]] & m[E[:, 1]]]
     A = coo_matrix((np.ones(len(Ei)), (Ei[:, 0], Ei[:, 1])), shape=(V, V))
     _, lab = connected_components(A, directed=False)

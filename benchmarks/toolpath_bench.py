@@ -1,0 +1,182 @@
+"""Toolpath stage benchmark: bunny at 150 mm and 300 mm, and time vs waypoint count up to >= 1M.
+
+    .venv/bin/python benchmarks/toolpath_bench.py [--plan150 DIR] [--plan300 DIR] [--train] [--quick]
+
+Each measurement runs in its own process (peak memory = that process's max RSS). Printed per run:
+waypoints (shell/infill), wall time, CPU time, waypoints/s (wall and per CPU-second: the machine is
+shared, so CPU time shows the cost without waiting for the cores), shell waypoints' distance to the
+input mesh (mean/p99 mm, libigl), the projection residual onto φ = 0 (mm) and the SDF's own error on
+the mesh (|φ| at mesh surface samples, mm) to tell the two apart, spacing deviation, bead height range.
+
+Plans: ``--plan150`` defaults to ``out/bunny150`` when it holds fields, else ``out/tp_bench/bunny150``
+(trained with ``run_fields`` when ``--train`` is given). The 300 mm plan is the 150 mm plan's fields
+with the part transform scaled ×2 (same normalised fields, a part twice as large) unless ``--plan300``
+names a trained one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def child(spec: dict) -> dict:
+    import numpy as np
+    import torch
+
+    from inf3dp_ros.plan import Plan
+    from inf3dp_ros.toolpath import ToolpathConfig, generate_toolpath
+    from inf3dp_ros.toolpath.pipeline import load_fields
+
+    plan = Plan.load(spec["plan"])
+    cfg = ToolpathConfig(pictures=False, **spec["cfg"])
+    sdf, g, inf = load_fields(plan, cfg.infill)
+    w0, c0 = time.perf_counter(), time.process_time()
+    tp = generate_toolpath(sdf, g, inf, plan.transform, cfg)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    m = tp.metrics
+    out = {"label": spec["label"], "waypoints": len(tp), "shell": m["shell_waypoints"], "infill": m["infill_waypoints"],
+           "wall_s": wall, "cpu_s": cpu, "wp_per_s": len(tp) / wall, "wp_per_cpu_s": len(tp) / cpu,
+           "timings": {k: round(v, 2) for k, v in tp.timings.items()},
+           "spacing_5pct_all": m["spacing_within_5pct_of_target"],
+           "height_mm": [m["height_min_mm"], m["height_p1_mm"], float(np.median(tp.height)), m["height_p99_mm"],
+                         m["height_max_mm"]],
+           "residual_max_mm": m["residual_max_mm"], "precision": m["precision"],
+           "resample_rounds": m["resample_rounds"], "inserted_singular_levels": m["inserted_singular_levels"]}
+    # spacing per kind (consecutive rows of one curve)
+    d = np.linalg.norm(np.diff(tp.position, axis=0), axis=1)
+    same = ~tp.travel_before[1:]
+    dev = np.abs(d / cfg.spacing_mm - 1)
+    for k, name in ((0, "shell"), (1, "infill")):
+        sel = same & (tp.kind[1:] == k)
+        out[f"spacing_5pct_{name}"] = float((dev[sel] <= 0.05).mean()) if sel.any() else None
+    if spec.get("mesh_error"):
+        import igl
+
+        from inf3dp_ros.geometry.part import PartConfig, load_part
+
+        fc = plan.stage("fields")["config"]
+        part = load_part(plan.meta["source_model"], PartConfig(height_mm=plan.meta["height_mm"], up=fc["up"]))
+        V, F = part.vertices_mm, part.faces.astype(np.int64)
+        sh = tp.position[tp.kind == 0]
+        d2, _, _ = igl.point_mesh_squared_distance(sh, V, F)
+        dm = np.sqrt(d2)
+        out["mesh_dist_mean_mm"], out["mesh_dist_p99_mm"] = float(dm.mean()), float(np.percentile(dm, 99))
+        out["mesh_dist_max_mm"] = float(dm.max())
+        # the SDF's own error: |φ| (mm) at points sampled on the mesh
+        rng = np.random.default_rng(0)
+        pts_n, _ = part.sample_surface(200_000, rng)
+        with torch.no_grad():
+            ph = sdf(torch.as_tensor(pts_n, dtype=torch.float32)).double().numpy() * plan.transform.scale_mm
+        out["sdf_on_mesh_mean_mm"], out["sdf_on_mesh_p99_mm"] = float(np.abs(ph).mean()), float(np.percentile(np.abs(ph), 99))
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+def run_child(spec: dict, timeout: float) -> dict:
+    env = dict(os.environ)
+    env.setdefault("OMP_NUM_THREADS", "2")
+    p = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True,
+                       env=env, timeout=timeout)
+    if p.returncode != 0:
+        return {"label": spec["label"], "error": p.stderr.strip().splitlines()[-1:] if p.stderr else p.returncode}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def has_fields(d: Path) -> bool:
+    return (d / "plan.json").is_file() and (d / "fields" / "sdf.pt").is_file() and (d / "fields" / "guidance.pt").is_file()
+
+
+def scaled_copy(src: Path, dst: Path, factor: float) -> Path:
+    meta = json.loads((src / "plan.json").read_text())
+    t = meta["transform"]
+    t["scale_mm"] *= factor
+    t["center_mm"] = [c * factor for c in t["center_mm"]]
+    t["source_to_part_scale"] = t.get("source_to_part_scale", 1.0) * factor
+    t["source_to_part_offset"] = [c * factor for c in t.get("source_to_part_offset", [0, 0, 0])]
+    meta["height_mm"] *= factor
+    meta["stages"] = {"fields": meta["stages"]["fields"]}
+    meta["note"] = f"fields of {src} with the part scaled x{factor} (toolpath benchmark)"
+    dst.mkdir(parents=True, exist_ok=True)
+    if (dst / "fields").exists():
+        shutil.rmtree(dst / "fields")
+    shutil.copytree(src / "fields", dst / "fields")
+    (dst / "plan.json").write_text(json.dumps(meta, indent=2))
+    return dst
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    ap.add_argument("--plan150", default=None)
+    ap.add_argument("--plan300", default=None)
+    ap.add_argument("--train", action="store_true", help="train the 150 mm bunny fields if missing")
+    ap.add_argument("--quick", action="store_true", help="only the two bunny runs, shell only")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--timeout", type=float, default=1800)
+    a = ap.parse_args()
+    if a.child:
+        print(json.dumps(child(json.loads(a.child))))
+        return 0
+    p150 = Path(a.plan150) if a.plan150 else (ROOT / "out" / "bunny150" if has_fields(ROOT / "out" / "bunny150")
+                                               else ROOT / "out" / "tp_bench" / "bunny150")
+    if not has_fields(p150):
+        if not a.train:
+            print(f"no trained bunny fields in {p150}; pass --train (minutes) or --plan150 DIR")
+            return 2
+        from inf3dp_ros.fields.config import preset
+        from inf3dp_ros.fields.pipeline import run_fields
+
+        run_fields(ROOT / "examples" / "models" / "stanford-bunny.obj", p150, preset("cpu", height_mm=150.0, up="y"))
+    p300 = Path(a.plan300) if a.plan300 else scaled_copy(p150, ROOT / "out" / "tp_bench" / "bunny300", 2.0)
+    dev = {"device": a.device}
+    runs = [
+        {"label": "bunny150 shell+infill (defaults)", "plan": str(p150), "cfg": {**dev}, "mesh_error": True},
+        {"label": "bunny300 shell+infill (defaults)", "plan": str(p300), "cfg": {**dev}, "mesh_error": True},
+    ]
+    if a.quick:
+        for r in runs:
+            r["cfg"]["infill"] = False
+    else:
+        # time vs waypoint count: shell only, finer spacing and layers (bunny150)
+        for sp, lh in ((2.0, 1.2), (1.0, 0.6), (0.5, 0.3), (0.35, 0.2), (0.25, 0.15)):
+            runs.append({"label": f"bunny150 shell spacing {sp} layer {lh}", "plan": str(p150),
+                         "cfg": {**dev, "infill": False, "spacing_mm": sp, "layer_height_mm": lh}})
+    print(f"toolpath benchmark: {len(runs)} runs, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '2')}, "
+          f"load average {os.getloadavg()[0]:.1f} at start", flush=True)
+    results = []
+    for spec in runs:
+        r = run_child(spec, a.timeout)
+        results.append(r)
+        print(json.dumps(r), flush=True)
+    base = next((r for r in results if "wp_per_cpu_s" in r), None)
+    print("\n| run | waypoints | wall s | CPU s | wp/s wall | wp/CPU-s | x base | peak RSS MB | mesh mean/p99 mm | "
+          "SDF on mesh mean/p99 mm | spacing ±5% all/shell/infill | height min–max mm |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in results:
+        if "error" in r:
+            print(f"| {r['label']} | error: {r['error']} |")
+            continue
+        mesh = (f"{r['mesh_dist_mean_mm']:.3f} / {r['mesh_dist_p99_mm']:.3f}" if "mesh_dist_mean_mm" in r else "–")
+        sdfm = (f"{r['sdf_on_mesh_mean_mm']:.3f} / {r['sdf_on_mesh_p99_mm']:.3f}" if "sdf_on_mesh_mean_mm" in r else "–")
+        sp = "/".join("–" if r[k] is None else f"{100 * r[k]:.1f}%" for k in
+                      ("spacing_5pct_all", "spacing_5pct_shell", "spacing_5pct_infill"))
+        ratio = r["wp_per_cpu_s"] / base["wp_per_cpu_s"] if base else float("nan")
+        print(f"| {r['label']} | {r['waypoints']:,} ({r['shell']:,} shell) | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | "
+              f"{r['wp_per_s']:,.0f} | {r['wp_per_cpu_s']:,.0f} | {ratio:.2f} | {r['peak_rss_mb']:.0f} | {mesh} | {sdfm} | "
+              f"{sp} | {r['height_mm'][0]:.2f}–{r['height_mm'][4]:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
