@@ -1,0 +1,104 @@
+#!/usr/bin/env python3
+"""Fields-stage benchmark (issue 2): the Stanford bunny at 150 mm (mesh) and its scan (point cloud).
+
+Prints time per stage, SDF surface error (mean / p99 |φ| in mm at points sampled on the input mesh), sign
+agreement with the winding-number sign on a 64^3 grid (points > 1 mm from the surface), support-free ratio,
+singularity count, and for the scan the input points' distance to φ = 0. Each figure is printed next to
+its target; the baseline measured in the same run is the cost of one SDF training step of the default
+(cpu) network against the paper's 5x256 network.
+
+    .venv/bin/python benchmarks/fields_bench.py [--out out/bench] [--skip-scan]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def step_time(width: int, depth: int, n: int = 12_000, reps: int = 5) -> float:
+    import torch
+
+    from inf3dp_ros.fields import diffops
+    from inf3dp_ros.fields.siren import ScalarField, Siren, SirenConfig
+
+    f = ScalarField(Siren(SirenConfig(width=width, depth=depth)))
+    opt = torch.optim.Adam(f.parameters(), 1e-4)
+    x = (torch.rand(n, 3) * 2 - 1)
+    ts = []
+    for _ in range(reps + 1):
+        t = time.perf_counter()
+        xg = x.clone().requires_grad_(True)
+        y = f(xg)
+        g = diffops.gradient(y, xg)
+        loss = y.abs().mean() + (g.norm(dim=-1) - 1).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        ts.append(time.perf_counter() - t)
+    return sorted(ts[1:])[len(ts[1:]) // 2]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default=str(ROOT / "out" / "bench_fields"))
+    ap.add_argument("--skip-scan", action="store_true")
+    args = ap.parse_args()
+    from inf3dp_ros.fields.config import preset
+    from inf3dp_ros.fields.pipeline import run_fields
+    from inf3dp_ros.progress import TqdmProgress
+
+    t_cpu, t_paper = step_time(128, 4), step_time(256, 5)
+    print(f"baseline: one SDF step on 12k points: cpu preset 4x128 {t_cpu*1e3:.0f} ms, paper 5x256 "
+          f"{t_paper*1e3:.0f} ms (ratio {t_paper/t_cpu:.1f}x)")
+    models = ROOT / "examples" / "models"
+    rows = {}
+    t = time.perf_counter()
+    plan = run_fields(models / "stanford-bunny.obj", Path(args.out) / "bunny150",
+                      preset("cpu", height_mm=150.0, up="y"), TqdmProgress())
+    wall = time.perf_counter() - t
+    st = plan.stage("fields")
+    m, tm = st["metrics"], st["timings_s"]
+    print("\n== stanford-bunny.obj, 150 mm, preset cpu ==")
+    print("time per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in tm.items()))
+    print(f"wall time all fields (SDF + guidance + cross infill): {wall:.1f} s   target <= 360 s   "
+          f"ratio {wall/360:.2f}")
+    s = m["sdf"]
+    print(f"SDF surface error mean {s['surface_error_mean_mm']:.4f} mm  target <= 0.05  ratio "
+          f"{s['surface_error_mean_mm']/0.05:.2f}")
+    print(f"SDF surface error p99  {s['surface_error_p99_mm']:.4f} mm  target <= 0.2   ratio "
+          f"{s['surface_error_p99_mm']/0.2:.2f}")
+    print(f"sign agreement {100*s['sign_agreement']:.4f} % of {s['sign_grid_points']} grid points  target >= 99.9 %")
+    g = m["guidance"]
+    print(f"guidance: support-free ratio {100*g['support_free_ratio']:.2f} %, singular points {g['singular_points']}"
+          f" of {g['surface_points']}, |grad g| p1..p99 {g['grad_norm_p1']:.3f}..{g['grad_norm_p99']:.3f}")
+    for k, im in enumerate(m.get("infill", [])):
+        print(f"infill {k}: beta {im['beta_deg']:g} deg, support-free {100*im['support_free_ratio']:.2f} %, "
+              f"density rel. error {im['density_rel_error_mean']:.3f}")
+    rows["bunny"] = {"wall_s": wall, **st}
+    if not args.skip_scan:
+        t = time.perf_counter()
+        plan = run_fields(models / "bunny_scan.xyz", Path(args.out) / "bunny_scan150",
+                          preset("cpu", height_mm=150.0, up="z"), TqdmProgress())
+        wall = time.perf_counter() - t
+        st = plan.stage("fields")
+        s = st["metrics"]["sdf"]
+        print("\n== bunny_scan.xyz (point cloud, unsupervised losses), 150 mm ==")
+        print("time per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in st["timings_s"].items()))
+        print(f"input points' distance to phi=0: mean {s['input_points_distance_mean_mm']:.4f} mm, p99 "
+              f"{s['input_points_distance_p99_mm']:.4f} mm, max {s['input_points_distance_max_mm']:.3f} mm")
+        g = st["metrics"]["guidance"]
+        print(f"guidance: support-free ratio {100*g['support_free_ratio']:.2f} %, singular points {g['singular_points']}")
+        rows["scan"] = {"wall_s": wall, **st}
+    (Path(args.out) / "fields_bench.json").write_text(json.dumps(rows, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,77 @@
+"""`inf3dp plan MODEL --out DIR`: every library stage offline (fields, toolpath, motion, trajectory),
+with progress bars, for use without ROS. Each stage's own subcommand offers its detailed options."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+HELP = "run all planning stages offline: fields -> toolpath -> motion -> robot trajectory"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from .fields.cli import add_arguments as add_fields
+
+    add_fields(p)
+    p.add_argument("--spacing", type=float, default=None, help="waypoint spacing in mm (toolpath default)")
+    p.add_argument("--layer-height", type=float, default=None, help="layer height in mm (toolpath default)")
+    p.add_argument("--robot", default="ur5e", choices=["ur5e", "ur5", "ur10"], help="robot model")
+    p.add_argument("--speed", type=float, default=None, help="nozzle speed while printing, mm/s")
+    p.add_argument("--stop-after", default="trajectory", choices=["fields", "toolpath", "motion", "trajectory"],
+                   help="last stage to run")
+
+
+def run(args) -> int:
+    from dataclasses import replace
+
+    from .cli import install_sigint_cancel
+    from .errors import InputError
+    from .fields.cli import build_config
+    from .fields.pipeline import run_fields
+    from .progress import TqdmProgress
+
+    out = Path(args.out)
+    if (out / "plan.json").exists() and not args.overwrite:
+        raise InputError(f"{out} already holds a plan; pass --overwrite or choose another --out")
+    progress = TqdmProgress(disable=args.quiet)
+    install_sigint_cancel(progress)
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    plan = run_fields(args.model, out, build_config(args), progress)
+    timings["fields"] = time.perf_counter() - t
+    stages = ["toolpath", "motion", "trajectory"]
+    last = stages.index(args.stop_after) if args.stop_after in stages else -1
+    if last >= 0:
+        from .toolpath.config import ToolpathConfig
+        from .toolpath.pipeline import run_toolpath
+
+        tcfg = ToolpathConfig()
+        if args.spacing is not None:
+            tcfg = replace(tcfg, spacing_mm=args.spacing)
+        if args.layer_height is not None:
+            tcfg = replace(tcfg, layer_height_mm=args.layer_height)
+        tcfg = replace(tcfg, infill=args.infill != "none")
+        t = time.perf_counter()
+        run_toolpath(plan, tcfg, progress)
+        timings["toolpath"] = time.perf_counter() - t
+    if last >= 1:
+        from .motion.config import MotionConfig
+        from .motion.pipeline import run_motion
+
+        t = time.perf_counter()
+        run_motion(plan, MotionConfig(), progress)
+        timings["motion"] = time.perf_counter() - t
+    if last >= 2:
+        from .robot.pipeline import TrajectoryConfig, run_trajectory
+
+        rcfg = TrajectoryConfig(robot=args.robot)
+        if args.speed is not None:
+            rcfg = replace(rcfg, speed_mm_s=args.speed)
+        t = time.perf_counter()
+        run_trajectory(plan, rcfg, progress)
+        timings["trajectory"] = time.perf_counter() - t
+    print(json.dumps({"plan": str(out), "timings_s": {k: round(v, 1) for k, v in timings.items()},
+                      "stages": list(plan.meta.get("stages", {}))}, indent=2))
+    return 0
