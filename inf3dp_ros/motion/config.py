@@ -28,35 +28,35 @@ class MotionConfig:
     """Regions of consecutive layers are joined when closer than edge_factor x mean layer height."""
     connect_radius_mm: float | None = None
     """Waypoints of one layer closer than this are one region (None: from spacing and width)."""
-    seq_width: int = 256
-    """Hidden width of the partition MLP (x, g) -> l."""
-    seq_steps: int = 400
+    seq_width: int = 128
+    """Hidden width of the partition MLP (x, g) -> l (paper: 256; 128 classifies as well here, 4x cheaper)."""
+    seq_steps: int = 300
     """Adam steps of the partition MLP (lr seq_lr, cross-entropy)."""
     seq_lr: float = 1e-3
     """Learning rate of the partition MLP."""
 
     # quaternion field
-    q_width: int = 128
-    """Hidden width of the quaternion SIREN 3 -> 4 (reference: 256)."""
-    q_depth: int = 4
+    q_width: int = 64
+    """Hidden width of the quaternion SIREN 3 -> 4 (reference: 256; a smooth frame field needs far less)."""
+    q_depth: int = 3
     """Linear layers of the quaternion SIREN (reference: 5)."""
     q_omega0: float = 8.0
     """First-layer frequency of the quaternion SIREN (reference: 30; lower gives a smoother frame)."""
     q_lr: float = 2e-4
     """Adam learning rate of the quaternion field."""
-    warmup_steps: int = 300
+    warmup_steps: int = 200
     """Warm-up steps aligning R(q)·z with grad g (and R(q)·x with world x made orthogonal)."""
     epochs: int = 40
     """Epochs per refinement iteration; every epoch ends with an exact check of every waypoint."""
-    steps_per_epoch: int = 15
+    steps_per_epoch: int = 10
     """Optimiser steps per epoch."""
     min_epochs: int = 1
     """Epochs trained before stopping at zero collisions (after warm-up the check runs at once)."""
     patience: int = 8
     """Refine the partition after this many epochs without fewer colliding waypoints."""
-    batch_waypoints: int = 4096
+    batch_waypoints: int = 2048
     """Waypoints per step for the support-free and smoothness terms."""
-    batch_smooth: int = 1024
+    batch_smooth: int = 512
     """Waypoints per step for the smoothness terms (autograd Jacobians)."""
     batch_pairs: int = 2048
     """(waypoint, head cluster) pairs near printed material per step for the collision term."""
@@ -79,6 +79,8 @@ class MotionConfig:
     max_refinements: int = 6
     """Partition refinements before falling back to the order T = g."""
 
+    time_limit_s: float | None = 1800.0
+    """Stop refining after this much wall time and report the best state found (collisions marked)."""
     check_chunk: int = 2048
     """Waypoints per chunk of the exact check."""
     pictures: bool = True

@@ -122,8 +122,11 @@ def build_graph(pos: np.ndarray, layer: np.ndarray, g: np.ndarray, height_mm: np
         for a, b in zip(*np.nonzero(dc < thr)):
             preds[nodes_up[b]].add(int(nodes_lo[a]))
         # nearest waypoints
-        d, j = cKDTree(pos[lo]).query(pos[up], k=1, distance_upper_bound=thr_pts)
-        ok = np.isfinite(d)
+        # local layer height: a waypoint's own height (distance to the layer below) where it is larger
+        hup = np.asarray(height_mm)[up] if height_mm is not None else np.zeros(len(up))
+        lim = np.maximum(thr_pts, edge_factor * hup)
+        d, j = cKDTree(pos[lo]).query(pos[up], k=1, distance_upper_bound=float(lim.max()))
+        ok = np.isfinite(d) & (d < lim)
         if ok.any():
             pr = np.unique(np.stack([node[lo][j[ok]], node[up][ok]], 1), axis=0)
             for a, b in pr:

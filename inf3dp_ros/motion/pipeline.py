@@ -35,6 +35,7 @@ from .sequence import ChainField, Sequence, build_sequence
 from .tvsdf import CheckResult, exact_check
 
 REQUIRED = ("position", "direction", "kind", "layer")
+PER_WAYPOINT = REQUIRED + ("normal", "curve", "width", "height", "travel_before", "g")
 
 
 @dataclass
@@ -70,7 +71,7 @@ def validate_waypoints(wp: dict) -> dict[str, np.ndarray]:
     if N == 0:
         raise InputError("there are no waypoints")
     for k, v in out.items():
-        if len(v) != N:
+        if k in PER_WAYPOINT and len(v) != N:
             raise InputError(f"waypoint array '{k}' has {len(v)} rows, position has {N}")
     for k in ("position", "direction"):
         if out[k].ndim != 2 or out[k].shape[1] != 3 or not np.isfinite(out[k]).all():
@@ -127,6 +128,11 @@ class MotionProblem:
         self.toc("exact_check")
         self.n_checks += 1
         return r
+
+    def out_of_time(self) -> bool:
+        lim = self.cfg.time_limit_s
+        self.time_limited = bool(lim is not None and time.perf_counter() - self.t0 > lim)
+        return self.time_limited
 
     def setup(self) -> "MotionProblem":
         cfg, inp, progress = self.cfg, self.inp, self.progress
@@ -237,13 +243,13 @@ class MotionProblem:
                     best_it, stall = (chk.n_colliding, Q.clone(), chk), 0
                 else:
                     stall += 1
-                if best_it[0] == 0 or stall >= cfg.patience:
+                if best_it[0] == 0 or stall >= cfg.patience or self.out_of_time():
                     break
             n_col, Q, chk = best_it
             if best is None or n_col < best["n"] or n_col == 0:
                 best = {"n": n_col, "Q": Q, "chk": chk, "dec": dec, "mode": mode, "seq": self.seq, "lab": lab,
                         "Tp": Tp}
-            if n_col == 0:
+            if n_col == 0 or self.out_of_time():
                 break
             # refinement
             new_cuts = set(cuts)
@@ -296,6 +302,7 @@ class MotionProblem:
             "exact_checks": int(self.n_checks),
             "final_order": "partition" if mode == "partition" else "T = g (layer by layer)",
             "tried_height_order": bool(tried_height),
+            "stopped_by_time_limit": bool(getattr(self, "time_limited", False)),
             "cuts": int(len(dec.cuts)),
             "regions_initial": int(initial_regions),
             "regions": int(dec.n_regions),

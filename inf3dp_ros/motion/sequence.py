@@ -37,7 +37,7 @@ class PartitionMLP(nn.Module):
 
 
 def train_classifier(xg: np.ndarray, labels: np.ndarray, n_classes: int, width: int = 256, steps: int = 400,
-                     lr: float = 1e-3, batch: int = 2048, seed: int = 0, progress=None) -> tuple[PartitionMLP, float]:
+                     lr: float = 1e-3, batch: int = 1024, seed: int = 0, progress=None) -> tuple[PartitionMLP, float]:
     """Fit the partition MLP to (x_n, g) -> label; returns it and its accuracy on all samples."""
     torch.manual_seed(seed)
     model = PartitionMLP(n_classes, width)
@@ -140,6 +140,13 @@ class Sequence:
         lab = self._labels_t[idx[..., 0], idx[..., 1], idx[..., 2]]
         return torch.where(inside, lab, torch.full_like(lab, -1))
 
+    def T_bound(self, x: torch.Tensor) -> torch.Tensor:
+        """Lower bound (float64) of T at points x if they are material (inf where they cannot be): the
+        nearest voxel is a corner of x's cell, and its 3x3x3 g minimum covers all corners."""
+        idx, inside = self.grid.nearest_index(x)
+        t = self._Tmat_t[idx[..., 0], idx[..., 1], idx[..., 2]]
+        return torch.where(inside, t, torch.full_like(t, float("inf")))
+
     def min_T_near(self, x: torch.Tensor) -> torch.Tensor:
         """Lower bound (float64) of T over material within ``cull_radius_mm`` of points x (inf: none)."""
         idx, _ = self.grid.nearest_index(x)
@@ -185,5 +192,7 @@ def build_sequence(grid: FieldGrid, chain_field: ChainField | None, wp_chain: np
     Tmat = np.where(labels >= 0, gmin3 + labels.astype(np.float64) * S, np.inf)
     r = int(np.ceil((cull_radius_mm + h) / h))
     minT = ndimage.minimum_filter(Tmat, size=2 * r + 1, mode="constant", cval=np.inf)
-    return Sequence(n_regions=C, S=S, region_gmax=region_gmax, wp_label=wp_label, label_grid=labels, grid=grid,
+    seq = Sequence(n_regions=C, S=S, region_gmax=region_gmax, wp_label=wp_label, label_grid=labels, grid=grid,
                     accuracy=acc, minT=minT, cull_radius_mm=cull_radius_mm, mode=mode)
+    seq._Tmat_t = torch.as_tensor(Tmat, dtype=torch.float64)
+    return seq

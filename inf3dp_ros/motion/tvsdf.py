@@ -109,24 +109,42 @@ def exact_check(P: torch.Tensor, Q: torch.Tensor, Tp: torch.Tensor, lp: torch.Te
             # clusters whose sphere misses the grid box cannot touch material (all of it is inside the box)
             off = torch.clamp(torch.maximum(lo - C, C - hi), min=0)
             off2 = off[..., 0] * off[..., 0] + off[..., 1] * off[..., 1] + off[..., 2] * off[..., 2]
-            near = ((off2 < radius[None] ** 2) & (seq.min_T_near(C) < Tp[s:e, None])) | (C[..., 2] - radius[None] < 0)
+            mat_near = (off2 < radius[None] ** 2) & (seq.min_T_near(C) < Tp[s:e, None])
+            plat_near = C[..., 2] - radius[None] < 0
+            near = mat_near | plat_near
             wi, ci = torch.nonzero(near, as_tuple=True)
             if len(wi) == 0:
                 continue
-            X = torch.einsum("mij,mpj->mpi", R[wi], pts[ci]) + p[wi][:, None]  # (m, P, 3)
-            pr, phi, g, gg, lx = printed_mask(X, lp[s:e][wi][:, None], gp[s:e][wi][:, None], grid, seq)
-            below = X[..., 2] < 0
-            hit = (pr | below) & valid[ci]
+            ok = valid[ci]
+            is_mat = mat_near[wi, ci]
+            # platform-only pairs: the points' heights are enough
+            zrow = R[wi, 2, :]  # (m, 3)
+            Z = torch.einsum("mj,mpj->mp", zrow, pts[ci]) + p[wi, 2][:, None]
+            below = (Z < 0) & ok
+            pr = torch.zeros_like(below)
+            fa = torch.zeros_like(below)
+            mm = torch.nonzero(is_mat, as_tuple=True)[0]
+            if len(mm):
+                X = torch.einsum("mij,mpj->mpi", R[wi[mm]], pts[ci[mm]]) + p[wi[mm]][:, None]
+                # material: cheap conservative bound first, the full predicate only where it may hold
+                cand = ok[mm] & (seq.T_bound(X) < Tp[s:e][wi[mm]][:, None] + 1e-9)
+                if cand.any():
+                    mi, pj = torch.nonzero(cand, as_tuple=True)
+                    lpw = lp[s:e][wi[mm[mi]]]
+                    gpw = gp[s:e][wi[mm[mi]]]
+                    prc, phi, g, gg, lx = printed_mask(X[mi, pj], lpw, gpw, grid, seq)
+                    pr[mm[mi], pj] = prc
+                    fa[mm[mi], pj] = prc & (lx != lpw) & (g > gpw + above_slack_g)
+            hit = pr | below
             hit_pair = hit.any(1)
             wg = wi + s
             cnt = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wi, hit.sum(1))
             npts[s:e] += cnt.numpy()
             collides[s:e] |= cnt.numpy() > 0
-            pb = torch.zeros(e - s, dtype=torch.bool).index_put_((wi,), (below & valid[ci]).any(1), accumulate=True)
-            plat[s:e] |= pb.numpy()
-            fa = pr & valid[ci] & (lx != lp[s:e][wi][:, None]) & (g > gp[s:e][wi][:, None] + above_slack_g)
-            fb = torch.zeros(e - s, dtype=torch.bool).index_put_((wi,), fa.any(1), accumulate=True)
-            foreign[s:e] |= fb.numpy()
+            pb = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wi, below.sum(1))
+            plat[s:e] |= pb.numpy() > 0
+            fb = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wi, fa.sum(1))
+            foreign[s:e] |= fb.numpy() > 0
             near_w.append(wg.numpy())
             near_c.append(ci.numpy())
             near_col.append(hit_pair.numpy())
