@@ -34,6 +34,7 @@ def test_trajectory_meets_the_targets(cylinder_run):
     assert m["limits_ok"]
     assert m["nozzle_speed_dev_max"] < 0.02
     assert abs(m["volume_rel_err"]) < 0.01
+    assert abs(m["rows_volume_rel_err"]) < 0.01  # flow linearly interpolated between the rows
     # the path integral is sum(width * height * length) over the extrusion runs
     runs = np.split(np.arange(len(wp["position"])), np.flatnonzero(wp["travel_before"]))
     L = sum(np.linalg.norm(np.diff(wp["position"][r], axis=0), axis=1).sum() for r in runs if len(r) > 1)
@@ -65,7 +66,7 @@ def test_trajectory_file_contents(cylinder_run):
     assert np.max(flow) == pytest.approx(1.2 * 0.8 * 25.0, rel=1e-3)
     # retract at each run end, prime before each run: the extruder axis returns to the integral of the flow
     assert np.sum(z["retract"]) == pytest.approx(0.0)
-    assert z["e"][-1] == pytest.approx(m["extruded_volume_mm3"], rel=1e-9)
+    assert z["e"][-1] == pytest.approx(m["rows_volume_mm3"], rel=1e-9)
 
 
 def test_missing_inputs_are_reported(tmp_path):

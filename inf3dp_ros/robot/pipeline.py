@@ -323,6 +323,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     zmax_printed = -np.inf
     extrude_time = travel_time = 0.0
     vol_path = 0.0
+    vol_dense = 0.0
     progress.stage("timing", len(starts))
     Mm = mount_m()
     T_pb = np.linalg.inv(T_bp)
@@ -375,6 +376,11 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
                 binding[st.binding or "other"] = binding.get(st.binding or "other", 0) + 1
             print_len += float(s[-1])
         vol_path += float(np.sum(0.5 * (wh[1:] + wh[:-1]) * seg_len[1:]))
+        if st.duration > 0:
+            # the commanded flow w*h*sd integrated along the time profile (dense samples)
+            whd = np.interp(st.dense_s, s, wh)
+            fd = whd * st.dense_sd
+            vol_dense += float(np.sum(0.5 * (fd[1:] + fd[:-1]) * np.diff(st.dense_t)))
         if st.duration > 0:
             run_speeds.append(st.v_run)
         extrude_time += st.duration
@@ -478,9 +484,11 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "slowed_length_fraction": slow_len / print_len if print_len > 0 else 0.0,
         "slowed_runs_by_limit": binding,
         "min_run_speed_mm_s": float(min(run_speeds)) if run_speeds else None,
-        "extruded_volume_mm3": vol_flow,
+        "extruded_volume_mm3": vol_dense,
         "path_volume_mm3": vol_path,
-        "volume_rel_err": (vol_flow - vol_path) / vol_path if vol_path > 0 else 0.0,
+        "volume_rel_err": (vol_dense - vol_path) / vol_path if vol_path > 0 else 0.0,
+        "rows_volume_mm3": vol_flow,
+        "rows_volume_rel_err": (vol_flow - vol_path) / vol_path if vol_path > 0 else 0.0,
         "print_duration_s": float(t[-1]) if len(t) else 0.0,
         "extruding_time_s": extrude_time,
         "travel_time_s": travel_time,
