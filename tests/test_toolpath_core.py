@@ -251,3 +251,16 @@ def test_resample_uniform_and_chain_orientation():
     assert pl.count == 1 and pl.closed[0]
     seq = pl.points[:, 0].astype(int)
     assert np.all((np.diff(seq) % n) == 1)
+
+
+def test_cancel_stops_the_stage():
+    from inf3dp_ros.errors import Cancelled
+    from inf3dp_ros.progress import Progress
+
+    class CancelOnProjection(Progress):
+        def on_event(self, kind, stage, done, total, info):
+            if stage.endswith("projection"):
+                self.cancel()
+
+    with pytest.raises(Cancelled):
+        generate_toolpath(SphereSDF(0.5), LinearField((0, 0, 1)), [], TR, _cfg(), progress=CancelOnProjection())

@@ -16,12 +16,12 @@ from inf3dp_ros.toolpath.pipeline import CSV_HEADER, load_waypoints
 SCALE = 20.0
 
 
-def _fit(target, steps=300, seed=0):
+def _fit(target, steps=200, seed=0):
     torch.manual_seed(seed)
     f = ScalarField(Siren(SirenConfig(width=32, depth=3, omega0=3.0, omega_hidden=30.0)))
     opt = torch.optim.Adam(f.parameters(), lr=2e-3)
     for _ in range(steps):
-        x = torch.rand(2048, 3) * 2 - 1
+        x = torch.rand(1024, 3) * 2 - 1
         loss = ((f(x) - target(x)) ** 2).mean()
         opt.zero_grad()
         loss.backward()
