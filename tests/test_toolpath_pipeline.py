@@ -70,7 +70,7 @@ def test_cli_toolpath_end_to_end(plan_dir, capsys):
     st = plan.stage("toolpath")
     assert st["metrics"]["waypoints"] == N and st["config"]["spacing_mm"] == 0.8
     assert st["metrics"]["precision"] == "float32"  # auto: networks are evaluated in float32
-    assert st["metrics"]["residual_max_normalised"] < 3e-6
+    assert st["metrics"]["residual_max_normalised"] < 1e-5  # float32 noise floor (paper: < 1e-5)
     assert st["metrics"]["projection_iterations_mean"] < 5
     for f in ("toolpath_layers.png", "toolpath_height_hist.png", "toolpath_singular.png", "waypoints.csv"):
         assert (plan_dir / f).is_file() and f in st["files"]
