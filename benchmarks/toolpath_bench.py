@@ -79,6 +79,22 @@ def child(spec: dict) -> dict:
         with torch.no_grad():
             ph = sdf(torch.as_tensor(pts_n, dtype=torch.float32)).double().numpy() * plan.transform.scale_mm
         out["sdf_on_mesh_mean_mm"], out["sdf_on_mesh_p99_mm"] = float(np.abs(ph).mean()), float(np.percentile(np.abs(ph), 99))
+    if spec.get("baseline"):
+        # the evaluation floor measured in the same process: one value+gradient and one value of φ and
+        # of g per waypoint (a one-step projection), float32, 32768-point batches
+        x = torch.rand(32768, 3) * 1.6 - 0.8
+        fs = [f.float().eval() for f in (sdf, g)]
+        for f in fs:
+            for q in f.parameters():
+                q.requires_grad_(False)
+        c0 = time.process_time()
+        for _ in range(3):
+            for f in fs:
+                f.value_and_grad(x)
+                with torch.no_grad():
+                    f(x)
+        per = (time.process_time() - c0) / (3 * len(x))
+        out["floor_wp_per_cpu_s"] = 1.0 / per
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
 
@@ -141,7 +157,8 @@ def main() -> int:
     p300 = Path(a.plan300) if a.plan300 else scaled_copy(p150, ROOT / "out" / "tp_bench" / "bunny300", 2.0)
     dev = {"device": a.device}
     runs = [
-        {"label": "bunny150 shell+infill (defaults)", "plan": str(p150), "cfg": {**dev}, "mesh_error": True},
+        {"label": "bunny150 shell+infill (defaults)", "plan": str(p150), "cfg": {**dev}, "mesh_error": True,
+         "baseline": True},
         {"label": "bunny300 shell+infill (defaults)", "plan": str(p300), "cfg": {**dev}, "mesh_error": True},
     ]
     if a.quick:
@@ -159,8 +176,11 @@ def main() -> int:
         r = run_child(spec, a.timeout)
         results.append(r)
         print(json.dumps(r), flush=True)
-    base = next((r for r in results if "wp_per_cpu_s" in r), None)
-    print("\n| run | waypoints | wall s | CPU s | wp/s wall | wp/CPU-s | x base | peak RSS MB | mesh mean/p99 mm | "
+    base = next((r for r in results if "floor_wp_per_cpu_s" in r), None)
+    if base:
+        print(f"\nbaseline (same run): evaluation floor of the bunny150 fields = {base['floor_wp_per_cpu_s']:,.0f} "
+              "waypoints per CPU-second (one value+gradient and one value of φ and g per waypoint)")
+    print("\n| run | waypoints | wall s | CPU s | wp/s wall | wp/CPU-s | ÷ floor | peak RSS MB | mesh mean/p99 mm | "
           "SDF on mesh mean/p99 mm | spacing ±5% all/shell/infill | height min–max mm |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
@@ -171,7 +191,7 @@ def main() -> int:
         sdfm = (f"{r['sdf_on_mesh_mean_mm']:.3f} / {r['sdf_on_mesh_p99_mm']:.3f}" if "sdf_on_mesh_mean_mm" in r else "–")
         sp = "/".join("–" if r[k] is None else f"{100 * r[k]:.1f}%" for k in
                       ("spacing_5pct_all", "spacing_5pct_shell", "spacing_5pct_infill"))
-        ratio = r["wp_per_cpu_s"] / base["wp_per_cpu_s"] if base else float("nan")
+        ratio = r["wp_per_cpu_s"] / base["floor_wp_per_cpu_s"] if base else float("nan")
         print(f"| {r['label']} | {r['waypoints']:,} ({r['shell']:,} shell) | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | "
               f"{r['wp_per_s']:,.0f} | {r['wp_per_cpu_s']:,.0f} | {ratio:.2f} | {r['peak_rss_mb']:.0f} | {mesh} | {sdfm} | "
               f"{sp} | {r['height_mm'][0]:.2f}–{r['height_mm'][4]:.2f} |")

@@ -149,7 +149,7 @@ def test_infill_lines_clipped_and_exact():
         # both ends on the inset surface φ = -inset
         assert abs(np.linalg.norm(P[0]) - (0.5 - inset)) < 1e-6
         assert abs(np.linalg.norm(P[-1]) - (0.5 - inset)) < 1e-6
-    np.testing.assert_allclose(tp.width[inf], 2.0, rtol=1e-6)  # line distance (clipped to 2 × bead)
+    np.testing.assert_allclose(tp.width[inf], 1.0, rtol=1e-6)  # sparse infill: nominal bead width
     # infill comes after the shell within a layer
     for L in np.unique(tp.layer)[:5]:
         rows = np.nonzero(tp.layer == L)[0]

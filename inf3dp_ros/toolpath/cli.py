@@ -15,7 +15,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--layer-height", type=float, default=None, metavar="MM",
                    help="target layer height in mm (default 0.6)")
     p.add_argument("--bead-width", type=float, default=None, metavar="MM",
-                   help="bead width in mm: shell width, infill line distance and inset (default 1.0)")
+                   help="bead width in mm: shell bead width and infill inset (default 1.0)")
+    p.add_argument("--infill-spacing", type=float, default=None, metavar="MM",
+                   help="mean distance between infill lines in mm (default 4.0; <= 1.5 x bead width: solid)")
     p.add_argument("--infill", dest="infill", action="store_true", default=True,
                    help="also make infill curves (default)")
     p.add_argument("--no-infill", dest="infill", action="store_false", help="shell curves only")
@@ -36,7 +38,8 @@ def build_config(args):
 
     cfg = ToolpathConfig(infill=args.infill, csv=args.csv, pictures=not args.no_pictures, device=args.device)
     for opt, name in (("spacing", "spacing_mm"), ("layer_height", "layer_height_mm"),
-                      ("bead_width", "bead_width_mm"), ("max_waypoints", "max_waypoints"),
+                      ("bead_width", "bead_width_mm"), ("infill_spacing", "infill_spacing_mm"),
+                      ("max_waypoints", "max_waypoints"),
                       ("grid", "grid_resolution"), ("precision", "precision")):
         v = getattr(args, opt)
         if v is not None:

@@ -22,8 +22,10 @@ class ToolpathConfig:
     """Nominal bead width (mm): the width of shell beads, the default infill line distance and inset."""
     infill: bool = True
     """Also generate infill curves {g = u, ψ = v, φ < -inset} from the plan's infill fields."""
-    infill_spacing_mm: float | None = None
-    """Distance between neighbouring infill lines (mm); ``None``: ``bead_width_mm`` (solid infill)."""
+    infill_spacing_mm: float = 4.0
+    """Mean distance between neighbouring infill lines (mm); the infill field's ‖∇ψ‖ variation (its
+    density) is kept. Up to 1.5 × ``bead_width_mm`` the infill is solid: bead widths follow the local
+    line distance; sparser infill keeps the nominal width (never wider than the local distance)."""
     infill_inset_mm: float | None = None
     """Infill curves stop where φ = -inset (mm) so they meet the inner edge of the shell bead;
     ``None``: ``bead_width_mm``."""
@@ -83,12 +85,13 @@ class ToolpathConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):
                 raise InputError(f"toolpath option {name} must be a positive number, got {v!r}")
-        for name in ("infill_spacing_mm", "infill_inset_mm"):
+        for name in ("infill_inset_mm",):
             v = getattr(self, name)
             if v is not None and not (v >= 0 and v == v and v != float("inf")):
                 raise InputError(f"toolpath option {name} must be >= 0, got {v!r}")
-        if self.infill_spacing_mm is not None and self.infill_spacing_mm <= 0:
-            raise InputError("toolpath option infill_spacing_mm must be positive")
+        v = self.infill_spacing_mm
+        if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):
+            raise InputError(f"toolpath option infill_spacing_mm must be a positive number, got {v!r}")
         if int(self.grid_resolution) < 8:
             raise InputError(f"grid_resolution must be >= 8, got {self.grid_resolution}")
         if int(self.max_waypoints) < 1:
@@ -98,7 +101,7 @@ class ToolpathConfig:
 
     @property
     def infill_spacing(self) -> float:
-        return float(self.bead_width_mm if self.infill_spacing_mm is None else self.infill_spacing_mm)
+        return float(self.infill_spacing_mm)
 
     @property
     def infill_inset(self) -> float:

@@ -391,8 +391,12 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
     width = np.full(N, float(cfg.bead_width_mm))
     if (~sh).any():
         pn = np.linalg.norm(G[index[~sh], 1], axis=1)
-        w = cdv[src_curve[~sh]] / np.maximum(pn, 1e-12) * scale
-        width[~sh] = np.clip(w, 0.5 * cfg.bead_width_mm, 2.0 * cfg.bead_width_mm)
+        w = cdv[src_curve[~sh]] / np.maximum(pn, 1e-12) * scale  # local distance to the next line
+        bw = cfg.bead_width_mm
+        if cfg.infill_spacing <= 1.5 * bw:  # solid: fill the gap between neighbouring lines
+            width[~sh] = np.clip(w, 0.5 * bw, 2.0 * bw)
+        else:  # sparse: nominal width, never overlapping the neighbouring line
+            width[~sh] = np.clip(w, 0.5 * bw, bw)
     travel = np.zeros(N, dtype=bool)
     travel[coffs[:-1]] = True
     tangent = _tangents(pos_n, coffs)
@@ -435,6 +439,8 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
         "height_min_mm": float(height.min()) if N else 0.0, "height_max_mm": float(height.max()) if N else 0.0,
         "height_p1_mm": float(np.percentile(height, 1)) if N else 0.0,
         "height_p99_mm": float(np.percentile(height, 99)) if N else 0.0,
+        "height_outside_half_to_double_fraction": float(((height < 0.5 * cfg.layer_height_mm) |
+                                                          (height > 2.0 * cfg.layer_height_mm)).mean()) if N else 0.0,
         "width_min_mm": float(width.min()) if N else 0.0, "width_max_mm": float(width.max()) if N else 0.0,
         "travel_moves": int(travel.sum()),
         "grid_shape": list(grid.shape), "grid_cell_mm": float(h * scale),
