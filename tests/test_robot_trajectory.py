@@ -53,7 +53,8 @@ def test_trajectory_file_contents(cylinder_run):
     assert list(z["joint_names"])[0] == "shoulder_pan_joint" and len(z["joint_names"]) == 6
     assert np.all(np.diff(t) > 0)
     assert z["T_base_part"].shape == (4, 4) and abs(z["T_base_part"][0, 3] - 0.45) < 1e-12  # metres
-    assert np.all(flow[w < 0] == 0) and np.all(flow >= 0)
+    assert np.all(flow[w == -1] == 0) and np.all(flow >= 0)
+    assert np.all(w >= -2)
     assert (w >= 0).sum() == len(wp["position"])  # every waypoint appears once
     assert set(w[w >= 0]) == set(range(len(wp["position"])))
     # joints move continuously (no branch flip) and the nozzle tip hits the waypoints
@@ -67,6 +68,32 @@ def test_trajectory_file_contents(cylinder_run):
     # retract at each run end, prime before each run: the extruder axis returns to the integral of the flow
     assert np.sum(z["retract"]) == pytest.approx(0.0)
     assert z["e"][-1] == pytest.approx(m["rows_volume_mm3"], rel=1e-9)
+
+
+def test_fast_reorientation_gets_extra_knots(tmp_path):
+    """The tool swinging +-20 degrees (up to 6 degrees per mm): knots are inserted so that the joint spline keeps
+    the tip at constant speed (without them the speed ripples by ~10 %)."""
+    from inf3dp_ros.robot.synthetic import _frames_tilted
+
+    n = 60
+    x = np.linspace(-15, 15, n)
+    pos = np.stack([x, np.zeros(n), np.full(n, 5.0)], 1)
+    ang = np.radians(20.0) * np.sin(np.linspace(0, 3 * np.pi, n))
+    d = np.stack([np.sin(ang), np.zeros(n), np.cos(ang)], 1)
+    from inf3dp_ros.robot.synthetic import _waypoints
+
+    wp = _waypoints(pos, d, np.tile([1.0, 0, 0], (n, 1)), np.zeros(n, bool), np.zeros(n, int), np.zeros(n, int),
+                    1.0, 0.5)
+    plan = write_plan(tmp_path / "p", wp, xaxis="fixed")
+    del _frames_tilted
+    m0 = run_trajectory(plan, TrajectoryConfig(speed_mm_s=5.0, pictures=False, max_knot_rotation_deg=0.0))
+    assert m0["inserted_knots"] == 0 and m0["nozzle_speed_dev_vs_run_max"] > 0.04
+    m = run_trajectory(plan, TrajectoryConfig(speed_mm_s=5.0, pictures=False))
+    assert m["inserted_knots"] > 0 and m["reachable_fraction"] == 1.0
+    assert m["nozzle_speed_dev_max_unslowed_runs"] is None or m["nozzle_speed_dev_max_unslowed_runs"] < 0.02
+    assert m["nozzle_speed_dev_vs_run_max"] < 0.02
+    z = np.load(plan.path("trajectory.npz"))
+    assert ((z["waypoint"] == -2) & (z["flow"] > 0)).any()
 
 
 def test_missing_inputs_are_reported(tmp_path):

@@ -71,6 +71,12 @@ class TrajectoryConfig:
     """Long travel moves pass this high above the material printed so far (mm)."""
     travel_step_mm: float = 2.0
     """Knot spacing on travel moves (mm)."""
+    max_knot_rotation_deg: float = 1.0
+    """Largest tool rotation between two joint-spline knots of an extrusion run: where the orientation turns
+    faster, knots are inserted (position interpolated, orientation slerped, IK of the same branch) and become
+    extruding rows with ``waypoint = -2``, so the joint interpolation keeps the tip on the straight segment."""
+    max_knot_step_mm: float = 0.25
+    """Where the tool turns between two waypoints (> 0.2 degrees), knots are also kept this close (mm)."""
     max_gap_mm: float = 3.0
     """Consecutive waypoints farther apart than this are joined by a travel move even without a flag."""
     retract_mm3: float = 4.0
@@ -324,30 +330,33 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     extrude_time = travel_time = 0.0
     vol_path = 0.0
     vol_dense = 0.0
+    n_inserted = 0
     progress.stage("timing", len(starts))
     Mm = mount_m()
     T_pb = np.linalg.inv(T_bp)
     for r, (a, b) in enumerate(zip(starts, ends)):
         idx = np.arange(a, b + 1)
-        pos = path.position[idx]
+        pos, q_run, wh, wpi = _densify(spec, branch, path.position[idx], path.quat[idx], q_all[idx],
+                                       path.width[idx] * path.height[idx], path.wp_index[idx], T_bp,
+                                       np.radians(cfg.max_knot_rotation_deg), cfg.max_knot_step_mm)
+        n_inserted += int((wpi == -2).sum())
         seg_len = np.r_[0.0, np.linalg.norm(np.diff(pos, axis=0), axis=1)]
         s = np.cumsum(seg_len)
         keep = np.r_[True, seg_len[1:] > 1e-6]
-        st = time_segment(s[keep], q_all[idx][keep], cfg.speed_mm_s, cfg.path_accel_mm_s2, cfg.path_jerk_mm_s3,
+        st = time_segment(s[keep], q_run[keep], cfg.speed_mm_s, cfg.path_accel_mm_s2, cfg.path_jerk_mm_s3,
                           lim, cfg.limit_mode)
         t_k = np.interp(s, s[keep], st.t) if keep.sum() > 1 else np.zeros(len(s))
         sd_k = np.interp(s, s[keep], st.sd) if keep.sum() > 1 else np.zeros(len(s))
         qd_k = st.qd[np.cumsum(keep) - 1]
         qdd_k = st.qdd[np.cumsum(keep) - 1]
-        wh = path.width[idx] * path.height[idx]
-        retract = np.zeros(len(idx))
+        retract = np.zeros(len(pos))
         retract[0] += cfg.retract_mm3  # prime before extruding
         retract[-1] -= cfg.retract_mm3  # retract at the end of the run
         first = 0 if (r == 0) else 1  # the first row of a run equals the last travel row: keep the run's
         if r > 0:
             _pop_last(rows)  # the travel's last row is this run's first row (same state): the run's row wins
-        for k, v in (("t", tcur + t_k), ("q", q_all[idx]), ("qd", qd_k), ("qdd", qdd_k), ("flow", wh * sd_k),
-                     ("waypoint", path.wp_index[idx]), ("sd", sd_k), ("retract", retract)):
+        for k, v in (("t", tcur + t_k), ("q", q_run), ("qd", qd_k), ("qdd", qdd_k), ("flow", wh * sd_k),
+                     ("waypoint", wpi), ("sd", sd_k), ("retract", retract)):
             rows[k].append(v)
         del first
         for k in peak:
@@ -356,7 +365,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             # actual nozzle speed from FK along the timed spline, outside the ramps
             from scipy.interpolate import CubicSpline, make_interp_spline
 
-            ss, qq = s[keep], q_all[idx][keep]
+            ss, qq = s[keep], q_run[keep]
             sp = CubicSpline(ss, qq, axis=0, bc_type="natural") if len(ss) >= 4 else make_interp_spline(
                 ss, qq, k=min(len(ss) - 1, 3), axis=0)
             step = max(1, len(st.dense_t) // 20000)
@@ -426,7 +435,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     # ---- extrusion ---------------------------------------------------------------------------
     t = out["t"]
     flow = out["flow"]
-    ext = out["waypoint"] >= 0
+    ext = out["waypoint"] != -1
     dt = np.diff(t)
     both = ext[1:] & ext[:-1] & (dt > 0)
     # only integrate within runs (between two rows of the same run; a travel row sits between runs)
@@ -455,6 +464,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "waypoints": n,
         "extrusion_runs": int(len(starts)),
         "rows": int(len(t)),
+        "inserted_knots": n_inserted,
         "placement": asdict(P),
         "placement_default_ok": bool(sel["default_ok"]),
         "placements_tried": int(sel["tried"]),
@@ -527,6 +537,51 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     plan.record_stage("trajectory", config=cfg_d, metrics=metrics, timings=timings, files=files)
     progress.close_stage()
     return metrics
+
+
+def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0.0, min_angle=np.radians(0.2)):
+    """Insert knots where the tool turns more than ``max_angle`` between consecutive waypoints; where it turns
+    at all (more than ``min_angle``), also keep the knots at most ``max_step_mm`` apart."""
+    n = len(pos)
+    if n < 2 or max_angle <= 0:
+        return pos, q, wh, wpi
+    dots = np.abs(np.sum(quat[1:] * quat[:-1], axis=1)).clip(0.0, 1.0)
+    ang = 2 * np.arccos(dots)
+    nsub = np.maximum(1, np.ceil(ang / max_angle).astype(int))
+    if max_step_mm > 0:
+        L = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+        turning = ang > min_angle
+        nsub = np.where(turning, np.maximum(nsub, np.ceil(L / max_step_mm).astype(int)), nsub)
+    if nsub.max() <= 1:
+        return pos, q, wh, wpi
+    P, Qt, WH, WI, orig = [pos[:1]], [quat[:1]], [wh[:1]], [wpi[:1]], [0]
+    for i in range(n - 1):
+        m = nsub[i]
+        if m > 1:
+            u = np.arange(1, m) / m
+            P.append(pos[i][None] + u[:, None] * (pos[i + 1] - pos[i])[None])
+            Qt.append(_slerp(quat[i], quat[i + 1], u))
+            WH.append(wh[i] + u * (wh[i + 1] - wh[i]))
+            WI.append(np.full(m - 1, -2, dtype=wpi.dtype))
+        P.append(pos[i + 1][None])
+        Qt.append(quat[i + 1][None])
+        WH.append(wh[i + 1:i + 2])
+        WI.append(wpi[i + 1:i + 2])
+    P, Qt, WH, WI = np.concatenate(P), np.concatenate(Qt), np.concatenate(WH), np.concatenate(WI)
+    ins = WI == -2
+    Tf = flange_targets(P[ins], Qt[ins], T_bp)
+    Qc, V = ik_closed_form(spec, Tf)
+    if not V[:, branch].all():
+        return pos, q, wh, wpi  # cannot densify with this branch: keep the waypoints only
+    qa = np.empty((len(P), 6))
+    qa[~ins] = q
+    qa[ins] = Qc[:, branch]
+    for j in (0, 1, 3, 5):  # continuous with the (already unwrapped) waypoint solutions
+        qa[:, j] = np.unwrap(qa[:, j])
+        qa[:, j] += np.round((q[0, j] - qa[0, j]) / (2 * np.pi)) * 2 * np.pi
+    if np.abs(qa[~ins] - q).max() > 1e-6:
+        return pos, q, wh, wpi
+    return P, qa, WH, WI
 
 
 def _pop_last(rows: dict) -> None:
