@@ -25,6 +25,15 @@ from pathlib import Path
 HELP = "run the whole suite (planner, trajectory, mock hardware, recorder) on the bundled example"
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = REPO / "examples" / "models" / "cheburashka.obj"
+# The CPU preset with fewer optimisation steps and smaller batches: measured on the shared 2-core machine,
+# 800 SDF steps at half batch took 16 min (load ~10), so the demo trains much less than the preset.
+DEMO_FIELDS_OPTIONS = {
+    "preset": "cpu",
+    "sdf": {"steps": 250, "surface_batch": 2000, "space_batch": 2000, "pool_surface": 60000, "pool_space": 60000},
+    "guidance": {"height_steps": 50, "warmup_steps": 60, "stage1_steps": 60, "stage2_steps": 80, "batch": 1500,
+                 "surface_points": 8000, "interior_points": 8000},
+    "infill": {"steps": 60, "batch": 1500, "interior_points": 8000},
+}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -33,8 +42,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--up", default="y", help="model axis that points up (default y, as for the bundled OBJs)")
     p.add_argument("--height", type=float, default=50.0, help="part height in mm (default 50)")
     p.add_argument("--speed", type=float, default=4.0,
-                   help="simulated seconds per wall second of the mock hardware (default 4; at most 20)")
-    p.add_argument("--fields-options", default='{"preset": "cpu"}', help="JSON options for ~/train_fields")
+                   help="simulated seconds per wall second of the mock hardware (default 4; at most 10, the fastest the recorder was measured to keep up with)")
+    p.add_argument("--fields-options", default=json.dumps(DEMO_FIELDS_OPTIONS),
+                   help="JSON options for ~/train_fields (default: the CPU preset, shortened so that the demo "
+                        "fits in 10 minutes on 2 cores; pass '{\"preset\": \"cpu\"}' for the full CPU preset)")
     p.add_argument("--toolpath-options", default="{}", help="JSON options for ~/generate_waypoints")
     p.add_argument("--motion-options", default="{}", help="JSON options for ~/plan_motion")
     p.add_argument("--trajectory-options", default="{}", help="JSON options for ~/compute_trajectory")
@@ -96,8 +107,8 @@ def run(args) -> int:
     model = Path(args.model).resolve()
     if args.from_plan is None and not model.is_file():
         raise InputError(f"{model}: no such model file")
-    if not (0 < args.speed <= 20):
-        raise InputError("--speed must be in (0, 20]: beyond that the 500 Hz stream is not verified to be recorded")
+    if not (0 < args.speed <= 10):
+        raise InputError("--speed must be in (0, 10]: beyond that the recorder was measured to lose /joint_states messages")
     if not args.height > 0:
         raise InputError("--height must be positive (mm)")
     demo = Demo(args)

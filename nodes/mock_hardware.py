@@ -32,7 +32,7 @@ from inf3dp_ros.ros_io.topics import (CONTROL_RATE_HZ, EXECUTION_TOPIC, EXTRUSIO
                                       JOINT_NAMES, JOINT_TRAJECTORY_TOPIC, SUITE_TOPICS)
 
 HOME_Q = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
-MAX_SPEED = 20.0
+MAX_SPEED = 10.0
 
 
 @dataclass
@@ -72,6 +72,13 @@ class MockController:
         self.filament_fed = 0.0
         self.volume = 0.0
         self.lock = threading.Lock()
+        from collections import OrderedDict
+
+        self.accepted: OrderedDict[int, bool] = OrderedDict()
+        self.last_key = 0
+        self.exec_key = 0
+        self.duplicates = 0
+        self.more_expected = False  # the last executed chunk says more chunks follow
 
     # -- commands ---------------------------------------------------------------------------------
     def add_extrusion(self, msg) -> None:
@@ -91,6 +98,9 @@ class MockController:
             if len(msg.points) == 0:
                 self._stop("stopped by an empty JointTrajectory")
                 return ""
+            if self.is_duplicate(msg):
+                self.duplicates += 1
+                return ""
             names = list(msg.joint_names)
             if sorted(names) != sorted(JOINT_NAMES):
                 return self._refuse(f"joint_names {names} are not the UR5e joints {list(JOINT_NAMES)}")
@@ -101,29 +111,46 @@ class MockController:
                 return self._refuse("a point has fewer positions than joint_names")
             tfs = np.array([p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in msg.points])
             dts = np.diff(np.r_[0.0, tfs])
-            appending = self.state in ("executing", "paused") and bool(self.queue)
-            prev = self.queue[-1].q[-1] if appending else self.q
+            appending = self.state in ("executing", "paused") and (bool(self.queue) or self.more_expected)
+            prev = self.queue[-1].q[-1] if self.queue else self.q
             why = check_points(prev, q, dts, self.limits)
             if why:
                 return self._refuse(why)
             key = ns_from_stamp(msg.header.stamp)
             ext = self.extrusions.get(key)
-            start = self.queue[-1].t[-1] if appending else self.tau
+            start = self.queue[-1].t[-1] if self.queue else self.tau
             if not appending:
                 if self.state == "fault":
                     self.message = ""
                 self.state = "executing"
-                if ext is None or ext.chunk_index == 0 or ext.trajectory_id != self.traj_id:
-                    self.chunks_received = self.chunks_done = 0
-                    self.total_time = self.done_time = 0.0
-            if ext is not None and ext.trajectory_id != self.traj_id:
-                self.traj_id, self.chunk_count = ext.trajectory_id, int(ext.chunk_count)
                 self.chunks_received = self.chunks_done = 0
                 self.total_time = self.done_time = 0.0
+                self.traj_id, self.chunk_count = "", 0
+            if ext is not None:
+                self._adopt(ext)
             self.queue.append(_Chunk(key, start + tfs, q, 0, ext, start))
+            self._remember(key)
             self.chunks_received += 1
             self.total_time += float(tfs[-1])
             return ""
+
+    def is_duplicate(self, msg) -> bool:
+        """A chunk already accepted (same header stamp): streams may resend chunks until acknowledged."""
+        from nodes.common import ns_from_stamp
+
+        k = ns_from_stamp(msg.header.stamp)
+        return k != 0 and k in self.accepted
+
+    def _remember(self, key: int) -> None:
+        self.accepted[key] = True
+        self.last_key = key
+        while len(self.accepted) > 20000:
+            self.accepted.popitem(last=False)
+
+    def _adopt(self, ext) -> None:
+        if ext.trajectory_id != self.traj_id:
+            self.traj_id = ext.trajectory_id
+        self.chunk_count = int(ext.chunk_count)
 
     def _refuse(self, why: str) -> str:
         self.refused += 1
@@ -132,6 +159,7 @@ class MockController:
 
     def _stop(self, why: str, fault: bool = False) -> None:
         self.queue.clear()
+        self.more_expected = False
         self.qd[:] = 0.0
         self.flow = self.feed = 0.0
         self.extruding = False
@@ -166,11 +194,11 @@ class MockController:
             if self.state != "executing":
                 return
             if not self.queue:
-                if self.chunk_count and self.chunks_done >= self.chunk_count:
+                if self.more_expected:
+                    self.underruns += 1
+                else:
                     self.state = "idle"
                     self.message = ""
-                else:
-                    self.underruns += 1
                 self.qd[:] = 0.0
                 self.flow = self.feed = 0.0
                 self.extruding = False
@@ -180,8 +208,11 @@ class MockController:
             q_prev = self.q.copy()
             while c is not None and c.i < len(c.t) and c.t[c.i] <= self.tau + 1e-9:
                 self.q = c.q[c.i]
+                self.exec_key = c.key
                 if c.ext is None:
                     c.ext = self.extrusions.get(c.key)
+                    if c.ext is not None:
+                        self._adopt(c.ext)
                 ext = c.ext
                 if ext is not None and c.i < len(ext.flow):
                     self.flow = float(ext.flow[c.i])
@@ -195,13 +226,12 @@ class MockController:
                     self.queue.popleft()
                     self.chunks_done += 1
                     self.done_time += float(c.t[-1] - c.t0)
-                    if c.ext is not None and c.ext.chunk_index + 1 >= c.ext.chunk_count:
-                        self.chunk_count = int(c.ext.chunk_count)
+                    self.more_expected = c.ext is not None and c.ext.chunk_index + 1 < c.ext.chunk_count
                     c = self.queue[0] if self.queue else None
             self.qd = (self.q - q_prev) / self.dt
             self.filament_fed += self.feed * self.dt
             self.volume += self.flow * self.dt
-            if not self.queue and self.chunk_count and self.chunks_done >= self.chunk_count:
+            if not self.queue and not self.more_expected:
                 self.state = "idle"
                 self.flow = self.feed = 0.0
                 self.extruding = False
@@ -329,6 +359,8 @@ def run_node(args, ros: list[str]) -> int:
                 e.state, e.trajectory_id = ctl.state, ctl.traj_id
                 e.chunks_received, e.chunks_done, e.chunk_count = ctl.chunks_received, ctl.chunks_done, ctl.chunk_count
                 e.underruns, e.refused_chunks, e.message = ctl.underruns, ctl.refused, ctl.message
+                e.last_chunk_stamp = stamp_from_ns(ctl.last_key)
+                e.executing_chunk_stamp = stamp_from_ns(ctl.exec_key)
             e.progress = ctl.progress
             e.sim_time = (sim_ns - stats["sim0_ns"]) * 1e-9
             e.speed = float(args.speed)

@@ -105,6 +105,10 @@ def run_node(args, ros: list[str]) -> int:
     check_ros_env()
     rclpy.init(args=["--ros-args", *ros[1:]] if ros else None, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("recorder", namespace="/inf3dp")
+    # The subscriptions live on a second node that no executor spins: a drain thread takes every queued
+    # message of every subscription in turn (far less overhead per message than an executor wake-up each).
+    sub_node = rclpy.create_node("recorder_subscriptions", namespace="/inf3dp")
+    polled: list = []
     log = node.get_logger()
     out = Path(args.out)
     writer = BagWriter(out, chunk_size=args.chunk_size, compression=args.compression,
@@ -112,6 +116,7 @@ def run_node(args, ros: list[str]) -> int:
     gaps = {"/joint_states": StampGaps()}
     subs = {}
     lock = threading.Lock()
+    stop = threading.Event()
 
     def subscribe(topic: str, type_name: str, qos: QosSpec) -> None:
         if topic in subs:
@@ -137,7 +142,31 @@ def run_node(args, ros: list[str]) -> int:
         # Subscribe reliable with a deep queue so that the recorder never drops what it can keep up with;
         # transient-local topics are subscribed transient-local to receive the latched sample.
         sub_qos = QosSpec(reliability=qos.reliability, durability=qos.durability, depth=max(qos.depth, 1000))
-        subs[topic] = node.create_subscription(cls, topic, cb, qos_profile(sub_qos), raw=True)
+        sub = sub_node.create_subscription(cls, topic, lambda *a: None, qos_profile(sub_qos), raw=True)
+        subs[topic] = sub
+        polled.append((sub, cb))
+
+    def drain_once() -> int:
+        n = 0
+        for sub, cb in list(polled):
+            while True:
+                with sub.handle:
+                    r = sub.handle.take_message(sub.msg_type, True)
+                if r is None:
+                    break
+                data, info = r
+                cb(data, info)
+                n += 1
+        return n
+
+    def drain_loop() -> None:
+        while not stop.is_set():
+            try:
+                if drain_once() == 0:
+                    time.sleep(0.001)
+            except Exception as e:  # never lose the file because of one message
+                log.error(f"recorder: {type(e).__name__}: {e}")
+                time.sleep(0.01)
 
     wanted = args.topics or list(SUITE_TOPICS)
     for t in wanted:
@@ -161,20 +190,24 @@ def run_node(args, ros: list[str]) -> int:
         discover()
 
     node.create_timer(0.2, tick)
-    stop = threading.Event()
     install_shutdown_signals(stop.set)
+    drainer = threading.Thread(target=drain_loop, name="drain", daemon=True)
+    drainer.start()
     log.info(f"recording {len([s for s in subs.values() if s])} topics to {out}")
-    ex = SingleThreadedExecutor()
+    ex = SingleThreadedExecutor()  # rclpy 7.1.6's EventsExecutor fails with raw subscriptions here
     ex.add_node(node)
     t0 = time.monotonic()
     try:
         while not stop.is_set() and rclpy.ok():
             ex.spin_once(timeout_sec=0.1)
     finally:
-        # drain what is already queued, then finalise
+        # take what is already queued, then finalise
+        stop.set()
+        drainer.join(timeout=2.0)
         end = time.monotonic() + 0.3
-        while time.monotonic() < end and rclpy.ok():
-            ex.spin_once(timeout_sec=0.02)
+        while time.monotonic() < end:
+            if drain_once() == 0:
+                time.sleep(0.01)
         with lock:
             writer.close()
         wall = time.monotonic() - t0
@@ -189,6 +222,7 @@ def run_node(args, ros: list[str]) -> int:
         if args.stats:
             Path(args.stats).write_text(json.dumps(stats, indent=2))
         log.info(f"closed {out}: {sum(stats['topics'].values())} messages")
+        sub_node.destroy_node()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -155,67 +155,90 @@ def run_node(args, ros) -> int:
             time.sleep(0.05)
         if pub_jt.get_subscription_count() < want:
             log.warning(f"streaming with {pub_jt.get_subscription_count()} subscriber(s) matched, wanted {want}")
+        def idx_of(t) -> int | None:
+            k = int(t.sec) * 1_000_000_000 + int(t.nanosec)
+            return (k - base_ns) // 1000 if base_ns <= k < base_ns + n * 1000 else None
+
+        def publish(c) -> None:
+            stamp = stamp_from_ns(base_ns + c.index * 1000)
+            e = ExtrusionTrajectory()
+            e.header.stamp = stamp
+            e.header.frame_id = "base_link"
+            e.trajectory_id, e.chunk_index, e.chunk_count = traj_id, c.index, c.count
+            e.time_from_start = [Duration(sec=int(t), nanosec=int(round((t - int(t)) * 1e9))) for t in c.tfs]
+            e.flow = c.flow.tolist()
+            e.feed_rate = c.feed_rate.tolist()
+            e.extruding = [bool(v) for v in c.extruding]
+            pub_ext.publish(e)
+            jt = JointTrajectory()
+            jt.header.stamp = stamp
+            jt.joint_names = list(JOINT_NAMES)
+            pts = []
+            for i in range(len(c.tfs)):
+                p = JointTrajectoryPoint()
+                p.positions = c.q[i].tolist()
+                p.velocities = c.qd[i].tolist()
+                p.time_from_start = e.time_from_start[i]
+                pts.append(p)
+            jt.points = pts
+            pub_jt.publish(jt)
+
+        # At-least-once streaming: chunks the controller has not acknowledged (~/execution last_chunk_stamp)
+        # within 2 s are sent again (the controller ignores chunks it already has, by header stamp).
+        sent = acked = 0
+        done_idx = 0
+        last_ack = time.monotonic()
+        resends = 0
+        refused0 = None
         try:
-            for c in chunks:
-                # flow control: stay `look` chunks ahead of the controller
-                while not stream["cancel"].is_set():
-                    ex = feedback["exec"]
-                    fresh = ex is not None and time.monotonic() - feedback["exec_t"] < 2.0
-                    had_feedback = had_feedback or fresh
-                    if had_feedback and not fresh:
-                        raise RuntimeError("lost the controller's feedback (~/execution) for 2 s: stopped streaming")
-                    if fresh and ex.state == "fault":
-                        raise RuntimeError(f"controller fault: {ex.message}")
-                    if fresh and ex.trajectory_id == traj_id:
-                        if c.index - int(ex.chunks_done) <= look:
-                            break
-                    elif fresh and c.index <= look:
-                        break
-                    elif not fresh and sim_sent - (time.monotonic() - t_start) <= look * c.duration:
-                        break
-                    time.sleep(0.01)
-                if stream["cancel"].is_set():
-                    pub_jt.publish(JointTrajectory())  # empty trajectory: stop
-                    stream["state"], stream["message"] = "cancelled", "streaming cancelled"
-                    return
-                stamp = stamp_from_ns(base_ns + c.index * 1000)
-                e = ExtrusionTrajectory()
-                e.header.stamp = stamp
-                e.header.frame_id = "base_link"
-                e.trajectory_id, e.chunk_index, e.chunk_count = traj_id, c.index, c.count
-                e.time_from_start = [Duration(sec=int(t), nanosec=int(round((t - int(t)) * 1e9))) for t in c.tfs]
-                e.flow = c.flow.tolist()
-                e.feed_rate = c.feed_rate.tolist()
-                e.extruding = [bool(v) for v in c.extruding]
-                pub_ext.publish(e)
-                jt = JointTrajectory()
-                jt.header.stamp = stamp
-                jt.joint_names = list(JOINT_NAMES)
-                pts = []
-                for i in range(len(c.tfs)):
-                    p = JointTrajectoryPoint()
-                    p.positions = c.q[i].tolist()
-                    p.velocities = c.qd[i].tolist()
-                    p.time_from_start = e.time_from_start[i]
-                    pts.append(p)
-                jt.points = pts
-                pub_jt.publish(jt)
-                sim_sent += c.duration
-                progress.update(1, chunk=c.index)
-            # wait for the controller to finish
             while not stream["cancel"].is_set():
+                now = time.monotonic()
                 ex = feedback["exec"]
-                fresh = ex is not None and time.monotonic() - feedback["exec_t"] < 2.0
+                fresh = ex is not None and now - feedback["exec_t"] < 2.0
+                had_feedback = had_feedback or fresh
                 if had_feedback and not fresh:
-                    raise RuntimeError("lost the controller's feedback (~/execution) for 2 s before the end")
-                if not fresh and time.monotonic() - t_start > sim_sent + 2.0:
-                    break
-                if fresh and ex.trajectory_id == traj_id and ex.chunks_done >= n:
-                    break
-                if fresh and ex.state == "fault":
-                    raise RuntimeError(f"controller fault: {ex.message}")
-                time.sleep(0.05)
-            stream["state"], stream["message"] = "succeeded", f"trajectory {traj_id} executed ({n} chunks)"
+                    raise RuntimeError("lost the controller's feedback (~/execution) for 2 s: stopped streaming")
+                if fresh:
+                    if refused0 is None:
+                        refused0 = int(ex.refused_chunks)
+                    if int(ex.refused_chunks) > refused0:
+                        raise RuntimeError(f"controller fault: {ex.message}")
+                    a = idx_of(ex.last_chunk_stamp)
+                    if a is not None and a + 1 > acked:
+                        acked, last_ack = a + 1, now
+                        progress.update(0, acknowledged=acked)
+                    d = idx_of(ex.executing_chunk_stamp)
+                    if d is not None:
+                        done_idx = d
+                    if sent == n and acked == n and d == n - 1 and ex.state == "idle":
+                        break
+                    while sent < n and sent - done_idx <= look:
+                        publish(chunks[sent])
+                        sent += 1
+                        progress.update(1, chunk=sent - 1)
+                    if acked < sent and now - last_ack > 2.0:
+                        resends += 1
+                        if resends > 15:
+                            raise RuntimeError(f"the controller does not acknowledge chunk {acked} "
+                                               f"(is it subscribed to {JOINT_TRAJECTORY_TOPIC}?)")
+                        for c in chunks[acked:sent]:
+                            publish(c)
+                        last_ack = now
+                elif not had_feedback:  # a controller without ~/execution: pace on the wall clock
+                    while sent < n and sim_sent - (now - t_start) <= look * chunks[sent].duration:
+                        publish(chunks[sent])
+                        sim_sent += chunks[sent].duration
+                        sent += 1
+                        progress.update(1, chunk=sent - 1)
+                    if sent == n and now - t_start > sim_sent + 2.0:
+                        break
+                time.sleep(0.01)
+            if stream["cancel"].is_set():
+                pub_jt.publish(JointTrajectory())  # empty trajectory: stop
+                stream["state"], stream["message"] = "cancelled", "streaming cancelled; controller stopped"
+                return
+            stream["state"], stream["message"] = "succeeded", (
+                f"trajectory {traj_id} executed ({n} chunks, {resends} resends)")
         except Exception as exc:
             stream["state"], stream["message"] = "failed", str(exc)
             log.error(f"streaming {traj_id} stopped: {exc}")

@@ -118,6 +118,7 @@ def _check_recording(path: Path, tid: str, chunk_count: int) -> None:
     counts: dict[str, int] = {}
     js_stamps = []
     ext_ids = set()
+    jt_stamps = set()
     with AnyReader([path]) as reader:
         types = {c.topic: c.msgtype for c in reader.connections}
         assert types["/joint_states"] == "sensor_msgs/msg/JointState"
@@ -128,9 +129,15 @@ def _check_recording(path: Path, tid: str, chunk_count: int) -> None:
             if conn.topic == "/joint_states":
                 m = reader.deserialize(raw, conn.msgtype)
                 js_stamps.append(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)
+            elif conn.topic == "/scaled_joint_trajectory_controller/joint_trajectory":
+                m = reader.deserialize(raw, conn.msgtype)
+                jt_stamps.add((m.header.stamp.sec, m.header.stamp.nanosec))
+                assert len(m.points) > 0 and list(m.joint_names)[0] == "shoulder_pan_joint"
             elif conn.topic == "/inf3dp/extruder/trajectory":
                 ext_ids.add(reader.deserialize(raw, conn.msgtype).trajectory_id)
-    assert counts["/scaled_joint_trajectory_controller/joint_trajectory"] == chunk_count
+    # every chunk recorded (a chunk resent because its acknowledgement was late may appear twice)
+    assert len(jt_stamps) == chunk_count
+    assert counts["/scaled_joint_trajectory_controller/joint_trajectory"] >= chunk_count
     assert tid in ext_ids
     assert counts.get("/robot_description", 0) == 1
     s = np.array(js_stamps)
@@ -213,7 +220,8 @@ def test_mock_hardware_refuses_invalid_commands(suite):
 
     def send(points):
         jt = JointTrajectory()
-        jt.header.stamp.sec = int(time.time())
+        ns = time.time_ns()  # a fresh stamp per chunk (the controller ignores chunks it already accepted)
+        jt.header.stamp.sec, jt.header.stamp.nanosec = ns // 10**9, ns % 10**9
         jt.joint_names = list(JOINT_NAMES)
         for i, q in enumerate(points):
             p = JointTrajectoryPoint()

@@ -222,6 +222,7 @@ def test_mock_controller_state_machine():
     ctl.add_extrusion(e1)
     ctl.add_extrusion(e2)
     assert ctl.add_chunk(j1) == "" and ctl.add_chunk(j2) == ""
+    assert ctl.add_chunk(j1) == "" and ctl.duplicates == 1 and ctl.chunks_received == 2  # a resend is ignored
     assert ctl.state == "executing" and ctl.traj_id == "t1"
     for _ in range(5):
         ctl.step()

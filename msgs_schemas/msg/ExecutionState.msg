@@ -1,10 +1,12 @@
-# State of the mock controller, published on /inf3dp/mock_hardware/execution at 50 Hz (simulated clock).
+# State of the mock controller, published on /inf3dp/mock_hardware/execution at 50 Hz of simulated time.
 std_msgs/Header header          # stamp on the simulated clock
 string state                    # "idle", "executing", "paused", "stopped" or "fault"
 string trajectory_id            # trajectory being executed ("" if none)
 uint32 chunks_received          # chunks of that trajectory accepted so far
 uint32 chunks_done              # chunks fully executed
 uint32 chunk_count              # chunks the trajectory has in total (0 if unknown)
+builtin_interfaces/Time last_chunk_stamp       # header stamp of the most recently accepted chunk (acknowledgement)
+builtin_interfaces/Time executing_chunk_stamp  # header stamp of the chunk executing now (or executed last)
 float64 progress                # executed fraction of the received trajectory time [0, 1]
 float64 sim_time                # simulated time since start-up (s)
 float64 speed                   # simulated seconds per wall-clock second
