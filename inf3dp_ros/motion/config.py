@@ -30,8 +30,9 @@ class MotionConfig:
     """Waypoints of one layer closer than this are one region (None: from spacing and width)."""
     seq_width: int = 128
     """Hidden width of the partition MLP (x, g) -> l (paper: 256; 128 classifies as well here, 4x cheaper)."""
-    seq_steps: int = 300
-    """Adam steps of the partition MLP (lr seq_lr, cross-entropy)."""
+    seq_steps: int = 1500
+    """Most Adam steps of the partition MLP (lr seq_lr, cross-entropy); stops early once a probe set of
+    waypoints is classified to 99.95 %."""
     seq_lr: float = 1e-3
     """Learning rate of the partition MLP."""
 
@@ -42,7 +43,7 @@ class MotionConfig:
     """Linear layers of the quaternion SIREN (reference: 5)."""
     q_omega0: float = 8.0
     """First-layer frequency of the quaternion SIREN (reference: 30; lower gives a smoother frame)."""
-    q_lr: float = 2e-4
+    q_lr: float = 5e-4
     """Adam learning rate of the quaternion field."""
     warmup_steps: int = 200
     """Warm-up steps aligning R(q)·z with grad g (and R(q)·x with world x made orthogonal)."""
@@ -61,7 +62,7 @@ class MotionConfig:
     batch_pairs: int = 2048
     """(waypoint, head cluster) pairs near printed material per step for the collision term."""
     w_coll: float = 1.0
-    """Weight of the collision term: mean penetration depth (mm) of the sampled head points."""
+    """Weight of the collision term: mean penetration depth (mm) of the penetrating sampled head points."""
     w_sf: float = 1.0
     """Weight of the support-free term sigmoid(k_SF (|LPD·n| - sin alpha)) over shell waypoints."""
     sf_angle_deg: float = 40.0

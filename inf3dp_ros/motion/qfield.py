@@ -3,9 +3,9 @@
 Losses (paper §4.4, each returned as a named weighted term):
 
 * warm-up: 1 - cos(R(q)·z, grad g) + 0.5 (1 - cos(R(q)·x, x_ref)), x_ref = world x made orthogonal;
-* collision: mean over sampled head points (of clusters near printed material) of the penetration
-  max(0, -phi_T(p, x)) in mm -- a mean, so its scale does not depend on batch or head sample counts;
-  half the sampled clusters are ones that collided at the last exact check;
+* collision: mean penetration depth max(0, -phi_T(p, x)) in mm of the penetrating head points among the
+  sampled (waypoint, cluster) pairs near printed material or the platform -- a mean, so its scale does not
+  depend on batch or head sample counts; half the sampled pairs collided at the last exact check;
 * support-free: mean over shell waypoints of sigmoid(k_SF (|R(q)·z · n| - sin alpha)), n = grad phi;
 * smoothness: mean |d(R(q)·z)/dx|_F^2 and mean |d(R(q)·x)/dx|_F^2, separately, by autograd w.r.t. x.
 """
@@ -122,7 +122,9 @@ class MotionTrainer:
         X = torch.einsum("mij,mpj->mpi", R, self.hpts[ci]) + self.P[wi][:, None]
         phiT = tv_sdf(X, self.lp[wi][:, None], self.gp[wi][:, None], self.grid, self.seq)
         pen = torch.relu(-phiT) * self.hvalid[ci]
-        return pen.sum() / self.hvalid[ci].sum().clamp_min(1)
+        # mean depth of the penetrating points: independent of batch size and head sampling density,
+        # and it does not fade as fewer points penetrate
+        return pen.sum() / (pen > 0).sum().clamp_min(1)
 
     def train_steps(self, steps: int, progress=None) -> dict:
         cfg = self.cfg

@@ -71,7 +71,7 @@ def tv_sdf(x: torch.Tensor, lp: torch.Tensor, gp: torch.Tensor, grid: FieldGrid,
 @dataclass
 class CheckResult:
     collides: np.ndarray  # (N,) bool
-    n_points: np.ndarray  # (N,) colliding head points per waypoint
+    n_points: np.ndarray  # (N,) colliding head points per waypoint (whole sunk clusters where one is below z = 0)
     platform: np.ndarray  # (N,) some point below the platform
     foreign_above: np.ndarray  # (N,) hits material of an earlier region lying above the waypoint's layer
     near_wp: np.ndarray  # (K,) waypoint of each near (not culled) head cluster
@@ -112,6 +112,18 @@ def exact_check(P: torch.Tensor, Q: torch.Tensor, Tp: torch.Tensor, lp: torch.Te
             mat_near = (off2 < radius[None] ** 2) & (seq.min_T_near(C) < Tp[s:e, None])
             plat_near = C[..., 2] - radius[None] < 0
             near = mat_near | plat_near
+            # a cluster wholly below the platform decides its waypoint: the rest need no point checks
+            sunk = (C[..., 2] + radius[None] < 0)
+            w_sunk = sunk.any(1)
+            if w_sunk.any():
+                collides[s:e] |= w_sunk.numpy()
+                plat[s:e] |= w_sunk.numpy()
+                npts[s:e] += (sunk.float() @ valid.sum(1).float()).long().numpy()
+                ws, cs = torch.nonzero(near & w_sunk[:, None], as_tuple=True)
+                near_w.append((ws + s).numpy())
+                near_c.append(cs.numpy())
+                near_col.append(sunk[ws, cs].numpy())
+                near = near & ~w_sunk[:, None]
             wi, ci = torch.nonzero(near, as_tuple=True)
             if len(wi) == 0:
                 continue
