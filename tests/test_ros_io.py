@@ -244,3 +244,28 @@ def test_mock_controller_state_machine():
     assert "joint_names" in ctl.add_chunk(j4) and ctl.state == "fault"
     # an empty trajectory stops
     assert ctl.add_chunk(JointTrajectory()) == "" and ctl.state == "stopped"
+
+
+def test_toolpath_arrays_in_metres_and_print_order(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from ros_fixtures import make_tiny_plan
+
+    from inf3dp_ros.plan import atomic_savez
+    from nodes.planner import _quat_z_to, toolpath_arrays
+
+    d = make_tiny_plan(tmp_path)
+    wp = np.load(d / "waypoints.npz")
+    n = len(wp["position"])
+    order = np.r_[np.arange(n // 2, n), np.arange(n // 2)]
+    quat = np.tile([np.cos(0.25), 0.0, np.sin(0.25), 0.0], (n, 1))  # w, x, y, z
+    atomic_savez(d / "motion.npz", order=order, quaternion=quat, region=np.zeros(n, np.int32),
+                 collides=np.zeros(n, bool))
+    a = toolpath_arrays(d)
+    assert np.allclose(a["position_m"], wp["position"][order] * 1e-3)
+    assert np.allclose(a["quat"][0], [0.0, np.sin(0.25), 0.0, np.cos(0.25)])  # x, y, z, w (ROS order)
+    assert np.array_equal(a["kind"], wp["kind"][order])
+    q = _quat_z_to(np.array([[0, 0, 1.0], [1.0, 0, 0], [0, 0, -1.0]]))
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0)
+    assert np.allclose(q[0], [0, 0, 0, 1])
