@@ -139,6 +139,7 @@ def main() -> int:
     ap.add_argument("--train", action="store_true", help="train the 150 mm bunny fields if missing")
     ap.add_argument("--quick", action="store_true", help="only the two bunny runs, shell only")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--only", nargs="*", help="run only the runs whose label contains one of these strings")
     ap.add_argument("--timeout", type=float, default=1800)
     a = ap.parse_args()
     if a.child:
@@ -166,9 +167,11 @@ def main() -> int:
             r["cfg"]["infill"] = False
     else:
         # time vs waypoint count: shell only, finer spacing and layers (bunny150)
-        for sp, lh in ((2.0, 1.2), (1.0, 0.6), (0.5, 0.3), (0.35, 0.2), (0.25, 0.15)):
+        for sp, lh in ((2.0, 1.2), (1.0, 0.6), (0.5, 0.3), (0.3, 0.2)):
             runs.append({"label": f"bunny150 shell spacing {sp} layer {lh}", "plan": str(p150),
                          "cfg": {**dev, "infill": False, "spacing_mm": sp, "layer_height_mm": lh}})
+    if a.only:
+        runs = [r for r in runs if any(k in r["label"] for k in a.only)]
     print(f"toolpath benchmark: {len(runs)} runs, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '2')}, "
           f"load average {os.getloadavg()[0]:.1f} at start", flush=True)
     results = []

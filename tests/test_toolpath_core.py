@@ -264,3 +264,20 @@ def test_cancel_stops_the_stage():
 
     with pytest.raises(Cancelled):
         generate_toolpath(SphereSDF(0.5), LinearField((0, 0, 1)), [], TR, _cfg(), progress=CancelOnProjection())
+
+
+def test_fast_siren_matches_scalar_field():
+    from inf3dp_ros.fields.siren import Siren, SirenConfig
+    from inf3dp_ros.toolpath.grid import FastSiren, prepare_field
+
+    torch.manual_seed(0)
+    f = ScalarField(Siren(SirenConfig(width=32, depth=4)))
+    fast = prepare_field(f, torch.float64, torch.device("cpu"))
+    assert isinstance(fast, FastSiren)
+    x = torch.rand(500, 3, dtype=torch.float64) * 2 - 1
+    v0, g0 = f.double().value_and_grad(x)
+    v1, g1 = fast.value_and_grad(x)
+    assert torch.allclose(v0, v1, atol=1e-12) and torch.allclose(g0, g1, atol=1e-10)
+    assert torch.allclose(fast(x), v0, atol=1e-12)
+    # analytic fields are copied as they are
+    assert not isinstance(prepare_field(SphereSDF(0.5), torch.float64, torch.device("cpu")), FastSiren)
