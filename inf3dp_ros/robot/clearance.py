@@ -40,6 +40,10 @@ class ClearanceConfig:
     """Sample spacing on the link capsules (mm)."""
     nozzle_spacing_mm: float = 4.0
     """Sample spacing on the extruder and adapter (mm)."""
+    tip_spacing_mm: float = 1.5
+    """Finer sample spacing on the extruder's lower part (below ``tip_zone_mm``), where it comes closest."""
+    tip_zone_mm: float = 25.0
+    """Height (tool z) below which the extruder is sampled at ``tip_spacing_mm``."""
     tip_exclude_mm: float = 3.0
     """Extruder samples closer than this to the tip (tool z) are not checked against the material."""
     report_mm: float = 5.0
@@ -233,7 +237,10 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         from .head import HeadConfig, head_parts
 
         hp = head_parts(HeadConfig(spacing_mm=cfg.nozzle_spacing_mm, include_links=True, robot=spec.name))
-        extruder_pts_mm = np.concatenate([hp["nozzle"], hp["adapter"]])
+        fine = head_parts(HeadConfig(spacing_mm=cfg.tip_spacing_mm, include_links=False, robot=spec.name))["nozzle"]
+        zc = cfg.tip_zone_mm
+        extruder_pts_mm = np.concatenate([hp["nozzle"][hp["nozzle"][:, 2] >= zc], fine[fine[:, 2] < zc],
+                                          hp["adapter"]])
     ext = np.asarray(extruder_pts_mm, dtype=np.float64)
     bkey = ("bodies", spec.name, cfg.link_spacing_mm, cfg.cluster_mm, cfg.tip_exclude_mm, _digest(ext))
     bodies = _cached(bkey, lambda: _Bodies(spec, cfg, ext, ext[:, 2] < cfg.tip_exclude_mm))
