@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import random
 import shutil
@@ -25,6 +26,7 @@ from pathlib import Path
 HELP = "run the whole suite (planner, trajectory, mock hardware, recorder) on the bundled example"
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = REPO / "examples" / "models" / "cheburashka.obj"
+AUTO_EXECUTE_S = 120.0  # --speed auto: aim at about this much wall time for the print
 # The CPU preset with fewer optimisation steps and smaller batches: measured on the shared 2-core machine,
 # 800 SDF steps at half batch took 16 min (load ~10), so the demo trains much less than the preset.
 DEMO_FIELDS_OPTIONS = {
@@ -41,8 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output directory (print.mcap, plan/, summary.json/.png)")
     p.add_argument("--up", default="y", help="model axis that points up (default y, as for the bundled OBJs)")
     p.add_argument("--height", type=float, default=50.0, help="part height in mm (default 50)")
-    p.add_argument("--speed", type=float, default=4.0,
-                   help="simulated seconds per wall second of the mock hardware (default 4; at most 10, the fastest the recorder was measured to keep up with)")
+    p.add_argument("--speed", default="auto",
+                   help="simulated seconds per wall second of the mock hardware, at most 10 (the fastest the recorder "
+                        "was measured to keep up with); default auto: the print takes about 2 min of wall time "
+                        "(between 1x and 10x)")
     p.add_argument("--fields-options", default=json.dumps(DEMO_FIELDS_OPTIONS),
                    help="JSON options for ~/train_fields (default: the CPU preset, shortened so that the demo "
                         "fits in 10 minutes on 2 cores; pass '{\"preset\": \"cpu\"}' for the full CPU preset)")
@@ -107,7 +111,12 @@ def run(args) -> int:
     model = Path(args.model).resolve()
     if args.from_plan is None and not model.is_file():
         raise InputError(f"{model}: no such model file")
-    if not (0 < args.speed <= 10):
+    if args.speed != "auto":
+        try:
+            args.speed = float(args.speed)
+        except ValueError:
+            raise InputError(f"--speed must be a number or auto, not {args.speed!r}") from None
+    if args.speed != "auto" and not (0 < args.speed <= 10):
         raise InputError("--speed must be in (0, 10]: beyond that the recorder was measured to lose /joint_states messages")
     if not args.height > 0:
         raise InputError("--height must be positive (mm)")
@@ -129,7 +138,7 @@ def run(args) -> int:
     print(f"demo: ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} (localhost only); logs in {out / 'logs'}", flush=True)
     demo.start("recorder", "nodes.recorder", ["--out", str(mcap), "--stats", str(out / "recorder_stats.json")], env)
     time.sleep(0.5)
-    demo.start("mock", "nodes.mock_hardware", ["--speed", str(args.speed)], env)
+    demo.start("mock", "nodes.mock_hardware", ["--speed", str(1.0 if args.speed == "auto" else args.speed)], env)
     demo.start("trajectory", "nodes.trajectory", ["--plan-root", str(out), "--wait-subscribers", "2"], env)
     demo.start("planner", "nodes.planner", ["--model-root", str(model.parent), "--plan-root", str(out)], env)
     interrupted = {"v": False}
@@ -226,7 +235,22 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
                 if not call(name, plan_dir=str(plan_dir), options_json=opts).success:
                     return False
         r = call("/inf3dp/trajectory/compute_trajectory", plan_dir=str(plan_dir), options_json=traj_opts,
+                 execute=False)
+        if not r.success:
+            return False
+        speed = args.speed
+        if speed == "auto":
+            speed = float(min(10.0, max(1.0, math.ceil(2 * r.trajectory_duration / AUTO_EXECUTE_S) / 2)))
+        if not _set_speed(node, ex, speed):
+            return False
+        args.speed = speed
+        o = json.loads(traj_opts or "{}")
+        o["reuse_existing"] = True
+        t_c = demo.timings["compute_trajectory"]
+        r = call("/inf3dp/trajectory/compute_trajectory", plan_dir=str(plan_dir), options_json=json.dumps(o),
                  execute=True)
+        demo.timings["stream_start"] = demo.timings.pop("compute_trajectory")
+        demo.timings["compute_trajectory"] = t_c
         if not r.success:
             return False
         tid, n = r.trajectory_id, r.chunk_count
@@ -259,6 +283,28 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def _set_speed(node, ex, speed: float) -> bool:
+    """Set the mock hardware's ``speed`` parameter (rcl_interfaces/SetParameters)."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    from nodes.common import call_service
+
+    req = SetParameters.Request()
+    req.parameters = [Parameter(name="speed", value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                                                   double_value=float(speed)))]
+    try:
+        r = call_service(node, ex, SetParameters, "/inf3dp/mock_hardware/set_parameters", req, 10.0, 10.0)
+    except TimeoutError as e:
+        print(f"demo: cannot set the mock hardware's speed: {e}", file=sys.stderr)
+        return False
+    if not r.results or not r.results[0].successful:
+        print(f"demo: speed {speed:g} refused: {r.results[0].reason if r.results else '?'}", file=sys.stderr)
+        return False
+    print(f"demo: mock hardware speed {speed:g}x", flush=True)
+    return True
 
 
 def _summary(demo: Demo, plan_dir: Path, mcap: Path, ok: bool) -> None:

@@ -10,7 +10,8 @@
   simulated clock, never skipped), ``/clock`` (100 Hz), ``/inf3dp/extruder/command`` and
   ``/inf3dp/extruder/state`` (50 Hz), ``/inf3dp/tool_pose`` (tool0 in base_link, 50 Hz) and
   ``~/execution`` (50 Hz).
-- ``--speed S`` runs the simulated clock S times faster than the wall clock.
+- ``--speed S`` (parameter ``speed``, settable at run time) runs the simulated clock S times faster than the
+  wall clock (at most 10: the fastest the recorder was measured to record without loss).
 - Refuses invalid chunks (NaN, beyond joint limits, jumps faster than the joint velocity limits, unknown
   joint names): it stops at once (holds position, extruder off), enters ``fault`` and says why on
   ``~/execution`` and in the log. A new trajectory that starts where the robot stands clears the fault.
@@ -368,13 +369,24 @@ def run_node(args, ros: list[str]) -> int:
             e.max_lag = stats["max_lag"]
             pub_exec.publish(e)
 
+    # schedule: cycle k is due at wall0 + (k - k0) * dt / speed; a new speed re-anchors it at the current cycle
+    sched = {"wall0": time.monotonic(), "k0": 0, "speed": float(args.speed), "k": 0}
+    sched_lock = threading.Lock()
+
+    def set_speed(v: float) -> None:
+        with sched_lock:
+            sched["wall0"], sched["k0"], sched["speed"] = time.monotonic(), sched["k"], float(v)
+            args.speed = float(v)
+
     def control_loop() -> None:
         k = 0
-        wall0 = time.monotonic()
         sim0_ns = time.time_ns()  # the simulated clock starts at the wall time of start-up
         stats["sim0_ns"] = sim0_ns
+        with sched_lock:
+            sched["wall0"] = time.monotonic()
         while not stop.is_set():
-            due = wall0 + (k * dt) / args.speed
+            with sched_lock:
+                due = sched["wall0"] + ((k - sched["k0"]) * dt) / sched["speed"]
             now = time.monotonic()
             if now < due:
                 time.sleep(min(due - now, 0.05))
@@ -385,6 +397,28 @@ def run_node(args, ros: list[str]) -> int:
             ctl.step()
             publish_cycle(k, sim0_ns + int(round(k * dt * 1e9)))
             k += 1
+            sched["k"] = k
+
+    from rcl_interfaces.msg import SetParametersResult
+
+    node.declare_parameter("speed", float(args.speed))
+
+    def on_params(params):
+        for prm in params:
+            if prm.name == "speed":
+                try:
+                    v = float(prm.value)
+                except (TypeError, ValueError):
+                    return SetParametersResult(successful=False, reason="speed must be a number")
+                if not (0 < v <= MAX_SPEED):
+                    return SetParametersResult(
+                        successful=False, reason=f"speed must be in (0, {MAX_SPEED:g}]: beyond that the recorder "
+                                                 f"was measured to lose /joint_states messages")
+                set_speed(v)
+                log.info(f"speed set to {v:g}x")
+        return SetParametersResult(successful=True)
+
+    node.add_on_set_parameters_callback(on_params)
 
     th = threading.Thread(target=control_loop, name="control", daemon=True)
     th.start()
