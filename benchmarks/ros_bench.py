@@ -156,7 +156,7 @@ def bench_mcap_write(tmp: Path, n: int = 50_000) -> None:
     print(f"[mcap write] {n} JointState ({size / 1e6:.1f} MB CDR): BagWriter (zstd, write-through, rosbag2 layout) "
           f"{n / ours:,.0f} msg/s = {size / ours / 1e6:.1f} MB/s, file {fsize / 1e6:.2f} MB; "
           f"baseline plain mcap Writer in memory, uncompressed {n / base:,.0f} msg/s; ratio {base / ours:.2f}; "
-          f"needed at 500 Hz x speed 20: 10,000 msg/s")
+          f"needed at 500 Hz x the maximum speed 10: 5,000 msg/s")
 
 
 def bench_demo(tmp: Path, full: bool) -> None:
