@@ -52,14 +52,14 @@ class GuidanceConfig:
     """A low first-layer frequency: g is meant to be smooth."""
     height_steps: int = 100
     """Pre-training steps fitting g to the height z."""
-    warmup_steps: int = 300
+    warmup_steps: int = 200
     stage1_steps: int = 300
-    stage2_steps: int = 400
+    stage2_steps: int = 300
     lr: float = 1e-4
     surface_points: int = 20_000
     """Size of the surface point pool (curvature directions are computed once on it)."""
     interior_points: int = 20_000
-    batch: int = 4000
+    batch: int = 3000
     support_free_angle_deg: float = 40.0
     """α: a printing direction is support-free when |d·n| <= sin α."""
     k_sf: float = 30.0
@@ -72,14 +72,16 @@ class GuidanceConfig:
     """Stage 1: Dirichlet energy of the projected gradient v_T along the surface."""
     fd_eps: float = 0.01
     """Finite-difference step (normalised units) of the surface Dirichlet energy."""
-    w_sf: float = 1.0
+    w_sf: float = 3.0
     """Stage 1: relaxed support-free term σ(k_SF(|ĝ·n| - sin α))."""
-    w_keep_curvature: float = 0.3
+    w_keep_curvature: float = 0.1
     """Stage 1: keeps the warm-up's curvature alignment as a weak prior (0 disables)."""
     w_smooth_interior: float = 1.0
     """Stage 2: Dirichlet term ∫_Ω |∇g|^2."""
     w_align: float = 2.0
     """Stage 2: alignment 1 - <∇g, v_T> with the stage-1 tangent field at the surface."""
+    w_sf_stage2: float = 3.0
+    """Stage 2: support-free term on the surface (0 disables, as in the authors' code)."""
     singularity_eps: float = 1e-2
     """A surface point is singular when |v_T| < eps · median |v_T|."""
 

@@ -8,7 +8,9 @@
   the relaxed support-free term σ(k_SF(|ĝ·n| - sin α)), the base condition, and a scale term that keeps
   the mean |v_T| at 1 (the energy is otherwise minimised by shrinking g);
 * stage 2 (interior + surface): Dirichlet smoothness ∫_Ω |∇g|^2 and alignment 1 - <∇g, v_T^(1)> with the
-  stage-1 tangent field on the surface, plus the base condition.
+  stage-1 tangent field on the surface, plus the base condition and (unlike the authors' code, which
+  leaves support-free to the motion stage) the support-free term again, since the alignment term alone
+  does not stop ∇g from gaining a normal component.
 """
 
 from __future__ import annotations
@@ -183,11 +185,14 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
         xi = data.interior[k].clone().requires_grad_(True)
         gi = diffops.gradient(g_field(xi), xi)
         xb = data.base[_sample(len(data.base), cfg.batch // 4, gen, device)].clone()
-        return {
+        terms = {
             "smooth": cfg.w_smooth_interior * (gi ** 2).sum(-1).mean(),
             "align": cfg.w_align * (1 - (gs * vt1[i]).sum(-1)).mean(),
             "base": cfg.w_base * base_term(g_field, xb),
         }
+        if cfg.w_sf_stage2 > 0:
+            terms["support_free"] = cfg.w_sf_stage2 * support_free_sigmoid(gs, data.n[i], sin_a, cfg.k_sf).mean()
+        return terms
 
     run("stage2", cfg.stage2_steps, stage2_loss, g_field)
     g_field.eval()

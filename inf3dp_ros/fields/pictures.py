@@ -50,7 +50,7 @@ def guidance_surface(path: Path, pts_mm: np.ndarray, g: np.ndarray, n_iso: int =
     """Surface points coloured by g from three directions, with points near iso-values drawn black."""
     plt = _plt()
     levels = np.linspace(g.min(), g.max(), n_iso + 2)[1:-1]
-    band = 0.15 * (levels[1] - levels[0]) if len(levels) > 1 else 0.0
+    band = 0.04 * (levels[1] - levels[0]) if len(levels) > 1 else 0.0
     near = np.zeros(len(g), dtype=bool)
     for u in levels:
         near |= np.abs(g - u) < band
