@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Literal
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 
 from ..errors import InputError, PlanError
 from ..plan import Plan, atomic_savez
@@ -73,10 +74,11 @@ class TrajectoryConfig:
     """Knot spacing on travel moves (mm)."""
     max_knot_rotation_deg: float = 1.0
     """Largest tool rotation between two joint-spline knots of an extrusion run: where the orientation turns
-    faster, knots are inserted (position interpolated, orientation slerped, IK of the same branch) and become
+    faster, knots are inserted (position interpolated, orientation from a C2 spline of the quaternions, IK of
+    the same branch) and become
     extruding rows with ``waypoint = -2``, so the joint interpolation keeps the tip on the straight segment."""
-    max_knot_step_mm: float = 0.25
-    """Where the tool turns between two waypoints (> 0.2 degrees), knots are also kept this close (mm)."""
+    max_knot_step_mm: float = 0.0
+    """Where the tool turns between two waypoints (> 0.2 degrees), also keep knots this close (mm; 0 = off)."""
     max_gap_mm: float = 3.0
     """Consecutive waypoints farther apart than this are joined by a travel move even without a flag."""
     retract_mm3: float = 4.0
@@ -554,13 +556,25 @@ def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0
         nsub = np.where(turning, np.maximum(nsub, np.ceil(L / max_step_mm).astype(int)), nsub)
     if nsub.max() <= 1:
         return pos, q, wh, wpi
-    P, Qt, WH, WI, orig = [pos[:1]], [quat[:1]], [wh[:1]], [wpi[:1]], [0]
+    # orientation between waypoints: a C2 cubic spline of the (sign-aligned) quaternions in arc length,
+    # renormalised (slerp would make the angular velocity jump at every waypoint, i.e. joint jerk spikes)
+    qa_ = quat.copy()
+    for i in range(1, n):
+        if np.dot(qa_[i], qa_[i - 1]) < 0:
+            qa_[i] = -qa_[i]
+    s_w = np.r_[0.0, np.cumsum(np.maximum(np.linalg.norm(np.diff(pos, axis=0), axis=1), 1e-9))]
+    qsp = CubicSpline(s_w, qa_, axis=0, bc_type="natural") if n >= 3 else None
+    P, Qt, WH, WI = [pos[:1]], [quat[:1]], [wh[:1]], [wpi[:1]]
     for i in range(n - 1):
         m = nsub[i]
         if m > 1:
             u = np.arange(1, m) / m
             P.append(pos[i][None] + u[:, None] * (pos[i + 1] - pos[i])[None])
-            Qt.append(_slerp(quat[i], quat[i + 1], u))
+            if qsp is not None:
+                qi = qsp(s_w[i] + u * (s_w[i + 1] - s_w[i]))
+                Qt.append(qi / np.linalg.norm(qi, axis=1, keepdims=True))
+            else:
+                Qt.append(_slerp(quat[i], quat[i + 1], u))
             WH.append(wh[i] + u * (wh[i + 1] - wh[i]))
             WI.append(np.full(m - 1, -2, dtype=wpi.dtype))
         P.append(pos[i + 1][None])
