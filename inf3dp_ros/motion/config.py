@@ -30,7 +30,7 @@ class MotionConfig:
     """Waypoints of one layer closer than this are one region (None: from spacing and width)."""
     seq_width: int = 128
     """Hidden width of the partition MLP (x, g) -> l (paper: 256; 128 classifies as well here, 4x cheaper)."""
-    seq_steps: int = 1500
+    seq_steps: int = 600
     """Most Adam steps of the partition MLP (lr seq_lr, cross-entropy); stops early once a probe set of
     waypoints is classified to 99.95 %."""
     seq_lr: float = 1e-3
@@ -59,7 +59,7 @@ class MotionConfig:
     """Waypoints per step for the support-free and smoothness terms."""
     batch_smooth: int = 512
     """Waypoints per step for the smoothness terms (autograd Jacobians)."""
-    batch_pairs: int = 2048
+    batch_pairs: int = 1024
     """(waypoint, head cluster) pairs near printed material per step for the collision term."""
     w_coll: float = 1.0
     """Weight of the collision term: mean penetration depth (mm) of the penetrating sampled head points."""
@@ -73,8 +73,9 @@ class MotionConfig:
     """Weight of |grad (R(q)·z)|^2 (per normalised unit)."""
     w_smooth_rot: float = 0.02
     """Weight of |grad (R(q)·x)|^2 (per normalised unit)."""
-    w_align: float = 0.0
-    """Optional weight keeping the LPD near grad g after warm-up (not in the paper; 0 = off)."""
+    w_align: float = 0.1
+    """Weight of 1 - cos(LPD, grad g) after warm-up (not in the paper: it keeps the LPD near the layer
+    normal where no other term constrains it, e.g. infill; 0 = off)."""
 
     # refinement
     max_refinements: int = 6

@@ -129,10 +129,15 @@ class Sequence:
     def __post_init__(self):
         self._labels_t = torch.as_tensor(self.label_grid)
         self._minT_t = torch.as_tensor(self.minT, dtype=torch.float64)
+        self._gtop_t = torch.as_tensor(self.region_gmax, dtype=torch.float32)
 
     def T(self, g, label):
         """T = g + l * S (float64 for numpy inputs)."""
         return g + label * self.S
+
+    def gtop(self, label: torch.Tensor) -> torch.Tensor:
+        """Top g of the regions ``label`` (label -1 gives region 0's)."""
+        return self._gtop_t[label.clamp_min(0)]
 
     def label_at(self, x: torch.Tensor) -> torch.Tensor:
         """Region label (nearest voxel) at points (..., 3) mm; -1 outside the material."""

@@ -3,9 +3,11 @@
 A point x is *printed* when the print has reached waypoint p iff it is material (phi(x) < 0, labelled by
 the partition field) and T(x) < T(p). The platform (z < 0 mm) is an obstacle at every time. phi_T is
 negative exactly on printed material or below the platform, so its sign is the predicate itself; its
-magnitude follows Algorithm 1: min(-phi, d_k) over the top surfaces of the printed regions in
+magnitude follows Algorithm 1: min(-phi, d_k) over top surfaces of printed regions in
 B(p, x) = {l(x) <= k <= l(p)} that are exposed above x (checked with the projected point
 x + 2 d_k grad g/|grad g|), with d_k = (g_k - g(x)) / |grad g(x)| and g_k the top of region k printed so far.
+The regions tried are k = l(x) and k = l(p) (two projections instead of |B|; any subset of B leaves the
+sign unchanged, and these two are the nearest top surfaces in all but contrived cases).
 
 The exact check tests every head point of every waypoint (no sampling) against the predicate, after a
 conservative cluster cull (a cluster is skipped only when no material with T < T(p) lies within its
@@ -42,22 +44,19 @@ def tv_sdf(x: torch.Tensor, lp: torch.Tensor, gp: torch.Tensor, grid: FieldGrid,
     gn = gg.norm(dim=-1).clamp_min(1e-9)
     cur = phi
     if printed.any():
-        ks = torch.unique(torch.cat([lx[printed].reshape(-1), lp.expand_as(lx)[printed].reshape(-1)]))
         lpb = lp.expand_as(lx)
         gpb = gp.expand_as(g)
-        for k in ks.tolist():
-            m = printed & (lx <= k) & (lpb >= k)
-            if not m.any():
-                continue
-            gk = torch.where(lpb == k, gpb, torch.full_like(g, float(seq.region_gmax[k])))
+        # top surfaces of B(p, x) tried: x's own region (its top printed so far) and the current region
+        # (its top is the current layer); any subset of B keeps the sign, these two carry the distance
+        g_own = torch.where(lx == lpb, gpb, seq.gtop(lx).to(g.dtype))
+        for gk in (g_own, gpb):
             dk = (gk - g) / gn
-            cand = m & (dk > 0) & (dk < -cur)
+            cand = printed & (dk > 0) & (dk < -cur)
             if not cand.any():
                 continue
             xp = x + (2.0 * dk.detach().clamp_min(0))[..., None] * gg.detach() / gn.detach()[..., None]
             pr_proj, *_ = printed_mask(xp, lpb, gpb, grid, seq)
-            upd = cand & ~pr_proj
-            cur = torch.where(upd, -dk, cur)
+            cur = torch.where(cand & ~pr_proj, -dk, cur)
         cur = torch.where(printed, torch.minimum(cur, torch.full_like(cur, -1e-6)), cur)
     # unprinted material: positive (distance above the current top surface where that is meaningful)
     inside_unprinted = (phi < 0) & ~printed
