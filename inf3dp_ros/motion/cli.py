@@ -12,6 +12,8 @@ def add_arguments(p) -> None:
     p.add_argument("--grid-mm", type=float, help="voxel size of the field grid (default 1.0)")
     p.add_argument("--head-spacing-mm", type=float, help="spacing of head samples (default 3.0)")
     p.add_argument("--no-links", action="store_true", help="nozzle only, without the robot's last links")
+    p.add_argument("--time-limit", type=float, metavar="S",
+                   help="stop refining after S seconds and report the best state (default 1800)")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--device", help="torch device: auto, cpu, cuda")
     p.add_argument("--no-pictures", action="store_true", help="do not write the PNG pictures")
@@ -30,7 +32,8 @@ def run(args) -> int:
 
     cfg = MotionConfig()
     over = {"epochs": args.epochs, "max_refinements": args.max_refinements, "grid_mm": args.grid_mm,
-            "head_spacing_mm": args.head_spacing_mm, "seed": args.seed, "device": args.device}
+            "head_spacing_mm": args.head_spacing_mm, "seed": args.seed, "device": args.device,
+            "time_limit_s": args.time_limit}
     cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None})
     if args.no_links:
         cfg = replace(cfg, head_include_links=False)
