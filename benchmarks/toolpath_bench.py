@@ -30,7 +30,84 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+class MeshSDF:
+    """Exact signed distance to a triangle mesh (libigl, fast winding number sign) with the
+    ScalarField interface, in normalised coordinates: isolates the toolpath stage's own error from the
+    SDF network's fitting error. Gradient: (x - closest point)/distance, the face normal on the surface."""
+
+    def __new__(cls, V, F):
+        import numpy as np
+        import torch
+
+        from inf3dp_ros.fields.siren import ScalarField
+
+        class _M(ScalarField):
+            def __init__(self):
+                super().__init__()
+                self.V, self.F = np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int64)
+                e1 = self.V[self.F[:, 1]] - self.V[self.F[:, 0]]
+                e2 = self.V[self.F[:, 2]] - self.V[self.F[:, 0]]
+                fn = np.cross(e1, e2)
+                self.FN = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+
+            def _sd(self, x):
+                import igl
+
+                P = np.ascontiguousarray(x.detach().cpu().double().numpy())
+                S, I, C, _ = igl.signed_distance(P, self.V, self.F, igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+                return P, S, I, C
+
+            def forward(self, x):
+                _, S, _, _ = self._sd(x)
+                return torch.as_tensor(S, dtype=x.dtype, device=x.device)
+
+            def value_and_grad(self, x, create_graph=False):
+                P, S, I, C = self._sd(x)
+                d = P - C
+                n = np.linalg.norm(d, axis=1, keepdims=True)
+                g = np.where(n > 1e-9, np.sign(S)[:, None] * d / np.maximum(n, 1e-300), self.FN[I])
+                return (torch.as_tensor(S, dtype=x.dtype, device=x.device),
+                        torch.as_tensor(g, dtype=x.dtype, device=x.device))
+
+        return _M()
+
+
+def exact_child(spec: dict) -> dict:
+    """Bunny with the exact mesh SDF, planar g = z and planar infill ψ = x, y (no trained fields)."""
+    import numpy as np
+
+    from inf3dp_ros.fields.analytic import LinearField
+    from inf3dp_ros.geometry.part import PartConfig, load_part
+    from inf3dp_ros.toolpath import ToolpathConfig, generate_toolpath
+
+    part = load_part(ROOT / "examples" / "models" / "stanford-bunny.obj", PartConfig(height_mm=spec["height"], up="y"))
+    tr = part.transform
+    sdf = MeshSDF(part.vertices_n(), part.faces)
+    g = LinearField((0, 0, 1))
+    psi = [LinearField((1, 0, 0)), LinearField((0, 1, 0))]
+    cfg = ToolpathConfig(pictures=False, precision="float64", **spec["cfg"])
+    w0, c0 = time.perf_counter(), time.process_time()
+    tp = generate_toolpath(sdf, g, psi, tr, cfg)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    import igl
+
+    sh = tp.position[tp.kind == 0]
+    d2, _, _ = igl.point_mesh_squared_distance(sh, part.vertices_mm, part.faces.astype(np.int64))
+    dm = np.sqrt(d2)
+    m = tp.metrics
+    return {"label": spec["label"], "waypoints": len(tp), "shell": m["shell_waypoints"], "infill": m["infill_waypoints"],
+            "wall_s": wall, "cpu_s": cpu, "wp_per_s": len(tp) / wall, "wp_per_cpu_s": len(tp) / cpu,
+            "mesh_dist_mean_mm": float(dm.mean()), "mesh_dist_p99_mm": float(np.percentile(dm, 99)),
+            "mesh_dist_max_mm": float(dm.max()), "spacing_5pct_all": m["spacing_within_5pct_of_target"],
+            "residual_max_mm": m["residual_max_mm"], "height_mm": [m["height_min_mm"], m["height_p1_mm"], 0,
+                                                                  m["height_p99_mm"], m["height_max_mm"]],
+            "timings": {k: round(v, 2) for k, v in tp.timings.items()},
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
 def child(spec: dict) -> dict:
+    if spec.get("exact"):
+        return exact_child(spec)
     import numpy as np
     import torch
 
@@ -155,20 +232,20 @@ def main() -> int:
         from inf3dp_ros.fields.pipeline import run_fields
 
         run_fields(ROOT / "examples" / "models" / "stanford-bunny.obj", p150, preset("cpu", height_mm=150.0, up="y"))
-    p300 = Path(a.plan300) if a.plan300 else scaled_copy(p150, ROOT / "out" / "tp_bench" / "bunny300", 2.0)
+    p300 = Path(a.plan300) if a.plan300 else scaled_copy(p150, ROOT / "out" / "tp_bench" / p150.name.replace("150", "300"), 2.0)
     dev = {"device": a.device}
     runs = [
-        {"label": "bunny150 shell+infill (defaults)", "plan": str(p150), "cfg": {**dev}, "mesh_error": True,
+        {"label": f"{p150.name} shell+infill (defaults)", "plan": str(p150), "cfg": {**dev}, "mesh_error": True,
          "baseline": True},
-        {"label": "bunny300 shell+infill (defaults)", "plan": str(p300), "cfg": {**dev}, "mesh_error": True},
+        {"label": f"{p300.name} shell+infill (defaults)", "plan": str(p300), "cfg": {**dev}, "mesh_error": True},
     ]
     if a.quick:
         for r in runs:
             r["cfg"]["infill"] = False
     else:
         # time vs waypoint count: shell only, finer spacing and layers (bunny150)
-        for sp, lh in ((2.0, 1.2), (1.0, 0.6), (0.5, 0.3), (0.3, 0.2)):
-            runs.append({"label": f"bunny150 shell spacing {sp} layer {lh}", "plan": str(p150),
+        for sp, lh in ((2.0, 1.2), (1.0, 0.6), (0.5, 0.3), (0.2, 0.15)):
+            runs.append({"label": f"{p150.name} shell spacing {sp} layer {lh}", "plan": str(p150),
                          "cfg": {**dev, "infill": False, "spacing_mm": sp, "layer_height_mm": lh}})
     if a.only:
         runs = [r for r in runs if any(k in r["label"] for k in a.only)]
@@ -180,8 +257,12 @@ def main() -> int:
         results.append(r)
         print(json.dumps(r), flush=True)
     base = next((r for r in results if "floor_wp_per_cpu_s" in r), None)
+    if base is None and any("wp_per_cpu_s" in r for r in results):
+        fl = run_child({"label": "floor", "plan": str(p150), "cfg": {**dev, "infill": False, "spacing_mm": 4.0,
+                                                                      "layer_height_mm": 4.0}, "baseline": True}, a.timeout)
+        base = fl if "floor_wp_per_cpu_s" in fl else None
     if base:
-        print(f"\nbaseline (same run): evaluation floor of the bunny150 fields = {base['floor_wp_per_cpu_s']:,.0f} "
+        print(f"\nbaseline (same run): evaluation floor of the {p150.name} fields = {base['floor_wp_per_cpu_s']:,.0f} "
               "waypoints per CPU-second (one value+gradient and one value of φ and g per waypoint)")
     print("\n| run | waypoints | wall s | CPU s | wp/s wall | wp/CPU-s | ÷ floor | peak RSS MB | mesh mean/p99 mm | "
           "SDF on mesh mean/p99 mm | spacing ±5% all/shell/infill | height min–max mm |")
