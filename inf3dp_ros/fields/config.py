@@ -13,7 +13,7 @@ class SDFConfig:
     """Training of the SDF φ (paper §4.1)."""
 
     net: SirenConfig = field(default_factory=lambda: SirenConfig(width=128, depth=4))
-    steps: int = 2000
+    steps: int = 1500
     """Optimisation steps."""
     lr: float = 5e-4
     """Initial Adam learning rate (cosine decay to ``lr_min``)."""
