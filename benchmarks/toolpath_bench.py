@@ -224,21 +224,26 @@ def main() -> int:
         return 0
     p150 = Path(a.plan150) if a.plan150 else (ROOT / "out" / "bunny150" if has_fields(ROOT / "out" / "bunny150")
                                                else ROOT / "out" / "tp_bench" / "bunny150")
-    if not has_fields(p150):
+    if not has_fields(p150) and not (a.only and all("exact" in k for k in a.only)):
         if not a.train:
-            print(f"no trained bunny fields in {p150}; pass --train (minutes) or --plan150 DIR")
+            print(f"no trained bunny fields in {p150}; pass --train (minutes) or --plan150 DIR "
+                  "(or --only exact for the exact-mesh-SDF runs)")
             return 2
         from inf3dp_ros.fields.config import preset
         from inf3dp_ros.fields.pipeline import run_fields
 
         run_fields(ROOT / "examples" / "models" / "stanford-bunny.obj", p150, preset("cpu", height_mm=150.0, up="y"))
-    p300 = Path(a.plan300) if a.plan300 else scaled_copy(p150, ROOT / "out" / "tp_bench" / p150.name.replace("150", "300"), 2.0)
+    p300 = Path(a.plan300) if a.plan300 else p150 if not has_fields(p150) else scaled_copy(p150, ROOT / "out" / "tp_bench" / p150.name.replace("150", "300"), 2.0)
     dev = {"device": a.device}
     runs = [
         {"label": f"{p150.name} shell+infill (defaults)", "plan": str(p150), "cfg": {**dev}, "mesh_error": True,
          "baseline": True},
         {"label": f"{p300.name} shell+infill (defaults)", "plan": str(p300), "cfg": {**dev}, "mesh_error": True},
     ]
+    # the toolpath stage alone: bunny mesh with its exact SDF (libigl) and planar g, ψ
+    for h in (150.0, 300.0):
+        runs.append({"label": f"bunny{int(h)} exact-mesh SDF, g = z (defaults)", "exact": True, "height": h,
+                     "cfg": {**dev}})
     if a.quick:
         for r in runs:
             r["cfg"]["infill"] = False
@@ -257,7 +262,7 @@ def main() -> int:
         results.append(r)
         print(json.dumps(r), flush=True)
     base = next((r for r in results if "floor_wp_per_cpu_s" in r), None)
-    if base is None and any("wp_per_cpu_s" in r for r in results):
+    if base is None and has_fields(p150) and any("wp_per_cpu_s" in r for r in results):
         fl = run_child({"label": "floor", "plan": str(p150), "cfg": {**dev, "infill": False, "spacing_mm": 4.0,
                                                                       "layer_height_mm": 4.0}, "baseline": True}, a.timeout)
         base = fl if "floor_wp_per_cpu_s" in fl else None
