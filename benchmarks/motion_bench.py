@@ -76,6 +76,8 @@ def main() -> None:
     ap.add_argument("--spacing", type=float, default=2.0)
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--out", default="out/bench_motion")
+    ap.add_argument("--plans", nargs="+", help="run on these existing plan directories (with waypoints) instead")
+    ap.add_argument("--time-limit", type=float, default=None, help="motion-stage time limit (s)")
     args = ap.parse_args()
 
     from inf3dp_ros.motion.config import MotionConfig
@@ -84,9 +86,18 @@ def main() -> None:
     cfg = MotionConfig()
     if args.epochs:
         cfg = replace(cfg, epochs=args.epochs)
+    if args.time_limit:
+        cfg = replace(cfg, time_limit_s=args.time_limit)
+    from inf3dp_ros.plan import Plan
+
+    jobs = [(Path(d).name, d) for d in args.plans] if args.plans else [(n, None) for n in args.models]
     rows = []
-    for name in args.models:
-        plan, prep_t = prepare(name, Path(args.out), args.height, args.layer_height, args.bead_width, args.spacing)
+    for name, d in jobs:
+        if d is not None:
+            plan, prep_t = Plan.load(d), {}
+        else:
+            plan, prep_t = prepare(name, Path(args.out), args.height, args.layer_height, args.bead_width,
+                                   args.spacing)
         t_check, n0, N, near = baseline_check(plan, cfg)
         t0 = time.perf_counter()
         m = run_motion(plan, cfg)
