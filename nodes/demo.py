@@ -143,11 +143,18 @@ def run(args) -> int:
     demo.start("planner", "nodes.planner", ["--model-root", str(model.parent), "--plan-root", str(out)], env)
     interrupted = {"v": False}
     ok = False
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)  # SIGTERM too: shut the nodes down and finalise the recording
     try:
         ok = _drive(demo, model, plan_dir, interrupted)
     except KeyboardInterrupt:
         print("\ndemo: interrupted; shutting down", file=sys.stderr)
         interrupted["v"] = True
+    except TimeoutError as e:
+        print(f"demo: {e}; shutting down", file=sys.stderr)
     finally:
         t = time.monotonic()
         demo.stop_all()
@@ -165,8 +172,10 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
 
     from nodes.common import spin_until
 
+    from rclpy.signals import SignalHandlerOptions
+
     args = demo.args
-    rclpy.init()
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)  # Ctrl-C / SIGTERM handled by run()
     node = rclpy.create_node("inf3dp_demo")
     ex = SingleThreadedExecutor()
     ex.add_node(node)

@@ -29,6 +29,7 @@ def test_kill_restart_and_crash_recovery(tmp_path):
     traj = NodeProc("nodes.trajectory", ["--plan-root", str(tmp_path), "--wait-subscribers", "2"], tmp_path,
                     env).start()
     c = Client()
+    mock2 = None
     try:
         execs = []
         c.node.create_subscription(ExecutionState, "/inf3dp/mock_hardware/execution", execs.append, 100)
@@ -88,8 +89,8 @@ def test_kill_restart_and_crash_recovery(tmp_path):
         assert fixed.message_count == crashed.message_count
         with AnyReader([tmp_path / "recovered.mcap"]) as reader:
             assert sum(1 for _ in reader.messages()) == crashed.message_count
-        mock2.stop()
     finally:
         c.close()
-        for p in (traj, mock, rec):
-            p.stop()
+        for p in (mock2, traj, mock, rec):
+            if p is not None:
+                p.stop()

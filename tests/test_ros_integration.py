@@ -44,6 +44,38 @@ def suite(tmp_path_factory):
         p.stop()
 
 
+def test_robot_stage_through_the_service(suite):
+    """~/compute_trajectory runs the real robot stage on the pre-made waypoints/motion and executes it (with the
+    approach move from wherever the robot stands)."""
+    import shutil
+
+    from inf3dp_msgs.msg import ExecutionState
+    from inf3dp_msgs.srv import ComputeTrajectory, GetStatus
+
+    pytest.importorskip("inf3dp_ros.robot.pipeline")
+    c: Client = suite["client"]
+    plan = suite["root"] / "tiny_robot"
+    shutil.copytree(suite["plan"], plan)
+    (plan / "trajectory.npz").unlink()
+    execs = []
+    sub = c.node.create_subscription(ExecutionState, "/inf3dp/mock_hardware/execution", execs.append, 100)
+    r = c.call(ComputeTrajectory, "/inf3dp/trajectory/compute_trajectory", timeout=240.0, plan_dir=str(plan),
+               options_json="{}", execute=True)
+    assert r.success, r.message
+    assert (plan / "trajectory.npz").is_file() and json.loads(r.metrics_json)["reachable_fraction"] == 1.0
+    assert c.spin_until(lambda: any(e.trajectory_id == r.trajectory_id and e.state == "idle"
+                                    and e.chunks_done == r.chunk_count for e in execs), 120.0)
+    assert execs[-1].refused_chunks == 0
+    last = {}
+
+    def stream_done():
+        last["st"] = c.call(GetStatus, "/inf3dp/trajectory/get_status")
+        return last["st"].state != "streaming"
+    assert c.spin_until(stream_done, 10.0)
+    assert last["st"].state == "succeeded" and not last["st"].busy, last["st"].message
+    c.node.destroy_subscription(sub)
+
+
 def test_pipeline_executes_and_records(suite):
     from inf3dp_msgs.msg import ExecutionState
     from inf3dp_msgs.srv import ComputeTrajectory, GetStatus
@@ -85,16 +117,16 @@ def test_pipeline_executes_and_records(suite):
     c.node.destroy_subscription(sub)
     assert np.allclose(np.array(js[-1].position), q_end, atol=1e-6)
 
-    # 500 Hz on the simulated clock (stamps), speed x 500 Hz on the wall clock
+    # rates seen by this (Python, test) subscriber: stamps advance 2 ms per message on the simulated clock;
+    # a busy test process may drop some (its queue overflows), so the loss-free figures are asserted on the
+    # recorder below
     s = np.array(stamps)
     assert np.all(np.diff(s) > 0)
+    assert np.min(np.diff(s)) == pytest.approx(0.002, abs=1e-6)
     rate = (len(s) - 1) / (s[-1] - s[0])
-    assert rate > 495.0
-    assert np.max(np.diff(s)) < 0.0021  # no stamp skipped in what this subscriber received
     w = np.array(wall)
-    assert (len(w) - 1) / (w[-1] - w[0]) > 0.7 * 500 * SPEED
-    print(f"joint states: {rate:.1f} Hz on stamps, {(len(w) - 1) / (w[-1] - w[0]):.0f} Hz wall; "
-          f"compute_trajectory round trip {rtt * 1e3:.0f} ms")
+    print(f"joint states at the test subscriber: {rate:.1f} Hz on stamps, {(len(w) - 1) / (w[-1] - w[0]):.0f} Hz "
+          f"wall; compute_trajectory round trip {rtt * 1e3:.0f} ms")
 
     # stop the recorder: SIGINT finalises the MCAP
     rec = suite["procs"]["recorder"]
@@ -119,6 +151,7 @@ def _check_recording(path: Path, tid: str, chunk_count: int) -> None:
     js_stamps = []
     ext_ids = set()
     jt_stamps = set()
+    tid_stamps = set()
     with AnyReader([path]) as reader:
         types = {c.topic: c.msgtype for c in reader.connections}
         assert types["/joint_states"] == "sensor_msgs/msg/JointState"
@@ -134,10 +167,12 @@ def _check_recording(path: Path, tid: str, chunk_count: int) -> None:
                 jt_stamps.add((m.header.stamp.sec, m.header.stamp.nanosec))
                 assert len(m.points) > 0 and list(m.joint_names)[0] == "shoulder_pan_joint"
             elif conn.topic == "/inf3dp/extruder/trajectory":
-                ext_ids.add(reader.deserialize(raw, conn.msgtype).trajectory_id)
+                e = reader.deserialize(raw, conn.msgtype)
+                ext_ids.add(e.trajectory_id)
+                if e.trajectory_id == tid:
+                    tid_stamps.add((e.header.stamp.sec, e.header.stamp.nanosec))
     # every chunk recorded (a chunk resent because its acknowledgement was late may appear twice)
-    assert len(jt_stamps) == chunk_count
-    assert counts["/scaled_joint_trajectory_controller/joint_trajectory"] >= chunk_count
+    assert len(tid_stamps) == chunk_count and tid_stamps <= jt_stamps
     assert tid in ext_ids
     assert counts.get("/robot_description", 0) == 1
     s = np.array(js_stamps)
