@@ -26,6 +26,8 @@ from pathlib import Path
 HELP = "run the whole suite (planner, trajectory, mock hardware, recorder) on the bundled example"
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = REPO / "examples" / "models" / "cheburashka.obj"
+DEMO_MOTION_OPTIONS = {"seq_steps": 200, "warmup_steps": 60, "epochs": 10, "steps_per_epoch": 5,
+                       "max_refinements": 2, "time_limit_s": 240.0}
 AUTO_EXECUTE_S = 120.0  # --speed auto: aim at about this much wall time for the print
 # The CPU preset with fewer optimisation steps and smaller batches: measured on the shared 2-core machine,
 # 800 SDF steps at half batch took 16 min (load ~10), so the demo trains much less than the preset.
@@ -51,7 +53,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="JSON options for ~/train_fields (default: the CPU preset, shortened so that the demo "
                         "fits in 10 minutes on 2 cores; pass '{\"preset\": \"cpu\"}' for the full CPU preset)")
     p.add_argument("--toolpath-options", default="{}", help="JSON options for ~/generate_waypoints")
-    p.add_argument("--motion-options", default="{}", help="JSON options for ~/plan_motion")
+    p.add_argument("--motion-options", default=json.dumps(DEMO_MOTION_OPTIONS),
+                   help="JSON options for ~/plan_motion (default: fewer optimisation steps, at most 4 min)")
     p.add_argument("--trajectory-options", default="{}", help="JSON options for ~/compute_trajectory")
     p.add_argument("--from-plan", default=None, help="execute this existing plan (with trajectory.npz) instead")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a random private one)")
