@@ -377,12 +377,12 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             mid_sd = 0.5 * (sdd[1:] + sdd[:-1])
             cruise = (sdd[1:] >= 0.999 * st.v_run) & (sdd[:-1] >= 0.999 * st.v_run)
             if cruise.any():
-                if st.v_run >= cfg.speed_mm_s * 0.999:
+                if st.v_run >= cfg.speed_mm_s * 0.999 and st.mode != "toppra":
                     speed_dev_full.append(float(np.abs(vn[cruise] / cfg.speed_mm_s - 1).max()))
                 speed_dev_cmd.append(float(np.abs(vn[cruise] / cfg.speed_mm_s - 1).max()))
                 speed_dev_run.append(float(np.abs(vn[cruise] / st.v_run - 1).max()))
             dense_speed.append(np.column_stack([tcur + 0.5 * (td[1:] + td[:-1]), vn, mid_sd, np.ones(len(vn))]))
-            if st.v_run < cfg.speed_mm_s * 0.999:
+            if st.v_run < cfg.speed_mm_s * 0.999 or st.mode == "toppra":  # TOPP-RA: speed varies along the run
                 slow_len += float(s[-1])
                 binding[st.binding or "other"] = binding.get(st.binding or "other", 0) + 1
             print_len += float(s[-1])
