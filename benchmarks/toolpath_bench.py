@@ -278,7 +278,7 @@ def main() -> int:
             continue
         mesh = (f"{r['mesh_dist_mean_mm']:.3f} / {r['mesh_dist_p99_mm']:.3f}" if "mesh_dist_mean_mm" in r else "–")
         sdfm = (f"{r['sdf_on_mesh_mean_mm']:.3f} / {r['sdf_on_mesh_p99_mm']:.3f}" if "sdf_on_mesh_mean_mm" in r else "–")
-        sp = "/".join("–" if r[k] is None else f"{100 * r[k]:.1f}%" for k in
+        sp = "/".join("–" if r.get(k) is None else f"{100 * r[k]:.1f}%" for k in
                       ("spacing_5pct_all", "spacing_5pct_shell", "spacing_5pct_infill"))
         ratio = r["wp_per_cpu_s"] / base["floor_wp_per_cpu_s"] if base else float("nan")
         print(f"| {r['label']} | {r['waypoints']:,} ({r['shell']:,} shell) | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | "
