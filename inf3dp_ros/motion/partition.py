@@ -35,6 +35,7 @@ class PartitionGraph:
     layer_g: np.ndarray  # (L,) iso-value of each layer rank
     mean_layer_height_mm: float
     edge_threshold_mm: float
+    connect_radius_mm: float = 0.0
 
     @property
     def n_nodes(self) -> int:
@@ -137,7 +138,8 @@ def build_graph(pos: np.ndarray, layer: np.ndarray, g: np.ndarray, height_mm: np
             succs[a].append(b)
     return PartitionGraph(layer_rank=layer_rank, node=node, node_layer=node_layer, node_center=centers,
                           node_g=np.asarray(node_g), preds=[sorted(p) for p in preds], succs=succs,
-                          layer_g=layer_g, mean_layer_height_mm=h_mean, edge_threshold_mm=thr)
+                          layer_g=layer_g, mean_layer_height_mm=h_mean, edge_threshold_mm=thr,
+                          connect_radius_mm=float(connect_radius_mm))
 
 
 def chains(graph: PartitionGraph) -> tuple[np.ndarray, list[list[int]]]:

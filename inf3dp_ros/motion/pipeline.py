@@ -182,7 +182,8 @@ class MotionProblem:
         self.tic()
         self.chain_field = ChainField.train(self.grid, tr, self.P, self.gp, self.wp_chain, len(self.base[1]),
                                             self.slack_g, width=cfg.seq_width, steps=cfg.seq_steps,
-                                            lr=cfg.seq_lr, seed=cfg.seed, progress=progress)
+                                            lr=cfg.seq_lr, seed=cfg.seed, progress=progress,
+                                            snap_radius_mm=self.graph.connect_radius_mm)
         self.toc("sequence")
         progress.update(1, chains=len(self.base[1]), accuracy=self.chain_field.accuracy)
         # quaternion field
@@ -314,6 +315,7 @@ class MotionProblem:
             "graph_edges": self.graph.n_edges,
             "layers": self.graph.n_layers,
             "sequence_accuracy": float(best["seq"].accuracy),
+            "sequence_voxel_agreement": float(getattr(self.chain_field, "voxel_agreement", 1.0)),
             "support_free_ratio": sf_final,
             "support_free_ratio_grad_g": sf_init,
             "lpd_change_deg_per_mm": _angle_rate(P_o, z[order], jump_mm),

@@ -89,7 +89,12 @@ class ChainField:
 
     @classmethod
     def train(cls, grid: FieldGrid, transform, wp_pos_mm, wp_g, wp_chain, n_chains: int, slack_g: float,
-              width: int = 256, steps: int = 400, lr: float = 1e-3, seed: int = 0, progress=None) -> "ChainField":
+              width: int = 256, steps: int = 400, lr: float = 1e-3, seed: int = 0, progress=None,
+              snap_radius_mm: float = 0.0) -> "ChainField":
+        """Train the classifier and label the material voxels. Voxels within ``snap_radius_mm`` of a
+        waypoint of their own layer (g within half a layer) take that waypoint's exact label where the
+        classifier disagrees, so the check does not rely on a misclassified voxel next to the toolpath;
+        ``voxel_agreement`` reports how often the classifier agreed."""
         xg = np.concatenate([transform.to_normalized(wp_pos_mm), np.asarray(wp_g)[:, None]], 1)
         model, acc = train_classifier(xg, wp_chain, n_chains, width=width, steps=steps, lr=lr, seed=seed,
                                       progress=progress)
@@ -105,10 +110,31 @@ class ChainField:
                 for i in range(0, len(idx), 65536):
                     f = torch.as_tensor(feats[i:i + 65536], dtype=torch.float32)
                     out[i:i + 65536] = masked_argmax(model(f), f[:, 3], gmin, gmax, slack_g).numpy()
+            agreement = 1.0
+            if snap_radius_mm > 0:
+                from scipy.spatial import cKDTree
+
+                pts = grid.origin + idx * grid.h
+                d, j = cKDTree(wp_pos_mm).query(pts, k=8, distance_upper_bound=snap_radius_mm)
+                jj = np.minimum(j, len(wp_chain) - 1)
+                gv = grid.g[mat]
+                # only waypoints of the voxel's own layer (|g difference| within half a layer) count
+                ok = np.isfinite(d) & (np.abs(np.asarray(wp_g)[jj] - gv[:, None]) <= slack_g)
+                near = ok.any(1)
+                first = ok.argmax(1)
+                lab_wp = wp_chain[jj[np.arange(len(jj)), first]]
+                agree = out[near] == lab_wp[near]
+                agreement = float(agree.mean()) if near.any() else 1.0
+                out[near] = lab_wp[near]
             lab[mat] = out
         elif len(idx):
             lab[mat] = 0
-        return cls(model=model, n_chains=n_chains, accuracy=acc, chain_grid=lab)
+            agreement = 1.0
+        else:
+            agreement = 1.0
+        cf = cls(model=model, n_chains=n_chains, accuracy=acc, chain_grid=lab)
+        cf.voxel_agreement = agreement
+        return cf
 
 
 @dataclass
