@@ -28,6 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = REPO / "examples" / "models" / "cheburashka.obj"
 DEMO_MOTION_OPTIONS = {"seq_steps": 200, "warmup_steps": 60, "epochs": 10, "steps_per_epoch": 5,
                        "max_refinements": 2, "time_limit_s": 240.0}
+DEMO_TRAJECTORY_OPTIONS = {"max_placements": 16, "search_samples": 250}
 AUTO_EXECUTE_S = 120.0  # --speed auto: aim at about this much wall time for the print
 # The CPU preset with fewer optimisation steps and smaller batches: measured on the shared 2-core machine,
 # 800 SDF steps at half batch took 16 min (load ~10), so the demo trains much less than the preset.
@@ -55,7 +56,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--toolpath-options", default="{}", help="JSON options for ~/generate_waypoints")
     p.add_argument("--motion-options", default=json.dumps(DEMO_MOTION_OPTIONS),
                    help="JSON options for ~/plan_motion (default: fewer optimisation steps, at most 4 min)")
-    p.add_argument("--trajectory-options", default="{}", help="JSON options for ~/compute_trajectory")
+    p.add_argument("--trajectory-options", default=json.dumps(DEMO_TRAJECTORY_OPTIONS),
+                   help="JSON options for ~/compute_trajectory (default: a smaller placement search)")
+    p.add_argument("--resume", action="store_true",
+                   help="skip the planning stages already recorded in DIR/plan (after an interrupted demo)")
     p.add_argument("--from-plan", default=None, help="execute this existing plan (with trajectory.npz) instead")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a random private one)")
     p.add_argument("--timeout", type=float, default=1800.0, help="give up after this many seconds")
@@ -238,12 +242,21 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
             o["reuse_existing"] = True
             traj_opts = json.dumps(o)
         else:
-            r = call("/inf3dp/planner/train_fields", model_path=str(model), plan_dir=str(plan_dir),
-                     height=args.height * 1e-3, up=args.up, options_json=args.fields_options)
-            if not r.success:
-                return False
-            for name, opts in (("/inf3dp/planner/generate_waypoints", args.toolpath_options),
-                               ("/inf3dp/planner/plan_motion", args.motion_options)):
+            from nodes.jobs import completed_stages
+
+            done = set(completed_stages(str(plan_dir))) if args.resume else set()
+            if "fields" in done:
+                print("demo: resuming: fields already trained", flush=True)
+            else:
+                r = call("/inf3dp/planner/train_fields", model_path=str(model), plan_dir=str(plan_dir),
+                         height=args.height * 1e-3, up=args.up, options_json=args.fields_options)
+                if not r.success:
+                    return False
+            for name, opts, stage in (("/inf3dp/planner/generate_waypoints", args.toolpath_options, "toolpath"),
+                                      ("/inf3dp/planner/plan_motion", args.motion_options, "motion")):
+                if stage in done:
+                    print(f"demo: resuming: {stage} already done", flush=True)
+                    continue
                 if not call(name, plan_dir=str(plan_dir), options_json=opts).success:
                     return False
         r = call("/inf3dp/trajectory/compute_trajectory", plan_dir=str(plan_dir), options_json=traj_opts,
