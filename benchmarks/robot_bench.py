@@ -164,7 +164,7 @@ def bunny_proxy(root: Path, layer_mm: float = 1.0, spacing_mm: float = 1.0, heig
     return write_plan(root, wp, xaxis="fixed")
 
 
-def bench_trajectory(plan_dir: str | None, speed: float, smooth_mm: int = 41, limit_mode: str = "slow") -> dict:
+def bench_trajectory(plan_dir: str | None, speed: float, smooth_mm: int = 41, limit_mode: str = "zones") -> dict:
     from inf3dp_ros.plan import Plan
     from inf3dp_ros.robot.pipeline import TrajectoryConfig, run_trajectory
 
@@ -177,17 +177,19 @@ def bench_trajectory(plan_dir: str | None, speed: float, smooth_mm: int = 41, li
         t0 = time.perf_counter()
         plan = bunny_proxy(tmp / "plan", smooth_mm=smooth_mm)
         source = f"bunny proxy (built in {time.perf_counter() - t0:.1f} s)"
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     m = run_trajectory(plan, TrajectoryConfig(speed_mm_s=speed, limit_mode=limit_mode))
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     keys = ["waypoints", "extrusion_runs", "slowed_runs_by_limit", "min_run_speed_mm_s",
             "nozzle_speed_dev_max_unslowed_runs", "nozzle_speed_dev_vs_run_max", "placement", "placement_default_ok", "branch", "reachable_fraction",
             "unreachable_reasons", "max_joint_step_rad", "min_wrist_margin", "peak_qd", "peak_qdd", "peak_qddd",
             "limit_qd", "limit_qdd", "limit_qddd", "limits_ok", "nozzle_speed_dev_max", "slowed_length_fraction",
+            "nozzle_speed_dev_at_command_max", "nozzle_speed_dev_at_command_p99", "ramp_time_fraction",
+            "below_command_length_fraction", "speed_zones", "speed_zone_length_fraction", "inserted_knots",
             "volume_rel_err", "print_duration_s", "extruding_time_s", "travel_time_s", "min_clearance_mm",
             "colliding_waypoints", "colliding_bodies", "travel_colliding_samples", "head_extra_links",
             "pinocchio_max_tip_err_mm", "ok"]
-    out = {"source": source, "limit_mode": limit_mode, "plan_copy": str(tmp / "plan"), "wall_s": wall,
+    out = {"source": source, "limit_mode": limit_mode, "plan_copy": str(tmp / "plan"), "wall_s": wall, "cpu_s": cpu,
            "timings_s": plan.stage("trajectory")["timings_s"]}
     out.update({k: m.get(k) for k in keys})
     return out
@@ -200,7 +202,7 @@ def main() -> int:
     ap.add_argument("--speed", type=float, default=20.0)
     ap.add_argument("--smooth", type=int, default=41,
                     help="bunny proxy: window (samples, 1 mm each) smoothing the tool tilt along each contour")
-    ap.add_argument("--limit-mode", default="slow", choices=["slow", "toppra"])
+    ap.add_argument("--limit-mode", default="zones", choices=["zones", "slow", "toppra"])
     ap.add_argument("--skip-ik", action="store_true")
     ap.add_argument("--skip-trajectory", action="store_true")
     a = ap.parse_args()

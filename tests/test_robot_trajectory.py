@@ -208,3 +208,55 @@ def test_cli_with_another_robot(tmp_path):
     assert m["robot"] == "ur10" and m["reachable_fraction"] == 1.0 and m["pinocchio_max_tip_err_mm"] < 1e-6
     assert main(["trajectory", str(tmp_path / "p"), "--speed", "-1"]) == 2
     assert main(["trajectory", str(tmp_path / "nope")]) == 2
+
+
+def test_speed_zones_slow_down_only_around_sharp_corners():
+    """A path with two 90-degree corners: ``zones`` holds the commanded speed away from the corners (ramps
+    and a slow hold only around them), ``slow`` runs the whole path at the corner speed; both meet the
+    joint velocity / acceleration / jerk limits."""
+    spec = get_robot("ur5e")
+    from inf3dp_ros.robot.ik import flange_targets, solve_path
+
+    pts = []
+    for a, b in [((-20, -20), (20, -20)), ((20, -20), (20, 20)), ((20, 20), (-20, 20))]:
+        u = np.linspace(0, 1, 161)[:-1]
+        pts.append(np.array(a)[None] + u[:, None] * (np.array(b) - np.array(a))[None])
+    P = np.concatenate(pts)
+    pos = np.column_stack([P, np.full(len(P), 5.0)])
+    ik = solve_path(spec, flange_targets(pos, np.tile([1.0, 0, 0, 0], (len(pos), 1)), Placement().matrix()))
+    s = np.r_[0, np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))]
+    lim = JointLimits(np.full(6, np.pi), np.full(6, 8.0), np.full(6, 200.0))
+    slow = time_segment(s, ik.q, 30.0, 500.0, 1e4, lim, "slow")
+    zo = time_segment(s, ik.q, 30.0, 500.0, 1e4, lim, "zones")
+    assert slow.v_run < 20.0  # the corners bound the whole run in "slow"
+    assert zo.mode == "zones" and len(zo.zones) == 2
+    for a, b, v, *_ in zo.zones:  # each zone sits around one corner, held below the command
+        assert v < 30.0 and b - a < 5.0 and any(a <= c <= b for c in (s[159], s[319]))
+    dt = np.diff(zo.dense_t)
+    at_cmd = (zo.dense_sd[1:] >= 0.999 * 30.0) & (zo.dense_sd[:-1] >= 0.999 * 30.0)
+    assert dt[at_cmd].sum() / zo.duration > 0.6
+    assert np.all(zo.dense_sd <= 30.0 + 1e-9) and np.all(zo.dense_sd >= -1e-9)
+    assert zo.duration < 0.5 * slow.duration
+    for st in (slow, zo):
+        assert np.all(st.peak_qd <= lim.v * 1.001) and np.all(st.peak_qdd <= lim.a * 1.001)
+        assert np.all(st.peak_qddd <= lim.j * 1.001)
+    # the dense profile ends at the path end, at rest, and the knot times increase
+    assert zo.dense_s[-1] == pytest.approx(s[-1]) and zo.dense_sd[-1] == pytest.approx(0.0, abs=1e-6)
+    assert np.all(np.diff(zo.t) >= 0)
+
+
+def test_plan_zones_merges_close_spots_and_ramps():
+    from inf3dp_ros.robot.timing import plan_zones, ramp_distance
+
+    assert ramp_distance(0.0, 40.0, 500.0, 1e4) == pytest.approx(20.0 * (40.0 / 500.0 + 500.0 / 1e4))
+    assert ramp_distance(10.0, 0.0, 500.0, 1e4) == pytest.approx(5.0 * 2 * np.sqrt(10.0 / 1e4))
+    ss = np.linspace(0.0, 100.0, 1001)
+    v = np.full(len(ss), 50.0)
+    v[(ss > 30) & (ss < 31)] = 10.0
+    v[(ss > 31.3) & (ss < 32)] = 2.0  # too close to the first spot for the ramp from 10 to 2: merged
+    v[(ss > 70) & (ss < 71)] = 8.0
+    z = plan_zones(ss, v, 20.0, 500.0, 1e4, 100.0)
+    assert len(z) == 2
+    assert z[0][0] < 30.1 and 31.9 < z[0][1] < 32.1 and z[0][2] == 2.0
+    assert z[1][0] <= 70.0 and 71.0 <= z[1][1] < 71.2 and z[1][2] == 8.0
+    assert plan_zones(ss, np.full(len(ss), 50.0), 20.0, 500.0, 1e4, 100.0) == []

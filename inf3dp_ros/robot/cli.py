@@ -17,9 +17,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="nozzle speed while extruding, mm/s (default 20)")
     p.add_argument("--travel-speed", type=float, default=80.0, metavar="MM_S",
                    help="nozzle speed on travel moves, mm/s (default 80)")
-    p.add_argument("--limit-mode", default="slow", choices=["slow", "toppra"],
-                   help="where joint limits bind: slow = highest feasible constant speed on that run (default); "
-                        "toppra = time-optimal varying speed")
+    p.add_argument("--limit-mode", default="zones", choices=["zones", "slow", "toppra"],
+                   help="where joint limits bind: zones = slow down only around the limiting spots, with "
+                        "jerk-limited ramps (default); slow = highest feasible constant speed on the whole run; "
+                        "toppra = time-optimal varying speed (jerk not bounded)")
     p.add_argument("--place", type=float, nargs=3, metavar=("X_M", "Y_M", "YAW_DEG"), default=None,
                    help="part placement in the robot base frame (default 0.45 0 0)")
     p.add_argument("--no-search", action="store_true", help="keep the given placement even if it fails")
@@ -48,6 +49,6 @@ def run(args) -> int:
     m = run_trajectory(plan, cfg, progress)
     keys = ("ok", "robot", "waypoints", "reachable_fraction", "unreachable_reasons", "placement", "branch",
             "max_joint_step_rad", "min_clearance_mm", "colliding_waypoints", "colliding_bodies", "head_extra_links",
-            "limits_ok", "nozzle_speed_dev_max", "volume_rel_err", "print_duration_s")
+            "limits_ok", "nozzle_speed_dev_max", "ramp_time_fraction", "volume_rel_err", "print_duration_s")
     print(json.dumps({k: m.get(k) for k in keys}, indent=2))
     return 0 if m["ok"] else 3

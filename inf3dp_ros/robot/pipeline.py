@@ -62,10 +62,13 @@ class TrajectoryConfig:
     """Joint acceleration limit (rad/s^2, every joint)."""
     joint_jerk_rad_s3: float = 200.0
     """Joint jerk limit (rad/s^3, every joint)."""
-    limit_mode: Literal["slow", "toppra"] = "slow"
-    """Where the joint limits do not allow the commanded speed on a run: ``slow`` runs it at the highest
-    feasible constant speed (constant flow, jerk bounded); ``toppra`` uses the time-optimal TOPP-RA speed
-    (faster, speed varies, jerk not bounded)."""
+    limit_mode: Literal["zones", "slow", "toppra"] = "zones"
+    """Where the joint limits do not allow the commanded speed on a run: ``zones`` slows down only around
+    the limiting spots (each spot held at its highest feasible constant speed, jerk-limited ramps down before
+    and up after it, chained state to state with ruckig; commanded speed elsewhere; falls back to ``slow``
+    on runs too short for that); ``slow`` runs the whole run at the highest feasible constant speed
+    (constant flow, jerk bounded); ``toppra`` uses the time-optimal TOPP-RA speed (faster, speed varies,
+    jerk not bounded)."""
     hop_mm: float = 2.0
     """Lift along the tool axis at the start and end of every travel move (mm)."""
     travel_clear_mm: float = 5.0
@@ -79,6 +82,10 @@ class TrajectoryConfig:
     extruding rows with ``waypoint = -2``, so the joint interpolation keeps the tip on the straight segment."""
     max_knot_step_mm: float = 0.0
     """Where the tool turns between two waypoints (> 0.2 degrees), also keep knots this close (mm; 0 = off)."""
+    corner_angle_deg: float = 20.0
+    """Path corners sharper than this (angle between consecutive segment directions) get extra knots."""
+    corner_knot_step_mm: float = 0.0
+    """Knot spacing (mm) on the segments next to such a corner (0 = off)."""
     max_gap_mm: float = 3.0
     """Consecutive waypoints farther apart than this are joined by a travel move even without a flag."""
     retract_mm3: float = 4.0
@@ -324,6 +331,10 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     peak = {"qd": np.zeros(6), "qdd": np.zeros(6), "qddd": np.zeros(6)}
     speed_dev_cmd, speed_dev_run, slow_len, print_len = [], [], 0.0, 0.0
     speed_dev_full: list[float] = []  # runs at the commanded speed only
+    speed_dev_at_cmd: list[float] = []  # every sample at the commanded speed (outside ramps and zones)
+    dev_all: list[np.ndarray] = []
+    ramp_time = cruise_time = below_len = zone_len = 0.0
+    n_zones = 0
     run_speeds: list[float] = []
     binding: dict[str, int] = {}  # runs slowed by the joint limits, by the limit that bound
     dense_speed = []  # (t, speed, extruding) for pictures
@@ -340,7 +351,9 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         idx = np.arange(a, b + 1)
         pos, q_run, wh, wpi = _densify(spec, branch, path.position[idx], path.quat[idx], q_all[idx],
                                        path.width[idx] * path.height[idx], path.wp_index[idx], T_bp,
-                                       np.radians(cfg.max_knot_rotation_deg), cfg.max_knot_step_mm)
+                                       np.radians(cfg.max_knot_rotation_deg), cfg.max_knot_step_mm,
+                                       corner_angle=np.radians(cfg.corner_angle_deg),
+                                       corner_step_mm=cfg.corner_knot_step_mm)
         n_inserted += int((wpi == -2).sum())
         seg_len = np.r_[0.0, np.linalg.norm(np.diff(pos, axis=0), axis=1)]
         s = np.cumsum(seg_len)
@@ -376,13 +389,25 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             vn = np.linalg.norm(np.diff(tip, axis=0), axis=1) / np.maximum(np.diff(td), 1e-12)
             mid_sd = 0.5 * (sdd[1:] + sdd[:-1])
             cruise = (sdd[1:] >= 0.999 * st.v_run) & (sdd[:-1] >= 0.999 * st.v_run)
+            # ramp = every sample where the 1-DOF profile is not at the commanded cruise speed
+            at_cmd = (sdd[1:] >= 0.999 * cfg.speed_mm_s) & (sdd[:-1] >= 0.999 * cfg.speed_mm_s)
+            dtd = np.diff(td)
+            ramp_time += float(dtd[~at_cmd].sum())
+            cruise_time += float(dtd[at_cmd].sum())
+            below_len += float((0.5 * (sdd[1:] + sdd[:-1]) * dtd)[~at_cmd].sum())
+            if at_cmd.any():
+                speed_dev_at_cmd.append(float(np.abs(vn[at_cmd] / cfg.speed_mm_s - 1).max()))
+                dev_all.append(np.abs(vn[at_cmd] / cfg.speed_mm_s - 1))
+            if st.zones:
+                n_zones += len(st.zones)
+                zone_len += float(sum(z[1] - z[0] for z in st.zones))
             if cruise.any():
                 if st.v_run >= cfg.speed_mm_s * 0.999 and st.mode != "toppra":
                     speed_dev_full.append(float(np.abs(vn[cruise] / cfg.speed_mm_s - 1).max()))
                 speed_dev_cmd.append(float(np.abs(vn[cruise] / cfg.speed_mm_s - 1).max()))
                 speed_dev_run.append(float(np.abs(vn[cruise] / st.v_run - 1).max()))
             dense_speed.append(np.column_stack([tcur + 0.5 * (td[1:] + td[:-1]), vn, mid_sd, np.ones(len(vn))]))
-            if st.v_run < cfg.speed_mm_s * 0.999 or st.mode == "toppra":  # TOPP-RA: speed varies along the run
+            if st.v_run < cfg.speed_mm_s * 0.999 or st.mode in ("toppra", "zones"):  # speed varies along the run
                 slow_len += float(s[-1])
                 binding[st.binding or "other"] = binding.get(st.binding or "other", 0) + 1
             print_len += float(s[-1])
@@ -493,6 +518,12 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "nozzle_speed_dev_max": max(speed_dev_cmd) if speed_dev_cmd else None,
         "nozzle_speed_dev_vs_run_max": max(speed_dev_run) if speed_dev_run else None,
         "nozzle_speed_dev_max_unslowed_runs": max(speed_dev_full) if speed_dev_full else None,
+        "nozzle_speed_dev_at_command_max": max(speed_dev_at_cmd) if speed_dev_at_cmd else None,
+        "nozzle_speed_dev_at_command_p99": float(np.quantile(np.concatenate(dev_all), 0.99)) if dev_all else None,
+        "ramp_time_fraction": ramp_time / (ramp_time + cruise_time) if ramp_time + cruise_time > 0 else 0.0,
+        "below_command_length_fraction": below_len / print_len if print_len > 0 else 0.0,
+        "speed_zones": n_zones,
+        "speed_zone_length_fraction": zone_len / print_len if print_len > 0 else 0.0,
         "slowed_length_fraction": slow_len / print_len if print_len > 0 else 0.0,
         "slowed_runs_by_limit": binding,
         "min_run_speed_mm_s": float(min(run_speeds)) if run_speeds else None,
@@ -541,15 +572,28 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     return metrics
 
 
-def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0.0, min_angle=np.radians(0.2)):
+def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0.0, min_angle=np.radians(0.2),
+             corner_angle=0.0, corner_step_mm=0.0):
     """Insert knots where the tool turns more than ``max_angle`` between consecutive waypoints; where it turns
-    at all (more than ``min_angle``), also keep the knots at most ``max_step_mm`` apart."""
+    at all (more than ``min_angle``), also keep the knots at most ``max_step_mm`` apart; on the two segments
+    next to a path corner sharper than ``corner_angle`` (rad), keep them at most ``corner_step_mm`` apart (the
+    joint spline then follows the straight segments up to the corner instead of cutting it)."""
     n = len(pos)
-    if n < 2 or max_angle <= 0:
+    if n < 2 or (max_angle <= 0 and corner_step_mm <= 0):
         return pos, q, wh, wpi
     dots = np.abs(np.sum(quat[1:] * quat[:-1], axis=1)).clip(0.0, 1.0)
     ang = 2 * np.arccos(dots)
-    nsub = np.maximum(1, np.ceil(ang / max_angle).astype(int))
+    nsub = np.maximum(1, np.ceil(ang / max_angle).astype(int)) if max_angle > 0 else np.ones(n - 1, int)
+    if corner_step_mm > 0 and n >= 3:
+        dv = np.diff(pos, axis=0)
+        Ls = np.linalg.norm(dv, axis=1)
+        u = dv / np.maximum(Ls, 1e-12)[:, None]
+        turn = np.arccos(np.clip(np.sum(u[1:] * u[:-1], axis=1), -1.0, 1.0))  # at waypoints 1..n-2
+        corner = np.zeros(n - 1, bool)
+        c = turn > corner_angle
+        corner[:-1] |= c
+        corner[1:] |= c
+        nsub = np.where(corner, np.maximum(nsub, np.ceil(Ls / corner_step_mm).astype(int)), nsub)
     if max_step_mm > 0:
         L = np.linalg.norm(np.diff(pos, axis=0), axis=1)
         turning = ang > min_angle

@@ -15,7 +15,7 @@ acceleration, not jerk). Ruckig is only ever called state to state: never with i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -50,6 +50,7 @@ class SegmentTiming:
     dense_s: np.ndarray
     dense_sd: np.ndarray
     binding: str = ""  # the joint limit that lowered the cruise speed ("" = none)
+    zones: list = field(default_factory=list)  # [(s_start, s_end, v, ...)] speed zones (limit_mode "zones")
 
 
 def _spline(s: np.ndarray, q: np.ndarray):
@@ -67,7 +68,7 @@ def _eval_sample_points(s: np.ndarray) -> np.ndarray:
 
 
 def time_segment(s: np.ndarray, q: np.ndarray, v_cmd: float, a_path: float, j_path: float, lim: JointLimits,
-                 limit_mode: Literal["slow", "toppra"] = "toppra", dense_dt: float = 0.004,
+                 limit_mode: Literal["zones", "slow", "toppra"] = "toppra", dense_dt: float = 0.004,
                  safety: float = 0.95) -> SegmentTiming:
     """Time one segment from rest to rest. ``s`` strictly increasing (mm), ``q (n, 6)`` at ``s``."""
     s = np.asarray(s, dtype=np.float64)
@@ -94,6 +95,13 @@ def time_segment(s: np.ndarray, q: np.ndarray, v_cmd: float, a_path: float, j_pa
     if v_run >= v_cmd:
         binding = ""
     mode = "ruckig"
+    if v_run < v_cmd * (1 - 1e-6) and limit_mode == "zones":
+        vlim = np.minimum(np.minimum(lim.v[None] / np.maximum(d1, tiny) * safety,
+                                     np.sqrt(lim.a[None] / np.maximum(d2, tiny)) * 0.8),
+                          np.cbrt(lim.j[None] / np.maximum(d3, tiny)) * 0.8).min(1)
+        zt = _zones_segment(s0, q, sp, ss, vlim, d1, d2, d3, v_cmd, a_path, j_path, lim, dense_dt, safety, binding)
+        if zt is not None:
+            return zt
     if v_run < v_cmd * (1 - 1e-6) and limit_mode == "toppra":
         try:
             return _toppra_segment(s0, q, sp, v_cmd, a_path, lim, dense_dt, safety)
@@ -198,3 +206,211 @@ def _toppra_segment(s0, q, sp, v_cmd, a_path, lim: JointLimits, dense_dt, safety
     sddd = np.gradient(Sdd, td)
     peaks = _peaks(sp, S, Sd, Sdd, sddd, len(s0))
     return SegmentTiming(t_k, sd_k, q.copy(), qd, qdd, T, float(Sd.max()), "toppra", *peaks, td, S, Sd, "toppra")
+
+
+# ------------------------------------------------------------------------------------------------
+# local speed zones: commanded speed everywhere except around the spots where the joint limits bind
+
+def ramp_distance(v1: float, v2: float, a: float, j: float) -> float:
+    """Path length of a jerk-limited speed change ``v1 -> v2`` (zero acceleration at both ends): the S-curve
+    speed profile is point-symmetric about its middle, so the mean speed is ``(v1 + v2) / 2``."""
+    dv = abs(v2 - v1)
+    if dv <= 0:
+        return 0.0
+    T = dv / a + a / j if dv * j >= a * a else 2.0 * np.sqrt(dv / j)
+    return 0.5 * (v1 + v2) * T
+
+
+def _ruckig_to(L: float, v0: float, v1: float, vmax: float, a: float, j: float):
+    """State-to-state 1-DOF ruckig profile: from (0, v0, 0) to (L, v1, 0) (no intermediate waypoints)."""
+    from ruckig import InputParameter, Result, Ruckig, Trajectory
+
+    otg = Ruckig(1)
+    inp = InputParameter(1)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [float(v0)], [0.0]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [float(L)], [float(v1)], [0.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [float(vmax)], [float(a)], [float(j)]
+    inp.min_velocity = [0.0]
+    traj = Trajectory(1)
+    res = otg.calculate(inp, traj)
+    if res not in (Result.Working, Result.Finished):
+        raise RuntimeError(f"ruckig failed ({res}); L={L} v0={v0} v1={v1} vmax={vmax}")
+    return traj
+
+
+class ChainProfile:
+    """s(t) made of state-to-state ruckig transitions and constant-speed holds, chained end to end."""
+
+    def __init__(self):
+        self.pieces = []  # (t0, s0, duration, length, traj | None, v)
+
+    def add_ramp(self, L, v0, v1, vmax, a, j):
+        if L <= 1e-12:
+            return
+        tr = _ruckig_to(L, v0, v1, vmax, a, j)
+        self._add(float(tr.duration), L, tr, 0.0)
+
+    def add_hold(self, L, v):
+        if L <= 1e-12:
+            return
+        self._add(L / v, L, None, v)
+
+    def _add(self, T, L, tr, v):
+        t0 = self.pieces[-1][0] + self.pieces[-1][2] if self.pieces else 0.0
+        s0 = self.pieces[-1][1] + self.pieces[-1][3] if self.pieces else 0.0
+        self.pieces.append((t0, s0, T, L, tr, v))
+
+    @property
+    def duration(self):
+        return self.pieces[-1][0] + self.pieces[-1][2] if self.pieces else 0.0
+
+    def at(self, t: np.ndarray) -> np.ndarray:
+        """(n, 3): s, sd, sdd at times ``t``."""
+        t = np.asarray(t, dtype=np.float64)
+        out = np.empty((len(t), 3))
+        t0s = np.array([p[0] for p in self.pieces])
+        k = np.clip(np.searchsorted(t0s, t, side="right") - 1, 0, len(self.pieces) - 1)
+        for i, (t0, s0, T, L, tr, v) in enumerate(self.pieces):
+            m = k == i
+            if not m.any():
+                continue
+            tl = np.clip(t[m] - t0, 0.0, T)
+            if tr is None:
+                out[m] = np.column_stack([s0 + v * tl, np.full(len(tl), v), np.zeros(len(tl))])
+            else:
+                st = np.array([tr.at_time(float(x)) for x in tl])[:, :, 0]
+                out[m] = np.column_stack([s0 + st[:, 0], st[:, 1], st[:, 2]])
+        return out
+
+    def time_at(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=np.float64)
+        out = np.empty(len(s))
+        s0s = np.array([p[1] for p in self.pieces])
+        k = np.clip(np.searchsorted(s0s, s, side="right") - 1, 0, len(self.pieces) - 1)
+        for n_, (si, ki) in enumerate(zip(s, k)):
+            t0, s0, T, L, tr, v = self.pieces[ki]
+            x = min(max(si - s0, 0.0), L)
+            if tr is None:
+                out[n_] = t0 + x / v
+            elif x >= L * (1 - 1e-12):
+                out[n_] = t0 + T
+            else:
+                tt = tr.get_first_time_at_position(0, float(x))
+                out[n_] = t0 + (T if tt is None else tt)
+        return np.maximum.accumulate(out)
+
+
+def plan_zones(ss: np.ndarray, vlim: np.ndarray, v_cmd: float, a: float, j: float, L: float,
+               margin: float = 1.02, a_in: float | None = None, j_in: float | None = None):
+    """Speed zones on one run: contiguous stretches of the sample points ``ss`` where the local feasible
+    speed ``vlim`` is below ``v_cmd`` (widened by one sample), each held at its lowest feasible speed; zones
+    too close for the ramps between them are merged, zones too close to the run's ends take the start / end
+    ramp inside. Returns ``[(s_start, s_end, v, vmax_before, vmax_after)]`` or ``None`` when the run is too
+    short for any zone layout (the caller then holds the whole run at one speed)."""
+    a_in = a if a_in is None else a_in
+    j_in = j if j_in is None else j_in
+    bad = vlim < v_cmd
+    if not bad.any():
+        return []
+    zones = []
+    i, n = 0, len(ss)
+    while i < n:
+        if bad[i]:
+            k = i
+            while k + 1 < n and bad[k + 1]:
+                k += 1
+            lo, hi = max(i - 1, 0), min(k + 1, n - 1)
+            zones.append([float(ss[lo]), float(ss[hi]), float(vlim[lo:hi + 1].min()), v_cmd, v_cmd])
+            i = k + 1
+        else:
+            i += 1
+    changed = True
+    while changed:
+        changed = False
+        for z in range(len(zones) - 1):
+            gap = zones[z + 1][0] - zones[z][1]
+            if gap < margin * ramp_distance(zones[z][2], zones[z + 1][2], a, j):
+                zones[z] = [zones[z][0], zones[z + 1][1], min(zones[z][2], zones[z + 1][2]), zones[z][3],
+                            zones[z + 1][4]]
+                del zones[z + 1]
+                changed = True
+                break
+        z0 = zones[0]
+        d0 = margin * ramp_distance(0.0, z0[2], a_in, j_in)
+        if z0[0] < d0 and z0[3] != z0[2]:  # start ramp inside the first zone (never above its speed)
+            z0[0], z0[3] = d0, z0[2]
+            z0[1] = max(z0[1], d0)
+            changed = True
+        zl = zones[-1]
+        d1 = margin * ramp_distance(zl[2], 0.0, a_in, j_in)
+        if L - zl[1] < d1 and zl[4] != zl[2]:
+            zl[1], zl[4] = L - d1, zl[2]
+            zl[0] = min(zl[0], L - d1)
+            changed = True
+        if zones[0][0] > zones[-1][1] + 1e-9 or zones[0][0] < 0 or zones[-1][1] > L:
+            return None
+        for z in range(len(zones) - 1):
+            if zones[z][1] > zones[z + 1][0]:
+                zones[z] = [zones[z][0], zones[z + 1][1], min(zones[z][2], zones[z + 1][2]), zones[z][3],
+                            zones[z + 1][4]]
+                del zones[z + 1]
+                changed = True
+                break
+    return [tuple(z) for z in zones]
+
+
+def _zones_segment(s0, q, sp, ss, vlim, d1, d2, d3, v_cmd, a_path, j_path, lim: JointLimits, dense_dt, safety,
+                   binding) -> SegmentTiming | None:
+    L = float(s0[-1])
+    tiny = 1e-12
+    vlim = vlim * 0.97
+    bad = vlim < v_cmd
+    wide = bad.copy()
+    wide[1:] |= bad[:-1]
+    wide[:-1] |= bad[1:]
+    vcap = np.minimum(vlim, v_cmd)[:, None]
+
+    def ramp_limits(m):
+        # path acceleration / jerk allowed in a ramp over the samples m (speed at most vcap there)
+        a_j = (lim.a - d2[m] * vcap[m] ** 2) / np.maximum(d1[m], tiny)
+        a_r = max(min(a_path, float(a_j.min()) * safety), 1e-3 * a_path)
+        j_j = (lim.j - d3[m] * vcap[m] ** 3 - 3 * d2[m] * vcap[m] * a_r) / np.maximum(d1[m], tiny)
+        return a_r, max(min(j_path, float(j_j.min()) * safety), 1e-3 * j_path)
+
+    # ramps between zones run outside them (at most v_cmd); start/end ramps pushed into a zone use all samples
+    a_out, j_out = ramp_limits(~wide) if (~wide).any() else ramp_limits(np.ones(len(ss), bool))
+    a_in, j_in = ramp_limits(np.ones(len(ss), bool))
+    zones = plan_zones(ss, vlim, v_cmd, a_out, j_out, L, a_in=a_in, j_in=j_in)
+    if not zones:
+        return None
+    ch = ChainProfile()
+    try:
+        pos, v = 0.0, 0.0
+        vmax_next = zones[0][3]
+        for (za, zb, vz, vb, va) in zones:
+            ar, jr = (a_in, j_in) if vb <= vz else (a_out, j_out)
+            ch.add_ramp(za - pos, v, vz, max(vb, vz), ar, jr)
+            ch.add_hold(zb - za, vz)
+            pos, v = zb, vz
+            vmax_next = va
+        ar, jr = (a_in, j_in) if vmax_next <= v else (a_out, j_out)
+        ch.add_ramp(L - pos, v, 0.0, max(vmax_next, v), ar, jr)
+    except RuntimeError:
+        return None
+    T = ch.duration
+    t_k = ch.time_at(s0)
+    t_k[0], t_k[-1] = 0.0, T
+    stk = ch.at(t_k)
+    sd_k, sdd_k = stk[:, 1], stk[:, 2]
+    qd = sp(s0, 1) * sd_k[:, None]
+    qdd = (sp(s0, 2) if len(s0) >= 3 else 0.0) * sd_k[:, None] ** 2 + sp(s0, 1) * sdd_k[:, None]
+    nd = int(min(max(8, np.ceil(T / dense_dt)), 200000))
+    td = np.linspace(0.0, T, nd + 1)
+    S = ch.at(td)
+    if S[:, 1].min() < -1e-6 or np.any(np.diff(S[:, 0]) < -1e-9) or abs(S[-1, 0] - L) > 1e-6 * max(L, 1):
+        return None
+    sddd = np.gradient(S[:, 2], td)
+    peaks = _peaks(sp, S[:, 0], S[:, 1], S[:, 2], sddd, len(s0))
+    st = SegmentTiming(t_k, sd_k, q.copy(), qd, qdd, T, v_cmd, "zones", *peaks, td, S[:, 0], S[:, 1], binding)
+    st.zones = list(zones)
+    return st
