@@ -155,6 +155,7 @@ def run(args) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_term)  # SIGTERM too: shut the nodes down and finalise the recording
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # even where the shell started us with SIGINT ignored
     try:
         ok = _drive(demo, model, plan_dir, interrupted)
     except KeyboardInterrupt:
