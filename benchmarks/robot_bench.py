@@ -164,7 +164,8 @@ def bunny_proxy(root: Path, layer_mm: float = 1.0, spacing_mm: float = 1.0, heig
     return write_plan(root, wp, xaxis="fixed")
 
 
-def bench_trajectory(plan_dir: str | None, speed: float, smooth_mm: int = 41, limit_mode: str = "zones") -> dict:
+def bench_trajectory(plan_dir: str | None, speed: float, smooth_mm: int = 41, limit_mode: str = "zones",
+                     corner_step_mm: float = 0.0) -> dict:
     from inf3dp_ros.plan import Plan
     from inf3dp_ros.robot.pipeline import TrajectoryConfig, run_trajectory
 
@@ -178,7 +179,8 @@ def bench_trajectory(plan_dir: str | None, speed: float, smooth_mm: int = 41, li
         plan = bunny_proxy(tmp / "plan", smooth_mm=smooth_mm)
         source = f"bunny proxy (built in {time.perf_counter() - t0:.1f} s)"
     t0, c0 = time.perf_counter(), time.process_time()
-    m = run_trajectory(plan, TrajectoryConfig(speed_mm_s=speed, limit_mode=limit_mode))
+    m = run_trajectory(plan, TrajectoryConfig(speed_mm_s=speed, limit_mode=limit_mode,
+                                              corner_knot_step_mm=corner_step_mm))
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     keys = ["waypoints", "extrusion_runs", "slowed_runs_by_limit", "min_run_speed_mm_s",
             "nozzle_speed_dev_max_unslowed_runs", "nozzle_speed_dev_vs_run_max", "placement", "placement_default_ok", "branch", "reachable_fraction",
@@ -189,7 +191,7 @@ def bench_trajectory(plan_dir: str | None, speed: float, smooth_mm: int = 41, li
             "volume_rel_err", "print_duration_s", "extruding_time_s", "travel_time_s", "min_clearance_mm",
             "colliding_waypoints", "colliding_bodies", "travel_colliding_samples", "head_extra_links",
             "pinocchio_max_tip_err_mm", "ok"]
-    out = {"source": source, "limit_mode": limit_mode, "plan_copy": str(tmp / "plan"), "wall_s": wall, "cpu_s": cpu,
+    out = {"source": source, "limit_mode": limit_mode, "corner_step_mm": corner_step_mm, "plan_copy": str(tmp / "plan"), "wall_s": wall, "cpu_s": cpu,
            "timings_s": plan.stage("trajectory")["timings_s"]}
     out.update({k: m.get(k) for k in keys})
     return out
@@ -203,6 +205,8 @@ def main() -> int:
     ap.add_argument("--smooth", type=int, default=41,
                     help="bunny proxy: window (samples, 1 mm each) smoothing the tool tilt along each contour")
     ap.add_argument("--limit-mode", default="zones", choices=["zones", "slow", "toppra"])
+    ap.add_argument("--corner-step", type=float, default=0.0,
+                    help="knot spacing (mm) next to sharp path corners (TrajectoryConfig.corner_knot_step_mm)")
     ap.add_argument("--skip-ik", action="store_true")
     ap.add_argument("--skip-trajectory", action="store_true")
     a = ap.parse_args()
@@ -211,7 +215,7 @@ def main() -> int:
         res["ik"] = bench_ik(a.poses)
         print(json.dumps({"ik": res["ik"]}, indent=2), flush=True)
     if not a.skip_trajectory:
-        res["trajectory"] = bench_trajectory(a.plan, a.speed, a.smooth, a.limit_mode)
+        res["trajectory"] = bench_trajectory(a.plan, a.speed, a.smooth, a.limit_mode, a.corner_step)
         print(json.dumps({"trajectory": res["trajectory"]}, indent=2, default=str), flush=True)
     return 0
 
