@@ -165,7 +165,7 @@ def bunny_proxy(root: Path, layer_mm: float = 1.0, spacing_mm: float = 1.0, heig
 
 
 def bench_trajectory(plan_dir: str | None, speed: float, smooth_mm: int = 41, limit_mode: str = "zones",
-                     corner_step_mm: float = 0.0) -> dict:
+                     corner_step_mm: float = 0.25) -> dict:
     from inf3dp_ros.plan import Plan
     from inf3dp_ros.robot.pipeline import TrajectoryConfig, run_trajectory
 
@@ -187,7 +187,7 @@ def bench_trajectory(plan_dir: str | None, speed: float, smooth_mm: int = 41, li
             "unreachable_reasons", "max_joint_step_rad", "min_wrist_margin", "peak_qd", "peak_qdd", "peak_qddd",
             "limit_qd", "limit_qdd", "limit_qddd", "limits_ok", "nozzle_speed_dev_max", "slowed_length_fraction",
             "nozzle_speed_dev_at_command_max", "nozzle_speed_dev_at_command_p99", "ramp_time_fraction",
-            "below_command_length_fraction", "speed_zones", "speed_zone_length_fraction", "inserted_knots",
+            "below_command_length_fraction", "speed_zones", "speed_zone_length_fraction", "zone_fallback_runs", "inserted_knots",
             "volume_rel_err", "print_duration_s", "extruding_time_s", "travel_time_s", "min_clearance_mm",
             "colliding_waypoints", "colliding_bodies", "travel_colliding_samples", "head_extra_links",
             "pinocchio_max_tip_err_mm", "ok"]
@@ -205,7 +205,7 @@ def main() -> int:
     ap.add_argument("--smooth", type=int, default=41,
                     help="bunny proxy: window (samples, 1 mm each) smoothing the tool tilt along each contour")
     ap.add_argument("--limit-mode", default="zones", choices=["zones", "slow", "toppra"])
-    ap.add_argument("--corner-step", type=float, default=0.0,
+    ap.add_argument("--corner-step", type=float, default=0.25,
                     help="knot spacing (mm) next to sharp path corners (TrajectoryConfig.corner_knot_step_mm)")
     ap.add_argument("--skip-ik", action="store_true")
     ap.add_argument("--skip-trajectory", action="store_true")

@@ -84,8 +84,9 @@ class TrajectoryConfig:
     """Where the tool turns between two waypoints (> 0.2 degrees), also keep knots this close (mm; 0 = off)."""
     corner_angle_deg: float = 20.0
     """Path corners sharper than this (angle between consecutive segment directions) get extra knots."""
-    corner_knot_step_mm: float = 0.0
-    """Knot spacing (mm) on the segments next to such a corner (0 = off)."""
+    corner_knot_step_mm: float = 0.25
+    """Knot spacing (mm) on the segments next to such a corner (0 = off): the joint spline then follows the
+    straight segments into the corner, so the tip speed equals the path speed outside the corner's zone."""
     max_gap_mm: float = 3.0
     """Consecutive waypoints farther apart than this are joined by a travel move even without a flag."""
     retract_mm3: float = 4.0
@@ -334,7 +335,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     speed_dev_at_cmd: list[float] = []  # every sample at the commanded speed (outside ramps and zones)
     dev_all: list[np.ndarray] = []
     ramp_time = cruise_time = below_len = zone_len = 0.0
-    n_zones = 0
+    n_zones = zone_fallback = 0
     run_speeds: list[float] = []
     binding: dict[str, int] = {}  # runs slowed by the joint limits, by the limit that bound
     dense_speed = []  # (t, speed, extruding) for pictures
@@ -398,6 +399,8 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             if at_cmd.any():
                 speed_dev_at_cmd.append(float(np.abs(vn[at_cmd] / cfg.speed_mm_s - 1).max()))
                 dev_all.append(np.abs(vn[at_cmd] / cfg.speed_mm_s - 1))
+            if cfg.limit_mode == "zones" and st.mode == "ruckig" and st.v_run < cfg.speed_mm_s * 0.999:
+                zone_fallback += 1  # no zone layout within the limits: the whole run held at one speed
             if st.zones:
                 n_zones += len(st.zones)
                 zone_len += float(sum(z[1] - z[0] for z in st.zones))
@@ -523,6 +526,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "ramp_time_fraction": ramp_time / (ramp_time + cruise_time) if ramp_time + cruise_time > 0 else 0.0,
         "below_command_length_fraction": below_len / print_len if print_len > 0 else 0.0,
         "speed_zones": n_zones,
+        "zone_fallback_runs": zone_fallback,
         "speed_zone_length_fraction": zone_len / print_len if print_len > 0 else 0.0,
         "slowed_length_fraction": slow_len / print_len if print_len > 0 else 0.0,
         "slowed_runs_by_limit": binding,

@@ -301,7 +301,7 @@ class ChainProfile:
 
 
 def plan_zones(ss: np.ndarray, vlim: np.ndarray, v_cmd: float, a: float, j: float, L: float,
-               margin: float = 1.02, a_in: float | None = None, j_in: float | None = None):
+               margin: float = 1.02, a_in: float | None = None, j_in: float | None = None, widen: int = 1):
     """Speed zones on one run: contiguous stretches of the sample points ``ss`` where the local feasible
     speed ``vlim`` is below ``v_cmd`` (widened by one sample), each held at its lowest feasible speed; zones
     too close for the ramps between them are merged, zones too close to the run's ends take the start / end
@@ -319,7 +319,7 @@ def plan_zones(ss: np.ndarray, vlim: np.ndarray, v_cmd: float, a: float, j: floa
             k = i
             while k + 1 < n and bad[k + 1]:
                 k += 1
-            lo, hi = max(i - 1, 0), min(k + 1, n - 1)
+            lo, hi = max(i - widen, 0), min(k + widen, n - 1)
             zones.append([float(ss[lo]), float(ss[hi]), float(vlim[lo:hi + 1].min()), v_cmd, v_cmd])
             i = k + 1
         else:
@@ -361,26 +361,45 @@ def plan_zones(ss: np.ndarray, vlim: np.ndarray, v_cmd: float, a: float, j: floa
 
 def _zones_segment(s0, q, sp, ss, vlim, d1, d2, d3, v_cmd, a_path, j_path, lim: JointLimits, dense_dt, safety,
                    binding) -> SegmentTiming | None:
+    """Speed zones on one run; the dense profile is checked against the joint limits, and a zone layout that
+    breaks them is retried with lower zone speeds and wider zones (``None``: the caller holds the whole run at
+    one speed)."""
+    for factor, widen in ((0.97, 1), (0.85, 2), (0.7, 4)):
+        st = _zones_attempt(s0, q, sp, ss, vlim * factor, d1, d2, d3, v_cmd, a_path, j_path, lim, dense_dt,
+                            safety, binding, widen)
+        if st is None:
+            return None
+        if (np.all(st.peak_qd <= lim.v * 1.001) and np.all(st.peak_qdd <= lim.a * 1.001)
+                and np.all(st.peak_qddd <= lim.j * 1.001)):
+            return st
+    return None
+
+
+def _zones_attempt(s0, q, sp, ss, vlim, d1, d2, d3, v_cmd, a_path, j_path, lim: JointLimits, dense_dt, safety,
+                   binding, widen: int = 1) -> SegmentTiming | None:
     L = float(s0[-1])
     tiny = 1e-12
-    vlim = vlim * 0.97
     bad = vlim < v_cmd
     wide = bad.copy()
-    wide[1:] |= bad[:-1]
-    wide[:-1] |= bad[1:]
+    for w in range(1, widen + 1):
+        wide[w:] |= bad[:-w]
+        wide[:-w] |= bad[w:]
     vcap = np.minimum(vlim, v_cmd)[:, None]
 
     def ramp_limits(m):
         # path acceleration / jerk allowed in a ramp over the samples m (speed at most vcap there)
         a_j = (lim.a - d2[m] * vcap[m] ** 2) / np.maximum(d1[m], tiny)
-        a_r = max(min(a_path, float(a_j.min()) * safety), 1e-3 * a_path)
+        # leave half of the jerk budget (after the q''' sd^3 term) to the ramp's own jerk: 3 q'' sd sdd <= half
+        j_room = np.maximum(lim.j - d3[m] * vcap[m] ** 3, 0.0)
+        a_jk = 0.5 * j_room / np.maximum(3 * d2[m] * vcap[m], tiny)
+        a_r = max(min(a_path, float(a_j.min()) * safety, float(a_jk.min())), 1e-3 * a_path)
         j_j = (lim.j - d3[m] * vcap[m] ** 3 - 3 * d2[m] * vcap[m] * a_r) / np.maximum(d1[m], tiny)
         return a_r, max(min(j_path, float(j_j.min()) * safety), 1e-3 * j_path)
 
     # ramps between zones run outside them (at most v_cmd); start/end ramps pushed into a zone use all samples
     a_out, j_out = ramp_limits(~wide) if (~wide).any() else ramp_limits(np.ones(len(ss), bool))
     a_in, j_in = ramp_limits(np.ones(len(ss), bool))
-    zones = plan_zones(ss, vlim, v_cmd, a_out, j_out, L, a_in=a_in, j_in=j_in)
+    zones = plan_zones(ss, vlim, v_cmd, a_out, j_out, L, a_in=a_in, j_in=j_in, widen=widen)
     if not zones:
         return None
     ch = ChainProfile()
@@ -395,7 +414,7 @@ def _zones_segment(s0, q, sp, ss, vlim, d1, d2, d3, v_cmd, a_path, j_path, lim: 
             vmax_next = va
         ar, jr = (a_in, j_in) if vmax_next <= v else (a_out, j_out)
         ch.add_ramp(L - pos, v, 0.0, max(vmax_next, v), ar, jr)
-    except RuntimeError:
+    except Exception:  # noqa: BLE001 - ruckig raises its own error type on infeasible inputs: fall back
         return None
     T = ch.duration
     t_k = ch.time_at(s0)
