@@ -51,8 +51,8 @@ class MotionConfig:
     """Epochs per refinement iteration; every epoch ends with an exact check of every waypoint."""
     steps_per_epoch: int = 10
     """Optimiser steps per epoch."""
-    min_epochs: int = 1
-    """Epochs trained before stopping at zero collisions (after warm-up the check runs at once)."""
+    min_epochs: int = 0
+    """Epochs trained before stopping at zero collisions (0: stop as soon as an exact check finds none)."""
     patience: int = 8
     """Refine the partition after this many epochs without fewer colliding waypoints."""
     batch_waypoints: int = 2048
