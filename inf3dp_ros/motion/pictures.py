@@ -32,6 +32,7 @@ def collision_curve(path: Path, history, n_waypoints: int) -> None:
     ax.set_ylabel("colliding waypoints (%)")
     ax.set_title(f"collision rate ({n_waypoints} waypoints, every one checked)")
     ax.set_yscale("symlog", linthresh=0.01)
+    ax.set_ylim(bottom=0)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
