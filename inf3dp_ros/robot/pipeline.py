@@ -82,7 +82,7 @@ class TrajectoryConfig:
     extruding rows with ``waypoint = -2``, so the joint interpolation keeps the tip on the straight segment."""
     max_knot_step_mm: float = 0.0
     """Where the tool turns between two waypoints (> 0.2 degrees), also keep knots this close (mm; 0 = off)."""
-    corner_angle_deg: float = 20.0
+    corner_angle_deg: float = 15.0
     """Path corners sharper than this (angle between consecutive segment directions) get extra knots."""
     corner_knot_step_mm: float = 0.25
     """Knot spacing (mm) on the segments next to such a corner (0 = off): the joint spline then follows the

@@ -402,17 +402,26 @@ def _zones_attempt(s0, q, sp, ss, vlim, d1, d2, d3, v_cmd, a_path, j_path, lim: 
     zones = plan_zones(ss, vlim, v_cmd, a_out, j_out, L, a_in=a_in, j_in=j_in, widen=widen)
     if not zones:
         return None
+    def local_limits(sa, sb):
+        # a ramp between two zones stays in the gap between them: the limits there (never below the global
+        # ones the zone layout was planned with, so the ramp still fits in the gap)
+        m = (ss >= sa) & (ss <= sb) & ~wide
+        if not m.any():
+            return a_out, j_out
+        a_l, j_l = ramp_limits(m)
+        return max(a_l, a_out), max(j_l, j_out)
+
     ch = ChainProfile()
     try:
         pos, v = 0.0, 0.0
         vmax_next = zones[0][3]
         for (za, zb, vz, vb, va) in zones:
-            ar, jr = (a_in, j_in) if vb <= vz else (a_out, j_out)
+            ar, jr = (a_in, j_in) if vb <= vz else local_limits(pos, za)
             ch.add_ramp(za - pos, v, vz, max(vb, vz), ar, jr)
             ch.add_hold(zb - za, vz)
             pos, v = zb, vz
             vmax_next = va
-        ar, jr = (a_in, j_in) if vmax_next <= v else (a_out, j_out)
+        ar, jr = (a_in, j_in) if vmax_next <= v else local_limits(pos, L)
         ch.add_ramp(L - pos, v, 0.0, max(vmax_next, v), ar, jr)
     except Exception:  # noqa: BLE001 - ruckig raises its own error type on infeasible inputs: fall back
         return None
