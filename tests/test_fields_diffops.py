@@ -9,7 +9,15 @@ import torch
 from inf3dp_ros.fields import diffops
 from inf3dp_ros.fields.analytic import QuadraticField, SphereSDF, TorusSDF
 
-torch.set_default_dtype(torch.float64)
+
+
+@pytest.fixture(autouse=True)
+def _float64():
+    """Analytic checks in double precision; restore the default so other test modules are unaffected."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
 
 
 def _pts(n=200, seed=0, lo=-1.0, hi=1.0):

@@ -80,6 +80,8 @@ class GuidanceConfig:
     """Stage 2: Dirichlet term ∫_Ω |∇g|^2."""
     w_align: float = 2.0
     """Stage 2: alignment 1 - <∇g, v_T> with the stage-1 tangent field at the surface."""
+    w_length: float = 0.5
+    """Stage 2: (|∇g| - 1)^2 on surface and interior samples (uniform layer thickness; 0 disables)."""
     w_sf_stage2: float = 3.0
     """Stage 2: support-free term on the surface (0 disables, as in the authors' code)."""
     singularity_eps: float = 1e-2

@@ -10,7 +10,8 @@
 * stage 2 (interior + surface): Dirichlet smoothness ∫_Ω |∇g|^2 and alignment 1 - <∇g, v_T^(1)> with the
   stage-1 tangent field on the surface, plus the base condition and (unlike the authors' code, which
   leaves support-free to the motion stage) the support-free term again, since the alignment term alone
-  does not stop ∇g from gaining a normal component.
+  does not stop ∇g from gaining a normal component; and a weak length term (|∇g| - 1)^2 that keeps the layer
+  thickness (∝ 1/|∇g|) within the extruder's range, as the authors' code does with its gradient-length term.
 """
 
 from __future__ import annotations
@@ -190,6 +191,8 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
             "align": cfg.w_align * (1 - (gs * vt1[i]).sum(-1)).mean(),
             "base": cfg.w_base * base_term(g_field, xb),
         }
+        if cfg.w_length > 0:
+            terms["length"] = cfg.w_length * 0.5 * (((gs.norm(dim=-1) - 1) ** 2).mean() + ((gi.norm(dim=-1) - 1) ** 2).mean())
         if cfg.w_sf_stage2 > 0:
             terms["support_free"] = cfg.w_sf_stage2 * support_free_sigmoid(gs, data.n[i], sin_a, cfg.k_sf).mean()
         return terms
