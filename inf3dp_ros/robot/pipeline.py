@@ -3,7 +3,8 @@
 ``run_trajectory(plan, cfg, progress)`` reads ``waypoints.npz`` (toolpath) and ``motion.npz`` (print order and
 tool quaternions), places the part in front of the robot (searching a placement where every waypoint is
 reachable and the whole arm clears the print and the platform), solves the IK along the print, times every
-extrusion run at constant nozzle speed, adds travel moves (lift along the tool axis, transfer above the
+extrusion run at the commanded nozzle speed (slowing down only in speed zones around the spots where the joint
+limits bind, see :mod:`inf3dp_ros.robot.timing`), adds travel moves (lift along the tool axis, transfer above the
 print, lower), synchronises the extrusion (flow = bead width x height x nozzle speed, zero on travel, with
 retract/prime), checks the clearance of every link and the extruder, and writes ``trajectory.npz``,
 pictures and metrics. See :mod:`inf3dp_ros.robot.description` for the frames.

@@ -7,7 +7,11 @@ that every joint stays within its velocity / acceleration / jerk limit:
 
     qd = q' sd,   qdd = q'' sd^2 + q' sdd,   qddd = q''' sd^3 + 3 q'' sd sdd + q' sddd.
 
-Where the joint limits bind (the commanded speed is not feasible on a segment) either the whole segment
+Where the joint limits bind (the commanded speed is not feasible on a segment), ``limit_mode="zones"`` slows
+down only there: the local feasible speed v_max(s) (joint v/a/j limits over q', q'', q''' of the spline) marks
+zones, each held at its lowest feasible speed, with jerk-limited ramps down before and up after, chained state
+to state with ruckig (:class:`ChainProfile`, :func:`plan_zones`); a layout whose dense check breaks a limit is
+retried with lower / wider zones, else the run falls back to ``"slow"``. Or the whole segment
 runs at the highest feasible constant speed (``limit_mode="slow"``, constant flow), or TOPP-RA computes the
 time-optimal speed along s under joint velocity/acceleration limits and ``sd <= v`` (``"toppra"``; it bounds
 acceleration, not jerk). Ruckig is only ever called state to state: never with intermediate waypoints.
