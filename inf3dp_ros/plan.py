@@ -205,20 +205,30 @@ class Plan:
             raise ValueError(f"points must be an (N, 3) array in mm, got shape {pts.shape}")
         field = self.field(name)
         xn = self.transform.to_normalized(pts)
+        if name == "sdf":
+            # the networks are trained on the normalised cube only; outside it, use the value at the
+            # nearest point of the cube plus the distance to it (correct sign, bounded error)
+            inside = np.clip(xn, -1.0, 1.0)
+            extra = np.linalg.norm(xn - inside, axis=1)
+            xn = inside
         out = np.empty(len(xn), dtype=np.float64)
         dev = next(field.parameters()).device if any(True for _ in field.parameters()) else torch.device("cpu")
         with torch.no_grad():
             for i in range(0, len(xn), batch):
                 x = torch.as_tensor(xn[i:i + batch], dtype=torch.float32, device=dev)
                 out[i:i + batch] = field(x).reshape(-1).double().cpu().numpy()
-        return out
+        return out + extra if name == "sdf" else out
 
     def sdf(self, points_mm: np.ndarray) -> np.ndarray:
-        """Signed distance (mm, negative inside) at (N, 3) part-frame points in mm."""
+        """Signed distance (mm, negative inside) at (N, 3) part-frame points in mm.
+
+        Outside the normalised cube (the region the field was trained on) the value is that at the nearest
+        point of the cube plus the distance to it."""
         return self._eval("sdf", points_mm) * self.transform.scale_mm
 
     def guidance(self, points_mm: np.ndarray) -> np.ndarray:
-        """Guidance field g at (N, 3) part-frame points in mm (dimensionless, normalised-domain units)."""
+        """Guidance field g at (N, 3) part-frame points in mm (dimensionless, normalised-domain units);
+        meaningful inside the part."""
         return self._eval("guidance", points_mm)
 
     def infill(self, k: int, points_mm: np.ndarray) -> np.ndarray:

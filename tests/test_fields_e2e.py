@@ -41,9 +41,11 @@ def test_plan_directory_contents(small_plan):
 def test_plan_reload_api(small_plan):
     plan = Plan.load(small_plan)
     inside = np.array([[0.0, 0.0, 10.0]])  # in the body, 10 mm above the platform
-    far = np.array([[0.0, 0.0, 200.0]])
-    assert plan.sdf(inside)[0] < 0 < plan.sdf(far)[0]
-    assert plan.sdf(far)[0] == pytest.approx(160.0, rel=0.35)  # roughly a distance in mm
+    above = np.array([[0.0, 0.0, 50.0]])  # 10 mm above the 40 mm part, inside the training cube
+    far = np.array([[0.0, 0.0, 400.0]])  # far outside the cube
+    assert plan.sdf(inside)[0] < 0 < plan.sdf(above)[0]
+    assert plan.sdf(above)[0] == pytest.approx(10.0, rel=0.5)  # roughly a distance in mm
+    assert plan.sdf(far)[0] == pytest.approx(360.0, rel=0.1)
     low, high = plan.guidance(np.array([[0.0, 0.0, 3.0], [0.0, 0.0, 25.0]]))
     assert high > low  # g grows from the platform upwards
     assert plan.infill_names() == ["infill_0", "infill_1"]

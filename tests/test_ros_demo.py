@@ -33,7 +33,7 @@ def test_demo_from_plan(tmp_path):
     assert (out / "plan" / "trajectory.npz").is_file()
     assert is_finalised(out / "print.mcap")
     bag = scan(out / "print.mcap")
-    assert bag.topics["/joint_states"].count > 3000
+    assert bag.topics["/joint_states"].count > 0.9 * 500 * 6.0  # the 6 s plan at 500 Hz (simulated clock)
     for name in ("planner", "trajectory", "mock", "recorder"):
         assert (out / "logs" / f"{name}.log").is_file()
     assert "closed" in (out / "logs" / "recorder.log").read_text()
