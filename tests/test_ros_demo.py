@@ -21,7 +21,7 @@ def test_demo_from_plan(tmp_path):
     plan = make_tiny_plan(tmp_path, duration_s=6.0)
     out = tmp_path / "demo"
     r = subprocess.run([sys.executable, "-m", "inf3dp_ros.cli", "demo", "--out", str(out), "--from-plan", str(plan),
-                        "--speed", "4"], cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
+                        "--speed", "2"], cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["success"] and s["mcap_finalised"]
