@@ -7,7 +7,7 @@ import pytest
 
 from inf3dp_ros.errors import PlanError
 from inf3dp_ros.plan import Plan
-from inf3dp_ros.robot.clearance import ClearanceConfig, check_clearance
+from inf3dp_ros.robot.clearance import PLACEMENT_BODIES, ClearanceConfig, check_clearance
 from inf3dp_ros.robot.description import get_robot
 from inf3dp_ros.robot.ik import Placement, mount_m
 from inf3dp_ros.robot.kinematics import fk
@@ -179,6 +179,13 @@ def test_clearance_distance_and_collisions():
     # move the beads into the housing: a collision of wrist_2_link
     r2 = check_clearance(spec, q, T_bp, pts_part - 10.0 * side, d, w, h, cfg, k_of=np.array([n]))
     assert r2.collides[0] and "wrist_2_link" in r2.colliding_bodies
+    assert r2.collides_any(("wrist_2_link",))[0] and not r2.collides_any(("forearm_link",))[0]
+    # the placement search checks only the bodies a placement can move: wrist_2 is fixed by the tool frame
+    r3 = check_clearance(spec, q, T_bp, pts_part - 10.0 * side, d, w, h, cfg, k_of=np.array([n]),
+                         only_bodies=PLACEMENT_BODIES)
+    assert "wrist_2_link" not in PLACEMENT_BODIES and "wrist_2_link" not in r3.colliding_bodies, r3.colliding_bodies
+    with pytest.raises(ValueError, match="unknown bodies"):
+        check_clearance(spec, q, T_bp, pts_part, d, w, h, cfg, k_of=np.array([n]), only_bodies=("elbow",))
 
 
 def test_platform_collision_is_reported_and_fed_back(tmp_path):

@@ -30,6 +30,12 @@ from .kinematics import dh_frames
 
 BODY_NAMES: tuple[str, ...] = LINK_NAMES + ("extruder",)
 """Names used in clearance reports: the 7 links, then the extruder (nozzle + adapter, rigid with the flange)."""
+TOOL_RIGID_BODIES: tuple[str, ...] = ("wrist_2_link", "wrist_3_link", "extruder")
+"""Bodies whose pose in the part frame is fixed by the waypoint's tool frame alone (the extruder and the flange
+are rigid with it; the wrist-2 housing is coaxial with the tool axis). Their clearance does not depend on the
+part placement or the IK branch: it is the motion stage's business (they are in its head model)."""
+PLACEMENT_BODIES: tuple[str, ...] = tuple(b for b in BODY_NAMES if b not in TOOL_RIGID_BODIES)
+"""Bodies whose clearance a different part placement or IK branch can change."""
 
 
 @dataclass
@@ -69,6 +75,12 @@ class ClearanceResult:
     per_body_min_mm: dict[str, float]
     collides: np.ndarray  # (N,) bool
     colliding_bodies: dict[str, int]  # body -> number of waypoints where it collides
+    collides_body: np.ndarray | None = None  # (N, len(BODY_NAMES)) bool: which body collides where
+
+    def collides_any(self, bodies: tuple[str, ...]) -> np.ndarray:
+        """(N,) bool: one of ``bodies`` collides at that row."""
+        cols = [BODY_NAMES.index(b) for b in bodies]
+        return self.collides_body[:, cols].any(1)
 
     def summary(self) -> dict:
         return {
@@ -171,6 +183,7 @@ class _EarlierBeads:
         self.blk = cKDTree(centers[s:e]) if e > s else None
         self.K = max(1, min(K, e - s))
         self.rmax = float(rad.max())
+        self.workers = -1  # KD-tree queries on every core (the check is the trajectory stage's largest cost)
 
     def clearance(self, x: np.ndarray, k_of: np.ndarray) -> np.ndarray:
         """Lower bound (exact up to the bead-radius spread) of the clearance of ``x`` to beads ``< k_of``."""
@@ -178,7 +191,7 @@ class _EarlierBeads:
         if len(x) == 0:
             return out
         if self.pre is not None:
-            d, i = self.pre.query(x, k=1, distance_upper_bound=self.ub)
+            d, i = self.pre.query(x, k=1, distance_upper_bound=self.ub, workers=self.workers)
             hit = np.isfinite(d)
             out[hit] = d[hit] - self.rad[i[hit]]
         if self.blk is None:
@@ -187,7 +200,7 @@ class _EarlierBeads:
         todo = np.arange(len(x))
         for kq in (self.K, 8 * self.K):
             kq = min(kq, self.blk.n)
-            d, i = self.blk.query(x[todo], k=kq, distance_upper_bound=self.ub)
+            d, i = self.blk.query(x[todo], k=kq, distance_upper_bound=self.ub, workers=self.workers)
             d = d.reshape(len(todo), kq)
             i = i.reshape(len(todo), kq)
             hit = np.isfinite(d)
@@ -208,13 +221,15 @@ class _EarlierBeads:
 def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, position_mm: np.ndarray,
                     direction: np.ndarray, width_mm: np.ndarray, height_mm: np.ndarray,
                     cfg: ClearanceConfig = ClearanceConfig(), extruder_pts_mm: np.ndarray | None = None,
-                    progress=None, k_of: np.ndarray | None = None) -> ClearanceResult:
+                    progress=None, k_of: np.ndarray | None = None,
+                    only_bodies: tuple[str, ...] | None = None) -> ClearanceResult:
     """Clearance of the whole arm for the configurations ``q (M, 6)`` against the beads (waypoint arrays of
     length N, in print order) and the platform.
 
     ``k_of[m]`` is the number of beads already printed when the robot is at ``q[m]`` (default: ``q`` are the
     waypoints themselves, ``k_of = arange(N)``; travel samples use the index of the next waypoint).
-    ``q`` rows that are NaN (unreachable) get NaN clearance.
+    ``q`` rows that are NaN (unreachable) get NaN clearance. ``only_bodies`` (names from :data:`BODY_NAMES`)
+    restricts the check to those bodies (the others report ``report_mm``); default: all of them.
     """
     from scipy.ndimage import minimum_filter
 
@@ -244,6 +259,13 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     ext = np.asarray(extruder_pts_mm, dtype=np.float64)
     bkey = ("bodies", spec.name, cfg.link_spacing_mm, cfg.cluster_mm, cfg.tip_exclude_mm, _digest(ext))
     bodies = _cached(bkey, lambda: _Bodies(spec, cfg, ext, ext[:, 2] < cfg.tip_exclude_mm))
+    if only_bodies is not None:
+        unknown = [b for b in only_bodies if b not in BODY_NAMES]
+        if unknown:
+            raise ValueError(f"unknown bodies {unknown}; known: {list(BODY_NAMES)}")
+        use_cluster = np.isin(bodies.body, [BODY_NAMES.index(b) for b in only_bodies])
+    else:
+        use_cluster = np.ones(len(bodies.body), dtype=bool)
 
     # ---- deposit-time grid (first print index within reach of each voxel), then box-dilated for culling
     g = cfg.grid_mm
@@ -309,9 +331,9 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         tfirst = np.full(vox.shape[:2], big, dtype=np.int64)
         vi = vox[inside]
         tfirst[inside] = Tc[vi[:, 0], vi[:, 1], vi[:, 2]]
-        near_mat = (tfirst < kidx) & fin[:, None] & ~all_tip[None]
+        near_mat = (tfirst < kidx) & fin[:, None] & ~all_tip[None] & use_cluster[None]
         # platform (base_link stands on it)
-        near_plat = (cc[..., 2] - bodies.radii[None] < cfg.report_mm) & fin[:, None] & (bodies.body[None] != 0)
+        near_plat = (cc[..., 2] - bodies.radii[None] < cfg.report_mm) & fin[:, None] & (bodies.body[None] != 0) & use_cluster[None]
         ks = int(min(kq.min(), n))
         eb = _EarlierBeads(centers, rad, ks, int(min(n, max(kq.max(), ks + 1))), ub)
         # level 2: exact distance of the cluster centre to earlier beads, minus the cluster radius
@@ -362,4 +384,5 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         collides=collides,
         colliding_bodies={BODY_NAMES[i]: int(collide_body[:, i].sum()) for i in range(len(BODY_NAMES))
                           if collide_body[:, i].any()},
+        collides_body=collide_body,
     )

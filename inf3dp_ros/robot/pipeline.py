@@ -22,7 +22,7 @@ from scipy.interpolate import CubicSpline
 from ..errors import InputError, PlanError
 from ..plan import Plan, atomic_savez
 from ..progress import Progress
-from .clearance import BODY_NAMES, ClearanceConfig, check_clearance
+from .clearance import BODY_NAMES, PLACEMENT_BODIES, TOOL_RIGID_BODIES, ClearanceConfig, check_clearance
 from .description import JOINT_NAMES, get_robot
 from .ik import (
     IKConfig,
@@ -196,8 +196,10 @@ def _score_placement(spec, path: PrintPath, P: Placement, cfg: TrajectoryConfig,
         else:
             ikb = ik
         sel = rows if rows is not None else np.arange(len(T))
+        # only the bodies a placement can move: the extruder, flange and wrist-2 housing are fixed in the
+        # part frame by the plan's tool frames (the motion stage checks them), so they cannot rank placements
         cr = check_clearance(spec, ikb.q[sel], P.matrix(), path.position, path.direction, path.width, path.height,
-                             cfg.clearance, k_of=sel)
+                             cfg.clearance, k_of=sel, only_bodies=PLACEMENT_BODIES)
         ncoll = int(cr.collides.sum())
         mc = float(np.nanmin(cr.clearance_mm)) if np.isfinite(cr.clearance_mm).any() else -1e9
         res = {"placement": P, "ik": ikb, "clear": cr, "rows": sel, "bad": int((~ikb.ok).sum()), "collisions": ncoll,
@@ -541,6 +543,8 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "extruding_time_s": extrude_time,
         "travel_time_s": travel_time,
         **cr.summary(),
+        "colliding_waypoints_arm": int(cr.collides_any(PLACEMENT_BODIES).sum()),
+        "colliding_waypoints_head": int(cr.collides_any(TOOL_RIGID_BODIES).sum()),
         "travel_min_clearance_mm": float(np.nanmin(ctr.clearance_mm)) if ctr is not None else None,
         "travel_colliding_samples": int(ctr.collides.sum()) if ctr is not None else 0,
         "travel_colliding_bodies": ctr.colliding_bodies if ctr is not None else {},
