@@ -21,7 +21,10 @@ class SDFConfig:
     surface_batch: int = 6000
     """Surface points per step."""
     space_batch: int = 6000
-    """Off-surface points per step (half near the surface, half uniform in the cube)."""
+    """Off-surface points per step (drawn from the pool: half near the surface, half uniform in the cube)."""
+    eikonal_batch: int = 6000
+    """Supervised inputs: how many of the off-surface points per step also get ∇φ (eikonal term); the rest
+    are fitted by value only (about 3x cheaper per point). Unsupervised inputs use all of them."""
     supervised: bool = True
     """For mesh inputs, supervise off-surface points with exact signed distances (winding-number sign)."""
     w_dist: float = 3000.0
@@ -84,6 +87,11 @@ class GuidanceConfig:
     """Stage 2: (|∇g| - 1)^2 on surface and interior samples (uniform layer thickness; 0 disables)."""
     w_sf_stage2: float = 3.0
     """Stage 2: support-free term on the surface (0 disables, as in the authors' code)."""
+    w_upward: float = 5.0
+    """Stages 1 and 2: mean relu(-ĝ·z)^2, i.e. ∇g (the initial printing direction) should not point down.
+    The print grows from the platform and the head comes from above: where g decreases upwards, material
+    printed early hangs above material printed later, which no head orientation clears. Not in the paper
+    (its support-free condition is sign-free); 0 disables."""
     singularity_eps: float = 1e-2
     """A surface point is singular when |v_T| < eps · median |v_T|."""
 

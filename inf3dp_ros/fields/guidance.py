@@ -12,6 +12,8 @@
   leaves support-free to the motion stage) the support-free term again, since the alignment term alone
   does not stop ∇g from gaining a normal component; and a weak length term (|∇g| - 1)^2 that keeps the layer
   thickness (∝ 1/|∇g|) within the extruder's range, as the authors' code does with its gradient-length term.
+* stages 1 and 2 also carry an upward term relu(-ĝ·z)^2 (not in the paper, whose support-free condition is
+  sign-free): where ∇g points down, material printed early hangs above material printed later.
 """
 
 from __future__ import annotations
@@ -96,6 +98,11 @@ def base_term(g_field: ScalarField, xb: torch.Tensor) -> torch.Tensor:
     return (1 - diffops.normalize(gr)[:, 2]).mean()
 
 
+def upward_term(gr: torch.Tensor) -> torch.Tensor:
+    """Per point relu(-ĝ·z)^2: zero while ∇g has a non-negative z component."""
+    return torch.relu(-diffops.normalize(gr)[..., 2]) ** 2
+
+
 def support_free_sigmoid(d: torch.Tensor, n: torch.Tensor, sin_a: float, k: float) -> torch.Tensor:
     """Relaxed support-free term σ(k(|d̂·n| - sin α)) per point."""
     return torch.sigmoid(k * ((diffops.normalize(d) * n).sum(-1).abs() - sin_a))
@@ -165,6 +172,8 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
                 data.dconf[i] * (1 - (diffops.normalize(gr) * data.dmin[i]).sum(-1) ** 2)).mean()
         xb = data.base[_sample(len(data.base), cfg.batch // 4, gen, device)].clone()
         terms["base"] = cfg.w_base * base_term(g_field, xb)
+        if cfg.w_upward > 0:
+            terms["upward"] = cfg.w_upward * upward_term(gr).mean()
         return terms
 
     run("stage1", cfg.stage1_steps, stage1_loss, g_field)
@@ -195,6 +204,8 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
             terms["length"] = cfg.w_length * 0.5 * (((gs.norm(dim=-1) - 1) ** 2).mean() + ((gi.norm(dim=-1) - 1) ** 2).mean())
         if cfg.w_sf_stage2 > 0:
             terms["support_free"] = cfg.w_sf_stage2 * support_free_sigmoid(gs, data.n[i], sin_a, cfg.k_sf).mean()
+        if cfg.w_upward > 0:
+            terms["upward"] = cfg.w_upward * 0.5 * (upward_term(gs).mean() + upward_term(gi).mean())
         return terms
 
     run("stage2", cfg.stage2_steps, stage2_loss, g_field)
@@ -230,5 +241,6 @@ def guidance_metrics(g_field: ScalarField, data: GuidanceData, cfg: GuidanceConf
         "grad_norm_ratio_p99_p1": p99 / max(p1, 1e-12),
         "g_min": float(allv.min()),
         "g_max": float(allv.max()),
+        "downward_fraction": float((torch.cat([gr, gi])[:, 2] < 0).float().mean()),
         "base_alignment_mean_cos": float(diffops.normalize(torch.cat([g_field.value_and_grad(data.base[j:j + 20_000])[1] for j in range(0, len(data.base), 20_000)]))[:, 2].mean()),
     }
