@@ -6,9 +6,10 @@ from inf3dp_ros.motion.config import MotionConfig
 from inf3dp_ros.motion.pipeline import MotionInputs, plan_motion
 from inf3dp_ros.motion.synthetic import TRANSFORM, box_head, two_branch_print
 
-# q cannot move (no collision term, almost no steps): only the partition can remove the collisions
+# q cannot move (no collision term, almost no steps, no orientation repair): only the partition can remove
+# the collisions
 FIXED_Q = dict(seq_width=64, seq_steps=300, warmup_steps=60, batch_waypoints=1024, epochs=2, steps_per_epoch=1, w_coll=0.0,
-               w_sf=0.0, w_smooth_lpd=0.0, w_smooth_rot=0.0, patience=1, pictures=False)
+               w_sf=0.0, w_smooth_lpd=0.0, w_smooth_rot=0.0, patience=1, pictures=False, repair_rounds=0)
 
 
 def _inputs(**kw):
@@ -52,3 +53,27 @@ def test_quaternion_field_removes_collisions_by_tilting():
     assert m["colliding_before"] > 0
     assert m["colliding_after"] == 0 and m["iterations"] == 0 and m["regions"] == 2
     assert m["lpd_deviation_from_grad_g_deg_max"] > 2.0  # it tilted
+
+
+def test_orientation_repair_fixes_what_training_leaves():
+    """Without the collision term q cannot move; the repair's frame search removes the collisions in the
+    first iteration (no partition refinement), and every repaired waypoint is checked exactly."""
+    cfg = MotionConfig(**{**FIXED_Q, "repair_rounds": 3, "max_refinements": 0})
+    res = plan_motion(_inputs(), cfg)
+    m = res.metrics
+    assert m["colliding_before"] > 100
+    assert m["repair_rounds"] >= 1 and m["repaired_waypoints"] > 0 and m["repair_candidates_checked"] > 0
+    assert m["colliding_after"] == 0 and m["collision_free"] and not res.collides.any()
+    assert m["iterations"] == 0 and m["regions"] == 2
+
+
+def test_local_candidates_are_rotations_sorted_by_angle():
+    from inf3dp_ros.motion.repair import local_candidates
+
+    R, ang = local_candidates((10.0, 30.0), 4, (0.0, 90.0, 180.0))
+    assert len(R) == 2 + 2 * 4 * 3  # spins alone (no identity), then tilt x azimuth x spin
+    assert np.allclose(np.einsum("kij,kil->kjl", R, R), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    assert np.all(np.diff(ang) >= -1e-12) and ang[0] > 0
+    tilt = np.degrees(np.arccos(np.clip(R[:, 2, 2], -1, 1)))
+    assert set(np.round(tilt).astype(int)) == {0, 10, 30}

@@ -77,6 +77,24 @@ class MotionConfig:
     """Weight of 1 - cos(LPD, grad g) after warm-up (not in the paper: it keeps the LPD near the layer
     normal where no other term constrains it, e.g. infill; 0 = off)."""
 
+    # repair (see inf3dp_ros/motion/repair.py)
+    repair_rounds: int = 3
+    """Rounds of orientation repair after the epochs of an iteration leave waypoints colliding (0 = off):
+    candidate frames around the current one are checked exactly, the nearest collision-free one is kept
+    (support-free preferred), q is fine-tuned towards them, and the searched frame stays where it cannot."""
+    repair_tilts_deg: tuple[float, ...] = (10.0, 20.0, 30.0, 45.0, 60.0)
+    """LPD tilts tried (degrees from the current LPD)."""
+    repair_azimuths: int = 8
+    """Directions of each tilt."""
+    repair_spins_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
+    """Rotations about the LPD tried (the nozzle is not rotationally symmetric)."""
+    repair_budget: int = 400_000
+    """Most candidate frames checked per repair round."""
+    repair_distill_steps: int = 60
+    """Steps fine-tuning q towards the repaired frames (0: use the searched frames directly)."""
+    w_repair_target: float = 5.0
+    """Weight of 1 - <q, q_target>^2 at the repaired waypoints while fine-tuning."""
+
     # refinement
     max_refinements: int = 6
     """Partition refinements before falling back to the order T = g."""

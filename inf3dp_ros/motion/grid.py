@@ -92,6 +92,16 @@ class FieldGrid:
         inside = ((idx >= 0) & (idx <= hi)).all(-1)
         return np.clip(idx, 0, hi), inside
 
+    def flat_index(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Linear index (C order) of the nearest voxel of points ``x`` (..., 3) mm, clamped into the grid, and
+        a mask of points inside it: one gather instead of three for per-voxel lookups."""
+        u = (x.float() - self._origin) * (1.0 / self.h) + 0.5
+        hi = self._hi_f
+        inside = (u >= 0).all(-1) & (u < hi).all(-1)
+        idx = torch.minimum(u.clamp_min(0), self._hi_c).long()
+        ny, nz = self.shape[1], self.shape[2]
+        return (idx[..., 0] * ny + idx[..., 1]) * nz + idx[..., 2], inside
+
     def voxel_centers(self) -> np.ndarray:
         axes = [self.origin[k] + np.arange(self.shape[k]) * self.h for k in range(3)]
         return np.stack(np.meshgrid(*axes, indexing="ij"), -1)

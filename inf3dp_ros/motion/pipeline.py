@@ -32,6 +32,7 @@ from .partition import Decomposition, PartitionGraph, band_thresholds, build_gra
 from .qfield import MotionTrainer
 from .quat import quat_axes
 from .sequence import ChainField, Sequence, build_sequence
+from .repair import repair_orientations
 from .tvsdf import CheckResult, exact_check
 
 REQUIRED = ("position", "direction", "kind", "layer")
@@ -106,6 +107,7 @@ class MotionProblem:
         self.history: list[tuple[int, int, int, float]] = []
         self.t0 = time.perf_counter()
         self.n_checks = 0
+        self.repair_stats = {"candidates_checked": 0, "rounds": 0}
 
     def tic(self):
         self._t = time.perf_counter()
@@ -128,6 +130,66 @@ class MotionProblem:
         self.toc("exact_check")
         self.n_checks += 1
         return r
+
+    def check_rows(self, rows: np.ndarray, Q: np.ndarray) -> np.ndarray:
+        """Exact collision flags of waypoints ``rows`` (repeats allowed) with frames ``Q`` (numpy)."""
+        rows = torch.as_tensor(np.asarray(rows, dtype=np.int64))
+        t = self.trainer
+        r = exact_check(torch.as_tensor(self.P, dtype=torch.float32)[rows], torch.as_tensor(Q, dtype=torch.float32),
+                        t.Tp[rows], t.lp[rows], t.gp[rows], self.grid, self.seq, self.head,
+                        chunk=self.cfg.check_chunk, above_slack_g=self.slack_g, progress=self.progress)
+        return r.collides
+
+    def repair(self, Q: torch.Tensor, chk: CheckResult) -> tuple[torch.Tensor, CheckResult, np.ndarray]:
+        """Repair the colliding waypoints (see :mod:`.repair`): search collision-free frames, fine-tune q
+        towards them, keep the searched frame where the field still collides. Returns the new frames, their
+        exact check and the mask of waypoints whose frame is the searched one rather than the field's."""
+        cfg = self.cfg
+        sin_a = float(np.sin(np.radians(cfg.sf_angle_deg)))
+        override = np.zeros(self.N, dtype=bool)
+        Qn = Q.numpy().astype(np.float64)
+        for rnd in range(cfg.repair_rounds):
+            rows = np.flatnonzero(chk.collides)
+            if len(rows) == 0 or self.out_of_time():
+                break
+            self.progress.stage(f"motion: repair (round {rnd + 1}, {len(rows)} waypoints)", 1)
+            self.tic()
+            rr = repair_orientations(rows, Qn, self.check_rows, self.shell, self.normal, sin_a,
+                                     tilts_deg=cfg.repair_tilts_deg, azimuths=cfg.repair_azimuths,
+                                     spins_deg=cfg.repair_spins_deg, budget=cfg.repair_budget,
+                                     progress=self.progress)
+            self.toc("repair")
+            self.repair_stats["candidates_checked"] += rr.candidates_checked
+            self.repair_stats["rounds"] += 1
+            self.progress.update(1, fixed=int(rr.fixed.sum()), of=len(rows))
+            if not rr.fixed.any():
+                break
+            fixed_rows = rows[rr.fixed]
+            target = Qn.copy()
+            target[fixed_rows] = rr.quaternion[rr.fixed]
+            if cfg.repair_distill_steps > 0:
+                # fine-tune the field: the repaired frames as targets, the other terms as before
+                self.tic()
+                self.trainer.targets = (torch.as_tensor(fixed_rows), torch.as_tensor(target[fixed_rows],
+                                                                                     dtype=torch.float32))
+                self.trainer.w_target = cfg.w_repair_target
+                self.trainer.train_steps(cfg.repair_distill_steps, self.progress)
+                self.trainer.targets = None
+                self.toc("train")
+                Qf = self.trainer.predict().numpy().astype(np.float64)
+                Qf[override] = Qn[override]  # earlier overrides stay
+                cf = self.check(torch.as_tensor(Qf, dtype=torch.float32))
+                # where the fine-tuned field still collides but a repaired frame is known, keep that frame
+                keep = cf.collides & np.isin(np.arange(self.N), fixed_rows)
+                Qf[keep] = target[keep]
+                override |= keep
+                Qn = Qf
+            else:
+                Qn = target
+                override[fixed_rows] = True
+            chk = self.check(torch.as_tensor(Qn, dtype=torch.float32))
+            self.trainer.check = chk
+        return torch.as_tensor(Qn, dtype=torch.float32), chk, override
 
     def out_of_time(self) -> bool:
         lim = self.cfg.time_limit_s
@@ -247,9 +309,15 @@ class MotionProblem:
                 if best_it[0] == 0 or stall >= cfg.patience or self.out_of_time():
                     break
             n_col, Q, chk = best_it
+            override = np.zeros(N, dtype=bool)
+            if n_col > 0 and cfg.repair_rounds > 0 and not self.out_of_time():
+                self.trainer.check = chk
+                Q, chk, override = self.repair(Q, chk)
+                n_col = chk.n_colliding
+                self.history.append((iteration, total_epochs, n_col, n_col / N))
             if best is None or n_col < best["n"] or n_col == 0:
                 best = {"n": n_col, "Q": Q, "chk": chk, "dec": dec, "mode": mode, "seq": self.seq, "lab": lab,
-                        "Tp": Tp}
+                        "Tp": Tp, "override": override}
             if n_col == 0 or self.out_of_time():
                 break
             # refinement
@@ -301,6 +369,9 @@ class MotionProblem:
             "iterations": int(iteration),
             "epochs": int(total_epochs),
             "exact_checks": int(self.n_checks),
+            "repaired_waypoints": int(best["override"].sum()),
+            "repair_rounds": int(self.repair_stats["rounds"]),
+            "repair_candidates_checked": int(self.repair_stats["candidates_checked"]),
             "final_order": "partition" if mode == "partition" else "T = g (layer by layer)",
             "tried_height_order": bool(tried_height),
             "stopped_by_time_limit": bool(getattr(self, "time_limited", False)),

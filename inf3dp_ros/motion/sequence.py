@@ -167,21 +167,21 @@ class Sequence:
 
     def label_at(self, x: torch.Tensor) -> torch.Tensor:
         """Region label (nearest voxel) at points (..., 3) mm; -1 outside the material."""
-        idx, inside = self.grid.nearest_index(x)
-        lab = self._labels_t[idx[..., 0], idx[..., 1], idx[..., 2]]
+        idx, inside = self.grid.flat_index(x)
+        lab = self._labels_t.reshape(-1)[idx]
         return torch.where(inside, lab, torch.full_like(lab, -1))
 
     def T_bound(self, x: torch.Tensor) -> torch.Tensor:
         """Lower bound (float64) of T at points x if they are material (inf where they cannot be): the
         nearest voxel is a corner of x's cell, and its 3x3x3 g minimum covers all corners."""
-        idx, inside = self.grid.nearest_index(x)
-        t = self._Tmat_t[idx[..., 0], idx[..., 1], idx[..., 2]]
+        idx, inside = self.grid.flat_index(x)
+        t = self._Tmat_t.reshape(-1)[idx]
         return torch.where(inside, t, torch.full_like(t, float("inf")))
 
     def min_T_near(self, x: torch.Tensor) -> torch.Tensor:
         """Lower bound (float64) of T over material within ``cull_radius_mm`` of points x (inf: none)."""
-        idx, _ = self.grid.nearest_index(x)
-        return self._minT_t[idx[..., 0], idx[..., 1], idx[..., 2]]
+        idx, _ = self.grid.flat_index(x)
+        return self._minT_t.reshape(-1)[idx]
 
 
 def build_sequence(grid: FieldGrid, chain_field: ChainField | None, wp_chain: np.ndarray, wp_layer: np.ndarray,

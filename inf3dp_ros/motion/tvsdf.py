@@ -92,6 +92,9 @@ def exact_check(P: torch.Tensor, Q: torch.Tensor, Tp: torch.Tensor, lp: torch.Te
     radius = torch.as_tensor(head.radius, dtype=torch.float32)
     pts = torch.as_tensor(head.points, dtype=torch.float32)
     valid = torch.as_tensor(head.valid)
+    cnt_c = valid.sum(1)  # real points per cluster
+    start_c = torch.cumsum(cnt_c, 0) - cnt_c
+    pts_flat = pts[valid]  # row-major: cluster by cluster
     lo = torch.as_tensor(grid.origin, dtype=torch.float32)
     hi = torch.as_tensor(grid.upper, dtype=torch.float32)
     collides = np.zeros(N, dtype=bool)
@@ -126,36 +129,42 @@ def exact_check(P: torch.Tensor, Q: torch.Tensor, Tp: torch.Tensor, lp: torch.Te
             wi, ci = torch.nonzero(near, as_tuple=True)
             if len(wi) == 0:
                 continue
-            ok = valid[ci]
-            is_mat = mat_near[wi, ci]
-            # platform-only pairs: the points' heights are enough
-            zrow = R[wi, 2, :]  # (m, 3)
-            Z = torch.einsum("mj,mpj->mp", zrow, pts[ci]) + p[wi, 2][:, None]
-            below = (Z < 0) & ok
+            # the near pairs' real head points, unpadded (clusters have very different point counts)
+            cnt = cnt_c[ci]
+            npair = len(wi)
+            pair = torch.repeat_interleave(torch.arange(npair), cnt)
+            first = torch.cumsum(cnt, 0) - cnt
+            pid = start_c[ci][pair] + (torch.arange(len(pair)) - first[pair])
+            wpt = wi[pair]
+            hp = pts_flat[pid]  # (M, 3) tool frame
+            # platform: the points' heights are enough
+            Z = (R[wpt, 2, :] * hp).sum(-1) + p[wpt, 2]
+            below = Z < 0
             pr = torch.zeros_like(below)
             fa = torch.zeros_like(below)
-            mm = torch.nonzero(is_mat, as_tuple=True)[0]
+            mm = torch.nonzero(mat_near[wi, ci][pair], as_tuple=True)[0]
             if len(mm):
-                X = torch.einsum("mij,mpj->mpi", R[wi[mm]], pts[ci[mm]]) + p[wi[mm]][:, None]
+                wm = wpt[mm]
+                X = torch.einsum("mij,mj->mi", R[wm], hp[mm]) + p[wm]
                 # material: cheap conservative bound first, the full predicate only where it may hold
-                cand = ok[mm] & (seq.T_bound(X) < Tp[s:e][wi[mm]][:, None] + 1e-9)
-                if cand.any():
-                    mi, pj = torch.nonzero(cand, as_tuple=True)
-                    lpw = lp[s:e][wi[mm[mi]]]
-                    gpw = gp[s:e][wi[mm[mi]]]
-                    prc, phi, g, gg, lx = printed_mask(X[mi, pj], lpw, gpw, grid, seq)
-                    pr[mm[mi], pj] = prc
-                    fa[mm[mi], pj] = prc & (lx != lpw) & (g > gpw + above_slack_g)
+                cand = torch.nonzero(seq.T_bound(X) < Tp[s:e][wm] + 1e-9, as_tuple=True)[0]
+                if len(cand):
+                    wc = wm[cand]
+                    lpw = lp[s:e][wc]
+                    gpw = gp[s:e][wc]
+                    prc, phi, g, gg, lx = printed_mask(X[cand], lpw, gpw, grid, seq)
+                    pr[mm[cand]] = prc
+                    fa[mm[cand]] = prc & (lx != lpw) & (g > gpw + above_slack_g)
             hit = pr | below
-            hit_pair = hit.any(1)
             wg = wi + s
-            cnt = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wi, hit.sum(1))
-            npts[s:e] += cnt.numpy()
-            collides[s:e] |= cnt.numpy() > 0
-            pb = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wi, below.sum(1))
+            cnt_w = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wpt, hit.long())
+            npts[s:e] += cnt_w.numpy()
+            collides[s:e] |= cnt_w.numpy() > 0
+            pb = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wpt, below.long())
             plat[s:e] |= pb.numpy() > 0
-            fb = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wi, fa.sum(1))
+            fb = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wpt, fa.long())
             foreign[s:e] |= fb.numpy() > 0
+            hit_pair = torch.zeros(npair, dtype=torch.int64).index_add_(0, pair, hit.long()) > 0
             near_w.append(wg.numpy())
             near_c.append(ci.numpy())
             near_col.append(hit_pair.numpy())
