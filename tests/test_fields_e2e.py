@@ -41,10 +41,15 @@ def test_plan_directory_contents(small_plan):
 def test_plan_reload_api(small_plan):
     plan = Plan.load(small_plan)
     inside = np.array([[0.0, 0.0, 10.0]])  # in the body, 10 mm above the platform
-    above = np.array([[0.0, 0.0, 50.0]])  # 10 mm above the 40 mm part, inside the training cube
+    above = np.array([[0.0, 0.0, 42.0]])  # 2 mm above the head, inside the training cube (its top: 43.7 mm)
     far = np.array([[0.0, 0.0, 400.0]])  # far outside the cube
     assert plan.sdf(inside)[0] < 0 < plan.sdf(above)[0]
-    assert plan.sdf(above)[0] == pytest.approx(10.0, rel=0.5)  # roughly a distance in mm
+    from inf3dp_ros.fields.sdf import exact_signed_distance
+    from inf3dp_ros.geometry import PartConfig, load_part
+
+    part = load_part(plan.meta["source_model"], PartConfig(height_mm=40.0, up="y"))
+    exact = exact_signed_distance(part.vertices_n(), part.faces, plan.transform.to_normalized(above))[0]
+    assert plan.sdf(above)[0] == pytest.approx(exact * plan.transform.scale_mm, abs=1.0)  # a distance in mm
     assert plan.sdf(far)[0] == pytest.approx(360.0, rel=0.1)
     low, high = plan.guidance(np.array([[0.0, 0.0, 3.0], [0.0, 0.0, 25.0]]))
     assert high > low  # g grows from the platform upwards

@@ -41,6 +41,7 @@ def build_config(args):
     cfg.infill = replace(cfg.infill, pattern=args.infill, density=args.density)
     if args.sdf_steps is not None:
         cfg.sdf = replace(cfg.sdf, steps=args.sdf_steps)
+        cfg.sdf_scan = replace(cfg.sdf_scan, steps=args.sdf_steps)
     if args.guidance_steps is not None:
         n = args.guidance_steps
         cfg.guidance = replace(cfg.guidance, warmup_steps=n, stage1_steps=n, stage2_steps=n)

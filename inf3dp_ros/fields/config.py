@@ -12,12 +12,17 @@ from .siren import SirenConfig
 class SDFConfig:
     """Training of the SDF φ (paper §4.1)."""
 
-    net: SirenConfig = field(default_factory=lambda: SirenConfig(width=128, depth=4))
+    net: SirenConfig = field(default_factory=lambda: SirenConfig(width=128, depth=4, omega0=60.0))
+    """4x128 with a first-layer frequency of 60: on the bunny at 150 mm (1500 steps) omega0 = 30 left a mean
+    surface error of 0.074 mm, 45 gave 0.062 mm, 60 gave 0.061 mm (with the other defaults of that time)."""
     steps: int = 1500
     """Optimisation steps."""
-    lr: float = 5e-4
-    """Initial Adam learning rate (cosine decay to ``lr_min``)."""
+    lr: float = 2e-3
+    """Initial Adam learning rate (cosine decay to ``lr_min``); 5e-4 -> 1e-3 -> 2e-3 took the bunny's mean
+    surface error from 0.057 to 0.046 to 0.044 mm (omega0 60, w_normal = w_eikonal = 10)."""
     lr_min: float = 1e-5
+    lr_warmup: float = 0.1
+    """Fraction of the steps over which the learning rate ramps up linearly from ~0 to ``lr``."""
     surface_batch: int = 6000
     """Surface points per step."""
     space_batch: int = 6000
@@ -29,14 +34,15 @@ class SDFConfig:
     """For mesh inputs, supervise off-surface points with exact signed distances (winding-number sign)."""
     w_dist: float = 3000.0
     """Weight of |φ| on the surface."""
-    w_normal: float = 100.0
-    """Weight of 1 - cos(∇φ, n) on the surface."""
+    w_normal: float = 10.0
+    """Weight of 1 - cos(∇φ, n) on the surface (100 -> 10 with w_eikonal 50 -> 10: 0.061 -> 0.057 mm on the
+    bunny; with exact distances supervising the values, strong gradient terms only compete with them)."""
     w_offsurface: float = 100.0
     """Weight of exp(-γ|φ|) off the surface (unsupervised inputs only)."""
     gamma: float = 100.0
     w_supervised: float = 3000.0
     """Weight of |φ - d| at supervised off-surface points (mesh inputs)."""
-    w_eikonal: float = 50.0
+    w_eikonal: float = 10.0
     w_laplacian: float = 0.1
     """Weight of (Δφ)^2, decayed linearly to zero over ``laplacian_until`` of training."""
     laplacian_until: float = 0.3
@@ -137,6 +143,12 @@ class FieldsConfig:
     device: str = "auto"
     seed: int = 0
     sdf: SDFConfig = field(default_factory=SDFConfig)
+    """SDF training for mesh inputs (supervised by exact signed distances)."""
+    sdf_scan: SDFConfig = field(default_factory=lambda: SDFConfig(
+        net=SirenConfig(width=128, depth=4, omega0=30.0), lr=5e-4, w_normal=100.0, w_eikonal=50.0))
+    """SDF training for point clouds (the paper's unsupervised terms): a lower first-layer frequency and
+    stronger normal and eikonal terms than for meshes, since nothing else regularises the field between the
+    (noisy) scan points."""
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     infill: InfillConfig = field(default_factory=InfillConfig)
     pictures: bool = True
@@ -155,7 +167,10 @@ def preset(name: Literal["cpu", "paper"], **overrides) -> FieldsConfig:
         cfg = FieldsConfig(
             preset="paper",
             sdf=SDFConfig(net=big(), steps=80_000, lr=1e-4, lr_min=1e-4, surface_batch=2000, space_batch=20_000,
-                          w_eikonal=10.0, pool_surface=1_000_000, pool_space=1_000_000),
+                          w_normal=100.0, w_eikonal=10.0, pool_surface=1_000_000, pool_space=1_000_000),
+            sdf_scan=SDFConfig(net=big(), steps=80_000, lr=1e-4, lr_min=1e-4, surface_batch=2000,
+                               space_batch=20_000, w_normal=100.0, w_eikonal=50.0, pool_surface=1_000_000,
+                               pool_space=1_000_000),
             guidance=GuidanceConfig(net=big(omega0=3.0), warmup_steps=500, stage1_steps=1000, stage2_steps=1000,
                                     surface_points=100_000, interior_points=100_000, batch=5000),
             infill=InfillConfig(net=big(omega0=5.0), steps=1000, batch=10_000, interior_points=100_000),

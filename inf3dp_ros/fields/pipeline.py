@@ -32,6 +32,7 @@ def _validate(cfg: FieldsConfig) -> None:
     checks = {
         "height_mm": cfg.height_mm,
         "sdf.steps": cfg.sdf.steps,
+        "sdf_scan.steps": cfg.sdf_scan.steps,
         "guidance.batch": cfg.guidance.batch,
         "infill.rho": cfg.infill.rho,
     }
@@ -105,7 +106,7 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     tf = part.transform
 
     t = time.perf_counter()
-    sdf_field, sdf_hist = train_sdf(part, cfg.sdf, device, cfg.seed, progress)
+    sdf_field, sdf_hist = train_sdf(part, cfg.sdf if part.is_mesh else cfg.sdf_scan, device, cfg.seed, progress)
     timings["sdf"] = time.perf_counter() - t
     save_field(fdir / "sdf.pt", sdf_field, kind="sdf")
     t = time.perf_counter()

@@ -120,6 +120,8 @@ def train_sdf(part: Part, cfg: SDFConfig, device, seed: int = 0, progress: Progr
     for step in range(cfg.steps):
         frac = step / max(1, cfg.steps)
         lr = cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * frac))
+        if frac < cfg.lr_warmup:  # linear warm-up: a high rate on a fresh high-frequency SIREN leaves
+            lr *= (step + 1) / (cfg.lr_warmup * cfg.steps + 1)  # spurious far-field surfaces
         for pg in opt.param_groups:
             pg["lr"] = lr
         terms = sdf_loss(field, data, cfg, frac, gen)
