@@ -15,8 +15,9 @@ class SDFConfig:
     net: SirenConfig = field(default_factory=lambda: SirenConfig(width=128, depth=4, omega0=60.0))
     """4x128 with a first-layer frequency of 60: on the bunny at 150 mm (1500 steps) omega0 = 30 left a mean
     surface error of 0.074 mm, 45 gave 0.062 mm, 60 gave 0.061 mm (with the other defaults of that time)."""
-    steps: int = 1500
-    """Optimisation steps."""
+    steps: int = 3000
+    """Optimisation steps (bunny at 150 mm, 2 cores: 1500 steps gave 0.047 / 0.214 mm mean / p99 surface error
+    in 102 s, 3000 steps 0.042 / 0.190 mm in 189 s)."""
     lr: float = 2e-3
     """Initial Adam learning rate (cosine decay to ``lr_min``); 5e-4 -> 1e-3 -> 2e-3 took the bunny's mean
     surface error from 0.057 to 0.046 to 0.044 mm (omega0 60, w_normal = w_eikonal = 10)."""
@@ -145,7 +146,7 @@ class FieldsConfig:
     sdf: SDFConfig = field(default_factory=SDFConfig)
     """SDF training for mesh inputs (supervised by exact signed distances)."""
     sdf_scan: SDFConfig = field(default_factory=lambda: SDFConfig(
-        net=SirenConfig(width=128, depth=4, omega0=30.0), lr=5e-4, w_normal=100.0, w_eikonal=50.0))
+        net=SirenConfig(width=128, depth=4, omega0=30.0), steps=1500, lr=5e-4, w_normal=100.0, w_eikonal=50.0))
     """SDF training for point clouds (the paper's unsupervised terms): a lower first-layer frequency and
     stronger normal and eikonal terms than for meshes, since nothing else regularises the field between the
     (noisy) scan points."""
