@@ -5,7 +5,8 @@
 Each measurement runs in its own process (peak memory = that process's max RSS). Printed per run:
 waypoints (shell/infill), wall time, CPU time, waypoints/s (wall and per CPU-second: the machine is
 shared, so CPU time shows the cost without waiting for the cores), shell waypoints' distance to the
-input mesh (mean/p99 mm, libigl), the projection residual onto φ = 0 (mm) and the SDF's own error on
+input mesh (mean/p99 mm, libigl; also without the waypoints that span the open mesh's holes, whose
+closest mesh point lies on a hole's rim), the projection residual onto φ = 0 (mm) and the SDF's own error on
 the mesh (|φ| at mesh surface samples, mm) to tell the two apart, spacing deviation, bead height range.
 
 Plans: ``--plan150`` defaults to ``out/bunny150`` when it holds fields, else ``out/tp_bench/bunny150``
@@ -105,6 +106,24 @@ def exact_child(spec: dict) -> dict:
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def rim_distance(points, V, F, step_mm: float = 0.005):
+    """Distance (mm) from points to the open boundary edges of mesh (V, F) (inf when it is closed)."""
+    import numpy as np
+    import trimesh
+    from scipy.spatial import cKDTree
+    from trimesh.grouping import group_rows
+
+    e = trimesh.Trimesh(V, F, process=False).edges_sorted
+    rim = e[group_rows(e, require_count=1)]
+    if len(rim) == 0:
+        return np.full(len(points), np.inf)
+    segs = []
+    for a, b in rim:
+        k = max(2, int(np.linalg.norm(V[b] - V[a]) / step_mm) + 1)
+        segs.append(V[a] + np.linspace(0, 1, k)[:, None] * (V[b] - V[a]))
+    return cKDTree(np.concatenate(segs)).query(points)[0]
+
+
 def child(spec: dict) -> dict:
     if spec.get("exact"):
         return exact_child(spec)
@@ -146,10 +165,19 @@ def child(spec: dict) -> dict:
         part = load_part(plan.meta["source_model"], PartConfig(height_mm=plan.meta["height_mm"], up=fc["up"]))
         V, F = part.vertices_mm, part.faces.astype(np.int64)
         sh = tp.position[tp.kind == 0]
-        d2, _, _ = igl.point_mesh_squared_distance(sh, V, F)
+        d2, _, Cp = igl.point_mesh_squared_distance(sh, V, F)
         dm = np.sqrt(d2)
         out["mesh_dist_mean_mm"], out["mesh_dist_p99_mm"] = float(dm.mean()), float(np.percentile(dm, 99))
         out["mesh_dist_max_mm"] = float(dm.max())
+        # an open mesh (the bunny's base has holes): a closed solid must span each hole, and shell waypoints
+        # there have no input surface to be close to. They are the ones whose closest mesh point lies on a
+        # hole's rim (an edge with one face); the error on the input's surface is measured without them.
+        rim = rim_distance(Cp, V, F)
+        hole = rim < 0.01
+        dk = dm[~hole]
+        out["hole_closing_fraction"] = float(hole.mean())
+        out["mesh_dist_surface_mean_mm"] = float(dk.mean())
+        out["mesh_dist_surface_p99_mm"] = float(np.percentile(dk, 99))
         # the SDF's own error: |φ| (mm) at points sampled on the mesh
         rng = np.random.default_rng(0)
         pts_n, _ = part.sample_surface(200_000, rng)
@@ -277,6 +305,9 @@ def main() -> int:
             print(f"| {r['label']} | error: {r['error']} |")
             continue
         mesh = (f"{r['mesh_dist_mean_mm']:.3f} / {r['mesh_dist_p99_mm']:.3f}" if "mesh_dist_mean_mm" in r else "–")
+        if "mesh_dist_surface_mean_mm" in r:
+            mesh += (f" (without the {100 * r['hole_closing_fraction']:.1f} % spanning holes: "
+                     f"{r['mesh_dist_surface_mean_mm']:.3f} / {r['mesh_dist_surface_p99_mm']:.3f})")
         sdfm = (f"{r['sdf_on_mesh_mean_mm']:.3f} / {r['sdf_on_mesh_p99_mm']:.3f}" if "sdf_on_mesh_mean_mm" in r else "–")
         sp = "/".join("–" if r.get(k) is None else f"{100 * r[k]:.1f}%" for k in
                       ("spacing_5pct_all", "spacing_5pct_shell", "spacing_5pct_infill"))
