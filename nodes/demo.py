@@ -3,7 +3,8 @@
 Starts the recorder, the mock hardware, the trajectory node and the planner as separate processes (localhost
 discovery, a private ``ROS_DOMAIN_ID``), then calls ``~/train_fields``, ``~/generate_waypoints``,
 ``~/plan_motion`` and ``~/compute_trajectory`` (execute) on the bundled example (default
-``examples/models/cheburashka.obj``, up = y, 50 mm tall, the CPU preset), prints their progress, waits for the
+``examples/models/cheburashka.obj``, up = y, 70 mm tall, the CPU preset with 600 SDF steps, 2 mm beads and
+1 mm layers as for the paper's 2.5 mm nozzle), prints their progress, waits for the
 mock hardware to execute the print, shuts everything down (SIGINT, recorder last) and writes
 ``DIR/print.mcap``, the plan in ``DIR/plan/``, ``DIR/summary.json`` and ``DIR/summary.png``.
 ``--from-plan PLAN`` skips the planning stages and executes an existing plan's ``trajectory.npz``.
@@ -26,26 +27,22 @@ from pathlib import Path
 HELP = "run the whole suite (planner, trajectory, mock hardware, recorder) on the bundled example"
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = REPO / "examples" / "models" / "cheburashka.obj"
-DEMO_MOTION_OPTIONS = {"seq_steps": 200, "warmup_steps": 60, "epochs": 10, "steps_per_epoch": 5,
-                       "max_refinements": 2, "time_limit_s": 240.0}
-DEMO_TRAJECTORY_OPTIONS = {"max_placements": 16, "search_samples": 250}
+DEMO_MOTION_OPTIONS = {"time_limit_s": 100.0}
+# a coarser sampling of the extruder's lower 25 mm in the whole-arm check (2.5 mm instead of 1.5 mm: about a
+# third of the check's time; the motion stage has checked the extruder exactly against φ_T already)
+DEMO_TRAJECTORY_OPTIONS = {"max_placements": 16, "search_samples": 250, "clearance": {"tip_spacing_mm": 2.5}}
+DEMO_TOOLPATH_OPTIONS = {"spacing_mm": 2.0, "layer_height_mm": 1.0, "bead_width_mm": 2.0}
 AUTO_EXECUTE_S = 120.0  # --speed auto: aim at about this much wall time for the print
-# The CPU preset with fewer optimisation steps and smaller batches: measured on the shared 2-core machine,
-# 800 SDF steps at half batch took 16 min (load ~10), so the demo trains much less than the preset.
-DEMO_FIELDS_OPTIONS = {
-    "preset": "cpu",
-    "sdf": {"steps": 250, "surface_batch": 2000, "space_batch": 2000, "pool_surface": 60000, "pool_space": 60000},
-    "guidance": {"height_steps": 50, "warmup_steps": 60, "stage1_steps": 60, "stage2_steps": 80, "batch": 1500,
-                 "surface_points": 8000, "interior_points": 8000},
-    "infill": {"steps": 60, "batch": 1500, "interior_points": 8000},
-}
+# The CPU preset with 600 instead of 3000 SDF steps (the demo's nodes share the 2 cores with the training);
+# guidance and infill as in the preset.
+DEMO_FIELDS_OPTIONS = {"preset": "cpu", "sdf": {"steps": 600}}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", nargs="?", default=str(DEFAULT_MODEL), help="part (default: the bundled cheburashka)")
     p.add_argument("--out", required=True, help="output directory (print.mcap, plan/, summary.json/.png)")
     p.add_argument("--up", default="y", help="model axis that points up (default y, as for the bundled OBJs)")
-    p.add_argument("--height", type=float, default=50.0, help="part height in mm (default 50)")
+    p.add_argument("--height", type=float, default=70.0, help="part height in mm (default 70)")
     p.add_argument("--speed", default="auto",
                    help="simulated seconds per wall second of the mock hardware, at most 10 (the fastest the recorder "
                         "was measured to keep up with); default auto: the print takes about 2 min of wall time "
@@ -53,11 +50,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fields-options", default=json.dumps(DEMO_FIELDS_OPTIONS),
                    help="JSON options for ~/train_fields (default: the CPU preset, shortened so that the demo "
                         "fits in 10 minutes on 2 cores; pass '{\"preset\": \"cpu\"}' for the full CPU preset)")
-    p.add_argument("--toolpath-options", default="{}", help="JSON options for ~/generate_waypoints")
+    p.add_argument("--toolpath-options", default=json.dumps(DEMO_TOOLPATH_OPTIONS),
+                   help="JSON options for ~/generate_waypoints (default: 2 mm beads and spacing, 1 mm layers)")
     p.add_argument("--motion-options", default=json.dumps(DEMO_MOTION_OPTIONS),
-                   help="JSON options for ~/plan_motion (default: fewer optimisation steps, at most 4 min)")
+                   help="JSON options for ~/plan_motion (default: the library's, with at most 100 s of "
+                        "optimisation)")
     p.add_argument("--trajectory-options", default=json.dumps(DEMO_TRAJECTORY_OPTIONS),
-                   help="JSON options for ~/compute_trajectory (default: a smaller placement search)")
+                   help="JSON options for ~/compute_trajectory (default: a smaller placement search and a 2.5 mm "
+                        "extruder sampling in the whole-arm check)")
     p.add_argument("--resume", action="store_true",
                    help="skip the planning stages already recorded in DIR/plan (after an interrupted demo)")
     p.add_argument("--from-plan", default=None, help="execute this existing plan (with trajectory.npz) instead")
@@ -354,13 +354,39 @@ def _summary(demo: Demo, plan_dir: Path, mcap: Path, ok: bool) -> None:
             js = rec["joint_states"]
             expected = int(round(js["stamp_span_s"] * 500)) + 1 if js["messages"] else 0
             s["joint_states_lost_in_recording"] = max(0, expected - js["messages"])
+    s["plan_quality"] = q = _plan_quality(demo.results)
     atomic_write_bytes(out / "summary.json", json.dumps(s, indent=2, default=str).encode())
+    for w in q.get("warnings", []):
+        print(f"demo: WARNING: {w}", flush=True)
     try:
         _picture(out / "summary.png", mcap, demo.timings)
     except Exception as e:
         print(f"demo: no summary picture ({e})", file=sys.stderr)
     print(f"demo: {'done' if ok else 'FAILED'} in {demo.timings.get('total', 0):.0f} s; wrote {mcap}, {plan_dir}, "
           f"{out / 'summary.json'}, {out / 'summary.png'}", flush=True)
+
+
+def _plan_quality(results: dict) -> dict:
+    """What the plan's own checks say: collisions (motion stage and whole arm), reachability, limits."""
+    mo = results.get("plan_motion", {}).get("metrics", {}) or {}
+    tr = results.get("compute_trajectory", {}).get("metrics", {}) or {}
+    q = {"motion_colliding_waypoints": mo.get("colliding_after"),
+         "motion_collision_free": mo.get("collision_free"),
+         "arm_colliding_waypoints": tr.get("colliding_waypoints_arm"),
+         "head_colliding_waypoints": tr.get("colliding_waypoints_head"),
+         "unreachable_waypoints": tr.get("unreachable_waypoints"),
+         "limits_ok": tr.get("limits_ok"), "trajectory_ok": tr.get("ok")}
+    w = []
+    if mo and not mo.get("collision_free", True):
+        w.append(f"the motion plan still has {mo.get('colliding_after')} of {mo.get('waypoints')} waypoints where the "
+                 "head collides with the part printed so far or the platform (marked in plan/motion.npz "
+                 "'collides'); this print ran on mock hardware only")
+    if tr and not tr.get("ok", True):
+        w.append(f"the robot program is not clean: {tr.get('colliding_waypoints')} colliding waypoints "
+                 f"({tr.get('colliding_waypoints_arm')} by arm links), {tr.get('unreachable_waypoints')} unreachable, "
+                 f"limits {'met' if tr.get('limits_ok') else 'broken'}")
+    q["warnings"] = w
+    return q
 
 
 def _picture(path: Path, mcap: Path, timings: dict) -> None:

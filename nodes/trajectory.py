@@ -112,16 +112,30 @@ def run_node(args, ros) -> int:
     pub_ext = node.create_publisher(ExtrusionTrajectory, EXTRUSION_TRAJECTORY_TOPIC, q(EXTRUSION_TRAJECTORY_TOPIC))
     pub_desc.publish(String(data=robot_description()))
 
-    feedback = {"q": None, "exec": None, "exec_t": 0.0}
+    feedback = {"exec": None, "exec_t": 0.0}
 
-    def on_js(msg):
-        if list(msg.name) == list(JOINT_NAMES):
-            feedback["q"] = np.array(msg.position, float)
+    def current_q(timeout: float = 2.0):
+        """The robot's joint positions from one /joint_states message (None if none arrives in time).
+        Subscribed only for this: a permanent 500 Hz (times the mock's speed) subscription cost this node
+        most of a core, taken from the planner's training."""
+        got = threading.Event()
+        box = {}
+
+        def on_js(msg):
+            if not got.is_set() and list(msg.name) == list(JOINT_NAMES):
+                box["q"] = np.array(msg.position, float)
+                got.set()
+
+        sub = node.create_subscription(JointState, "/joint_states", on_js, 10, callback_group=grp)
+        try:
+            got.wait(timeout)
+        finally:
+            node.destroy_subscription(sub)
+        return box.get("q")
 
     def on_exec(msg):
         feedback["exec"], feedback["exec_t"] = msg, time.monotonic()
 
-    node.create_subscription(JointState, "/joint_states", on_js, 10, callback_group=grp)
     node.create_subscription(ExecutionState, EXECUTION_TOPIC, on_exec, 10, callback_group=grp)
 
     started = {"t": 0.0}
@@ -267,7 +281,7 @@ def run_node(args, ros) -> int:
             metrics = compute(plan_dir, options, progress)
             d = load_trajectory(plan_dir)
             s = sample(d["t"], d["q"], d.get("flow"))
-            cur = feedback["q"]
+            cur = current_q()
             if cur is not None and float(np.max(np.abs(cur - s.q[0]))) > 1e-4:
                 s = concat(approach(cur, s.q[0], max_vel=float(node.get_parameter("approach_speed").value)), s)
             prep["chunks"] = make_chunks(s, float(node.get_parameter("chunk_duration").value))
