@@ -12,12 +12,13 @@
 - ``~/get_status``, ``~/cancel`` (also stops a running stream), progress on ``~/progress``.
 - ``/robot_description`` (``std_msgs/String``, transient local): the UR5e URDF.
 Parameters: ``plan_root`` (plans must lie under it; default: the working directory), ``chunk_duration``,
-``lookahead_chunks``, ``approach_speed`` (rad/s).
+``lookahead_chunks`` (at least 1 s of wall time at the controller's speed), ``approach_speed`` (rad/s).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import threading
 import time
 import uuid
@@ -226,7 +227,10 @@ def run_node(args, ros) -> int:
                         done_idx = d
                     if sent == n and acked == n and d == n - 1 and ex.state == "idle":
                         break
-                    while sent < n and sent - done_idx <= look:
+                    # keep about a second of wall time queued whatever the controller's speed: at 10x, 4 chunks
+                    # of 0.5 s were 0.2 s of wall time and the queue ran dry (908 empty cycles in the demo)
+                    look_now = max(look, int(math.ceil(2.0 * max(1.0, float(ex.speed)))))
+                    while sent < n and sent - done_idx <= look_now:
                         publish(chunks[sent])
                         sent += 1
                         progress.update(1, chunk=sent - 1)
