@@ -28,9 +28,6 @@ class SDFConfig:
     """Surface points per step."""
     space_batch: int = 6000
     """Off-surface points per step (drawn from the pool: half near the surface, half uniform in the cube)."""
-    eikonal_batch: int = 6000
-    """Supervised inputs: how many of the off-surface points per step also get ∇φ (eikonal term); the rest
-    are fitted by value only (about 3x cheaper per point). Unsupervised inputs use all of them."""
     supervised: bool = True
     """For mesh inputs, supervise off-surface points with exact signed distances (winding-number sign)."""
     w_dist: float = 3000.0

@@ -69,17 +69,12 @@ class SDFData:
 
 
 def sdf_loss(field: ScalarField, data: SDFData, cfg: SDFConfig, frac: float, gen: torch.Generator):
-    """One step's loss terms as a dict of named, weighted terms (their sum is the loss).
-
-    Supervised inputs: only the surface points and the first ``eikonal_batch`` off-surface points need ∇φ
-    (normal, eikonal); the other off-surface points are fitted by value alone, which costs about a third
-    of a point with a gradient, so a step sees many more supervised distances for the same time."""
+    """One step's loss terms as a dict of named, weighted terms (their sum is the loss)."""
     dev = data.surf_p.device
     i_s = torch.randint(0, len(data.surf_p), (cfg.surface_batch,), device=dev, generator=gen)
     i_o = torch.randint(0, len(data.space_p), (cfg.space_batch,), device=dev, generator=gen)
-    n_grad = len(i_o) if data.space_d is None else min(len(i_o), cfg.eikonal_batch)
     xs = data.surf_p[i_s].requires_grad_(True)
-    xo = data.space_p[i_o[:n_grad]].requires_grad_(True)
+    xo = data.space_p[i_o].requires_grad_(True)
     x = torch.cat([xs, xo])
     y = field(x)
     g = diffops.gradient(y, x)
@@ -91,8 +86,6 @@ def sdf_loss(field: ScalarField, data: SDFData, cfg: SDFConfig, frac: float, gen
         "eikonal": cfg.w_eikonal * (g.norm(dim=-1) - 1).abs().mean(),
     }
     if data.space_d is not None:
-        if n_grad < len(i_o):
-            yo = torch.cat([yo, field(data.space_p[i_o[n_grad:]])])
         terms["supervised"] = cfg.w_supervised * (yo - data.space_d[i_o]).abs().mean()
     else:
         terms["offsurface"] = cfg.w_offsurface * torch.exp(-cfg.gamma * yo.abs()).mean()
