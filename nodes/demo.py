@@ -213,6 +213,24 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
         if not spin_until(ex, lambda: all(c.service_is_ready() for c, _ in clients.values()) and execs, 60.0):
             print("demo: the nodes did not come up within 60 s (see logs/)", file=sys.stderr)
             return False
+
+        mcap_path = demo.out / "print.mcap"
+
+        def recorder_has_joint_states() -> bool:
+            # Nothing executes before the recorder has written /joint_states to the file: the DDS match of the
+            # recorder and the mock hardware can lag the services' readiness by seconds, and a print started at
+            # once (--from-plan) then lost its first seconds in the MCAP (seen: 3 s of a 6 s print recorded).
+            # The recorder closes a chunk every 0.5 s, so this costs about that much.
+            from inf3dp_ros.ros_io.mcap_io import read_messages
+
+            try:
+                return next(iter(read_messages(mcap_path, ["/joint_states"])), None) is not None
+            except Exception:  # not created yet
+                return False
+
+        if not spin_until(ex, recorder_has_joint_states, 30.0, 0.1):
+            print("demo: the recorder wrote no /joint_states within 30 s (see logs/)", file=sys.stderr)
+            return False
         demo.timings["startup"] = time.monotonic() - t
 
         def call(name, **fields):
