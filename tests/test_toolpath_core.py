@@ -9,7 +9,7 @@ from inf3dp_ros.fields.analytic import CylinderSDF, LinearField, RadialField, Sp
 from inf3dp_ros.fields.siren import ScalarField
 from inf3dp_ros.plan import PartTransform
 from inf3dp_ros.toolpath import ToolpathConfig, generate_toolpath
-from inf3dp_ros.toolpath.grid import Segments, chain_segments
+from inf3dp_ros.toolpath.grid import Grid, Segments, chain_segments, marching_cubes
 from inf3dp_ros.toolpath.project import project
 from inf3dp_ros.toolpath.resample import resample
 
@@ -251,6 +251,23 @@ def test_resample_uniform_and_chain_orientation():
     assert pl.count == 1 and pl.closed[0]
     seq = pl.points[:, 0].astype(int)
     assert np.all((np.diff(seq) % n) == 1)
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_marching_cubes_faces_point_to_increasing_values(masked):
+    """Every face's counter-clockwise normal points up the volume's gradient (the contouring's curve
+    direction depends on it), with and without a mask, for a field rising along a tilted axis."""
+    grid = Grid(np.full(3, -1.0), 2.0 / 15, (16, 16, 16))
+    p = grid.points()
+    a = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    vol = (p @ a + 0.2 * np.sin(3 * p[:, 0])).reshape(grid.shape)
+    mask = (p[:, 2] > -0.5).reshape(grid.shape) if masked else None
+    v, f = marching_cubes(vol, 0.1, grid, mask=mask)
+    assert len(f) > 50
+    c = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    cen = v[f].mean(axis=1)
+    grad = a[None, :] + np.column_stack([0.6 * np.cos(3 * cen[:, 0]), np.zeros(len(cen)), np.zeros(len(cen))])
+    assert ((c * grad).sum(axis=1) > 0).all()
 
 
 def test_cancel_stops_the_stage():

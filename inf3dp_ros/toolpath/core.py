@@ -293,14 +293,19 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
         band = 1.5 * ih * max(float(gmag.max()), 1e-6)
         phi_ok = iphg < -inset_n + 2 * ih
         acc: dict[int, list] = {j: [] for j in range(len(psis))}
+        # the nodes that may carry infill, sorted by g: a layer's band is a contiguous slice of them
+        ok_idx = np.argwhere(phi_ok)
+        ok_g = ggrid[phi_ok]
+        g_order = np.argsort(ok_g, kind="stable")
+        ok_idx, ok_g = ok_idx[g_order], ok_g[g_order]
         for k in np.nonzero(~is_ins)[0]:
             u = all_levels[k]
             which = [int(k) % len(psis)] if cfg.infill_alternate else list(range(len(psis)))
-            sel = phi_ok & (np.abs(ggrid - u) < band)
-            if not sel.any():
+            i0, i1 = np.searchsorted(ok_g, u - band, side="right"), np.searchsorted(ok_g, u + band, side="left")
+            if i1 <= i0:
                 _progress_update(progress, 1)
                 continue
-            idx = np.argwhere(sel)
+            idx = ok_idx[i0:i1]
             a = np.maximum(idx.min(0) - 1, 0)
             b = np.minimum(idx.max(0) + 2, np.array(igrid.shape))
             sub = Grid(igrid.lo + ih * a, ih, tuple(int(v) for v in (b - a)))

@@ -179,21 +179,30 @@ def marching_cubes(volume: np.ndarray, level: float, grid: Grid, mask: np.ndarra
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
     verts = verts.astype(np.float64) + grid.lo
     faces = faces.astype(np.int64)
-    if len(faces):
-        # orientation check against the volume's trend (robust to library conventions)
-        c = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-        cen = verts[faces].mean(axis=1)
-        probe = np.concatenate([cen + 0.5 * grid.h * _unit(c), cen - 0.5 * grid.h * _unit(c)])
-        vals = grid.interpolate(volume, probe)
-        up, down = vals[: len(cen)], vals[len(cen):]
-        if np.mean(up > down) < 0.5:
-            faces = faces[:, [0, 2, 1]]
+    if len(faces) and not _mc_faces_point_up():
+        faces = faces[:, [0, 2, 1]]
     return verts, faces
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.maximum(n, 1e-300)
+_MC_UP: bool | None = None
+
+
+def _mc_faces_point_up() -> bool:
+    """Whether the installed scikit-image orients its marching-cubes faces so that their
+    counter-clockwise normal points towards increasing values; found once per process on the distance
+    field of a sphere (the convention is the library's, global to every call)."""
+    global _MC_UP
+    if _MC_UP is None:
+        from skimage.measure import marching_cubes as _mc
+
+        ax = np.linspace(-1.0, 1.0, 9)
+        X, Y, Z = np.meshgrid(ax, ax, ax, indexing="ij")
+        vol = np.sqrt(X ** 2 + Y ** 2 + Z ** 2)
+        v, f, _, _ = _mc(vol, 0.6, spacing=(0.25,) * 3, allow_degenerate=False)
+        v = v - 1.0
+        c = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        _MC_UP = bool(np.mean((c * v[f].mean(axis=1)).sum(axis=1) > 0) > 0.5)
+    return _MC_UP
 
 
 # --------------------------------------------------------------------------------------------------
