@@ -132,13 +132,15 @@ def child(spec: dict) -> dict:
 
     from inf3dp_ros.plan import Plan
     from inf3dp_ros.toolpath import ToolpathConfig, generate_toolpath
-    from inf3dp_ros.toolpath.pipeline import load_fields
+    from inf3dp_ros.toolpath.pipeline import load_fields, load_input_mesh
 
     plan = Plan.load(spec["plan"])
     cfg = ToolpathConfig(pictures=False, **spec["cfg"])
     sdf, g, inf = load_fields(plan, cfg.infill)
     w0, c0 = time.perf_counter(), time.process_time()
-    tp = generate_toolpath(sdf, g, inf, plan.transform, cfg)
+    # as `inf3dp toolpath` does: the input mesh (read and indexed inside the timed part) for the snap
+    mesh = load_input_mesh(plan)[0] if cfg.snap_to_mesh else None
+    tp = generate_toolpath(sdf, g, inf, plan.transform, cfg, mesh=mesh)
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     m = tp.metrics
     out = {"label": spec["label"], "waypoints": len(tp), "shell": m["shell_waypoints"], "infill": m["infill_waypoints"],
@@ -148,6 +150,7 @@ def child(spec: dict) -> dict:
            "height_mm": [m["height_min_mm"], m["height_p1_mm"], float(np.median(tp.height)), m["height_p99_mm"],
                          m["height_max_mm"]],
            "residual_max_mm": m["residual_max_mm"], "precision": m["precision"],
+           "snapped_to_mesh": m.get("snapped_to_mesh", 0), "snap_move_mean_mm": m.get("snap_move_mean_mm"),
            "resample_rounds": m["resample_rounds"], "inserted_singular_levels": m["inserted_singular_levels"]}
     # spacing per kind (consecutive rows of one curve)
     d = np.linalg.norm(np.diff(tp.position, axis=0), axis=1)
@@ -232,6 +235,13 @@ def scaled_copy(src: Path, dst: Path, factor: float) -> Path:
     if (dst / "fields").exists():
         shutil.rmtree(dst / "fields")
     shutil.copytree(src / "fields", dst / "fields")
+    pm = dst / "fields" / "part_mesh.npz"
+    if pm.is_file():  # the input surface scales with the part (part frame: origin on the platform)
+        import numpy as np
+
+        with np.load(pm) as z:
+            V, F = z["vertices_mm"] * factor, z["faces"]
+        np.savez(pm, vertices_mm=V, faces=F)
     (dst / "plan.json").write_text(json.dumps(meta, indent=2))
     return dst
 

@@ -59,6 +59,10 @@ class PartTransform:
         )
 
 
+PART_MESH_FILE = "fields/part_mesh.npz"
+"""A mesh input's surface in the part frame (``vertices_mm``, ``faces``), written by the fields stage."""
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that a crash never leaves a half-written file."""
     path = Path(path)

@@ -221,6 +221,16 @@ def test_projection_converges_fast_and_survives_parallel_gradients():
     assert np.abs(r.x[:, 2] - u).max() < 1e-9
     # closest point: the projection keeps the azimuth of the start point
     assert np.abs(np.angle(np.exp(1j * (np.arctan2(r.x[:, 1], r.x[:, 0]) - np.arctan2(x0[:, 1], x0[:, 0]))))).max() < 1e-6
+    # starting from approximate gradients (a neighbour's, here the exact ones rotated by ~3 degrees):
+    # the same points, as accurately
+    Jx = r.grads + 0.05 * rng.normal(size=r.grads.shape) * np.linalg.norm(r.grads, axis=2, keepdims=True)
+    rj = project([g, sdf], np.column_stack([u, np.zeros(len(u))]), x0, dtype=torch.float64,
+                 device=torch.device("cpu"), tol=1e-10, J0=Jx)
+    assert rj.converged.all()
+    assert np.abs(np.linalg.norm(rj.x, axis=1) - 0.5).max() < 1e-9 and np.abs(rj.x[:, 2] - u).max() < 1e-9
+    # convergence is declared on the constraints: along the curve the point may differ by the first
+    # step's error (1e-5 of the cube is 1e-3 mm on a 150 mm part, far below the spacing tolerance)
+    assert np.abs(rj.x - r.x).max() < 1e-5
     # tangential contact (∇g ∥ ∇φ at the pole): finite result, no NaN
     r2 = project([g, sdf], np.array([[0.5, 0.0]]), np.array([[0.0, 0.0, 0.49]]), dtype=torch.float64,
                  device=torch.device("cpu"), max_iter=10)

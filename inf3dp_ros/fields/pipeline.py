@@ -18,7 +18,7 @@ import torch
 from ..device import pick_device
 from ..errors import InputError
 from ..geometry.part import Part, PartConfig, load_part
-from ..plan import Plan
+from ..plan import PART_MESH_FILE, Plan, atomic_savez
 from ..progress import Progress
 from . import pictures
 from .config import FieldsConfig
@@ -104,6 +104,9 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     fdir = plan.path("fields")
     fdir.mkdir(exist_ok=True)
     tf = part.transform
+    if part.is_mesh:  # the input surface in the part frame: later stages need no source file
+        atomic_savez(plan.path(PART_MESH_FILE), vertices_mm=part.vertices_mm.astype(np.float64),
+                     faces=part.faces.astype(np.int64))
 
     t = time.perf_counter()
     sdf_field, sdf_hist = train_sdf(part, cfg.sdf if part.is_mesh else cfg.sdf_scan, device, cfg.seed, progress)
@@ -131,7 +134,7 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     for k in ("height", "warmup", "stage1", "stage2"):
         histories[f"guidance {k}"] = {n.split("/", 1)[1]: v for n, v in g_hist.items() if n.startswith(k + "/")}
 
-    files = ["fields/sdf.pt", "fields/guidance.pt"]
+    files = ["fields/sdf.pt", "fields/guidance.pt"] + ([PART_MESH_FILE] if part.is_mesh else [])
     if cfg.infill.pattern != "none":
         t = time.perf_counter()
         it = torch.as_tensor(interior, dtype=torch.float32, device=device)

@@ -29,6 +29,7 @@ from .grid import (Grid, Polylines, chain_segments, contour_segments, eval_value
 from .order import order_curves
 from .project import project
 from .resample import resample, spacings
+from .snap import SnapResult, snap_to_mesh
 
 COARSE_RES = 48
 FLOAT32_TOL_FLOOR = 3e-6  # normalised; 0.25 µm on a 150 mm part
@@ -93,9 +94,12 @@ def _progress_update(progress, n=1, **info):
 
 
 def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransform, cfg: ToolpathConfig,
-                      progress=None, levels: np.ndarray | None = None) -> Toolpath:
+                      progress=None, levels: np.ndarray | None = None, mesh=None) -> Toolpath:
     """Shell (and infill) waypoints for the fields ``sdf`` (φ), ``guidance`` (g) and ``infills`` (ψ_k),
     all :class:`~inf3dp_ros.fields.siren.ScalarField` modules in normalised coordinates.
+
+    ``mesh`` (a :class:`~inf3dp_ros.toolpath.snap.MeshSurface` of the input, part frame, mm): with
+    ``cfg.snap_to_mesh`` the shell waypoints are moved onto it, staying on their layer.
 
     ``levels`` overrides the iso-values of g (otherwise chosen from ``cfg.layer_height_mm``).
     Raises :class:`InputError` for unusable fields/options or when the estimated waypoint count is
@@ -170,7 +174,12 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
     if len(faces) == 0:
         raise InputError("marching cubes found no surface of the SDF (is the part smaller than a grid cell?)")
     gv, ggv = eval_values_grads(gf, verts, dtype, dev, bs)
-    _, gphv = eval_values_grads(phi, verts, dtype, dev, bs)
+    # the surface normal at the mesh vertices (for the singular test only): area-weighted face
+    # normals, which point towards increasing φ (outwards)
+    fnrm = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    gphv = np.zeros_like(verts)
+    for j in range(3):
+        np.add.at(gphv, faces[:, j], fnrm)
     if not (np.isfinite(gv).all() and np.isfinite(ggv).all()):
         raise InputError("the guidance field returns NaN/inf values on the surface")
     gn = np.linalg.norm(ggv, axis=1)
@@ -292,7 +301,9 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
         gmag = np.sqrt(sum(gd ** 2 for gd in np.gradient(ggrid, ih))) if min(ggrid.shape) > 1 else np.ones(1)
         band = 1.5 * ih * max(float(gmag.max()), 1e-6)
         phi_ok = iphg < -inset_n + 2 * ih
-        acc: dict[int, list] = {j: [] for j in range(len(psis))}
+        # per infill field: the layers' g-surfaces (marching cubes, one per layer), contoured in ψ all
+        # at once below (one vertex-value offset per layer keeps the layers' levels apart)
+        meshes: dict[int, list] = {j: [] for j in range(len(psis))}
         # the nodes that may carry infill, sorted by g: a layer's band is a contiguous slice of them
         ok_idx = np.argwhere(phi_ok)
         ok_g = ggrid[phi_ok]
@@ -312,33 +323,37 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
             gsub = ggrid[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
             msk = phi_ok[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
             lv, lf = marching_cubes(gsub, float(u), sub, mask=msk)
-            if len(lf) == 0:
-                _progress_update(progress, 1)
-                continue
-            clipv = grid.interpolate(phg, lv) + inset_n
-            for j in which:
-                if vinfo[j] is None:
-                    continue
-                dv, vlev = vinfo[j]
-                pv = eval_values(psis[j], lv, dtype, dev, bs)
-                s = contour_segments(lv, lf, pv, vlev, clip=clipv)
-                pl = chain_segments(s)
-                if pl.count == 0:
-                    continue
-                n_infill_cand += pl.count
-                pl = pl.select(pl.lengths() >= min_len_n)
-                if pl.count == 0:
-                    continue
-                acc[j].append((pl, np.column_stack([np.full(pl.count, u), vlev[pl.level]]),
-                               np.full(pl.count, k), np.full(pl.count, dv)))
+            if len(lf):
+                for j in which:
+                    if vinfo[j] is not None:
+                        meshes[j].append((int(k), lv, lf))
             _progress_update(progress, 1)
-        # one group per infill field: every layer's curves are projected together (few, big batches)
-        for j, parts in acc.items():
-            if parts:
-                groups.append(_Group(Polylines.concat([q[0] for q in parts]), 1, [gf, psis[j]],
-                                     np.concatenate([q[1] for q in parts]), field3=phi, target3=-inset_n,
-                                     level=np.concatenate([q[2] for q in parts]),
-                                     dv=np.concatenate([q[3] for q in parts])))
+        for j, parts in meshes.items():
+            if not parts:
+                continue
+            dv, vlev = vinfo[j]
+            nv_off = np.cumsum([0] + [len(q[1]) for q in parts])
+            lv = np.concatenate([q[1] for q in parts])
+            lf = np.concatenate([q[2] + o for q, o in zip(parts, nv_off[:-1])])
+            slot = np.repeat(np.arange(len(parts)), np.diff(nv_off))
+            pv = eval_values(psis[j], lv, dtype, dev, bs)
+            clipv = grid.interpolate(phg, lv) + inset_n
+            span = float(vlev[-1] - vlev[0]) + float(np.ptp(pv)) + 1.0
+            levels_all = (vlev[None, :] + span * np.arange(len(parts))[:, None]).ravel()
+            seg = contour_segments(lv, lf, pv + span * slot, levels_all, clip=clipv)
+            pl = chain_segments(seg)
+            if pl.count == 0:
+                continue
+            n_infill_cand += pl.count
+            pl = pl.select(pl.lengths() >= min_len_n)
+            if pl.count == 0:
+                continue
+            layer_k = np.array([q[0] for q in parts])[pl.level // len(vlev)]
+            vl = vlev[pl.level % len(vlev)]
+            pl.level = pl.level % len(vlev)
+            # one group per infill field: every layer's curves are projected together (few, big batches)
+            groups.append(_Group(pl, 1, [gf, psis[j]], np.column_stack([all_levels[layer_k], vl]), field3=phi,
+                                 target3=-inset_n, level=layer_k, dv=np.full(pl.count, dv)))
     T["candidates"] = time.perf_counter() - t0
 
     # ---- 6. projection + resampling ----------------------------------------------------------------
@@ -351,6 +366,17 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
         _progress_update(progress, 1, waypoints=int(sum(g.polys.offsets[-1] for g in groups)))
     groups = [g for g in groups if g.polys.count]
     T["projection"] = time.perf_counter() - t0
+
+    # ---- 6b. shell waypoints onto the input mesh ---------------------------------------------------
+    snap_stats = None
+    if mesh is not None and cfg.snap_to_mesh:
+        t0 = time.perf_counter()
+        for grp in groups:
+            if grp.kind != 0 or grp.polys.count == 0:
+                continue
+            snap_stats = _snap_shell(grp, mesh, gf, phi, transform, spacing_n, cfg, tol,
+                                     dict(dtype=dtype, device=dev, batch=bs))
+        T["snap"] = time.perf_counter() - t0
 
     # ---- 7. order and per-waypoint attributes -------------------------------------------------------
     t0 = time.perf_counter()
@@ -452,10 +478,102 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
         "grid_exact_sdf_evaluations": int(n_exact),
         "waypoints_per_s": float(N / max(T["total"], 1e-9)), "precision": prec,
         "projection_tolerance_normalised": float(tol),
+        "snapped_to_mesh": int(snap_stats.snapped.sum()) if snap_stats is not None else 0,
+        "snap_resampled_curves": int(snap_stats.resampled_curves) if snap_stats is not None else 0,
+        "snap_move_mean_mm": float(snap_stats.move_mm[snap_stats.snapped].mean())
+        if snap_stats is not None and snap_stats.snapped.any() else 0.0,
+        "snap_move_max_mm": float(snap_stats.move_mm.max()) if snap_stats is not None and len(snap_stats.move_mm) else 0.0,
+        "shell_mesh_distance_mean_mm": float(snap_stats.mesh_distance_mm.mean()) if snap_stats is not None else None,
+        "shell_mesh_distance_p99_mm": float(np.percentile(snap_stats.mesh_distance_mm, 99))
+        if snap_stats is not None and len(snap_stats.mesh_distance_mm) else None,
     }
     sing_pts = transform.to_mm(np.array([c["center"] for c in clusters])) if clusters else np.zeros((0, 3))
     return Toolpath(position, direction, normal, tangent, kind, layer, curve.astype(np.int32), width, height,
                     travel, gval, res, all_levels, sing_pts, metrics, T)
+
+
+def _snap_shell(grp: _Group, mesh, gf, phi, transform, spacing_n: float, cfg: ToolpathConfig, tol: float,
+                ev: dict):
+    """Snap the shell group's waypoints onto the input mesh (see :mod:`.snap`), in place. A curve whose
+    length the snap changed (the fields' curve and the mesh's differ in size, e.g. near a branch tip)
+    gets more spacings outside ±5 % of Δl: it is resampled along its snapped polyline and snapped again,
+    and the new points replace it when every one of them snapped and its spacing got better.
+    Returns the :class:`~.snap.SnapResult` of the final points (all rows of the group)."""
+    scale = float(transform.scale_mm)
+    kw = dict(tol_n=tol, max_move_mm=cfg.snap_max_move_mm, **ev)
+
+    def snap(pl, targets, grad=None):
+        cid = pl.curve_of_point()
+        return snap_to_mesh(mesh, pl.points, targets[cid, 0], _polyline_tangents(pl), gf, transform,
+                            grad_n=grad, **kw)
+
+    def bad_count(pl):
+        d, dcid = spacings(pl.points, pl.offsets, pl.closed)
+        return np.bincount(dcid, weights=(np.abs(d / spacing_n - 1.0) > 0.05).astype(float), minlength=pl.count)
+
+    pl = grp.polys
+    before = bad_count(pl)
+    sr = snap(pl, grp.targets, grp.grads[:, 0])
+    pl.points[:] = sr.position_n
+    resid = np.where(sr.snapped, np.maximum(np.nan_to_num(sr.g_residual), sr.mesh_distance_mm / scale),
+                     grp.residual)
+    parts = [sr]
+    redo = np.flatnonzero(bad_count(pl) > before)
+    if len(redo):
+        sel = np.isin(np.arange(pl.count), redo)
+        sub = pl.select(sel)
+        sub_grads = grp.grads[np.repeat(sel, pl.sizes())]
+        rp, ro, _, (ia, ib, fr) = resample(sub.points, sub.offsets, sub.closed, spacing_n, return_interp=True)
+        cand = Polylines(rp, ro, sub.closed, sub.level, sub.start_clip, sub.end_clip)
+        # gradients at the new points: interpolated from their neighbours on the curve (within Δl/2,
+        # as close as the projection's last linearisation point is to its waypoint)
+        cand_grads = (1 - fr)[:, None, None] * sub_grads[ia] + fr[:, None, None] * sub_grads[ib]
+        r2 = snap(cand, grp.targets[redo], cand_grads[:, 0])
+        cand.points[:] = r2.position_n
+        all_ok = np.logical_and.reduceat(r2.snapped, ro[:-1]) if len(rp) else np.zeros(0, bool)
+        better = all_ok & (bad_count(cand) < bad_count(sub))
+        if better.any():
+            acc = np.zeros(pl.count, dtype=bool)
+            acc[redo[better]] = True
+            new = cand.select(better)
+            pm_new = np.repeat(better, cand.sizes())
+            r2res = np.maximum(np.nan_to_num(r2.g_residual), r2.mesh_distance_mm / scale)[pm_new]
+            pm_old = np.repeat(~acc, pl.sizes())
+            grp.polys = Polylines.concat([pl.select(~acc), new])
+            grp.grads = np.concatenate([grp.grads[pm_old], cand_grads[pm_new]])
+            resid = np.concatenate([resid[pm_old], r2res])
+            grp.targets = np.concatenate([grp.targets[~acc], grp.targets[acc]])
+            grp.level = np.concatenate([grp.level[~acc], grp.level[acc]])
+            if grp.dv is not None:
+                grp.dv = np.concatenate([grp.dv[~acc], grp.dv[acc]])
+            sr = SnapResult(position_n=grp.polys.points,
+                            snapped=np.concatenate([sr.snapped[pm_old], r2.snapped[pm_new]]),
+                            move_mm=np.concatenate([sr.move_mm[pm_old], r2.move_mm[pm_new]]),
+                            mesh_distance_mm=np.concatenate([sr.mesh_distance_mm[pm_old],
+                                                             r2.mesh_distance_mm[pm_new]]),
+                            g_residual=np.concatenate([sr.g_residual[pm_old], r2.g_residual[pm_new]]))
+            sr.resampled_curves = int(better.sum())
+    grp.residual = resid
+    if not hasattr(sr, "resampled_curves"):
+        sr.resampled_curves = 0
+    return sr
+
+
+def _polyline_tangents(pl: Polylines) -> np.ndarray:
+    """Unit central-difference tangents of every point of ``pl`` (closed curves wrap around)."""
+    M = len(pl.points)
+    if M == 0:
+        return np.zeros((0, 3))
+    sizes = pl.sizes()
+    cid = pl.curve_of_point()
+    i = np.arange(M)
+    first, last = pl.offsets[:-1][cid], pl.offsets[1:][cid] - 1
+    cl = pl.closed[cid]
+    prv = np.where(i == first, np.where(cl, last, i), i - 1)
+    nxt = np.where(i == last, np.where(cl, first, i), i + 1)
+    t = pl.points[nxt] - pl.points[prv]
+    t[sizes[cid] < 2] = 0.0
+    return t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
 
 
 def _tangents(p: np.ndarray, coffs: np.ndarray) -> np.ndarray:
@@ -484,7 +602,7 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
     dv = grp.dv
     bad_tol = max(1e3 * cfg.tolerance, 1e-4)
 
-    def proj(pl: Polylines, tg: np.ndarray):
+    def proj(pl: Polylines, tg: np.ndarray, J0: np.ndarray | None = None):
         cid = pl.curve_of_point()
         x = pl.points
         tgt = tg[cid]
@@ -496,7 +614,7 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
         out = np.empty_like(x)
         grads = np.empty((len(x), 2, 3))
         resid = np.empty(len(x))
-        r2 = project(grp.fields2, tgt[~end3], x[~end3], **proj_kw)
+        r2 = project(grp.fields2, tgt[~end3], x[~end3], J0=None if J0 is None else J0[~end3], **proj_kw)
         out[~end3], grads[~end3], resid[~end3] = r2.x, r2.grads, r2.residual
         stats["iters"].append(r2.iterations)
         if end3.any():
@@ -518,8 +636,9 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
 
     # candidates sparser than the waypoints: project them first, so that the resampling runs on an
     # on-curve polyline and one round usually suffices (cheap: fewer candidates than waypoints)
+    todo_grads = None  # constraint gradients at the todo polylines' points once they are projected
     if polys.count and polys.offsets[-1] < cfg.preproject_ratio * polys.lengths().sum() / spacing_n:
-        pts, _, _ = proj(polys, targets)
+        pts, todo_grads, _ = proj(polys, targets)
         polys = Polylines(pts, polys.offsets, polys.closed, polys.level, polys.start_clip, polys.end_clip)
         stats["preprojected"] = stats.get("preprojected", 0) + int(polys.offsets[-1])
     done_parts = []
@@ -528,9 +647,13 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
         if todo.count == 0:
             break
         stats["rounds"] = max(stats["rounds"], rnd + 1)
-        rp, ro, exact = resample(todo.points, todo.offsets, todo.closed, spacing_n)
+        rp, ro, exact, (ia, ib, fr) = resample(todo.points, todo.offsets, todo.closed, spacing_n,
+                                               return_interp=True)
         cand = Polylines(rp, ro, todo.closed, todo.level, todo.start_clip, todo.end_clip)
-        pts, grads, resid = proj(cand, targets)
+        # the first Gauss-Newton step of points resampled from a projected polyline uses its gradients
+        J0 = None if todo_grads is None else (
+            (1 - fr)[:, None, None] * todo_grads[ia] + fr[:, None, None] * todo_grads[ib])
+        pts, grads, resid = proj(cand, targets, J0)
         cand = Polylines(pts, ro, todo.closed, todo.level, todo.start_clip, todo.end_clip)
         cand, grads, resid, targets, level, dv, exact = drop_bad(cand, grads, resid, targets, level, dv, exact)
         if rnd == 0 and cand.count:
@@ -571,6 +694,7 @@ def _refine(grp: _Group, spacing_n: float, min_len_n: float, cfg: ToolpathConfig
         done_parts.append((cand.select(ok), grads[pm], resid[pm], targets[ok], level[ok],
                            dv[ok] if dv is not None else None))
         todo = cand.select(~ok)
+        todo_grads = grads[~pm]
         targets, level = targets[~ok], level[~ok]
         exact = exact[~ok]
         dv = dv[~ok] if dv is not None else None

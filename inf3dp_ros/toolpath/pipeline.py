@@ -9,7 +9,7 @@ from dataclasses import asdict
 import numpy as np
 
 from ..errors import PlanError
-from ..plan import Plan, atomic_savez, atomic_write_bytes
+from ..plan import PART_MESH_FILE, Plan, atomic_savez, atomic_write_bytes
 from .config import ToolpathConfig
 
 WAYPOINTS_FILE = "waypoints.npz"
@@ -27,6 +27,41 @@ def load_fields(plan: Plan, infill: bool):
         raise PlanError(f"{e}; run `inf3dp fields` first") from None
     infills = [plan.field(n) for n in plan.infill_names()] if infill else []
     return sdf, guidance, infills
+
+
+def load_input_mesh(plan: Plan):
+    """The plan's input mesh in the part frame as a :class:`~.snap.MeshSurface`, or ``(None, why)``
+    when there is none to use (a point-cloud input, a moved source file, a plan whose part transform
+    no longer matches the file)."""
+    from ..geometry.part import PartConfig, load_part
+    from .snap import MeshSurface
+
+    meta = plan.meta
+    if meta.get("input_kind") != "mesh":
+        return None, "the input is not a mesh"
+    f = plan.path(PART_MESH_FILE)
+    if f.is_file():
+        try:
+            with np.load(f) as z:
+                return MeshSurface(z["vertices_mm"], z["faces"]), ""
+        except Exception as e:  # noqa: BLE001 - damaged file: fall back to the source model
+            bad = f"{f} is unreadable ({e}); "
+    else:
+        bad = ""
+    src = meta.get("source_model")
+    try:
+        fc = plan.stage("fields").get("config", {})
+    except Exception:  # noqa: BLE001 - no fields stage recorded
+        fc = {}
+    try:
+        part = load_part(src, PartConfig(height_mm=float(meta["height_mm"]), up=fc.get("up", "z")))
+    except Exception as e:  # noqa: BLE001 - missing/changed source file: snap skipped, said in the notes
+        return None, f"{bad}the input mesh {src} could not be read ({e})"
+    tr, ptr = plan.transform, part.transform
+    if not (abs(tr.scale_mm - ptr.scale_mm) <= 1e-6 * tr.scale_mm
+            and np.allclose(tr.center_mm, ptr.center_mm, atol=1e-6 * tr.scale_mm)):
+        return None, f"the input mesh {src} no longer matches the plan's part transform"
+    return MeshSurface(part.vertices_mm, part.faces), ""
 
 
 def write_csv(tp, path) -> None:
@@ -52,7 +87,12 @@ def run_toolpath(plan: Plan, cfg: ToolpathConfig | None = None, progress=None) -
     notes = []
     if cfg.infill and not infills:
         notes.append("infill requested but the plan has no infill fields: shell only")
-    tp = generate_toolpath(sdf, guidance, infills, plan.transform, cfg, progress)
+    mesh = None
+    if cfg.snap_to_mesh:
+        mesh, why = load_input_mesh(plan)
+        if mesh is None and why != "the input is not a mesh":
+            notes.append(f"shell not snapped to the input mesh: {why}")
+    tp = generate_toolpath(sdf, guidance, infills, plan.transform, cfg, progress, mesh=mesh)
     files = [WAYPOINTS_FILE]
     atomic_savez(plan.path(WAYPOINTS_FILE), **tp.arrays())
     if cfg.csv:

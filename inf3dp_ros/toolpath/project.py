@@ -37,8 +37,13 @@ def _eval(fields, xt: torch.Tensor):
 
 def project(fields: list, targets: np.ndarray, x0: np.ndarray, *, dtype: torch.dtype, device: torch.device,
             tol: float = 1e-7, max_iter: int = 25, rho: float = 1e4, batch: int = 32768,
-            progress=None) -> ProjectionResult:
-    """Project ``x0`` (N, 3) onto ``{fields[i](x) = targets[:, i]}`` (``targets`` (N, m) or (m,))."""
+            progress=None, J0: np.ndarray | None = None) -> ProjectionResult:
+    """Project ``x0`` (N, 3) onto ``{fields[i](x) = targets[:, i]}`` (``targets`` (N, m) or (m,)).
+
+    ``J0`` (N, m, 3), optional: the constraint gradients near ``x0`` (e.g. interpolated from a projected
+    polyline the points were resampled from). The first step then uses them and needs only field
+    values; every later step re-evaluates the gradients, and convergence is always tested on exact
+    values, so ``J0`` changes the cost, not the result's accuracy."""
     x0 = np.asarray(x0, dtype=np.float64)
     N, m = len(x0), len(fields)
     targets = np.array(np.broadcast_to(np.asarray(targets, dtype=np.float64), (N, m)), dtype=np.float64, copy=True)
@@ -65,8 +70,13 @@ def project(fields: list, targets: np.ndarray, x0: np.ndarray, *, dtype: torch.d
             eye = torch.eye(m, dtype=torch.float64, device=device)
         act = torch.arange(n, device=device)
         xa = x0t
-        v, J = _eval(fields, xa.to(dtype))
-        v, J = v.double(), J.double()
+        if J0 is not None:
+            with torch.no_grad():
+                v = torch.stack([f(xa.to(dtype)).reshape(-1) for f in fields], dim=1).double()
+            J = torch.as_tensor(J0[sl], dtype=torch.float64, device=device)
+        else:
+            v, J = _eval(fields, xa.to(dtype))
+            v, J = v.double(), J.double()
         for it in range(max_iter + 1):
             c = v - tt[act]
             gn = J.norm(dim=2).clamp_min(1e-12)

@@ -7,7 +7,7 @@ import numpy as np
 
 def resample(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray, spacing: float | np.ndarray,
              min_points_closed: int = 3, exact_below: float = 10.0,
-             merge_tol: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             merge_tol: float = 0.05, return_interp: bool = False):
     """Arc-length resampling.
 
     Closed curves and open curves of at least ``exact_below`` spacings get ``n = round(L / spacing)``
@@ -15,10 +15,13 @@ def resample(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray, spacin
     return ``n`` points (the closing segment is implied), open ones ``n + 1`` including both ends.
     Shorter open curves (infill lines near the wall) get points exactly ``spacing`` apart from their
     start and keep their end point: only the last segment is shorter (or up to ``merge_tol`` longer).
-    Returns (points, offsets, exact) with ``exact`` (C,) flagging the curves sampled the second way."""
+    Returns (points, offsets, exact) with ``exact`` (C,) flagging the curves sampled the second way;
+    with ``return_interp`` also ``(a, b, t)``: each new point is ``(1 - t) points[a] + t points[b]``
+    (to interpolate per-point attributes such as gradients)."""
     C = len(offsets) - 1
     if C == 0:
-        return np.zeros((0, 3)), np.zeros(1, np.int64), np.zeros(0, bool)
+        e = (np.zeros((0, 3)), np.zeros(1, np.int64), np.zeros(0, bool))
+        return e + ((np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)),) if return_interp else e
     sizes = np.diff(offsets)
     closed = np.asarray(closed, dtype=bool)
     ext = sizes + closed.astype(np.int64)
@@ -60,11 +63,16 @@ def resample(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray, spacin
     d = S[nxt] - S[idx]
     frac = np.clip(np.where(d > 0, (t - S[idx]) / np.where(d > 0, d, 1.0), 0.0), 0.0, 1.0)
     out = P[idx] + frac[:, None] * (P[nxt] - P[idx])
+    ia, ib = src[idx], src[nxt]
     # open curves keep their exact end points
     op = np.nonzero(~closed)[0]
     if len(op):
         out[new_off[1:][op] - 1] = P[ext_off[1:][op] - 1]
         out[new_off[:-1][op]] = P[ext_off[:-1][op]]
+        for k_new, k_old in ((new_off[1:][op] - 1, ext_off[1:][op] - 1), (new_off[:-1][op], ext_off[:-1][op])):
+            ia[k_new], ib[k_new], frac[k_new] = src[k_old], src[k_old], 0.0
+    if return_interp:
+        return out, new_off, exact, (ia, ib, frac)
     return out, new_off, exact
 
 
