@@ -18,6 +18,9 @@ class MotionConfig:
     """Head points closer than this to the tip along +z (the orifice touching the bead it lays) are not checked."""
     cluster_mm: float = 10.0
     """Cell size of the head-point clusters used for conservative culling (mm)."""
+    super_cluster_mm: float = 40.0
+    """Cell size of the groups of clusters culled first (mm); each cull only skips head points that
+    cannot reach material printed before the waypoint, so the sizes change the check's speed only."""
 
     # fields on a grid
     grid_mm: float = 1.0

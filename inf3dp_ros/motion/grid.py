@@ -60,6 +60,7 @@ class FieldGrid:
         self._origin = torch.as_tensor(self.origin, dtype=torch.float32)
         self._hi_f = torch.as_tensor(self.shape, dtype=torch.float32)  # u < n  <=>  round index <= n - 1
         self._hi_c = self._hi_f - 0.5
+        self._zero3 = torch.zeros(3)
 
     @property
     def upper(self) -> np.ndarray:
@@ -101,6 +102,17 @@ class FieldGrid:
         idx = torch.minimum(u.clamp_min(0), self._hi_c).long()
         ny, nz = self.shape[1], self.shape[2]
         return (idx[..., 0] * ny + idx[..., 1]) * nz + idx[..., 2], inside
+
+    def clamped_flat_index(self, x: torch.Tensor) -> torch.Tensor:
+        """Linear index of the nearest voxel of points ``x`` (..., 3) mm, points outside the grid taken to
+        the nearest voxel of the grid's border (fewer passes than :meth:`flat_index`). For per-voxel data
+        that is non-material on the border (the grid has a margin of free space) this gives the same
+        answers as an explicit inside test, and for lower bounds over a neighbourhood it stays
+        conservative (clamping onto the box moves a point no farther from any voxel in it)."""
+        u = torch.clamp((x.float() - self._origin) * (1.0 / self.h) + 0.5, min=self._zero3, max=self._hi_c)
+        idx = u.long()
+        ny, nz = self.shape[1], self.shape[2]
+        return (idx[..., 0] * ny + idx[..., 1]) * nz + idx[..., 2]
 
     def voxel_centers(self) -> np.ndarray:
         axes = [self.origin[k] + np.arange(self.shape[k]) * self.h for k in range(3)]

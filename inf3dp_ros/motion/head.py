@@ -53,6 +53,20 @@ class HeadClusters:
     valid: np.ndarray  # (K, P) bool
     center: np.ndarray  # (K, 3)
     radius: np.ndarray  # (K,)
+    super_cell_mm: float = 40.0
+    """Clusters are grouped again by cells of this size (super-clusters) for a first, coarser cull."""
+
+    def __post_init__(self):
+        key = np.floor(self.center / self.super_cell_mm).astype(np.int64)
+        _, inv = np.unique(key, axis=0, return_inverse=True)
+        self.super_of = inv.reshape(-1)  # (K,) super-cluster of each cluster
+        S = int(self.super_of.max()) + 1 if len(self.super_of) else 0
+        self.super_center = np.stack([self.center[self.super_of == j].mean(0) for j in range(S)]) \
+            if S else np.zeros((0, 3))
+        # bounding sphere of its clusters' spheres
+        self.super_radius = np.array([
+            (np.linalg.norm(self.center[self.super_of == j] - self.super_center[j], axis=1)
+             + self.radius[self.super_of == j]).max() for j in range(S)]) + 1e-6
 
     @property
     def n_points(self) -> int:
@@ -62,9 +76,11 @@ class HeadClusters:
         return self.points[self.valid]
 
     @classmethod
-    def build(cls, pts: np.ndarray, cell_mm: float = 10.0, tip_clearance_mm: float = 0.5) -> "HeadClusters":
-        """Cluster ``pts`` by cubic cells of ``cell_mm``. Points closer than ``tip_clearance_mm`` to the
-        tip along +z (the orifice that touches the bead it deposits) are left out."""
+    def build(cls, pts: np.ndarray, cell_mm: float = 10.0, tip_clearance_mm: float = 0.5,
+              super_cell_mm: float = 40.0, max_points: int = 24) -> "HeadClusters":
+        """Cluster ``pts`` by cubic cells of ``cell_mm`` (and the clusters by cells of ``super_cell_mm``).
+        Points closer than ``tip_clearance_mm`` to the tip along +z (the orifice that touches the bead it
+        deposits) are left out."""
         pts = np.asarray(pts, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.isfinite(pts).all():
             raise InputError("head points must be a non-empty finite (N, 3) array")
@@ -74,6 +90,20 @@ class HeadClusters:
         key = np.floor(pts / cell_mm).astype(np.int64)
         _, inv = np.unique(key, axis=0, return_inverse=True)
         inv = inv.reshape(-1)
+        # split crowded cells (the finely sampled nozzle) into pieces of at most max_points along their
+        # longest axis: fewer padded slots, tighter spheres
+        inv = inv.copy()
+        nxt = int(inv.max()) + 1
+        for k in np.flatnonzero(np.bincount(inv) > max_points):
+            idx = np.flatnonzero(inv == k)
+            q = pts[idx] - pts[idx].mean(0)
+            axis = np.linalg.svd(q, full_matrices=False)[2][0]
+            srt = idx[np.argsort(q @ axis, kind="stable")]
+            m = int(np.ceil(len(idx) / max_points))
+            for j, part in enumerate(np.array_split(srt, m)):
+                if j:
+                    inv[part] = nxt
+                    nxt += 1
         K = inv.max() + 1
         counts = np.bincount(inv, minlength=K)
         P = counts.max()
@@ -89,4 +119,4 @@ class HeadClusters:
         radius = np.array([np.linalg.norm(pts[inv == k] - center[k], axis=1).max() for k in range(K)])
         # padded slots repeat the cluster centre (harmless, masked by ``valid``)
         points[~valid] = np.repeat(center[:, None, :], P, axis=1)[~valid]
-        return cls(points, valid, center, radius + 1e-6)
+        return cls(points, valid, center, radius + 1e-6, super_cell_mm=float(super_cell_mm))

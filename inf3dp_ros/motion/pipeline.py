@@ -119,7 +119,8 @@ class MotionProblem:
         """The sequence of a decomposition (``mode="height"``: T = g, one region)."""
         seq = build_sequence(self.grid, self.chain_field, self.wp_chain, self.graph.layer_rank, self.gp,
                              band_thresholds(self.graph, dec.cuts), dec.cuts,
-                             cull_radius_mm=float(self.head.radius.max()), slack_g=self.slack_g, mode=mode)
+                             cull_radius_mm=float(self.head.radius.max()), slack_g=self.slack_g, mode=mode,
+                             super_radius_mm=float(self.head.super_radius.max()))
         return seq, seq.wp_label
 
     def check(self, Q: torch.Tensor) -> CheckResult:
@@ -209,7 +210,8 @@ class MotionProblem:
             hp, src = np.asarray(inp.head_points_mm, dtype=np.float64), inp.head_source or "given"
         else:
             hp, src = load_head_points(cfg.head_spacing_mm, cfg.head_include_links)
-        self.head = HeadClusters.build(hp, cell_mm=cfg.cluster_mm, tip_clearance_mm=cfg.tip_clearance_mm)
+        self.head = HeadClusters.build(hp, cell_mm=cfg.cluster_mm, tip_clearance_mm=cfg.tip_clearance_mm,
+                                       super_cell_mm=cfg.super_cluster_mm)
         self.toc("head")
         # fields on the grid
         progress.stage("motion: field grid", 3)

@@ -151,10 +151,13 @@ class Sequence:
     minT: np.ndarray  # (nx, ny, nz) float64: lower bound of T over material within cull_radius
     cull_radius_mm: float
     mode: str = "partition"
+    minT_super: np.ndarray | None = None  # as minT, within super_radius_mm (head super-clusters)
+    super_radius_mm: float = 0.0
 
     def __post_init__(self):
         self._labels_t = torch.as_tensor(self.label_grid)
         self._minT_t = torch.as_tensor(self.minT, dtype=torch.float64)
+        self._minT_super_t = None if self.minT_super is None else torch.as_tensor(self.minT_super, dtype=torch.float64)
         self._gtop_t = torch.as_tensor(self.region_gmax, dtype=torch.float32)
 
     def T(self, g, label):
@@ -165,28 +168,32 @@ class Sequence:
         """Top g of the regions ``label`` (label -1 gives region 0's)."""
         return self._gtop_t[label.clamp_min(0)]
 
+    # The lookups below take points outside the grid to its border voxels: those are free space (the grid
+    # has a margin around the part), so labels there are -1 and T bounds inf, as for outside points.
+
     def label_at(self, x: torch.Tensor) -> torch.Tensor:
         """Region label (nearest voxel) at points (..., 3) mm; -1 outside the material."""
-        idx, inside = self.grid.flat_index(x)
-        lab = self._labels_t.reshape(-1)[idx]
-        return torch.where(inside, lab, torch.full_like(lab, -1))
+        return self._labels_t.reshape(-1)[self.grid.clamped_flat_index(x)]
 
     def T_bound(self, x: torch.Tensor) -> torch.Tensor:
         """Lower bound (float64) of T at points x if they are material (inf where they cannot be): the
         nearest voxel is a corner of x's cell, and its 3x3x3 g minimum covers all corners."""
-        idx, inside = self.grid.flat_index(x)
-        t = self._Tmat_t.reshape(-1)[idx]
-        return torch.where(inside, t, torch.full_like(t, float("inf")))
+        return self._Tmat_t.reshape(-1)[self.grid.clamped_flat_index(x)]
 
     def min_T_near(self, x: torch.Tensor) -> torch.Tensor:
         """Lower bound (float64) of T over material within ``cull_radius_mm`` of points x (inf: none)."""
-        idx, _ = self.grid.flat_index(x)
-        return self._minT_t.reshape(-1)[idx]
+        return self._minT_t.reshape(-1)[self.grid.clamped_flat_index(x)]
+
+    def min_T_near_super(self, x: torch.Tensor) -> torch.Tensor:
+        """As :meth:`min_T_near` within ``super_radius_mm`` (-inf, i.e. never culled, without that grid)."""
+        if self._minT_super_t is None:
+            return torch.full(x.shape[:-1], -float("inf"), dtype=torch.float64)
+        return self._minT_super_t.reshape(-1)[self.grid.clamped_flat_index(x)]
 
 
 def build_sequence(grid: FieldGrid, chain_field: ChainField | None, wp_chain: np.ndarray, wp_layer: np.ndarray,
                    wp_g: np.ndarray, band_g: np.ndarray, cuts, cull_radius_mm: float, slack_g: float,
-                   mode: str = "partition") -> Sequence:
+                   mode: str = "partition", super_radius_mm: float = 0.0) -> Sequence:
     """Regions from chains and g-bands. ``band_g``: g thresholds of the cuts; ``cuts``: the layer ranks."""
     wp_g = np.asarray(wp_g, dtype=np.float64)
     S = float(wp_g.max() - wp_g.min()) + 4.0 * slack_g + 1e-3
@@ -216,6 +223,10 @@ def build_sequence(grid: FieldGrid, chain_field: ChainField | None, wp_chain: np
         bg = np.searchsorted(band_g, grid.g, side="right")
         labels = np.where(cg >= 0, table[bg, np.maximum(cg, 0)], -1)
         acc = chain_field.accuracy
+    # the grid's outermost voxels never count as material (lookups take outside points to them)
+    labels[[0, -1], :, :] = -1
+    labels[:, [0, -1], :] = -1
+    labels[:, :, [0, -1]] = -1
     region_gmax = np.array([wp_g[wp_label == k].max() for k in range(C)])
     h = grid.h
     # culling bound: T at a point is >= min over its cell's corners of g, plus l(nearest corner) * S
@@ -223,7 +234,12 @@ def build_sequence(grid: FieldGrid, chain_field: ChainField | None, wp_chain: np
     Tmat = np.where(labels >= 0, gmin3 + labels.astype(np.float64) * S, np.inf)
     r = int(np.ceil((cull_radius_mm + h) / h))
     minT = ndimage.minimum_filter(Tmat, size=2 * r + 1, mode="constant", cval=np.inf)
+    minT_super = None
+    if super_radius_mm > cull_radius_mm:
+        rs = int(np.ceil((super_radius_mm + h) / h))
+        minT_super = ndimage.minimum_filter(Tmat, size=2 * rs + 1, mode="constant", cval=np.inf)
     seq = Sequence(n_regions=C, S=S, region_gmax=region_gmax, wp_label=wp_label, label_grid=labels, grid=grid,
-                    accuracy=acc, minT=minT, cull_radius_mm=cull_radius_mm, mode=mode)
+                    accuracy=acc, minT=minT, cull_radius_mm=cull_radius_mm, mode=mode, minT_super=minT_super,
+                    super_radius_mm=float(super_radius_mm))
     seq._Tmat_t = torch.as_tensor(Tmat, dtype=torch.float64)
     return seq

@@ -102,70 +102,85 @@ def exact_check(P: torch.Tensor, Q: torch.Tensor, Tp: torch.Tensor, lp: torch.Te
     plat = np.zeros(N, dtype=bool)
     foreign = np.zeros(N, dtype=bool)
     near_w, near_c, near_col = [], [], []
+    s_center = torch.as_tensor(head.super_center, dtype=torch.float32)
+    s_radius = torch.as_tensor(head.super_radius, dtype=torch.float32)
+    super_of = torch.as_tensor(head.super_of, dtype=torch.int64)
     with torch.no_grad():
         for s in range(0, N, chunk):
             e = min(N, s + chunk)
+            n = e - s
             R = quat_to_matrix(Q[s:e].float())
             p = P[s:e].float()
-            C = torch.einsum("nij,kj->nki", R, centers) + p[:, None]  # (n, K, 3)
-            # clusters whose sphere misses the grid box cannot touch material (all of it is inside the box)
-            off = torch.clamp(torch.maximum(lo - C, C - hi), min=0)
-            off2 = off[..., 0] * off[..., 0] + off[..., 1] * off[..., 1] + off[..., 2] * off[..., 2]
-            mat_near = (off2 < radius[None] ** 2) & (seq.min_T_near(C) < Tp[s:e, None])
-            plat_near = C[..., 2] - radius[None] < 0
-            near = mat_near | plat_near
-            # a cluster wholly below the platform decides its waypoint: the rest need no point checks
-            sunk = (C[..., 2] + radius[None] < 0)
-            w_sunk = sunk.any(1)
-            if w_sunk.any():
-                collides[s:e] |= w_sunk.numpy()
-                plat[s:e] |= w_sunk.numpy()
-                npts[s:e] += (sunk.float() @ valid.sum(1).float()).long().numpy()
-                ws, cs = torch.nonzero(near & w_sunk[:, None], as_tuple=True)
-                near_w.append((ws + s).numpy())
-                near_c.append(cs.numpy())
-                near_col.append(sunk[ws, cs].numpy())
-                near = near & ~w_sunk[:, None]
-            wi, ci = torch.nonzero(near, as_tuple=True)
+            Tps = Tp[s:e]
+            # level 0: super-clusters (a few dozen per head) -- material with T < T(p) within reach, or
+            # the platform; only their clusters are looked at
+            Cs = torch.einsum("nij,kj->nki", R, s_center) + p[:, None]  # (n, S, 3)
+            off = torch.clamp(torch.maximum(lo - Cs, Cs - hi), min=0)
+            s_mat = ((off * off).sum(-1) < s_radius[None] ** 2) & (seq.min_T_near_super(Cs) < Tps[:, None])
+            s_near = s_mat | (Cs[..., 2] - s_radius[None] < 0)
+            wi, ci = torch.nonzero(s_near[:, super_of], as_tuple=True)  # candidate (waypoint, cluster) pairs
             if len(wi) == 0:
                 continue
-            # the near pairs' real head points, unpadded (clusters have very different point counts)
-            cnt = cnt_c[ci]
+            # level 1: the candidate clusters' spheres
+            C = torch.einsum("mij,mj->mi", R[wi], centers[ci]) + p[wi]  # (M, 3)
+            rc = radius[ci]
+            off = torch.clamp(torch.maximum(lo - C, C - hi), min=0)
+            mat_near = ((off * off).sum(-1) < rc ** 2) & (seq.min_T_near(C) < Tps[wi])
+            plat_near = C[:, 2] - rc < 0
+            keep = mat_near | plat_near
+            wi, ci, C, rc, mat_near = wi[keep], ci[keep], C[keep], rc[keep], mat_near[keep]
+            # a cluster wholly below the platform decides its waypoint: the rest need no point checks
+            sunk = C[:, 2] + rc < 0
+            w_sunk = torch.zeros(n, dtype=torch.bool)
+            if bool(sunk.any()):
+                w_sunk[wi[sunk]] = True
+                ws = w_sunk.numpy()
+                collides[s:e] |= ws
+                plat[s:e] |= ws
+                npts[s:e] += torch.zeros(n, dtype=torch.int64).index_add_(0, wi[sunk], cnt_c[ci[sunk]]).numpy()
+                ps = w_sunk[wi]
+                near_w.append((wi[ps] + s).numpy())
+                near_c.append(ci[ps].numpy())
+                near_col.append(sunk[ps].numpy())
+                live = ~ps
+                wi, ci, mat_near = wi[live], ci[live], mat_near[live]
+            if len(wi) == 0:
+                continue
+            # the near pairs' head points: one batched transform per pair (padded to the largest cluster)
             npair = len(wi)
-            pair = torch.repeat_interleave(torch.arange(npair), cnt)
-            first = torch.cumsum(cnt, 0) - cnt
-            pid = start_c[ci][pair] + (torch.arange(len(pair)) - first[pair])
-            wpt = wi[pair]
-            hp = pts_flat[pid]  # (M, 3) tool frame
-            # platform: the points' heights are enough
-            Z = (R[wpt, 2, :] * hp).sum(-1) + p[wpt, 2]
-            below = Z < 0
-            pr = torch.zeros_like(below)
-            fa = torch.zeros_like(below)
-            mm = torch.nonzero(mat_near[wi, ci][pair], as_tuple=True)[0]
-            if len(mm):
-                wm = wpt[mm]
-                X = torch.einsum("mij,mj->mi", R[wm], hp[mm]) + p[wm]
-                # material: cheap conservative bound first, the full predicate only where it may hold
-                cand = torch.nonzero(seq.T_bound(X) < Tp[s:e][wm] + 1e-9, as_tuple=True)[0]
-                if len(cand):
-                    wc = wm[cand]
+            Rw = R[wi]
+            Xp = torch.baddbmm(p[wi][:, None, :], pts[ci], Rw.transpose(1, 2))  # (npair, P, 3) part frame
+            vp = valid[ci]  # (npair, P)
+            below_p = (Xp[..., 2] < 0) & vp
+            hit_p = below_p.clone()
+            fa_p = torch.zeros_like(below_p)
+            mp = torch.nonzero(mat_near, as_tuple=True)[0]
+            if len(mp):
+                # material: cheap conservative bound first (on the padded layout, padding masked), the
+                # full predicate only where it may hold
+                Xm = Xp.index_select(0, mp)
+                tb = seq.T_bound(Xm)  # (nm, P)
+                wm = wi.index_select(0, mp)
+                cand_m = (tb < Tps.index_select(0, wm)[:, None] + 1e-9) & vp.index_select(0, mp)
+                pl_, sl = torch.nonzero(cand_m, as_tuple=True)
+                if len(pl_):
+                    wc = wm[pl_]
                     lpw = lp[s:e][wc]
                     gpw = gp[s:e][wc]
-                    prc, phi, g, gg, lx = printed_mask(X[cand], lpw, gpw, grid, seq)
-                    pr[mm[cand]] = prc
-                    fa[mm[cand]] = prc & (lx != lpw) & (g > gpw + above_slack_g)
-            hit = pr | below
-            wg = wi + s
-            cnt_w = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wpt, hit.long())
+                    prc, phi, g, gg, lx = printed_mask(Xm[pl_, sl], lpw, gpw, grid, seq)
+                    pa = mp[pl_]
+                    hit_p[pa, sl] |= prc
+                    fa_p[pa, sl] = prc & (lx != lpw) & (g > gpw + above_slack_g)
+            hit_cnt = hit_p.sum(1)  # per pair
+            cnt_w = torch.zeros(n, dtype=torch.int64).index_add_(0, wi, hit_cnt)
             npts[s:e] += cnt_w.numpy()
             collides[s:e] |= cnt_w.numpy() > 0
-            pb = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wpt, below.long())
+            pb = torch.zeros(n, dtype=torch.int64).index_add_(0, wi, below_p.sum(1))
             plat[s:e] |= pb.numpy() > 0
-            fb = torch.zeros(e - s, dtype=torch.int64).index_add_(0, wpt, fa.long())
+            fb = torch.zeros(n, dtype=torch.int64).index_add_(0, wi, fa_p.sum(1))
             foreign[s:e] |= fb.numpy() > 0
-            hit_pair = torch.zeros(npair, dtype=torch.int64).index_add_(0, pair, hit.long()) > 0
-            near_w.append(wg.numpy())
+            hit_pair = hit_cnt > 0
+            near_w.append((wi + s).numpy())
             near_c.append(ci.numpy())
             near_col.append(hit_pair.numpy())
             if progress is not None:
