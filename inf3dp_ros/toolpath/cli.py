@@ -21,6 +21,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--infill", dest="infill", action="store_true", default=True,
                    help="also make infill curves (default)")
     p.add_argument("--no-infill", dest="infill", action="store_false", help="shell curves only")
+    p.add_argument("--snap", dest="snap", action="store_true", default=True,
+                   help="mesh inputs: move the shell waypoints onto the input mesh, keeping their layer (default)")
+    p.add_argument("--no-snap", dest="snap", action="store_false",
+                   help="leave the shell waypoints on the SDF field's surface φ = 0")
     p.add_argument("--csv", action="store_true", help="also write DIR/waypoints.csv (header row)")
     p.add_argument("--max-waypoints", type=int, default=None, metavar="N",
                    help="refuse when the estimated waypoint count is larger (default 5,000,000)")
@@ -36,7 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def build_config(args):
     from .config import ToolpathConfig
 
-    cfg = ToolpathConfig(infill=args.infill, csv=args.csv, pictures=not args.no_pictures, device=args.device)
+    cfg = ToolpathConfig(infill=args.infill, csv=args.csv, pictures=not args.no_pictures, device=args.device,
+                         snap_to_mesh=args.snap)
     for opt, name in (("spacing", "spacing_mm"), ("layer_height", "layer_height_mm"),
                       ("bead_width", "bead_width_mm"), ("infill_spacing", "infill_spacing_mm"),
                       ("max_waypoints", "max_waypoints"),
@@ -61,7 +66,8 @@ def run(args) -> int:
     m = run_toolpath(plan, cfg, progress)
     progress.close_stage()
     keys = ("waypoints", "shell_waypoints", "infill_waypoints", "curves", "layers", "inserted_singular_levels",
-            "residual_max_mm", "spacing_within_5pct_of_target", "height_min_mm", "height_max_mm",
+            "residual_max_mm", "spacing_within_5pct_of_target", "snapped_to_mesh", "snap_move_mean_mm",
+            "height_min_mm", "height_max_mm",
             "waypoints_per_s", "notes")
     print(json.dumps({"plan": str(plan.root), **{k: m[k] for k in keys if k in m}}, indent=2))
     return 0
