@@ -193,7 +193,21 @@ def test_branch_flip_detected_by_joint_step():
     Rz = np.array([[np.cos(2.1), -np.sin(2.1), 0, 0], [np.sin(2.1), np.cos(2.1), 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
     T[100:] = T[100:] @ Rz
     res = solve_path(spec, T)
-    assert (res.reason[100] & 8) and not res.ok[100]
+    # the wrist turns 120 degrees continuously through the intermediate poses: a fast reorientation,
+    # reported, not a flip
+    assert res.step[100] > 0.25 and res.ok[100] and res.margins["reoriented"][100]
+    assert res.margins["reoriented"].sum() == 1
     brk = np.zeros(200, bool)
     brk[100] = True  # after a travel move the jump is allowed
     assert solve_path(spec, T, breaks=brk).ok.all()
+    # a real flip: waypoint 100 on another branch (same pose, other arm posture) -- no continuous way there
+    from inf3dp_ros.robot.ik import _SubPoses
+    from inf3dp_ros.robot.kinematics import ik_closed_form
+
+    q = res.q.copy()
+    Qc, Vc = ik_closed_form(spec, T[100:101])
+    other = next(b for b in range(8) if b != res.branch and Vc[0, b])
+    q[100] = Qc[0, other]
+    sub = _SubPoses(spec, T, np.array([100]))
+    assert not sub.continuous(q, res.branch, 0.25, np.array([100]))[0]
+    assert sub.continuous(res.q, res.branch, 0.25, np.array([100]))[0]

@@ -31,7 +31,10 @@ class IKConfig:
     """Path IK settings."""
 
     max_joint_step_rad: float = 0.25
-    """Largest allowed joint change between consecutive waypoints of one extrusion run (branch-flip guard)."""
+    """Largest allowed joint change between consecutive waypoints of one extrusion run (branch-flip guard).
+    A larger change is a branch flip unless the branch also gets there continuously through the
+    intermediate poses (1 degree / 0.5 mm apart, as the trajectory stage's knots) with every step within
+    this bound: then it is a fast reorientation, reported as such (``PathIK.margins["reoriented"]``)."""
     min_wrist_margin: float = 0.08
     """Smallest |sin(wrist_2)| accepted (wrist singularity at 0)."""
     min_elbow_margin: float = 0.05
@@ -55,6 +58,8 @@ class PathIK:
     ok: np.ndarray  # (N,) reachable, within limits and margins
     reason: np.ndarray  # (N,) uint8 bit mask: 1 unreachable, 2 joint limit, 4 singular, 8 joint step
     step: np.ndarray  # (N,) max |dq| to the previous waypoint (0 for the first and after travel)
+    # margins["reoriented"] (N,) bool: the step exceeds ``max_joint_step_rad`` but the branch moves there
+    # continuously (a fast turn of the plan's tool frame, executed through inserted knots): not a flip
     margins: dict[str, np.ndarray] = field(default_factory=dict)
     pos_err_m: np.ndarray | None = None
     rot_err_rad: np.ndarray | None = None
@@ -137,36 +142,93 @@ def flange_targets(position_mm: np.ndarray, quat_wxyz: np.ndarray, T_base_part: 
     return np.asarray(T_base_part, dtype=np.float64) @ tool_poses_part(position_mm, quat_wxyz) @ mount_m()
 
 
-def _unwrap_runs(q: np.ndarray) -> np.ndarray:
-    """np.unwrap along axis 0 for the wrap joints, skipping NaN rows (each NaN gap restarts nothing)."""
+def _run_starts(n: int, breaks: np.ndarray | None) -> np.ndarray:
+    """First row of every extrusion run (a run starts at row 0 and after every travel break)."""
+    if breaks is None or n == 0:
+        return np.zeros(1 if n else 0, dtype=np.int64)
+    b = np.asarray(breaks, dtype=bool).copy()
+    b[0] = True
+    return np.flatnonzero(b)
+
+
+def _unwrap_runs(q: np.ndarray, breaks: np.ndarray | None = None) -> np.ndarray:
+    """np.unwrap along each extrusion run for the wrap joints, skipping NaN rows. Runs are unwrapped
+    separately: a travel move between them may turn a wrap joint by whole turns (see :func:`_fit_limits`)."""
     out = q.copy()
-    good = np.isfinite(q[:, 0])
-    if good.sum() < 2:
+    n = len(q)
+    if n < 2:
         return out
-    idx = np.flatnonzero(good)
+    run = np.cumsum(np.isin(np.arange(n), _run_starts(n, breaks))) - 1  # run id of every row
+    good = np.flatnonzero(np.isfinite(q[:, 0]))
+    if len(good) < 2:
+        return out
+    same_run = run[good][1:] == run[good][:-1]
+    # position (among the good rows) of the first good row of each good row's run
+    new_run = np.r_[True, ~same_run]
+    run_first = np.maximum.accumulate(np.where(new_run, np.arange(len(good)), 0))
     for j in WRAP_JOINTS:
-        out[idx, j] = np.unwrap(q[idx, j])
+        x = q[good, j]
+        dx = np.diff(x)
+        dm = np.mod(dx + np.pi, 2 * np.pi) - np.pi
+        dm[(dm == -np.pi) & (dx > 0)] = np.pi  # np.unwrap's convention
+        corr = np.where(same_run & (np.abs(dx) >= np.pi), dm - dx, 0.0)
+        cum = np.r_[0.0, np.cumsum(corr)]
+        out[good, j] = x + cum - cum[run_first]  # each run starts from its own first value
     return out
 
 
-def _fit_limits(q: np.ndarray, lo: np.ndarray, hi: np.ndarray, home: np.ndarray | None) -> np.ndarray:
-    """Shift each wrap joint by a multiple of 2 pi so that the path fits the limits (closest to ``home``)."""
+def _fit_limits(q: np.ndarray, lo: np.ndarray, hi: np.ndarray, home: np.ndarray | None,
+                breaks: np.ndarray | None = None) -> np.ndarray:
+    """Shift each run's wrap joints by multiples of 2 pi so that every run fits the limits: among the
+    shifts that fit (or, if none does, that exceed them least), the one that continues the previous run
+    most closely (the first run: closest to ``home``). Wrist 3 turning with the tool along a print
+    otherwise winds up past its ±2 pi range; the travel moves unwind it (a whole turn of a wrap joint
+    between runs is a spin of the tool about its axis at the top of the travel move)."""
     out = q.copy()
+    starts = _run_starts(len(q), breaks)
+    if len(starts) == 0:
+        return out
+    two_pi = 2 * np.pi
     for j in WRAP_JOINTS:
         col = q[:, j]
         fin = np.isfinite(col)
         if not fin.any():
             continue
-        cmin, cmax = col[fin].min(), col[fin].max()
-        ref = 0.0 if home is None else home[j]
-        best, best_cost = 0.0, None
-        for k in range(-3, 4):
-            sh = 2 * np.pi * k
-            over = max(0.0, lo[j] - (cmin + sh)) + max(0.0, (cmax + sh) - hi[j])
-            cost = (over, abs(0.5 * (cmin + cmax) + sh - ref))
-            if best_cost is None or cost < best_cost:
-                best, best_cost = sh, cost
-        out[:, j] = col + best
+        # per run: min, max, first and last finite value (runs without one are skipped)
+        big = np.where(fin, col, np.inf)
+        small = np.where(fin, col, -np.inf)
+        cmin = np.minimum.reduceat(big, starts)
+        cmax = np.maximum.reduceat(small, starts)
+        idx = np.arange(len(col))
+        first_i = np.minimum.reduceat(np.where(fin, idx, len(col)), starts)
+        last_i = np.maximum.reduceat(np.where(fin, idx, -1), starts)
+        ok_r = last_i >= 0
+        # shifts k (whole turns, |k| <= 4) that keep the run inside the limits: an interval [kmin, kmax];
+        # where there is none, the one that exceeds them least
+        kmin = np.ceil((float(lo[j]) - np.where(ok_r, cmin, 0.0)) / two_pi - 1e-12)
+        kmax = np.floor((float(hi[j]) - np.where(ok_r, cmax, 0.0)) / two_pi + 1e-12)
+        kmin, kmax = np.maximum(kmin, -4), np.minimum(kmax, 4)
+        ks = np.arange(-4, 5)[None, :] * two_pi
+        over = (np.maximum(0.0, float(lo[j]) - (np.where(ok_r, cmin, 0.0)[:, None] + ks))
+                + np.maximum(0.0, (np.where(ok_r, cmax, 0.0)[:, None] + ks) - float(hi[j])))
+        k_least = np.argmin(over, axis=1) - 4
+        feasible = kmin <= kmax
+        c_first = col[np.minimum(first_i, len(col) - 1)]
+        c_last = col[np.maximum(last_i, 0)]
+        mid = 0.5 * (np.where(ok_r, cmin, 0.0) + np.where(ok_r, cmax, 0.0))
+        shift = np.zeros(len(starts))
+        prev = 0.0 if home is None else float(home[j])
+        first = True
+        for r in np.flatnonzero(ok_r).tolist():
+            anchor = float(mid[r]) if first else float(c_first[r])
+            if feasible[r]:
+                k = min(max(round((prev - anchor) / two_pi), int(kmin[r])), int(kmax[r]))
+            else:
+                k = int(k_least[r])
+            shift[r] = two_pi * k
+            prev = float(c_last[r]) + shift[r]
+            first = False
+        out[:, j] = col + np.repeat(shift, np.diff(np.r_[starts, len(col)]))
     return out
 
 
@@ -192,7 +254,7 @@ def evaluate_branch(spec: RobotSpec, Qb: np.ndarray, Vb: np.ndarray, cfg: IKConf
     """Unwrap/fit one branch's solutions and classify every waypoint; returns ``(q, reason, step, margins)``."""
     lo, hi = np.asarray(spec.q_lower), np.asarray(spec.q_upper)
     q = np.where(Vb[:, None], Qb, np.nan)
-    q = _fit_limits(_unwrap_runs(q), lo, hi, home)
+    q = _fit_limits(_unwrap_runs(q, breaks), lo, hi, home, breaks)
     reason = np.zeros(len(q), dtype=np.uint8)
     reason[~Vb] |= 1
     fin = np.isfinite(q).all(1)
@@ -207,6 +269,68 @@ def evaluate_branch(spec: RobotSpec, Qb: np.ndarray, Vb: np.ndarray, cfg: IKConf
     step = _steps(q, breaks)
     reason[step > cfg.max_joint_step_rad] |= 8
     return q, reason, step, m
+
+
+class _SubPoses:
+    """Intermediate flange poses between waypoints ``rows - 1`` and ``rows`` (position linear, orientation
+    slerp, at most ``max_sub_deg`` / ``max_sub_mm`` apart, as the trajectory stage's joint-spline knots)
+    and their closed-form IK (every branch), shared by the branches' continuity tests."""
+
+    def __init__(self, spec: RobotSpec, T_flange: np.ndarray, rows: np.ndarray, max_sub_deg: float = 1.0,
+                 max_sub_mm: float = 0.5):
+        self.rows = np.asarray(rows, dtype=np.int64)
+        R = len(self.rows)
+        q0 = rot_to_quat(T_flange[self.rows - 1, :3, :3])
+        q1 = rot_to_quat(T_flange[self.rows, :3, :3])
+        sgn = np.where(np.sum(q0 * q1, axis=1) >= 0, 1.0, -1.0)
+        q1 = q1 * sgn[:, None]
+        th = np.arccos(np.clip(np.sum(q0 * q1, axis=1), -1, 1))
+        p0, p1 = T_flange[self.rows - 1, :3, 3], T_flange[self.rows, :3, 3]
+        dist_mm = 1e3 * np.linalg.norm(p1 - p0, axis=1)
+        nsub = np.clip(np.ceil(np.maximum(np.degrees(2 * th) / max_sub_deg, dist_mm / max_sub_mm)), 2, 720).astype(int)
+        self.seg = np.repeat(np.arange(R), nsub)
+        u = (np.arange(len(self.seg)) - np.repeat(np.cumsum(nsub) - nsub, nsub) + 1) / np.repeat(nsub, nsub)
+        a, b, t = q0[self.seg], q1[self.seg], th[self.seg]
+        st = np.sin(t)
+        small = st < 1e-9
+        wa = np.where(small, 1 - u, np.sin((1 - u) * t) / np.where(small, 1, st))
+        wb = np.where(small, u, np.sin(u * t) / np.where(small, 1, st))
+        qs = wa[:, None] * a + wb[:, None] * b
+        qs /= np.linalg.norm(qs, axis=1, keepdims=True)
+        T = np.repeat(np.eye(4)[None], len(u), 0)
+        T[:, :3, :3] = quat_to_rot(qs)
+        T[:, :3, 3] = p0[self.seg] + u[:, None] * (p1 - p0)[self.seg]
+        self.Q, self.V = ik_closed_form(spec, T)  # (M, 8, 6), (M, 8)
+        self.nsub = nsub
+
+    def continuous(self, q: np.ndarray, branch: int, max_step: float, rows: np.ndarray) -> np.ndarray:
+        """Of ``rows`` (a subset of the rows given at construction): does ``branch`` move from ``q[row - 1]``
+        to ``q[row]`` through the intermediate poses with every joint step within ``max_step``?"""
+        sel = np.isin(self.rows, rows)
+        out = np.zeros(len(self.rows), dtype=bool)
+        pm = sel[self.seg]
+        if not pm.any():
+            return out[np.searchsorted(self.rows, rows)]
+        seg = self.seg[pm]
+        X = self.Q[pm, branch]
+        valid = np.ones(len(self.rows), dtype=bool)
+        np.logical_and.at(valid, seg, self.V[pm, branch])
+        # per segment: [q[row - 1], the intermediate solutions...]; unwrap the wrap joints from q[row - 1]
+        prev = q[self.rows - 1]
+        dq = np.diff(np.concatenate([prev[seg[:1]], X]), axis=0)
+        first = np.r_[True, seg[1:] != seg[:-1]]
+        dq[first] = X[first] - prev[seg[first]]
+        for j in WRAP_JOINTS:
+            dq[:, j] = np.mod(dq[:, j] + np.pi, 2 * np.pi) - np.pi
+        stepmax = np.zeros(len(self.rows))
+        np.maximum.at(stepmax, seg, np.abs(dq).max(1))
+        # arrival: the unwrapped end of each segment equals the waypoint's own joints
+        end = prev[seg[first]] + np.add.reduceat(dq, np.flatnonzero(first), axis=0)
+        segs = seg[first]
+        arrive = np.zeros(len(self.rows), dtype=bool)
+        arrive[segs] = np.abs(end - q[self.rows[segs]]).max(1) < 1e-6
+        out = valid & arrive & (stepmax <= max_step) & sel
+        return out[np.searchsorted(self.rows, rows)]
 
 
 def solve_path(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig = IKConfig(), breaks: np.ndarray | None = None,
@@ -225,8 +349,20 @@ def solve_path(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig = IKConfig()
     best = None
     scores = []
     sh = shoulder_margin(spec, T_flange)
+    evals = {b: evaluate_branch(spec, Q[:, b], V[:, b], cfg, breaks, home, sh) for b in branches}
+    # large joint steps where the plan's tool frame turns fast: a reorientation the branch performs
+    # continuously (the trajectory stage inserts knots there) is not a branch flip
+    big_all = np.unique(np.concatenate([np.flatnonzero((ev[1] & 8) != 0) for ev in evals.values()]))
+    sub = _SubPoses(spec, T_flange, big_all) if len(big_all) else None
     for b in branches:
-        q, reason, step, m = evaluate_branch(spec, Q[:, b], V[:, b], cfg, breaks, home, sh)
+        q, reason, step, m = evals[b]
+        big = np.flatnonzero((reason & 8) != 0)
+        reo = np.zeros(len(q), dtype=bool)
+        if len(big) and sub is not None:
+            cont = sub.continuous(q, b, cfg.max_joint_step_rad, big)
+            reason[big[cont]] &= np.uint8(0xFF ^ 8)
+            reo[big[cont]] = True
+        m["reoriented"] = reo
         n_bad = int((reason != 0).sum())
         fin = np.isfinite(q).all(1)
         margin = min(float(m["wrist"][fin].min()), float(m["elbow"][fin].min()) * 2) if fin.any() else -1.0

@@ -25,6 +25,7 @@ from ..progress import Progress
 from .clearance import BODY_NAMES, PLACEMENT_BODIES, TOOL_RIGID_BODIES, ClearanceConfig, check_clearance
 from .description import JOINT_NAMES, get_robot
 from .ik import (
+    WRAP_JOINTS,
     IKConfig,
     Placement,
     evaluate_branch,
@@ -433,16 +434,10 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             a2 = starts[r + 1]
             legs = travel_path(path.position[b], path.quat[b], path.position[a2], path.quat[a2],
                                zmax_printed + cfg.travel_clear_mm, cfg.hop_mm, cfg.travel_step_mm)
+            leg_q = _travel_joints(spec, legs, T_bp, branch, q_all[b], q_all[a2])
             q_prev = q_all[b]
             for li, (LP, LQ) in enumerate(legs):
-                Tf = flange_targets(LP, LQ, T_bp)
-                ql = _ik_branch_along(spec, Tf, branch, q_prev)
-                if li == len(legs) - 1:
-                    ql[-1] = q_all[a2]  # land exactly on the next run's configuration
-                if not np.isfinite(ql).all():
-                    ql = _joint_line(q_prev, q_all[a2] if li == len(legs) - 1 else q_prev, len(LP))
-                    ql[0] = q_prev
-                ql[0] = q_prev
+                ql = leg_q[li]
                 sl = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(LP, axis=0), axis=1))]
                 stt = time_segment(sl, ql, cfg.travel_speed_mm_s, cfg.path_accel_mm_s2, cfg.path_jerk_mm_s3, lim,
                                    "slow")
@@ -507,6 +502,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "unreachable_reasons": reasons,
         "unreachable_first": path.wp_index[~ik.ok][:50].tolist(),
         "max_joint_step_rad": float(ik.step.max()) if n else 0.0,
+        "fast_reorientations": int(ik.margins.get("reoriented", np.zeros(0, bool)).sum()),
         "min_wrist_margin": float(np.nanmin(ik.margins["wrist"])),
         "min_elbow_margin": float(np.nanmin(ik.margins["elbow"])),
         "ik_max_pos_err_m": float(np.nanmax(np.where(np.isfinite(ik.pos_err_m), ik.pos_err_m, np.nan)))
@@ -666,6 +662,44 @@ def _fill_nan(q: np.ndarray) -> np.ndarray:
     for j in range(6):
         q[:, j] = np.interp(idx, idx[good], q[good, j])
     return q
+
+
+def _travel_joints(spec, legs, T_bp, branch: int, q_start: np.ndarray, q_end: np.ndarray) -> list[np.ndarray]:
+    """Joint knots of every travel leg: the IK of the run's branch, continuous from ``q_start`` and landing
+    on ``q_end``. Where the next run's wrap joints sit whole turns away from where the legs arrive (the
+    runs were unwound to stay within the joint limits), the turns are spread over the longest middle leg
+    (the transfer at the safe height): the tool spins about its axis there, each knot a valid IK pose."""
+    out, q_prev = [], q_start
+    for LP, LQ in legs:
+        ql = _ik_branch_along(spec, flange_targets(LP, LQ, T_bp), branch, q_prev)
+        if not np.isfinite(ql).all():
+            out = None
+            break
+        ql[0] = q_prev
+        out.append(ql)
+        q_prev = ql[-1]
+    if out:
+        turns = np.zeros(6)
+        for j in WRAP_JOINTS:
+            turns[j] = 2 * np.pi * np.round((q_end[j] - out[-1][-1][j]) / (2 * np.pi))
+        if np.any(turns != 0):
+            mids = list(range(1, len(out) - 1)) or [0]
+            k = max(mids, key=lambda i: len(out[i]))
+            u = np.linspace(0.0, 1.0, len(out[k]))[:, None]
+            out[k] = out[k] + u * turns[None]
+            for i in range(k + 1, len(out)):
+                out[i] = out[i] + turns[None]
+        out[-1][-1] = q_end  # land exactly on the next run's configuration
+        return out
+    # some leg has no IK solution of the branch: the joints hold, then a straight line in joint space
+    # on the last leg (the travel knots' clearance check sees these configurations)
+    res, q_prev = [], q_start
+    for i, (LP, _) in enumerate(legs):
+        q1 = q_end if i == len(legs) - 1 else q_prev
+        ql = _joint_line(q_prev, q1, len(LP))
+        res.append(ql)
+        q_prev = ql[-1]
+    return res
 
 
 def _joint_line(q0, q1, m):
