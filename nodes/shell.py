@@ -164,16 +164,26 @@ def run_echo(args) -> int:
 
 def add_topics_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-t", "--show-types", action="store_true", help="also print each topic's type")
-    p.add_argument("--wait", type=float, default=1.5, help="seconds of discovery before listing (default 1.5)")
+    p.add_argument("--wait", type=float, default=1.5,
+                   help="seconds of discovery at least before listing (default 1.5); discovery then goes on "
+                        "while the list still changes (until it has been stable for 0.5 s, 5 s more at most)")
 
 
 def run_topics(args) -> int:
     rclpy, node, ex = _start("inf3dp_topics")
     try:
-        end = time.monotonic() + args.wait
-        while time.monotonic() < end:
+        t0 = time.monotonic()
+        seen, changed = None, t0
+        while True:
             ex.spin_once(timeout_sec=0.1)
-        for name, types in sorted(node.get_topic_names_and_types()):
+            now = time.monotonic()
+            cur = sorted(node.get_topic_names_and_types())
+            if cur != seen:
+                seen, changed = cur, now
+            # a loaded machine discovers participants late: list once the graph has settled
+            if now - t0 >= args.wait and (now - changed >= 0.5 or now - t0 >= args.wait + 5.0):
+                break
+        for name, types in seen:
             print(f"{name} [{', '.join(types)}]" if args.show_types else name)
         return 0
     finally:
