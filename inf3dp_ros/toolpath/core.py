@@ -374,7 +374,7 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
         for grp in groups:
             if grp.kind != 0 or grp.polys.count == 0:
                 continue
-            snap_stats = _snap_shell(grp, mesh, gf, phi, transform, spacing_n, cfg, tol,
+            snap_stats = _snap_shell(grp, mesh, gf, transform, spacing_n, cfg, tol,
                                      dict(dtype=dtype, device=dev, batch=bs))
         T["snap"] = time.perf_counter() - t0
 
@@ -492,8 +492,8 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
                     travel, gval, res, all_levels, sing_pts, metrics, T)
 
 
-def _snap_shell(grp: _Group, mesh, gf, phi, transform, spacing_n: float, cfg: ToolpathConfig, tol: float,
-                ev: dict):
+def _snap_shell(grp: _Group, mesh, gf, transform, spacing_n: float, cfg: ToolpathConfig, tol: float,
+                ev: dict) -> SnapResult:
     """Snap the shell group's waypoints onto the input mesh (see :mod:`.snap`), in place. A curve whose
     length the snap changed (the fields' curve and the mesh's differ in size, e.g. near a branch tip)
     gets more spacings outside ±5 % of Δl: it is resampled along its snapped polyline and snapped again,
@@ -517,7 +517,6 @@ def _snap_shell(grp: _Group, mesh, gf, phi, transform, spacing_n: float, cfg: To
     pl.points[:] = sr.position_n
     resid = np.where(sr.snapped, np.maximum(np.nan_to_num(sr.g_residual), sr.mesh_distance_mm / scale),
                      grp.residual)
-    parts = [sr]
     redo = np.flatnonzero(bad_count(pl) > before)
     if len(redo):
         sel = np.isin(np.arange(pl.count), redo)
@@ -551,11 +550,9 @@ def _snap_shell(grp: _Group, mesh, gf, phi, transform, spacing_n: float, cfg: To
                             move_mm=np.concatenate([sr.move_mm[pm_old], r2.move_mm[pm_new]]),
                             mesh_distance_mm=np.concatenate([sr.mesh_distance_mm[pm_old],
                                                              r2.mesh_distance_mm[pm_new]]),
-                            g_residual=np.concatenate([sr.g_residual[pm_old], r2.g_residual[pm_new]]))
-            sr.resampled_curves = int(better.sum())
+                            g_residual=np.concatenate([sr.g_residual[pm_old], r2.g_residual[pm_new]]),
+                            resampled_curves=int(better.sum()))
     grp.residual = resid
-    if not hasattr(sr, "resampled_curves"):
-        sr.resampled_curves = 0
     return sr
 
 

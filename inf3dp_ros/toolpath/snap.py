@@ -31,7 +31,8 @@ class SnapResult:
     snapped: np.ndarray  # (M,) bool
     move_mm: np.ndarray  # (M,) distance moved (0 where not snapped)
     mesh_distance_mm: np.ndarray  # (M,) distance to the mesh after the snap (of every row)
-    g_residual: np.ndarray  # (M,) |g - u| / ‖∇g‖ after the snap, normalised
+    g_residual: np.ndarray  # (M,) |g - u| / ‖∇g‖ after the snap, normalised (NaN where not snapped)
+    resampled_curves: int = 0  # curves resampled along their snapped polyline and snapped again
 
 
 class MeshSurface:
