@@ -11,7 +11,8 @@ sign unchanged, and these two are the nearest top surfaces in all but contrived 
 
 The exact check tests every head point of every waypoint (no sampling) against the predicate, after a
 conservative cluster cull (a cluster is skipped only when no material with T < T(p) lies within its
-bounding sphere and the sphere is above the platform).
+bounding sphere and the sphere is above the platform), done first for groups of clusters (the head's
+super-clusters, with their own bounding spheres and min-T grid), then for the clusters of the groups kept.
 """
 
 from __future__ import annotations
