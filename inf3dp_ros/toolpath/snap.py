@@ -60,7 +60,6 @@ class MeshSurface:
             self._edge_a, self._edge_ab = a, b - a
             mid = 0.5 * (a + b)
             self._edge_tree = cKDTree(mid)
-            self._edge_half = 0.5 * float(np.linalg.norm(b - a, axis=1).max())
         else:
             self._edge_tree = None
 
@@ -70,16 +69,16 @@ class MeshSurface:
         return np.sqrt(d2), np.asarray(face, dtype=np.int64), np.asarray(c)
 
     def boundary_distance(self, x_mm: np.ndarray) -> np.ndarray:
-        """Distance (mm) of points to the nearest open-boundary edge (inf for a closed mesh)."""
+        """Distance (mm) of points to the nearest of the 8 open-boundary edges whose midpoints are nearest
+        (inf for a closed mesh): exact for a point on or next to a rim edge, which is what the snap asks."""
         if self._edge_tree is None or len(x_mm) == 0:
             return np.full(len(x_mm), np.inf)
         k = min(8, len(self._edge_a))
-        d_mid, j = self._edge_tree.query(x_mm, k=k)
+        _, j = self._edge_tree.query(x_mm, k=k)
         j = np.atleast_2d(j.reshape(len(x_mm), -1))
         a, ab = self._edge_a[j], self._edge_ab[j]  # (M, k, 3)
         t = np.clip(((x_mm[:, None] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-300), 0.0, 1.0)
         d = np.linalg.norm(x_mm[:, None] - (a + t[..., None] * ab), axis=-1).min(1)
-        # the k nearest midpoints hold the nearest edge unless an edge is longer than the gap to them
         return d
 
 
