@@ -110,7 +110,7 @@ def main() -> None:
                **{k: m[k] for k in ("colliding_before", "colliding_after", "iterations", "epochs", "regions_initial",
                                     "regions", "jumps", "support_free_ratio", "support_free_ratio_grad_g",
                                     "lpd_change_deg_per_mm", "self_rotation_change_deg_per_mm",
-                                    "lpd_deviation_from_grad_g_deg_mean", "final_order")}}
+                                    "lpd_deviation_from_grad_g_deg_mean", "repaired_waypoints", "final_order")}}
         rows.append(row)
         print(json.dumps(row), flush=True)
     print("\nmodel        N       before after iters regions jumps SF     motion_s  (x one check)")

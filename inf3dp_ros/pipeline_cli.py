@@ -72,6 +72,20 @@ def run(args) -> int:
         t = time.perf_counter()
         run_trajectory(plan, rcfg, progress)
         timings["trajectory"] = time.perf_counter() - t
+        # links the whole-arm check found colliding go back into the motion stage's head model: plan the
+        # motion again with them (run_motion reads them from the plan) and redo the trajectory, once
+        new = set(plan.stage("trajectory")["metrics"].get("head_extra_links") or ())
+        have = set(plan.stage("motion")["metrics"].get("head_extra_links") or ())
+        if new - have:
+            progress.close_stage()
+            print(f"inf3dp plan: the arm's {', '.join(sorted(new - have))} collided; planning the motion again "
+                  "with it in the head model")
+            t = time.perf_counter()
+            run_motion(plan, MotionConfig(), progress)
+            timings["motion_again"] = time.perf_counter() - t
+            t = time.perf_counter()
+            run_trajectory(plan, rcfg, progress)
+            timings["trajectory_again"] = time.perf_counter() - t
     print(json.dumps({"plan": str(out), "timings_s": {k: round(v, 1) for k, v in timings.items()},
                       "stages": list(plan.meta.get("stages", {}))}, indent=2))
     return 0

@@ -1,6 +1,7 @@
 """Partition graph, continuous regions, quaternion helpers, the plan-directory entry point and the CLI."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -120,3 +121,24 @@ def test_cli_reports_missing_stage(tmp_path, capsys):
     assert main(["motion", str(tmp_path / "p"), "--quiet"]) == 2
     assert "run `inf3dp toolpath` first" in capsys.readouterr().err
     assert main(["motion", str(tmp_path / "nothing"), "--quiet"]) == 2
+
+
+def test_links_reported_by_the_trajectory_stage_join_the_head_model(tmp_path):
+    """``robot_feedback.head_extra_links`` of the plan (written by `inf3dp trajectory` when a link collides)
+    goes into the motion stage's head model; an explicit empty tuple turns it off; unknown names fail."""
+    plan = Plan.create(tmp_path / "p", "synthetic", TRANSFORM, 12.0, "mesh")
+    plan = _AnalyticPlan(plan.root, plan.meta)
+    _, _, wp = cylinder_print(radius_mm=10.0, height_mm=12.0)
+    atomic_savez(plan.path("waypoints.npz"), **wp)
+    cfg = MotionConfig(seq_width=32, seq_steps=100, warmup_steps=40, batch_waypoints=1024, epochs=1,
+                       steps_per_epoch=2, max_refinements=0, pictures=False)
+    m0 = run_motion(plan, cfg)
+    assert m0["head_extra_links"] == []
+    plan.meta["robot_feedback"] = {"head_extra_links": ["wrist_1_link"]}
+    m1 = run_motion(plan, cfg)
+    assert m1["head_extra_links"] == ["wrist_1_link"] and m1["head_points"] > m0["head_points"]
+    assert "wrist_1_link" in m1["head_source"]
+    m2 = run_motion(plan, replace(cfg, head_extra_links=()))
+    assert m2["head_extra_links"] == [] and m2["head_points"] == m0["head_points"]
+    with pytest.raises(InputError, match="unknown head link"):
+        run_motion(plan, replace(cfg, head_extra_links=("elbow",)))

@@ -12,6 +12,9 @@ def add_arguments(p) -> None:
     p.add_argument("--grid-mm", type=float, help="voxel size of the field grid (default 1.0)")
     p.add_argument("--head-spacing-mm", type=float, help="spacing of head samples (default 3.0)")
     p.add_argument("--no-links", action="store_true", help="nozzle only, without the robot's last links")
+    p.add_argument("--extra-links", nargs="*", metavar="LINK",
+                   help="further robot links in the head model (wrist_1_link); default: those the plan's last "
+                        "`inf3dp trajectory` found colliding; give none to use no extra links")
     p.add_argument("--time-limit", type=float, metavar="S",
                    help="stop refining after S seconds and report the best state (default 1800)")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
@@ -37,6 +40,8 @@ def run(args) -> int:
     cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None})
     if args.no_links:
         cfg = replace(cfg, head_include_links=False)
+    if args.extra_links is not None:
+        cfg = replace(cfg, head_extra_links=tuple(args.extra_links))
     if args.no_pictures:
         cfg = replace(cfg, pictures=False)
     from ..errors import InputError
@@ -47,7 +52,7 @@ def run(args) -> int:
     progress = TqdmProgress(disable=args.quiet)
     install_sigint_cancel(progress)
     m = run_motion(plan, cfg, progress)
-    keys = ["waypoints", "colliding_before", "colliding_after", "iterations", "regions", "jumps",
+    keys = ["waypoints", "head_extra_links", "colliding_before", "colliding_after", "iterations", "regions", "jumps",
             "support_free_ratio", "lpd_change_deg_per_mm", "self_rotation_change_deg_per_mm", "final_order"]
     print(json.dumps({k: m[k] for k in keys}, indent=1))
     if not m["collision_free"]:

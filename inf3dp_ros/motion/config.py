@@ -14,6 +14,9 @@ class MotionConfig:
     """Spacing of the head's surface samples (mm)."""
     head_include_links: bool = True
     """Include the robot's last links/flange in the head model (when the robot stage provides them)."""
+    head_extra_links: tuple[str, ...] | None = None
+    """Further robot links in the head model (``inf3dp_ros.robot.head.EXTRA_LINKS``; None: the links that the
+    plan's last trajectory stage found colliding and reported in ``robot_feedback.head_extra_links``)."""
     tip_clearance_mm: float = 0.5
     """Head points closer than this to the tip along +z (the orifice touching the bead it lays) are not checked."""
     cluster_mm: float = 10.0
@@ -56,8 +59,9 @@ class MotionConfig:
     """Optimiser steps per epoch."""
     min_epochs: int = 0
     """Epochs trained before stopping at zero collisions (0: stop as soon as an exact check finds none)."""
-    patience: int = 8
-    """Refine the partition after this many epochs without fewer colliding waypoints."""
+    patience: int = 4
+    """Stop the epochs of an iteration (go to the repair) after this many epochs without fewer colliding
+    waypoints."""
     batch_waypoints: int = 2048
     """Waypoints per step for the support-free and smoothness terms."""
     batch_smooth: int = 512
@@ -81,22 +85,47 @@ class MotionConfig:
     normal where no other term constrains it, e.g. infill; 0 = off)."""
 
     # repair (see inf3dp_ros/motion/repair.py)
-    repair_rounds: int = 3
+    repair_rounds: int = 4
     """Rounds of orientation repair after the epochs of an iteration leave waypoints colliding (0 = off):
-    candidate frames around the current one are checked exactly, the nearest collision-free one is kept
-    (support-free preferred), q is fine-tuned towards them, and the searched frame stays where it cannot."""
+    candidate frames around the current one are checked exactly and the nearest collision-free one is kept
+    (support-free preferred); then the frames around the repaired ones are smoothed under the same exact
+    check. A waypoint that a round leaves colliding is searched with the wide candidate set in the next
+    round, then with the dense one."""
+    repair_support_free: bool = True
+    """Also repair shell waypoints that are collision-free but whose LPD is not support-free (only a
+    support-free collision-free candidate replaces their frame)."""
     repair_tilts_deg: tuple[float, ...] = (10.0, 20.0, 30.0, 45.0, 60.0)
     """LPD tilts tried (degrees from the current LPD)."""
     repair_azimuths: int = 8
     """Directions of each tilt."""
     repair_spins_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
     """Rotations about the LPD tried (the nozzle is not rotationally symmetric)."""
-    repair_budget: int = 400_000
+    repair_wide_tilts_deg: tuple[float, ...] = (10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0, 100.0,
+                                                110.0, 120.0)
+    """Tilts of the wide search, for waypoints that a round with the standard set left colliding."""
+    repair_wide_azimuths: int = 16
+    """Directions of each wide tilt."""
+    repair_wide_spins_deg: tuple[float, ...] = tuple(float(a) for a in range(0, 360, 30))
+    """Rotations about the LPD of the wide search."""
+    repair_dense_tilts_deg: tuple[float, ...] = tuple(float(a) for a in range(5, 181, 5))
+    """Tilts of the dense search (around the current frame and around the layer-normal frame), for
+    waypoints that the wide search left colliding."""
+    repair_dense_azimuths: int = 24
+    """Directions of each dense tilt."""
+    repair_dense_spins_deg: tuple[float, ...] = tuple(float(a) for a in range(0, 360, 15))
+    """Rotations about the LPD of the dense search."""
+    repair_budget: int = 3_000_000
     """Most candidate frames checked per repair round."""
-    repair_distill_steps: int = 60
-    """Steps fine-tuning q towards the repaired frames (0: use the searched frames directly)."""
-    w_repair_target: float = 5.0
-    """Weight of 1 - <q, q_target>^2 at the repaired waypoints while fine-tuning."""
+    smooth_iterations: int = 30
+    """Iterations of the collision-constrained frame smoothing after each repair round (0 = off)."""
+    smooth_radius_mm: float | None = None
+    """Neighbourhood radius of the smoothing (None: 3 x the median waypoint spacing)."""
+    smooth_neighbours: int = 12
+    """Nearest waypoints (within the radius) whose frames a frame is smoothed towards."""
+    smooth_step: float = 0.7
+    """Fraction of the way to the neighbours' mean frame moved per iteration (half of it when rejected)."""
+    smooth_anchor: float = 0.1
+    """Weight of the field's own frame in that mean (frames relax back to the field where unconstrained)."""
 
     # refinement
     max_refinements: int = 6

@@ -31,14 +31,17 @@ def nozzle_points(mesh_path: str | Path = DEFAULT_NOZZLE, spacing_mm: float = 3.
     return np.vstack([np.asarray(pts, dtype=np.float64), mesh.vertices[mesh.vertices[:, 2] < 3.0]])
 
 
-def load_head_points(spacing_mm: float = 3.0, include_links: bool = True) -> tuple[np.ndarray, str]:
+def load_head_points(spacing_mm: float = 3.0, include_links: bool = True,
+                     extra_links: tuple[str, ...] = ()) -> tuple[np.ndarray, str]:
     """Head points (N, 3) in the tool frame (mm) and a word on where they came from."""
     try:
         from ..robot.head import HeadConfig, head_points  # the robot stage's shared model
     except ImportError:
         return nozzle_points(spacing_mm=spacing_mm), "nozzle mesh (motion-stage sampler)"
-    pts = head_points(HeadConfig(spacing_mm=spacing_mm, include_links=include_links))
-    return np.asarray(pts, dtype=np.float64), "inf3dp_ros.robot.head.head_points"
+    pts = head_points(HeadConfig(spacing_mm=spacing_mm, include_links=include_links,
+                                 extra_links=tuple(extra_links)))
+    src = "inf3dp_ros.robot.head.head_points"
+    return np.asarray(pts, dtype=np.float64), src + (f" + {', '.join(extra_links)}" if extra_links else "")
 
 
 @dataclass

@@ -6,9 +6,12 @@ writes ``motion.npz``, pictures and the ``motion`` entry of ``plan.json``).
 
 The loop (paper §4.4): warm up q on grad g; per refinement iteration train l on the current partition,
 then train q epoch by epoch, each epoch ending with the exact check of every waypoint; stop at zero
-colliding waypoints. If collisions remain (no progress for ``patience`` epochs or the epochs are used up),
-cut the partition right above the layers of the waypoints that hit material of an earlier region lying
-above them (that material then prints after them) and repeat. When no new cut helps or after
+colliding waypoints. Epochs stop after ``patience`` epochs without progress; the waypoints still colliding
+(and the shell waypoints whose LPD is not support-free) are then repaired frame by frame with exact checks
+and the frames around them smoothed under the same check (:mod:`.repair`), in rounds that widen the search
+for the waypoints a round leaves colliding. If collisions remain, cut the partition right above the layers
+of the waypoints that hit material of an earlier region lying above them (that material then prints after
+them) and repeat, starting from the frames found so far. When no new cut helps or after
 ``max_refinements``, fall back to T = g (layer by layer); if that still collides, the colliding waypoints
 are reported and marked in ``collides`` -- never hidden.
 """
@@ -16,7 +19,7 @@ are reported and marked in ``collides`` -- never hidden.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -30,9 +33,9 @@ from .grid import FieldGrid, eval_field_grad
 from .head import HeadClusters, load_head_points
 from .partition import Decomposition, PartitionGraph, band_thresholds, build_graph, chains, decompose
 from .qfield import MotionTrainer
-from .quat import quat_axes
+from .quat import frames_from_directions, quat_axes
 from .sequence import ChainField, Sequence, build_sequence
-from .repair import repair_orientations
+from .repair import _geodesic_deg, local_candidates, repair_orientations, smooth_frames
 from .tvsdf import CheckResult, exact_check
 
 REQUIRED = ("position", "direction", "kind", "layer")
@@ -107,7 +110,7 @@ class MotionProblem:
         self.history: list[tuple[int, int, int, float]] = []
         self.t0 = time.perf_counter()
         self.n_checks = 0
-        self.repair_stats = {"candidates_checked": 0, "rounds": 0}
+        self.repair_stats = {"candidates_checked": 0, "rounds": 0, "smooth_moves": 0, "smooth_checked": 0}
 
     def tic(self):
         self._t = time.perf_counter()
@@ -141,56 +144,78 @@ class MotionProblem:
                         chunk=self.cfg.check_chunk, above_slack_g=self.slack_g, progress=self.progress)
         return r.collides
 
-    def repair(self, Q: torch.Tensor, chk: CheckResult) -> tuple[torch.Tensor, CheckResult, np.ndarray]:
-        """Repair the colliding waypoints (see :mod:`.repair`): search collision-free frames, fine-tune q
-        towards them, keep the searched frame where the field still collides. Returns the new frames, their
-        exact check and the mask of waypoints whose frame is the searched one rather than the field's."""
+    def support_free(self, Q: np.ndarray) -> np.ndarray:
+        """(N,) the LPD of frames ``Q`` is support-free (always true at infill waypoints)."""
+        z = quat_axes(torch.as_tensor(Q, dtype=torch.float64))[0].numpy()
+        sin_a = float(np.sin(np.radians(self.cfg.sf_angle_deg)))
+        return ~self.shell | (np.abs((z * self.normal).sum(1)) <= sin_a + 1e-9)
+
+    def repair(self, Q: torch.Tensor, chk: CheckResult, base: np.ndarray) -> tuple[torch.Tensor, CheckResult]:
+        """Repair the colliding waypoints (and the shell waypoints whose LPD is not support-free) frame by
+        frame (see :mod:`.repair`), then smooth the frames around the repaired ones under the exact check.
+        ``base``: the field's frames (the smoothing's anchor). Returns the new frames and their exact check."""
         cfg = self.cfg
         sin_a = float(np.sin(np.radians(cfg.sf_angle_deg)))
-        override = np.zeros(self.N, dtype=bool)
         Qn = Q.numpy().astype(np.float64)
+        level = np.zeros(self.N, dtype=np.int64)  # search level of each waypoint: 0 standard, 1 wide, 2 dense
+        sets = ((cfg.repair_tilts_deg, cfg.repair_azimuths, cfg.repair_spins_deg),
+                (cfg.repair_wide_tilts_deg, cfg.repair_wide_azimuths, cfg.repair_wide_spins_deg),
+                (cfg.repair_dense_tilts_deg, cfg.repair_dense_azimuths, cfg.repair_dense_spins_deg))
+        normal_frames = frames_from_directions(self.wp["direction"])
         for rnd in range(cfg.repair_rounds):
-            rows = np.flatnonzero(chk.collides)
+            bad = chk.collides.copy()
+            if cfg.repair_support_free:
+                bad |= ~self.support_free(Qn)
+            rows = np.flatnonzero(bad)
             if len(rows) == 0 or self.out_of_time():
                 break
-            self.progress.stage(f"motion: repair (round {rnd + 1}, {len(rows)} waypoints)", 1)
+            self.progress.stage(f"motion: repair (round {rnd + 1}, {int(chk.collides.sum())} colliding, "
+                                f"{len(rows) - int(chk.collides.sum())} not support-free)", 1)
             self.tic()
-            rr = repair_orientations(rows, Qn, self.check_rows, self.shell, self.normal, sin_a,
-                                     tilts_deg=cfg.repair_tilts_deg, azimuths=cfg.repair_azimuths,
-                                     spins_deg=cfg.repair_spins_deg, budget=cfg.repair_budget,
-                                     progress=self.progress)
+            fixed_rows, checked = [], 0
+            for lv, (tilts, az, spins) in enumerate(sets):
+                rs_all = rows[level[rows] == lv]
+                if len(rs_all) == 0:
+                    continue
+                K = len(local_candidates(tilts, az, spins)[0]) * (2 if lv == 2 else 1)
+                per = max(1, 2_000_000 // K)  # rows per call: bounded candidate arrays
+                for c0 in range(0, len(rs_all), per):
+                    rs = rs_all[c0:c0 + per]
+                    if checked >= cfg.repair_budget:
+                        break
+                    rr = repair_orientations(rs, Qn, self.check_rows, self.shell, self.normal, sin_a,
+                                             tilts_deg=tilts, azimuths=az, spins_deg=spins,
+                                             budget=cfg.repair_budget - checked, need_sf=~chk.collides[rs],
+                                             centres=normal_frames[rs] if lv == 2 else None,
+                                             progress=self.progress)
+                    checked += rr.candidates_checked
+                    Qn[rs[rr.fixed]] = rr.quaternion[rr.fixed]
+                    fixed_rows.append(rs[rr.fixed])
             self.toc("repair")
-            self.repair_stats["candidates_checked"] += rr.candidates_checked
+            fixed_rows = np.concatenate(fixed_rows) if fixed_rows else np.zeros(0, dtype=np.int64)
+            self.repair_stats["candidates_checked"] += checked
             self.repair_stats["rounds"] += 1
-            self.progress.update(1, fixed=int(rr.fixed.sum()), of=len(rows))
-            if not rr.fixed.any():
-                break
-            fixed_rows = rows[rr.fixed]
-            target = Qn.copy()
-            target[fixed_rows] = rr.quaternion[rr.fixed]
-            if cfg.repair_distill_steps > 0:
-                # fine-tune the field: the repaired frames as targets, the other terms as before
+            self.progress.update(1, fixed=len(fixed_rows), of=len(rows))
+            if len(fixed_rows) and cfg.smooth_iterations > 0:
+                self.progress.stage(f"motion: frame smoothing (round {rnd + 1})", cfg.smooth_iterations)
                 self.tic()
-                self.trainer.targets = (torch.as_tensor(fixed_rows), torch.as_tensor(target[fixed_rows],
-                                                                                     dtype=torch.float32))
-                self.trainer.w_target = cfg.w_repair_target
-                self.trainer.train_steps(cfg.repair_distill_steps, self.progress)
-                self.trainer.targets = None
-                self.toc("train")
-                Qf = self.trainer.predict().numpy().astype(np.float64)
-                Qf[override] = Qn[override]  # earlier overrides stay
-                cf = self.check(torch.as_tensor(Qf, dtype=torch.float32))
-                # where the fine-tuned field still collides but a repaired frame is known, keep that frame
-                keep = cf.collides & np.isin(np.arange(self.N), fixed_rows)
-                Qf[keep] = target[keep]
-                override |= keep
-                Qn = Qf
-            else:
-                Qn = target
-                override[fixed_rows] = True
+                sm = smooth_frames(Qn, self.P, base, fixed_rows, self.check_rows, self.shell, self.normal, sin_a,
+                                   radius_mm=self.smooth_radius_mm, neighbours=cfg.smooth_neighbours,
+                                   iterations=cfg.smooth_iterations, step=cfg.smooth_step,
+                                   anchor=cfg.smooth_anchor, progress=self.progress)
+                self.toc("smooth")
+                Qn = sm.quaternion
+                self.repair_stats["smooth_moves"] += sm.moves_accepted
+                self.repair_stats["smooth_checked"] += sm.candidates_checked
+            was, searched_dense = chk.collides, np.zeros(self.N, dtype=bool)
+            searched_dense[rows[level[rows] == len(sets) - 1]] = True
             chk = self.check(torch.as_tensor(Qn, dtype=torch.float32))
-            self.trainer.check = chk
-        return torch.as_tensor(Qn, dtype=torch.float32), chk, override
+            # a waypoint left colliding by this round is searched with the next larger set next round
+            up = chk.collides & was
+            level[up] = np.minimum(level[up] + 1, len(sets) - 1)
+            if len(fixed_rows) == 0 and not (chk.collides & ~searched_dense).any():
+                break  # nothing found, and every waypoint left colliding had the dense search already
+        return torch.as_tensor(Qn, dtype=torch.float32), chk
 
     def out_of_time(self) -> bool:
         lim = self.cfg.time_limit_s
@@ -209,7 +234,7 @@ class MotionProblem:
         if inp.head_points_mm is not None:
             hp, src = np.asarray(inp.head_points_mm, dtype=np.float64), inp.head_source or "given"
         else:
-            hp, src = load_head_points(cfg.head_spacing_mm, cfg.head_include_links)
+            hp, src = load_head_points(cfg.head_spacing_mm, cfg.head_include_links, tuple(cfg.head_extra_links or ()))
         self.head = HeadClusters.build(hp, cell_mm=cfg.cluster_mm, tip_clearance_mm=cfg.tip_clearance_mm,
                                        super_cell_mm=cfg.super_cluster_mm)
         self.toc("head")
@@ -254,6 +279,14 @@ class MotionProblem:
         self.trainer = MotionTrainer(cfg, self.P, tr.to_normalized(self.P), wp["direction"], shell, normal,
                                      self.grid, self.head, seed=cfg.seed)
         self.shell, self.normal, self.head_src = shell, normal, src
+        if cfg.smooth_radius_mm is not None:
+            self.smooth_radius_mm = float(cfg.smooth_radius_mm)
+        else:
+            from scipy.spatial import cKDTree
+
+            sub = self.P[:: max(1, N // 20000)]
+            d, _ = cKDTree(self.P).query(sub, k=2)
+            self.smooth_radius_mm = 3.0 * max(float(np.median(d[:, 1])), float(np.median(wp["width"])))
         return self
 
     def solve(self) -> MotionResult:
@@ -274,6 +307,7 @@ class MotionProblem:
         best = None
         seq_acc = []
         total_epochs = 0
+        frames = None  # the per-waypoint frames of the previous iteration (field + repairs)
         while True:
             progress.stage(f"motion: sequence (iteration {iteration}, {mode})", 1)
             self.tic()
@@ -311,12 +345,23 @@ class MotionProblem:
                 if best_it[0] == 0 or stall >= cfg.patience or self.out_of_time():
                     break
             n_col, Q, chk = best_it
-            override = np.zeros(N, dtype=bool)
-            if n_col > 0 and cfg.repair_rounds > 0 and not self.out_of_time():
+            field_q = Q.numpy().astype(np.float64)
+            if frames is not None and n_col > 0:
+                # the previous iteration's frames where they are still collision-free and the field's is not
+                prev = self.check(frames)
+                use = chk.collides & ~prev.collides
+                if use.any():
+                    Q = torch.where(torch.as_tensor(use)[:, None], frames, Q)
+                    chk = self.check(Q)
+                    n_col = chk.n_colliding
+            if cfg.repair_rounds > 0 and not self.out_of_time() and (
+                    n_col > 0 or (cfg.repair_support_free and not self.support_free(Q.numpy()).all())):
                 self.trainer.check = chk
-                Q, chk, override = self.repair(Q, chk)
+                Q, chk = self.repair(Q, chk, field_q)
                 n_col = chk.n_colliding
                 self.history.append((iteration, total_epochs, n_col, n_col / N))
+            override = _geodesic_deg(Q.numpy().astype(np.float64), field_q) > 0.5
+            frames = Q.clone()
             if best is None or n_col < best["n"] or n_col == 0:
                 best = {"n": n_col, "Q": Q, "chk": chk, "dec": dec, "mode": mode, "seq": self.seq, "lab": lab,
                         "Tp": Tp, "override": override}
@@ -364,6 +409,7 @@ class MotionProblem:
             "shell_waypoints": int(shell.sum()),
             "head_points": self.head.n_points,
             "head_source": src,
+            "head_extra_links": list(cfg.head_extra_links or ()),
             "colliding_before": int(colliding_before),
             "colliding_after": int(chk.n_colliding),
             "colliding_platform_after": int(chk.platform.sum()),
@@ -374,6 +420,9 @@ class MotionProblem:
             "repaired_waypoints": int(best["override"].sum()),
             "repair_rounds": int(self.repair_stats["rounds"]),
             "repair_candidates_checked": int(self.repair_stats["candidates_checked"]),
+            "smooth_moves": int(self.repair_stats["smooth_moves"]),
+            "smooth_candidates_checked": int(self.repair_stats["smooth_checked"]),
+            "smooth_radius_mm": float(self.smooth_radius_mm),
             "final_order": "partition" if mode == "partition" else "T = g (layer by layer)",
             "tried_height_order": bool(tried_height),
             "stopped_by_time_limit": bool(getattr(self, "time_limited", False)),
@@ -429,6 +478,15 @@ def run_motion(plan: Plan, cfg: MotionConfig | None = None, progress: Progress |
     """Stage entry point: ``DIR/waypoints.npz`` + fields -> ``DIR/motion.npz``, pictures, plan.json metrics."""
     cfg = cfg or MotionConfig()
     progress = progress or Progress()
+    if cfg.head_extra_links is None:
+        # links the whole-arm check of an earlier trajectory stage found colliding go into the head model
+        fb = plan.meta.get("robot_feedback") or {}
+        cfg = replace(cfg, head_extra_links=tuple(fb.get("head_extra_links") or ()))
+    from ..robot.head import EXTRA_LINKS
+
+    bad = [n for n in cfg.head_extra_links if n not in EXTRA_LINKS]
+    if bad:
+        raise InputError(f"unknown head link(s) {bad}; known: {list(EXTRA_LINKS)}")
     inp = load_inputs(plan)
     res = plan_motion(inp, cfg, progress)
     atomic_savez(plan.path("motion.npz"), order=res.order.astype(np.int64), quaternion=res.quaternion,

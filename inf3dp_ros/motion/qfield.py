@@ -68,8 +68,6 @@ class MotionTrainer:
         self.hvalid = torch.as_tensor(head.valid)
         self.seq: Sequence | None = None
         self.check: CheckResult | None = None
-        self.targets: tuple[torch.Tensor, torch.Tensor] | None = None  # (rows, quaternions) to fit
-        self.w_target = 1.0
 
     def set_sequence(self, seq: Sequence, Tp, lp, gp):
         self.seq = seq
@@ -150,16 +148,6 @@ class MotionTrainer:
                     t["smooth_rot"] = cfg.w_smooth_rot * jacobian_sq(x, xs)
                 if cfg.w_align > 0:
                     t["align"] = cfg.w_align * (1 - (z * self.d[sel]).sum(1)).mean()
-            if self.targets is not None and self.w_target > 0:
-                ti, tq = self.targets
-                if len(ti) > cfg.batch_waypoints:
-                    k = self._sample(cfg.batch_waypoints, len(ti))
-                    rows, qt = ti[k], tq[k]
-                else:
-                    rows, qt = ti, tq
-                q = self.model(self.Pn[rows])
-                # quaternion distance, sign-free: 1 - <q, q_t>^2
-                t["target"] = self.w_target * (1 - (q * qt).sum(1) ** 2).mean()
             terms = self._step(t)
             if progress is not None:
                 progress.check()

@@ -61,12 +61,16 @@ class RepairResult:
 def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.ndarray, normal: np.ndarray,
                         sin_a: float, tilts_deg=(10, 20, 30, 45, 60), azimuths: int = 8,
                         spins_deg=(0, 45, 90, 135, 180, 225, 270, 315), vertical: bool = True,
-                        budget: int = 400_000, progress=None) -> RepairResult:
+                        budget: int = 400_000, need_sf: np.ndarray | None = None,
+                        centres: np.ndarray | None = None, progress=None) -> RepairResult:
     """Search collision-free tool frames for waypoints ``rows`` (current frames ``Q[rows]``, quaternions).
 
     ``check_rows(rows, Q)`` returns the exact collision flags (bool array) of waypoints ``rows`` with frames
     ``Q`` (the same row may appear many times). ``shell``/``normal``: per waypoint, for the support-free
-    preference. Candidates: the local set of :func:`local_candidates` around the current frame, plus
+    preference. ``need_sf`` (C,): rows for which only a support-free candidate counts (rows that are
+    collision-free already but whose LPD is not support-free). ``centres`` (C, 3, 3): further frames that the
+    local set is also applied around (e.g. the layer-normal frame), ranked by their rotation from the current
+    frame like the others. Candidates: the local set of :func:`local_candidates` around the current frame, plus
     (``vertical``) the frames whose LPD is world +z, at every spin. At most ``budget`` candidate checks.
     """
     rows = np.asarray(rows, dtype=np.int64)
@@ -75,6 +79,12 @@ def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.n
     R0 = quat_to_matrix(torch.as_tensor(Q[rows], dtype=torch.float64)).numpy()
     cand = np.einsum("cij,kjl->ckil", R0, Rl)  # (C, K, 3, 3)
     cang = np.broadcast_to(ang, (C, len(ang)))
+    if centres is not None:
+        c2 = np.einsum("cij,kjl->ckil", np.asarray(centres, dtype=np.float64), Rl)
+        rel = np.einsum("cji,ckjl->ckil", R0, c2)  # R0^T R
+        a2 = np.arccos(np.clip((np.trace(rel, axis1=2, axis2=3) - 1) / 2, -1, 1))
+        cand = np.concatenate([cand, c2], 1)
+        cang = np.concatenate([cang, a2], 1)
     if vertical:
         Rv = frames_from_directions(np.tile([0.0, 0.0, 1.0], (1, 1)))[0]
         Rvs = np.stack([Rv @ _rot_axis_angle((0, 0, 1.0), np.radians(s)) for s in spins_deg])
@@ -89,6 +99,7 @@ def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.n
     done = 0
     # check in order of increasing rotation; a row stops once it has a support-free collision-free candidate
     order = np.argsort(cang, axis=1, kind="stable")
+    need = np.zeros(C, dtype=bool) if need_sf is None else np.asarray(need_sf, dtype=bool)
     step = max(1, min(K, 16))
     open_rows = np.ones(C, dtype=bool)
     for k0 in range(0, K, step):
@@ -109,7 +120,7 @@ def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.n
         sf = (~shell[rows[live]])[:, None] | (np.abs((z * normal[rows[live]][:, None]).sum(-1)) <= sin_a + 1e-9)
         a = cang[live[:, None], ks]
         for j in range(s):
-            ok = ~col[:, j]
+            ok = ~col[:, j] & (sf[:, j] | ~need[live])
             better = ok & ((sf[:, j] & ~best_sf[live]) | ((sf[:, j] == best_sf[live]) & (a[:, j] < best_ang[live])))
             sel = live[better]
             best[sel] = ks[better, j]
@@ -124,3 +135,96 @@ def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.n
         out[fixed] = matrix_to_quat(cand[np.flatnonzero(fixed), best[fixed]])
     return RepairResult(quaternion=out, fixed=fixed, support_free=best_sf & fixed,
                         angle_deg=np.degrees(np.where(fixed, best_ang, 0.0)), candidates_checked=int(done))
+
+
+@dataclass
+class SmoothResult:
+    quaternion: np.ndarray  # (N, 4) the smoothed frames
+    iterations: int
+    moves_accepted: int
+    moves_rejected: int
+    candidates_checked: int
+
+
+def _geodesic_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.degrees(2 * np.arccos(np.clip(np.abs((a * b).sum(-1)), 0, 1)))
+
+
+def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndarray, check_rows,
+                  shell: np.ndarray, normal: np.ndarray, sin_a: float, radius_mm: float, neighbours: int = 12,
+                  iterations: int = 30, step: float = 0.7, anchor: float = 0.1, tol_deg: float = 0.25,
+                  progress=None) -> SmoothResult:
+    """Collision-constrained smoothing of the tool frames around the waypoints ``seeds`` (the repaired ones).
+
+    A repaired frame is the nearest collision-free frame of its waypoint alone, so it differs from its
+    neighbours' frames by up to the repair's tilt. Each iteration moves every active frame towards the
+    sign-aligned mean of its spatial neighbours' frames (``neighbours`` nearest within ``radius_mm``) blended
+    with its ``base`` frame (weight ``anchor``: where nothing constrains a frame it relaxes back to the
+    field's), by ``step`` of the way; every moved frame is checked exactly and kept only if it is
+    collision-free and does not lose support-freeness at a shell waypoint (a rejected move is retried at half
+    the step). Active frames: the seeds and their neighbours, then the neighbours of every frame that moved.
+    So the result is collision-free wherever ``Q`` was, and the tilt that a repair needs spreads smoothly
+    into the neighbourhood instead of a jump between two waypoints.
+    """
+    from scipy.spatial import cKDTree
+
+    Q = np.array(Q, dtype=np.float64, copy=True)
+    base = np.asarray(base, dtype=np.float64)
+    N = len(Q)
+    tree = cKDTree(P)
+    dist, nb = tree.query(P, k=min(N, neighbours + 1), distance_upper_bound=radius_mm)
+    nb = np.where(np.isfinite(dist), nb, N)[:, 1:]  # N = no neighbour
+    has = nb < N
+    nbc = np.where(has, nb, 0)
+
+    def sf_of(rows, q):
+        z = quat_to_matrix(torch.as_tensor(q)).numpy()[:, :, 2]
+        return ~shell[rows] | (np.abs((z * normal[rows]).sum(1)) <= sin_a + 1e-9)
+
+    active = np.zeros(N, dtype=bool)
+    active[seeds] = True
+    active[nb[seeds][has[seeds]]] = True
+    acc = rej = checked = 0
+    it = 0
+    for it in range(1, iterations + 1):
+        rows = np.flatnonzero(active)
+        if len(rows) == 0:
+            break
+        q = Q[rows]
+        qn = Q[nbc[rows]]  # (R, k, 4)
+        s = np.sign((qn * q[:, None]).sum(-1))
+        s[s == 0] = 1
+        w = has[rows].astype(np.float64)
+        mean = (qn * (s * w)[..., None]).sum(1)
+        qb = base[rows] * np.sign((base[rows] * q).sum(-1, keepdims=True) + 1e-12)
+        cnt = w.sum(1, keepdims=True)
+        mean = mean / np.maximum(cnt, 1) * (1 - anchor) + anchor * qb
+        mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
+        moved = np.zeros(len(rows), dtype=bool)
+        todo = np.ones(len(rows), dtype=bool)
+        for frac in (step, 0.5 * step):
+            t = q + frac * (mean - q)
+            t /= np.linalg.norm(t, axis=1, keepdims=True)
+            big = todo & (_geodesic_deg(t, q) > tol_deg)
+            if not big.any():
+                break
+            br = rows[big]
+            ok = ~np.asarray(check_rows(br, t[big])) & (sf_of(br, t[big]) | ~sf_of(br, q[big]))
+            checked += len(br)
+            idx = np.flatnonzero(big)
+            Q[br[ok]] = t[big][ok]
+            moved[idx[ok]] = True
+            todo[idx[ok]] = False
+            todo &= big
+        acc += int(moved.sum())
+        rej += int((~moved).sum())
+        mv = rows[moved]
+        active = np.zeros(N, dtype=bool)
+        active[mv] = True
+        active[nb[mv][has[mv]]] = True
+        if progress is not None:
+            progress.update(1, moved=int(moved.sum()), active=len(rows))
+        if not moved.any():
+            break
+    return SmoothResult(quaternion=Q, iterations=it, moves_accepted=acc, moves_rejected=rej,
+                        candidates_checked=checked)
