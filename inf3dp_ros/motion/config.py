@@ -103,9 +103,9 @@ class MotionConfig:
     repair_wide_tilts_deg: tuple[float, ...] = (10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0, 100.0,
                                                 110.0, 120.0)
     """Tilts of the wide search, for waypoints that a round with the standard set left colliding."""
-    repair_wide_azimuths: int = 16
+    repair_wide_azimuths: int = 12
     """Directions of each wide tilt."""
-    repair_wide_spins_deg: tuple[float, ...] = tuple(float(a) for a in range(0, 360, 30))
+    repair_wide_spins_deg: tuple[float, ...] = tuple(float(a) for a in range(0, 360, 45))
     """Rotations about the LPD of the wide search."""
     repair_dense_tilts_deg: tuple[float, ...] = tuple(float(a) for a in range(5, 181, 5))
     """Tilts of the dense search (around the current frame and around the layer-normal frame), for
@@ -114,9 +114,12 @@ class MotionConfig:
     """Directions of each dense tilt."""
     repair_dense_spins_deg: tuple[float, ...] = tuple(float(a) for a in range(0, 360, 15))
     """Rotations about the LPD of the dense search."""
-    repair_budget: int = 3_000_000
+    repair_dense_max_rows: int = 64
+    """Most waypoints given the dense search per round (it checks ~41k frames each; the others wait for the
+    next round or the refinement)."""
+    repair_budget: int = 1_500_000
     """Most candidate frames checked per repair round."""
-    smooth_iterations: int = 30
+    smooth_iterations: int = 60
     """Iterations of the collision-constrained frame smoothing after each repair round (0 = off)."""
     smooth_radius_mm: float | None = None
     """Neighbourhood radius of the smoothing (None: 3 x the median waypoint spacing)."""
@@ -124,7 +127,7 @@ class MotionConfig:
     """Nearest waypoints (within the radius) whose frames a frame is smoothed towards."""
     smooth_step: float = 0.7
     """Fraction of the way to the neighbours' mean frame moved per iteration (half of it when rejected)."""
-    smooth_anchor: float = 0.1
+    smooth_anchor: float = 0.03
     """Weight of the field's own frame in that mean (frames relax back to the field where unconstrained)."""
 
     # refinement

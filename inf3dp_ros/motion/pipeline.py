@@ -175,19 +175,21 @@ class MotionProblem:
             fixed_rows, checked = [], 0
             for lv, (tilts, az, spins) in enumerate(sets):
                 rs_all = rows[level[rows] == lv]
+                if lv == 2:
+                    rs_all = rs_all[:cfg.repair_dense_max_rows]
                 if len(rs_all) == 0:
                     continue
                 K = len(local_candidates(tilts, az, spins)[0]) * (2 if lv == 2 else 1)
                 per = max(1, 2_000_000 // K)  # rows per call: bounded candidate arrays
                 for c0 in range(0, len(rs_all), per):
                     rs = rs_all[c0:c0 + per]
-                    if checked >= cfg.repair_budget:
+                    if checked >= cfg.repair_budget or self.out_of_time():
                         break
                     rr = repair_orientations(rs, Qn, self.check_rows, self.shell, self.normal, sin_a,
                                              tilts_deg=tilts, azimuths=az, spins_deg=spins,
                                              budget=cfg.repair_budget - checked, need_sf=~chk.collides[rs],
                                              centres=normal_frames[rs] if lv == 2 else None,
-                                             progress=self.progress)
+                                             stop=self.out_of_time, progress=self.progress)
                     checked += rr.candidates_checked
                     Qn[rs[rr.fixed]] = rr.quaternion[rr.fixed]
                     fixed_rows.append(rs[rr.fixed])
@@ -202,7 +204,7 @@ class MotionProblem:
                 sm = smooth_frames(Qn, self.P, base, fixed_rows, self.check_rows, self.shell, self.normal, sin_a,
                                    radius_mm=self.smooth_radius_mm, neighbours=cfg.smooth_neighbours,
                                    iterations=cfg.smooth_iterations, step=cfg.smooth_step,
-                                   anchor=cfg.smooth_anchor, progress=self.progress)
+                                   anchor=cfg.smooth_anchor, stop=self.out_of_time, progress=self.progress)
                 self.toc("smooth")
                 Qn = sm.quaternion
                 self.repair_stats["smooth_moves"] += sm.moves_accepted

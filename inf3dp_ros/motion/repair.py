@@ -62,7 +62,7 @@ def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.n
                         sin_a: float, tilts_deg=(10, 20, 30, 45, 60), azimuths: int = 8,
                         spins_deg=(0, 45, 90, 135, 180, 225, 270, 315), vertical: bool = True,
                         budget: int = 400_000, need_sf: np.ndarray | None = None,
-                        centres: np.ndarray | None = None, progress=None) -> RepairResult:
+                        centres: np.ndarray | None = None, stop=None, progress=None) -> RepairResult:
     """Search collision-free tool frames for waypoints ``rows`` (current frames ``Q[rows]``, quaternions).
 
     ``check_rows(rows, Q)`` returns the exact collision flags (bool array) of waypoints ``rows`` with frames
@@ -70,7 +70,7 @@ def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.n
     preference. ``need_sf`` (C,): rows for which only a support-free candidate counts (rows that are
     collision-free already but whose LPD is not support-free). ``centres`` (C, 3, 3): further frames that the
     local set is also applied around (e.g. the layer-normal frame), ranked by their rotation from the current
-    frame like the others. Candidates: the local set of :func:`local_candidates` around the current frame, plus
+    frame like the others. ``stop()``: when it returns true the search ends early (time limit). Candidates: the local set of :func:`local_candidates` around the current frame, plus
     (``vertical``) the frames whose LPD is world +z, at every spin. At most ``budget`` candidate checks.
     """
     rows = np.asarray(rows, dtype=np.int64)
@@ -104,7 +104,7 @@ def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.n
     open_rows = np.ones(C, dtype=bool)
     for k0 in range(0, K, step):
         live = np.flatnonzero(open_rows)
-        if len(live) == 0 or done >= budget:
+        if len(live) == 0 or done >= budget or (stop is not None and stop()):
             break
         ks = order[live, k0:k0 + step]  # (L, s)
         L, s = ks.shape
@@ -153,7 +153,7 @@ def _geodesic_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndarray, check_rows,
                   shell: np.ndarray, normal: np.ndarray, sin_a: float, radius_mm: float, neighbours: int = 12,
                   iterations: int = 30, step: float = 0.7, anchor: float = 0.1, tol_deg: float = 0.25,
-                  progress=None) -> SmoothResult:
+                  stop=None, progress=None) -> SmoothResult:
     """Collision-constrained smoothing of the tool frames around the waypoints ``seeds`` (the repaired ones).
 
     A repaired frame is the nearest collision-free frame of its waypoint alone, so it differs from its
@@ -164,7 +164,7 @@ def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndar
     collision-free and does not lose support-freeness at a shell waypoint (a rejected move is retried at half
     the step). Active frames: the seeds and their neighbours, then the neighbours of every frame that moved.
     So the result is collision-free wherever ``Q`` was, and the tilt that a repair needs spreads smoothly
-    into the neighbourhood instead of a jump between two waypoints.
+    into the neighbourhood instead of a jump between two waypoints. ``stop()`` ends it early (time limit).
     """
     from scipy.spatial import cKDTree
 
@@ -188,7 +188,7 @@ def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndar
     it = 0
     for it in range(1, iterations + 1):
         rows = np.flatnonzero(active)
-        if len(rows) == 0:
+        if len(rows) == 0 or (stop is not None and stop()):
             break
         q = Q[rows]
         qn = Q[nbc[rows]]  # (R, k, 4)
