@@ -44,7 +44,10 @@ def test_cylinder_bottom_up_sign_and_distance(cylinder):
     assert seq.n_regions == 1
     rng = np.random.default_rng(1)
     X = rng.uniform([-16, -16, -3], [16, 16, 34], size=(40000, 3))
-    phi = _analytic(sdf, X)
+    # printed material is the part grown by half the bead width (the shell beads are centred on the surface)
+    delta = seq.material_offset_mm
+    assert delta == pytest.approx(0.5 * float(np.median(wp["width"])))
+    phi = _analytic(sdf, X) - delta
     for zp in (5.5, 17.5, 29.5):
         i = int(np.flatnonzero(np.isclose(wp["position"][:, 2], zp))[0])
         zc = float(TRANSFORM.to_mm(np.array([[0, 0, pb.gp[i]]]))[0, 2])  # the waypoint's level

@@ -267,3 +267,32 @@ def test_plan_zones_merges_close_spots_and_ramps():
     assert z[0][0] < 30.1 and 31.9 < z[0][1] < 32.1 and z[0][2] == 2.0
     assert z[1][0] <= 70.0 and 71.0 <= z[1][1] < 71.2 and z[1][2] == 8.0
     assert plan_zones(ss, np.full(len(ss), 50.0), 20.0, 500.0, 1e4, 100.0) == []
+
+
+def test_a_sharp_turn_of_the_tool_frame_ends_the_run(tmp_path):
+    """A 90 degree turn of the tool about its axis between two waypoints of one curve is not spun over one
+    bead: the run ends there, the head turns on a travel move (no extrusion) and the next run starts."""
+    from inf3dp_ros.motion.quat import matrix_to_quat
+    from inf3dp_ros.robot.pipeline import load_print_path
+    from inf3dp_ros.robot.synthetic import _waypoints
+
+    n = 40
+    x = np.linspace(-12, 12, n)
+    pos = np.stack([x, np.zeros(n), np.full(n, 5.0)], 1)
+    d = np.tile([0.0, 0.0, 1.0], (n, 1))
+    wp = _waypoints(pos, d, np.tile([1.0, 0, 0], (n, 1)), np.zeros(n, bool), np.zeros(n, int), np.zeros(n, int),
+                    1.0, 0.5)
+    plan = write_plan(tmp_path / "p", wp, xaxis="fixed")
+    z = dict(np.load(plan.path("motion.npz")))
+    R = np.tile(np.eye(3), (n, 1, 1))
+    R[n // 2:] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # turned 90 deg about z
+    z["quaternion"] = matrix_to_quat(R)
+    np.savez(plan.path("motion.npz"), **z)
+    assert load_print_path(plan, 3.0, 30.0).reorientation_breaks == 1
+    assert load_print_path(plan, 3.0, 0.0).reorientation_breaks == 0
+    m = run_trajectory(plan, TrajectoryConfig(speed_mm_s=5.0, pictures=False))
+    assert m["reorientation_breaks"] == 1 and m["extrusion_runs"] == 2
+    assert m["reachable_fraction"] == 1.0 and m["unreachable_waypoints"] == 0
+    tr = np.load(plan.path("trajectory.npz"))
+    k = int(np.flatnonzero(tr["waypoint"] == n // 2)[0])
+    assert (tr["waypoint"][:k] == -1).any() and (tr["flow"][tr["waypoint"] == -1] == 0).all()

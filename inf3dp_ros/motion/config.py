@@ -17,6 +17,9 @@ class MotionConfig:
     head_extra_links: tuple[str, ...] | None = None
     """Further robot links in the head model (``inf3dp_ros.robot.head.EXTRA_LINKS``; None: the links that the
     plan's last trajectory stage found colliding and reported in ``robot_feedback.head_extra_links``)."""
+    bead_offset_mm: float | None = None
+    """Printed material is the part grown by this much (mm): the shell beads are centred on the surface, so
+    their outer half stands out of the part (None: half the median bead width; at most 1.1 grid voxels)."""
     tip_clearance_mm: float = 0.5
     """Head points closer than this to the tip along +z (the orifice touching the bead it lays) are not checked."""
     cluster_mm: float = 10.0

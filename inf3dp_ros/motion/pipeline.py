@@ -123,7 +123,8 @@ class MotionProblem:
         seq = build_sequence(self.grid, self.chain_field, self.wp_chain, self.graph.layer_rank, self.gp,
                              band_thresholds(self.graph, dec.cuts), dec.cuts,
                              cull_radius_mm=float(self.head.radius.max()), slack_g=self.slack_g, mode=mode,
-                             super_radius_mm=float(self.head.super_radius.max()))
+                             super_radius_mm=float(self.head.super_radius.max()),
+                             material_offset_mm=self.bead_offset_mm)
         return seq, seq.wp_label
 
     def check(self, Q: torch.Tensor) -> CheckResult:
@@ -281,6 +282,8 @@ class MotionProblem:
         self.trainer = MotionTrainer(cfg, self.P, tr.to_normalized(self.P), wp["direction"], shell, normal,
                                      self.grid, self.head, seed=cfg.seed)
         self.shell, self.normal, self.head_src = shell, normal, src
+        self.bead_offset_mm = (float(cfg.bead_offset_mm) if cfg.bead_offset_mm is not None
+                               else 0.5 * float(np.median(wp["width"])))
         if cfg.smooth_radius_mm is not None:
             self.smooth_radius_mm = float(cfg.smooth_radius_mm)
         else:
@@ -448,6 +451,7 @@ class MotionProblem:
             "lpd_deviation_from_grad_g_deg_mean": float(dev_deg.mean()),
             "lpd_deviation_from_grad_g_deg_max": float(dev_deg.max()),
             "grid_mm": cfg.grid_mm,
+            "bead_offset_mm": float(best["seq"].material_offset_mm),
             "grid_shape": list(self.grid.shape),
         }
         self.timings["total"] = time.perf_counter() - self.t0

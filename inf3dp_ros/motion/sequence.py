@@ -153,6 +153,9 @@ class Sequence:
     mode: str = "partition"
     minT_super: np.ndarray | None = None  # as minT, within super_radius_mm (head super-clusters)
     super_radius_mm: float = 0.0
+    material_offset_mm: float = 0.0
+    """Material is phi < this (mm): half the bead width covers the shell beads' outer half (at most 1.1 voxels,
+    so the nearest voxel of such a point lies in the labelled band of 2 voxels around the part)."""
 
     def __post_init__(self):
         self._labels_t = torch.as_tensor(self.label_grid)
@@ -193,7 +196,8 @@ class Sequence:
 
 def build_sequence(grid: FieldGrid, chain_field: ChainField | None, wp_chain: np.ndarray, wp_layer: np.ndarray,
                    wp_g: np.ndarray, band_g: np.ndarray, cuts, cull_radius_mm: float, slack_g: float,
-                   mode: str = "partition", super_radius_mm: float = 0.0) -> Sequence:
+                   mode: str = "partition", super_radius_mm: float = 0.0,
+                   material_offset_mm: float = 0.0) -> Sequence:
     """Regions from chains and g-bands. ``band_g``: g thresholds of the cuts; ``cuts``: the layer ranks."""
     wp_g = np.asarray(wp_g, dtype=np.float64)
     S = float(wp_g.max() - wp_g.min()) + 4.0 * slack_g + 1e-3
@@ -240,6 +244,7 @@ def build_sequence(grid: FieldGrid, chain_field: ChainField | None, wp_chain: np
         minT_super = ndimage.minimum_filter(Tmat, size=2 * rs + 1, mode="constant", cval=np.inf)
     seq = Sequence(n_regions=C, S=S, region_gmax=region_gmax, wp_label=wp_label, label_grid=labels, grid=grid,
                     accuracy=acc, minT=minT, cull_radius_mm=cull_radius_mm, mode=mode, minT_super=minT_super,
-                    super_radius_mm=float(super_radius_mm))
+                    super_radius_mm=float(super_radius_mm),
+                    material_offset_mm=float(min(material_offset_mm, 1.1 * grid.h)))
     seq._Tmat_t = torch.as_tensor(Tmat, dtype=torch.float64)
     return seq

@@ -1,7 +1,8 @@
 """Time-varying SDF phi_T(p, x) (paper §5.1, Algorithm 1) and the exact collision check.
 
-A point x is *printed* when the print has reached waypoint p iff it is material (phi(x) < 0, labelled by
-the partition field) and T(x) < T(p). The platform (z < 0 mm) is an obstacle at every time. phi_T is
+A point x is *printed* when the print has reached waypoint p iff it is material (phi(x) < delta, labelled by
+the partition field; delta = ``Sequence.material_offset_mm``, half the bead width in the motion stage, as the
+shell beads are centred on the surface) and T(x) < T(p); phi below is measured from that offset surface. The platform (z < 0 mm) is an obstacle at every time. phi_T is
 negative exactly on printed material or below the platform, so its sign is the predicate itself; its
 magnitude follows Algorithm 1: min(-phi, d_k) over top surfaces of printed regions in
 B(p, x) = {l(x) <= k <= l(p)} that are exposed above x (checked with the projected point
@@ -30,8 +31,11 @@ from .sequence import Sequence
 
 def printed_mask(x: torch.Tensor, lp: torch.Tensor, gp: torch.Tensor, grid: FieldGrid, seq: Sequence):
     """Printed material at x when the print is at a waypoint with label lp and guidance gp:
-    phi(x) < 0 and T(x) < T(p), compared lexicographically on (l, g)."""
+    phi(x) < seq.material_offset_mm and T(x) < T(p), compared lexicographically on (l, g). The offset (half
+    the bead width; 0 = the part itself) covers the outer half of the shell beads, which are centred on the
+    surface. Returns phi measured from that offset surface."""
     phi, g, gg = grid.sample(x)
+    phi = phi - seq.material_offset_mm
     lx = seq.label_at(x)
     printed = (phi < 0) & (lx >= 0) & ((lx < lp) | ((lx == lp) & (g < gp)))
     return printed, phi, g, gg, lx

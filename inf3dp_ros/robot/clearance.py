@@ -2,9 +2,11 @@
 
 Model (part frame, mm):
 
-* **Material** deposited before waypoint ``k`` (motion order): one sphere per earlier waypoint ``j < k``,
-  centred half a bead height below the tip along the printing direction (``c_j = p_j - h_j/2 d_j``), radius
-  ``w_j/2`` (a bead of width ``w`` and height ``h <= w``, conservatively round).
+* **Material** deposited before waypoint ``k`` (motion order): one sphere per earlier waypoint ``j < k``, of the
+  bead's width (diameter ``w_j``, at least its height), lying on the layer below the tip: centred ``w_j/2``
+  below the tip along the layer normal ``n_j`` (``c_j = p_j - w_j/2 n_j``), so its top is the layer surface
+  the tip moves on, as the bead's is. (The nozzle's LPD may be tilted from the layer normal; the bead is
+  not.)
 * **Robot**: surface samples of every link's capsules (:data:`~inf3dp_ros.robot.description.RobotSpec.capsules`)
   and of the extruder + adapter, rigid in their DH frames, placed by FK and ``T_base_part``.
 * **Platform**: the plane z = 0 (every link except ``base_link``, which stands on it).
@@ -228,7 +230,8 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
 
     ``k_of[m]`` is the number of beads already printed when the robot is at ``q[m]`` (default: ``q`` are the
     waypoints themselves, ``k_of = arange(N)``; travel samples use the index of the next waypoint).
-    ``q`` rows that are NaN (unreachable) get NaN clearance. ``only_bodies`` (names from :data:`BODY_NAMES`)
+    ``direction``: each bead's layer normal (``waypoints.npz`` ``direction``; the bead lies below the tip along
+    it). ``q`` rows that are NaN (unreachable) get NaN clearance. ``only_bodies`` (names from :data:`BODY_NAMES`)
     restricts the check to those bodies (the others report ``report_mm``); default: all of them.
     """
     from scipy.ndimage import minimum_filter
@@ -246,8 +249,8 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
     w = np.asarray(width_mm, dtype=np.float64)
     h = np.asarray(height_mm, dtype=np.float64)
-    centers = pos - 0.5 * h[:, None] * d
-    rad = 0.5 * w
+    rad = 0.5 * np.maximum(w, h)
+    centers = pos - rad[:, None] * d
     if extruder_pts_mm is None:
         from .head import HeadConfig, head_parts
 

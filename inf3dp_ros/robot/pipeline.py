@@ -91,6 +91,10 @@ class TrajectoryConfig:
     straight segments into the corner, so the tip speed equals the path speed outside the corner's zone."""
     max_gap_mm: float = 3.0
     """Consecutive waypoints farther apart than this are joined by a travel move even without a flag."""
+    max_run_rotation_deg: float = 30.0
+    """Consecutive waypoints whose tool frames differ by more than this end the extrusion run: the head
+    reorients on a travel move (retract, lift, turn, lower, prime) instead of spinning the wrist over one
+    bead (0 = off)."""
     retract_mm3: float = 4.0
     """Filament volume retracted at the end of every extrusion run and primed before the next (mm^3)."""
     placement: Placement = field(default_factory=Placement)
@@ -121,9 +125,11 @@ class PrintPath:
     width: np.ndarray
     height: np.ndarray
     breaks: np.ndarray  # (N,) travel before this row
+    layer_normal: np.ndarray | None = None  # (N, 3) waypoints.npz direction (grad g): the bead lies below it
+    reorientation_breaks: int = 0  # breaks added because the tool frame turns too much between two waypoints
 
 
-def load_print_path(plan: Plan, max_gap_mm: float = 3.0) -> PrintPath:
+def load_print_path(plan: Plan, max_gap_mm: float = 3.0, max_rotation_deg: float = 0.0) -> PrintPath:
     """``waypoints.npz`` + ``motion.npz`` -> :class:`PrintPath` (PlanError when missing or inconsistent)."""
     wf, mf = plan.path("waypoints.npz"), plan.path("motion.npz")
     if not wf.is_file():
@@ -166,9 +172,17 @@ def load_print_path(plan: Plan, max_gap_mm: float = 3.0) -> PrintPath:
     tb = np.asarray(W["travel_before"], dtype=bool)[order].copy()
     jump = np.zeros(len(order), dtype=bool)
     jump[1:] = (np.diff(order) != 1) | (np.linalg.norm(np.diff(p, axis=0), axis=1) > max_gap_mm)
-    breaks = tb | jump
+    turn = np.zeros(len(order), dtype=bool)
+    if max_rotation_deg > 0 and len(order) > 1:
+        qu = quat / qn[:, None]
+        ang = np.degrees(2 * np.arccos(np.clip(np.abs((qu[1:] * qu[:-1]).sum(1)), 0, 1)))
+        turn[1:] = ang > max_rotation_deg
+    breaks = tb | jump | turn
     breaks[0] = False
-    return PrintPath(order, p, quat / qn[:, None], direction, width, height, breaks)
+    ln = np.asarray(W["direction"], dtype=np.float64)[order] if "direction" in W else direction
+    ln = ln / np.maximum(np.linalg.norm(ln, axis=1, keepdims=True), 1e-12)
+    return PrintPath(order, p, quat / qn[:, None], direction, width, height, breaks, ln,
+                     int((turn & ~(tb | jump))[1:].sum()))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -199,7 +213,7 @@ def _score_placement(spec, path: PrintPath, P: Placement, cfg: TrajectoryConfig,
         sel = rows if rows is not None else np.arange(len(T))
         # only the bodies a placement can move: the extruder, flange and wrist-2 housing are fixed in the
         # part frame by the plan's tool frames (the motion stage checks them), so they cannot rank placements
-        cr = check_clearance(spec, ikb.q[sel], P.matrix(), path.position, path.direction, path.width, path.height,
+        cr = check_clearance(spec, ikb.q[sel], P.matrix(), path.position, path.layer_normal, path.width, path.height,
                              cfg.clearance, k_of=sel, only_bodies=PLACEMENT_BODIES)
         ncoll = int(cr.collides.sum())
         mc = float(np.nanmin(cr.clearance_mm)) if np.isfinite(cr.clearance_mm).any() else -1e9
@@ -303,7 +317,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     spec = get_robot(cfg.robot)
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
-    path = load_print_path(plan, cfg.max_gap_mm)
+    path = load_print_path(plan, cfg.max_gap_mm, cfg.max_run_rotation_deg)
     n = len(path.position)
     progress.stage("ik", 1)
 
@@ -472,12 +486,12 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
 
     # ---- clearance (waypoints + travel knots) ---------------------------------------------------
     t0 = time.perf_counter()
-    cr = check_clearance(spec, ik.q, T_bp, path.position, path.direction, path.width, path.height, cfg.clearance,
+    cr = check_clearance(spec, ik.q, T_bp, path.position, path.layer_normal, path.width, path.height, cfg.clearance,
                          progress=progress)
     if travel_q and sum(len(x) for x in travel_q):
         tq = np.concatenate(travel_q)
         tk = np.concatenate(travel_k)
-        ctr = check_clearance(spec, tq, T_bp, path.position, path.direction, path.width, path.height,
+        ctr = check_clearance(spec, tq, T_bp, path.position, path.layer_normal, path.width, path.height,
                               cfg.clearance, k_of=tk)
     else:
         ctr = None
@@ -491,6 +505,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "robot": cfg.robot,
         "waypoints": n,
         "extrusion_runs": int(len(starts)),
+        "reorientation_breaks": path.reorientation_breaks,
         "rows": int(len(t)),
         "inserted_knots": n_inserted,
         "placement": asdict(P),
