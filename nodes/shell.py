@@ -166,7 +166,7 @@ def add_topics_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-t", "--show-types", action="store_true", help="also print each topic's type")
     p.add_argument("--wait", type=float, default=1.5,
                    help="seconds of discovery at least before listing (default 1.5); discovery then goes on "
-                        "while the list still changes (until it has been stable for 0.5 s, 5 s more at most)")
+                        "while the list still changes (until it has been stable for 1 s, 5 s more at most)")
 
 
 def run_topics(args) -> int:
@@ -181,7 +181,7 @@ def run_topics(args) -> int:
             if cur != seen:
                 seen, changed = cur, now
             # a loaded machine discovers participants late: list once the graph has settled
-            if now - t0 >= args.wait and (now - changed >= 0.5 or now - t0 >= args.wait + 5.0):
+            if now - t0 >= args.wait and (now - changed >= 1.0 or now - t0 >= args.wait + 5.0):
                 break
         for name, types in seen:
             print(f"{name} [{', '.join(types)}]" if args.show_types else name)

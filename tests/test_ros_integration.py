@@ -357,7 +357,7 @@ def test_shell_commands(suite):
     assert "state:" in r.stdout and "joint_states_published" in r.stdout
     r = _inf3dp(env, "echo", "/robot_description", "--once", "--timeout", "20")
     assert r.returncode == 0 and "<robot" in r.stdout, r.stderr
-    r = _inf3dp(env, "topics", "-t")
+    r = _inf3dp(env, "topics", "-t", "--wait", "3")  # a loaded machine discovers participants late
     assert r.returncode == 0
     assert "/joint_states [sensor_msgs/msg/JointState]" in r.stdout
     assert "/scaled_joint_trajectory_controller/joint_trajectory [trajectory_msgs/msg/JointTrajectory]" in r.stdout
