@@ -35,7 +35,7 @@ from .partition import Decomposition, PartitionGraph, band_thresholds, build_gra
 from .qfield import MotionTrainer
 from .quat import frames_from_directions, quat_axes
 from .sequence import ChainField, Sequence, build_sequence
-from .repair import _geodesic_deg, local_candidates, repair_orientations, smooth_frames
+from .repair import _geodesic_deg, local_candidates, repair_orientations, smooth_frames, support_free_lpd
 from .tvsdf import CheckResult, exact_check
 
 REQUIRED = ("position", "direction", "kind", "layer")
@@ -149,7 +149,7 @@ class MotionProblem:
         """(N,) the LPD of frames ``Q`` is support-free (always true at infill waypoints)."""
         z = quat_axes(torch.as_tensor(Q, dtype=torch.float64))[0].numpy()
         sin_a = float(np.sin(np.radians(self.cfg.sf_angle_deg)))
-        return ~self.shell | (np.abs((z * self.normal).sum(1)) <= sin_a + 1e-9)
+        return support_free_lpd(z, self.shell, self.normal, sin_a)
 
     def repair(self, Q: torch.Tensor, chk: CheckResult, base: np.ndarray) -> tuple[torch.Tensor, CheckResult]:
         """Repair the colliding waypoints (and the shell waypoints whose LPD is not support-free) frame by
@@ -405,9 +405,9 @@ class MotionProblem:
         steps = np.linalg.norm(np.diff(P_o, axis=0), axis=1)
         jumps = int((steps > jump_mm).sum())
         sin_a = np.sin(np.radians(cfg.sf_angle_deg))
-        sf_final = float((np.abs((z[shell] * normal[shell]).sum(1)) <= sin_a + 1e-9).mean()) if shell.any() else 1.0
+        sf_final = float(support_free_lpd(z[shell], shell[shell], normal[shell], sin_a).mean()) if shell.any() else 1.0
         d0 = wp["direction"]
-        sf_init = float((np.abs((d0[shell] * normal[shell]).sum(1)) <= sin_a + 1e-9).mean()) if shell.any() else 1.0
+        sf_init = float(support_free_lpd(d0[shell], shell[shell], normal[shell], sin_a).mean()) if shell.any() else 1.0
         dev_deg = np.degrees(np.arccos(np.clip((z * d0).sum(1), -1, 1)))
         metrics = {
             "waypoints": N,

@@ -29,6 +29,12 @@ def _rot_axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
+def support_free_lpd(z: np.ndarray, shell: np.ndarray, normal: np.ndarray, sin_a: float) -> np.ndarray:
+    """The LPD ``z`` (..., 3) is support-free: |z . n| <= sin(alpha) at shell waypoints, always at infill
+    (``shell``, ``normal`` broadcast against ``z``'s leading axes)."""
+    return ~shell | (np.abs((z * normal).sum(-1)) <= sin_a + 1e-9)
+
+
 def local_candidates(tilts_deg, azimuths: int, spins_deg) -> tuple[np.ndarray, np.ndarray]:
     """Rotations in the tool frame, ``R_local = R_tilt(azimuth, tilt) @ R_z(spin)``, and the rotation angle of
     each (rad), sorted by that angle. The identity is not included."""
@@ -117,7 +123,7 @@ def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.n
         col = np.asarray(check_rows(rr, qc)).reshape(L, s)
         done += L * s
         z = Rc[:, :, 2].reshape(L, s, 3)
-        sf = (~shell[rows[live]])[:, None] | (np.abs((z * normal[rows[live]][:, None]).sum(-1)) <= sin_a + 1e-9)
+        sf = support_free_lpd(z, shell[rows[live]][:, None], normal[rows[live]][:, None], sin_a)
         a = cang[live[:, None], ks]
         for j in range(s):
             ok = ~col[:, j] & (sf[:, j] | ~need[live])
@@ -178,8 +184,7 @@ def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndar
     nbc = np.where(has, nb, 0)
 
     def sf_of(rows, q):
-        z = quat_to_matrix(torch.as_tensor(q)).numpy()[:, :, 2]
-        return ~shell[rows] | (np.abs((z * normal[rows]).sum(1)) <= sin_a + 1e-9)
+        return support_free_lpd(quat_to_matrix(torch.as_tensor(q)).numpy()[:, :, 2], shell[rows], normal[rows], sin_a)
 
     active = np.zeros(N, dtype=bool)
     active[seeds] = True
@@ -201,6 +206,7 @@ def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndar
         mean = mean / np.maximum(cnt, 1) * (1 - anchor) + anchor * qb
         mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
         moved = np.zeros(len(rows), dtype=bool)
+        tried = np.zeros(len(rows), dtype=bool)
         todo = np.ones(len(rows), dtype=bool)
         for frac in (step, 0.5 * step):
             t = q + frac * (mean - q)
@@ -208,6 +214,7 @@ def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndar
             big = todo & (_geodesic_deg(t, q) > tol_deg)
             if not big.any():
                 break
+            tried |= big
             br = rows[big]
             ok = ~np.asarray(check_rows(br, t[big])) & (sf_of(br, t[big]) | ~sf_of(br, q[big]))
             checked += len(br)
@@ -217,7 +224,7 @@ def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndar
             todo[idx[ok]] = False
             todo &= big
         acc += int(moved.sum())
-        rej += int((~moved).sum())
+        rej += int((tried & ~moved).sum())  # refused at both steps (rows already smooth are not counted)
         mv = rows[moved]
         active = np.zeros(N, dtype=bool)
         active[mv] = True
