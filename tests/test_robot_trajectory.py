@@ -296,3 +296,49 @@ def test_a_sharp_turn_of_the_tool_frame_ends_the_run(tmp_path):
     tr = np.load(plan.path("trajectory.npz"))
     k = int(np.flatnonzero(tr["waypoint"] == n // 2)[0])
     assert (tr["waypoint"][:k] == -1).any() and (tr["flow"][tr["waypoint"] == -1] == 0).all()
+
+
+def test_gentle_turns_are_followed_as_a_curve_at_the_commanded_speed():
+    """A 6 mm radius ring sampled every 2 mm turns ~19 degrees at each waypoint: a smooth curve, not a row of
+    corners. The knots lie on a spline through the waypoints, so the timing needs no slow-down zone and the
+    nozzle (forward kinematics of the timed joint spline) moves at the commanded speed within 2 %. With the
+    corner threshold below that turn, every waypoint is a corner and the run is slowed down."""
+    from scipy.interpolate import CubicSpline
+
+    from inf3dp_ros.robot.ik import flange_targets, solve_path
+    from inf3dp_ros.robot.pipeline import _densify
+
+    spec = get_robot("ur5e")
+    r, h = 6.0, 2.0
+    n = int(2 * np.pi * r / h) * 2  # two turns
+    a = np.arange(n) * 2 * np.arcsin(h / (2 * r))
+    pos = np.column_stack([r * np.cos(a), r * np.sin(a), np.full(n, 5.0)])
+    quat = np.tile([1.0, 0, 0, 0], (n, 1))
+    T_bp = Placement().matrix()
+    ik = solve_path(spec, flange_targets(pos, quat, T_bp))
+    assert ik.ok.all()
+    lim = JointLimits(np.full(6, np.pi), np.full(6, 8.0), np.full(6, 200.0))
+    v = 20.0
+    res = {}
+    for corner_deg in (45.0, 10.0):
+        P, qk, wh, wi = _densify(spec, ik.branch, pos, quat, ik.q, np.ones(n), np.arange(n), T_bp, np.radians(1.0),
+                                 corner_angle=np.radians(corner_deg), corner_step_mm=0.25, curve_step_mm=0.5)
+        s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))]
+        st = time_segment(s, qk, v, 500.0, 1e4, lim, "zones")
+        res[corner_deg] = (st, s, qk, P)
+    st, s, qk, P = res[45.0]
+    assert not st.zones and st.v_run == pytest.approx(v)
+    # inserted knots lie on the ring (a spline through points of a circle), not on the chords
+    rad = np.linalg.norm(P[:, :2], axis=1)
+    sagitta = r - np.sqrt(r * r - h * h / 4)  # the chords' deviation (0.08 mm)
+    assert np.abs(rad - r).max() < 0.5 * sagitta  # natural end conditions: the first/last segments
+    mid = (s > 10) & (s < s[-1] - 10)
+    assert np.abs(rad - r)[mid].max() < 0.1 * sagitta
+    sp = CubicSpline(s, qk, axis=0, bc_type="natural")
+    T_pb = np.linalg.inv(T_bp)
+    at = st.dense_sd >= 0.999 * v
+    tip = (T_pb @ fk(spec, sp(st.dense_s)) @ mount_m())[:, :3, 3] * 1e3
+    speed = np.linalg.norm(np.diff(tip, axis=0), axis=1) / np.diff(st.dense_t)
+    both = at[1:] & at[:-1]
+    assert both.mean() > 0.7 and np.abs(speed[both] / v - 1).max() < 0.02
+    assert len(res[10.0][0].zones) > 0 or res[10.0][0].v_run < v  # the same ring as a row of corners

@@ -323,7 +323,8 @@ class _SubPoses:
         for j in WRAP_JOINTS:
             dq[:, j] = np.mod(dq[:, j] + np.pi, 2 * np.pi) - np.pi
         stepmax = np.zeros(len(self.rows))
-        np.maximum.at(stepmax, seg, np.abs(dq).max(1))
+        # a branch without a solution at an intermediate pose has NaN joints there: not continuous
+        np.maximum.at(stepmax, seg, np.where(np.isfinite(dq), np.abs(dq), np.inf).max(1))
         # arrival: the unwrapped end of each segment equals the waypoint's own joints
         end = prev[seg[first]] + np.add.reduceat(dq, np.flatnonzero(first), axis=0)
         segs = seg[first]

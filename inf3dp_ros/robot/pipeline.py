@@ -84,11 +84,19 @@ class TrajectoryConfig:
     extruding rows with ``waypoint = -2``, so the joint interpolation keeps the tip on the straight segment."""
     max_knot_step_mm: float = 0.0
     """Where the tool turns between two waypoints (> 0.2 degrees), also keep knots this close (mm; 0 = off)."""
-    corner_angle_deg: float = 15.0
-    """Path corners sharper than this (angle between consecutive segment directions) get extra knots."""
+    corner_angle_deg: float = 45.0
+    """A path turn sharper than this at a waypoint (angle between consecutive segment directions) is a corner
+    (an infill zig-zag, a seam); gentler turns are samples of a smooth curve, which the nozzle follows as a
+    cubic spline through the waypoints at the commanded speed."""
     corner_knot_step_mm: float = 0.25
-    """Knot spacing (mm) on the segments next to such a corner (0 = off): the joint spline then follows the
-    straight segments into the corner, so the tip speed equals the path speed outside the corner's zone."""
+    """Knot spacing (mm) on the segments next to a corner (0 = off): the joint spline then follows the
+    straight segments into the corner (the timing slows down around it), so the tip speed equals the path
+    speed outside the corner's zone."""
+    curve_knot_step_mm: float = 0.5
+    """Knot spacing (mm) next to a waypoint where the path turns more than ``curve_angle_deg`` (0 = off), so
+    that the timing's path parameter is the curve's arc length."""
+    curve_angle_deg: float = 10.0
+    """Turn at a waypoint above which ``curve_knot_step_mm`` applies."""
     max_gap_mm: float = 3.0
     """Consecutive waypoints farther apart than this are joined by a travel move even without a flag."""
     max_run_rotation_deg: float = 30.0
@@ -372,7 +380,9 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
                                        path.width[idx] * path.height[idx], path.wp_index[idx], T_bp,
                                        np.radians(cfg.max_knot_rotation_deg), cfg.max_knot_step_mm,
                                        corner_angle=np.radians(cfg.corner_angle_deg),
-                                       corner_step_mm=cfg.corner_knot_step_mm)
+                                       corner_step_mm=cfg.corner_knot_step_mm,
+                                       curve_step_mm=cfg.curve_knot_step_mm,
+                                       curve_angle=np.radians(cfg.curve_angle_deg))
         n_inserted += int((wpi == -2).sum())
         seg_len = np.r_[0.0, np.linalg.norm(np.diff(pos, axis=0), axis=1)]
         s = np.cumsum(seg_len)
@@ -593,49 +603,69 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
 
 
 def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0.0, min_angle=np.radians(0.2),
-             corner_angle=0.0, corner_step_mm=0.0):
-    """Insert knots where the tool turns more than ``max_angle`` between consecutive waypoints; where it turns
-    at all (more than ``min_angle``), also keep the knots at most ``max_step_mm`` apart; on the two segments
-    next to a path corner sharper than ``corner_angle`` (rad), keep them at most ``corner_step_mm`` apart (the
-    joint spline then follows the straight segments up to the corner instead of cutting it)."""
+             corner_angle=0.0, corner_step_mm=0.0, curve_step_mm=0.0, curve_angle=np.radians(10.0)):
+    """Insert joint-spline knots between the waypoints of one extrusion run.
+
+    The waypoints sample smooth curves (iso-curves resampled at a fixed spacing), so between two of them the
+    nozzle follows a cubic spline of the positions through the waypoints (chord-length parameter), not the
+    straight chord; only at a path corner sharper than ``corner_angle`` (rad) is the path split, and on the
+    two segments next to such a corner the knots are at most ``corner_step_mm`` apart (the joint spline
+    follows the straight segments into the corner, where the timing slows down). Knots are also inserted
+    where the tool turns more than ``max_angle`` between consecutive waypoints; where it turns at all (more
+    than ``min_angle``) they are kept at most ``max_step_mm`` apart; next to a vertex where the path turns
+    more than ``curve_angle`` they are kept at most ``curve_step_mm`` apart, so that the knots' arc length
+    (the timing's path parameter) is the curve's and the nozzle speed stays the commanded one."""
     n = len(pos)
-    if n < 2 or (max_angle <= 0 and corner_step_mm <= 0):
+    if n < 2 or (max_angle <= 0 and corner_step_mm <= 0 and curve_step_mm <= 0):
         return pos, q, wh, wpi
     dots = np.abs(np.sum(quat[1:] * quat[:-1], axis=1)).clip(0.0, 1.0)
     ang = 2 * np.arccos(dots)
     nsub = np.maximum(1, np.ceil(ang / max_angle).astype(int)) if max_angle > 0 else np.ones(n - 1, int)
-    if corner_step_mm > 0 and n >= 3:
-        dv = np.diff(pos, axis=0)
-        Ls = np.linalg.norm(dv, axis=1)
+    dv = np.diff(pos, axis=0)
+    Ls = np.linalg.norm(dv, axis=1)
+    sharp = np.zeros(n, dtype=bool)  # vertices where the path is split (true corners)
+    if n >= 3:
         u = dv / np.maximum(Ls, 1e-12)[:, None]
-        turn = np.arccos(np.clip(np.sum(u[1:] * u[:-1], axis=1), -1.0, 1.0))  # at waypoints 1..n-2
-        corner = np.zeros(n - 1, bool)
-        c = turn > corner_angle
-        corner[:-1] |= c
-        corner[1:] |= c
-        nsub = np.where(corner, np.maximum(nsub, np.ceil(Ls / corner_step_mm).astype(int)), nsub)
+        turn = np.r_[0.0, np.arccos(np.clip(np.sum(u[1:] * u[:-1], axis=1), -1.0, 1.0)), 0.0]  # per vertex
+        if corner_angle > 0:
+            sharp = turn > corner_angle
+        if corner_step_mm > 0 and sharp.any():
+            corner = sharp[:-1] | sharp[1:]
+            nsub = np.where(corner, np.maximum(nsub, np.ceil(Ls / corner_step_mm).astype(int)), nsub)
+        if curve_step_mm > 0:
+            curved = (turn[:-1] > curve_angle) | (turn[1:] > curve_angle)
+            nsub = np.where(curved, np.maximum(nsub, np.ceil(Ls / curve_step_mm).astype(int)), nsub)
     if max_step_mm > 0:
-        L = np.linalg.norm(np.diff(pos, axis=0), axis=1)
         turning = ang > min_angle
-        nsub = np.where(turning, np.maximum(nsub, np.ceil(L / max_step_mm).astype(int)), nsub)
+        nsub = np.where(turning, np.maximum(nsub, np.ceil(Ls / max_step_mm).astype(int)), nsub)
     if nsub.max() <= 1:
         return pos, q, wh, wpi
+    s_w = np.r_[0.0, np.cumsum(np.maximum(Ls, 1e-9))]
+    # position between waypoints: a C2 cubic spline per smooth piece (pieces end at the sharp corners)
+    cuts = np.r_[0, np.flatnonzero(sharp), n - 1]
+    piece_of_seg = np.searchsorted(cuts, np.arange(n - 1), side="right") - 1
+    psp = {}
+    for k in range(len(cuts) - 1):
+        a, b = cuts[k], cuts[k + 1]
+        if b - a >= 2 and corner_angle > 0:
+            psp[k] = CubicSpline(s_w[a:b + 1], pos[a:b + 1], axis=0, bc_type="natural")
     # orientation between waypoints: a C2 cubic spline of the (sign-aligned) quaternions in arc length,
     # renormalised (slerp would make the angular velocity jump at every waypoint, i.e. joint jerk spikes)
     qa_ = quat.copy()
     for i in range(1, n):
         if np.dot(qa_[i], qa_[i - 1]) < 0:
             qa_[i] = -qa_[i]
-    s_w = np.r_[0.0, np.cumsum(np.maximum(np.linalg.norm(np.diff(pos, axis=0), axis=1), 1e-9))]
     qsp = CubicSpline(s_w, qa_, axis=0, bc_type="natural") if n >= 3 else None
     P, Qt, WH, WI = [pos[:1]], [quat[:1]], [wh[:1]], [wpi[:1]]
     for i in range(n - 1):
         m = nsub[i]
         if m > 1:
             u = np.arange(1, m) / m
-            P.append(pos[i][None] + u[:, None] * (pos[i + 1] - pos[i])[None])
+            si = s_w[i] + u * (s_w[i + 1] - s_w[i])
+            sp_i = psp.get(piece_of_seg[i])
+            P.append(sp_i(si) if sp_i is not None else pos[i][None] + u[:, None] * (pos[i + 1] - pos[i])[None])
             if qsp is not None:
-                qi = qsp(s_w[i] + u * (s_w[i + 1] - s_w[i]))
+                qi = qsp(si)
                 Qt.append(qi / np.linalg.norm(qi, axis=1, keepdims=True))
             else:
                 Qt.append(_slerp(quat[i], quat[i + 1], u))
