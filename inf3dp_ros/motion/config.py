@@ -132,6 +132,17 @@ class MotionConfig:
     """Fraction of the way to the neighbours' mean frame moved per iteration (half of it when rejected)."""
     smooth_anchor: float = 0.03
     """Weight of the field's own frame in that mean (frames relax back to the field where unconstrained)."""
+    path_smooth_mm: float = 10.0
+    """Cut-off wavelength (mm) of the final collision-constrained smoothing of the frames along the print
+    order (:mod:`.pathsmooth`; 0 = off): jitter shorter than this is removed, so a robot can follow the
+    path at constant nozzle speed within its joint acceleration limits."""
+    path_smooth_rounds: int = 6
+    """Rounds of that smoothing (each pins the refused frames and solves again)."""
+    path_smooth_gap_mm: float = 3.0
+    """A step longer than this along the print order (a travel move) ends a smoothed run."""
+    path_smooth_turn_deg: float = 30.0
+    """A frame turn above this between two consecutive waypoints ends a smoothed run (the robot stage's
+    ``max_run_rotation_deg`` splits its extrusion runs there too)."""
 
     # refinement
     max_refinements: int = 6

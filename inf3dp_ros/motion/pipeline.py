@@ -35,6 +35,7 @@ from .partition import Decomposition, PartitionGraph, band_thresholds, build_gra
 from .qfield import MotionTrainer
 from .quat import frames_from_directions, quat_axes
 from .sequence import ChainField, Sequence, build_sequence
+from .pathsmooth import smooth_along_path
 from .repair import _geodesic_deg, local_candidates, repair_orientations, smooth_frames, support_free_lpd
 from .tvsdf import CheckResult, exact_check
 
@@ -220,6 +221,27 @@ class MotionProblem:
                 break  # nothing found, and every waypoint left colliding had the dense search already
         return torch.as_tensor(Qn, dtype=torch.float32), chk
 
+    def smooth_path(self, Q: torch.Tensor, chk: CheckResult, best: dict, order: np.ndarray):
+        """Final collision-constrained smoothing of the frames along the print ``order`` (:mod:`.pathsmooth`)
+        under the final sequence's exact check; returns the frames, their exact check and statistics."""
+        cfg = self.cfg
+        # the exact check of the final state's sequence (the loop may have moved on to another one)
+        self.seq = best["seq"]
+        self.trainer.set_sequence(best["seq"], best["Tp"], best["lab"], self.gp)
+        self.progress.stage("motion: smoothing along the path", cfg.path_smooth_rounds)
+        self.tic()
+        r = smooth_along_path(Q.numpy().astype(np.float64), self.P, order, self.check_rows, self.shell, self.normal,
+                              float(np.sin(np.radians(cfg.sf_angle_deg))), cfg.path_smooth_mm,
+                              cfg.path_smooth_gap_mm, cfg.path_smooth_turn_deg, rounds=cfg.path_smooth_rounds,
+                              stop=self.out_of_time, progress=self.progress)
+        self.toc("path_smooth")
+        Qs = torch.as_tensor(r.quaternion, dtype=torch.float32)
+        chk = self.check(Qs)
+        stats = {"path_smooth_moved": r.moved, "path_smooth_pinned": r.pinned, "path_smooth_rounds": r.rounds,
+                 "path_roughness_p99_deg_before": r.roughness_before_deg,
+                 "path_roughness_p99_deg": r.roughness_after_deg}
+        return Qs, chk, stats
+
     def out_of_time(self) -> bool:
         lim = self.cfg.time_limit_s
         self.time_limited = bool(lim is not None and time.perf_counter() - self.t0 > lim)
@@ -393,6 +415,9 @@ class MotionProblem:
         Q, chk, dec, mode = best["Q"], best["chk"], best["dec"], best["mode"]
         node_region = dec.node_region[self.graph.node]
         order = np.lexsort((np.arange(N), self.graph.layer_rank, node_region))
+        ps_stats = {}
+        if cfg.path_smooth_mm > 0 and N > 2:
+            Q, chk, ps_stats = self.smooth_path(Q, chk, best, order)
         q = Q.numpy().astype(np.float64)
         q = q / np.linalg.norm(q, axis=1, keepdims=True)
         q[q[:, 0] < 0] *= -1
@@ -452,6 +477,7 @@ class MotionProblem:
             "lpd_deviation_from_grad_g_deg_max": float(dev_deg.max()),
             "grid_mm": cfg.grid_mm,
             "bead_offset_mm": float(best["seq"].material_offset_mm),
+            **ps_stats,
             "grid_shape": list(self.grid.shape),
         }
         self.timings["total"] = time.perf_counter() - self.t0
