@@ -65,6 +65,9 @@ def test_orientation_repair_fixes_what_training_leaves():
     assert m["repair_rounds"] >= 1 and m["repaired_waypoints"] > 0 and m["repair_candidates_checked"] > 0
     assert m["colliding_after"] == 0 and m["collision_free"] and not res.collides.any()
     assert m["iterations"] == 0 and m["regions"] == 2
+    # the final smoothing along the print order ran under the same check and left it collision-free
+    assert m["path_smooth_rounds"] >= 1 and m["path_smooth_moved"] > 0
+    assert m["path_roughness_p99_deg"] <= m["path_roughness_p99_deg_before"]
 
 
 def test_local_candidates_are_rotations_sorted_by_angle():

@@ -132,7 +132,7 @@ class MotionConfig:
     """Fraction of the way to the neighbours' mean frame moved per iteration (half of it when rejected)."""
     smooth_anchor: float = 0.03
     """Weight of the field's own frame in that mean (frames relax back to the field where unconstrained)."""
-    path_smooth_mm: float = 10.0
+    path_smooth_mm: float = 20.0
     """Cut-off wavelength (mm) of the final collision-constrained smoothing of the frames along the print
     order (:mod:`.pathsmooth`; 0 = off): jitter shorter than this is removed, so a robot can follow the
     path at constant nozzle speed within its joint acceleration limits."""
