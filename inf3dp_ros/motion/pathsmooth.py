@@ -11,8 +11,9 @@ down. Here each extrusion run's frame sequence is low-passed as a smoothing spli
 
 (component-wise on sign-aligned quaternions, then normalised; ``lambda = (L / (2 pi h))^4`` puts the cut-off
 wavelength at ``L`` mm for a waypoint spacing ``h``), and every smoothed frame is checked exactly. A frame
-that collides, or loses support-freeness at a shell waypoint, is pinned to its previous frame (weight
-``pin_weight``) and the spline is solved again so that its neighbours bend smoothly around it. After the
+that collides, or loses support-freeness at a shell waypoint, is pinned (weight ``pin_weight``) half way
+to its smoothed frame if that is feasible, else to its previous frame, and the spline is solved again so
+that its neighbours bend smoothly around it. After the
 last round a frame still refused keeps its previous frame, so the result is collision-free wherever the
 input was (a waypoint's collision depends only on its own frame).
 """
@@ -34,7 +35,7 @@ from .repair import _geodesic_deg, support_free_lpd
 class PathSmoothResult:
     quaternion: np.ndarray  # (N, 4) in waypoint order
     rounds: int
-    pinned: int  # frames pinned to their previous frame (refused smoothed frames)
+    pinned: int  # frames pinned after a refusal (half way to the smoothed frame, or the previous frame)
     moved: int  # frames changed by more than the tolerance
     candidates_checked: int
     roughness_before_deg: float  # p99 of the second difference of the frames along the runs (degrees)
@@ -146,8 +147,16 @@ def smooth_along_path(Q: np.ndarray, P: np.ndarray, order: np.ndarray, check_row
             break
         bad = np.asarray(check_rows(order[ch], X[ch]), dtype=bool) | (~sf(ch, X[ch]) & sf(ch, cur[ch]))
         checked += len(ch)
+        rb = ch[bad]
+        if len(rb):
+            # a refused frame is pinned half way to its smoothed frame where that is feasible, else where it was
+            mid = cur[rb] + X[rb]
+            mid /= np.maximum(np.linalg.norm(mid, axis=1, keepdims=True), 1e-12)
+            ok = ~np.asarray(check_rows(order[rb], mid), dtype=bool) & ~(~sf(rb, mid) & sf(rb, cur[rb]))
+            checked += len(rb)
+            cur[rb[ok]] = mid[ok]
         accepted = X.copy()
-        accepted[ch[bad]] = cur[ch[bad]]  # refused: the previous (feasible) frame
+        accepted[rb] = cur[rb]  # refused: a feasible frame (half way, or the previous one)
         if progress is not None:
             progress.update(1, checked=len(ch), refused=int(bad.sum()))
         if not bad.any():
