@@ -342,3 +342,13 @@ def test_gentle_turns_are_followed_as_a_curve_at_the_commanded_speed():
     both = at[1:] & at[:-1]
     assert both.mean() > 0.7 and np.abs(speed[both] / v - 1).max() < 0.02
     assert len(res[10.0][0].zones) > 0 or res[10.0][0].v_run < v  # the same ring as a row of corners
+
+
+def test_a_placement_is_accepted_only_after_the_whole_arm_check_at_every_waypoint(tmp_path):
+    """Two sample waypoints see no arm collision on the tilted helix; the whole-arm check of every waypoint
+    does, so the default placement is not reported as fine."""
+    wp = helix_path(radius_mm=30.0, turns=1.0, tilt_deg=75.0, spacing_mm=2.0)
+    plan = write_plan(tmp_path / "p", wp, xaxis="fixed")
+    m = run_trajectory(plan, TrajectoryConfig(search_placement=False, pictures=False, search_samples=2))
+    assert m["placement_full_arm_checks"] == 1
+    assert m["colliding_waypoints_arm"] > 0 and not m["placement_default_ok"] and not m["ok"]

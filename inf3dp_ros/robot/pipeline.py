@@ -115,6 +115,9 @@ class TrajectoryConfig:
     """Placements tried at most by the search (besides the default)."""
     search_samples: int = 600
     """Waypoints (evenly spread) used to score a placement during the search."""
+    max_full_arm_checks: int = 4
+    """Whole-arm checks at every waypoint a placement that is clean on the samples gets before it is accepted
+    (the default placement's included)."""
     pictures: bool = True
     """Write PNG pictures."""
 
@@ -238,25 +241,64 @@ def _score_placement(spec, path: PrintPath, P: Placement, cfg: TrajectoryConfig,
     return best[1]
 
 
+def _arm_collisions(spec, path: PrintPath, res: dict, cfg: TrajectoryConfig) -> np.ndarray:
+    """Rows (print order) where a link a placement can move collides, checked at every waypoint."""
+    cr = check_clearance(spec, res["ik"].q, res["placement"].matrix(), path.position, path.layer_normal, path.width,
+                         path.height, cfg.clearance, only_bodies=PLACEMENT_BODIES)
+    return np.flatnonzero(cr.collides)
+
+
 def choose_placement(spec, path: PrintPath, cfg: TrajectoryConfig, progress: Progress) -> dict:
-    rows = _subsample(len(path.position), cfg.search_samples)
-    first = _score_placement(spec, path, cfg.placement, cfg, rows)
+    """The default placement if every waypoint is reachable and no arm link collides, else the best of the
+    search. Placements are ranked on ``search_samples`` evenly spread waypoints plus every waypoint where an
+    earlier candidate's arm was found colliding; a placement that is clean on those gets the whole-arm check
+    at every waypoint (at most ``max_full_arm_checks`` times) before it is accepted, so a collision at a few
+    waypoints between the samples is not missed."""
+    sample = _subsample(len(path.position), cfg.search_samples)
+    hard = np.zeros(0, dtype=np.int64)  # waypoints where some candidate's arm collided
+    full_checks = 0
+
+    def key(r):
+        return (r["bad"] + r["collisions"], -r["min_clearance"])
+
+    def verified(r) -> bool:
+        """Clean on the samples -> the full check; updates ``hard`` and ``r`` when it finds collisions."""
+        nonlocal hard, full_checks
+        if r["bad"] or r["collisions"]:
+            return False
+        if full_checks >= cfg.max_full_arm_checks:
+            return True  # the final clearance check still reports whatever remains
+        full_checks += 1
+        rows = _arm_collisions(spec, path, r, cfg)
+        r["full_arm_checked"] = True
+        if len(rows) == 0:
+            return True
+        hard = np.union1d(hard, rows)
+        r["collisions"] = len(rows)
+        r["min_clearance"] = -1e9
+        return False
+
+    first = _score_placement(spec, path, cfg.placement, cfg, sample)
     tried = 1
     best = first
-    if cfg.search_placement and (first["bad"] > 0 or first["collisions"] > 0):
+    default_ok = verified(first)
+    if cfg.search_placement and not default_ok:
         cands = placement_candidates(cfg.placement, spec)[1:1 + cfg.max_placements]
         progress.stage("placement", len(cands))
         for P in cands:
-            r = _score_placement(spec, path, P, cfg, rows)
+            r = _score_placement(spec, path, P, cfg, np.union1d(sample, hard))
             tried += 1
-            if (r["bad"] + r["collisions"], -r["min_clearance"]) < (best["bad"] + best["collisions"],
-                                                                     -best["min_clearance"]):
+            if r["bad"] == 0 and r["collisions"] == 0:
+                if verified(r):
+                    best = r
+                    progress.update(1, bad=0, collisions=0)
+                    break
+            if key(r) < key(best):
                 best = r
             progress.update(1, bad=best["bad"], collisions=best["collisions"])
-            if best["bad"] == 0 and best["collisions"] == 0:
-                break
     best["tried"] = tried
-    best["default_ok"] = first["bad"] == 0 and first["collisions"] == 0
+    best["default_ok"] = default_ok
+    best["full_arm_checks"] = full_checks
     return best
 
 
@@ -521,6 +563,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "placement": asdict(P),
         "placement_default_ok": bool(sel["default_ok"]),
         "placements_tried": int(sel["tried"]),
+        "placement_full_arm_checks": int(sel.get("full_arm_checks", 0)),
         "branch": int(branch),
         "reachable_fraction": ik.reachable_fraction,
         "unreachable_waypoints": int((~ik.ok).sum()),
