@@ -80,3 +80,18 @@ def test_head_config_for_plan_reads_the_feedback(tmp_path):
     cfg = head_config_for_plan(plan, HeadConfig(spacing_mm=5.0))
     assert cfg.extra_links == ("wrist_1_link",) and cfg.spacing_mm == 5.0
     assert len(head_points(cfg)) > len(head_points(HeadConfig(spacing_mm=5.0)))
+
+
+def test_motion_head_with_a_finer_tip_zone():
+    from inf3dp_ros.motion.head import load_head_points
+
+    a, _ = load_head_points(3.0, True, ())
+    b, src = load_head_points(3.0, True, (), tip_spacing_mm=1.5, tip_zone_mm=25.0)
+    assert "1.5 mm" in src
+    # above the zone nothing changes; below it the samples are about four times as dense
+    assert np.array_equal(np.sort(a[a[:, 2] >= 25.0], axis=0), np.sort(b[b[:, 2] >= 25.0], axis=0))
+    assert (b[:, 2] < 25.0).sum() > 2 * (a[:, 2] < 25.0).sum()
+    # the coarse samples of the zone are replaced, not kept beside the fine ones
+    fine = head_parts(HeadConfig(spacing_mm=1.5, include_links=False))["nozzle"]
+    assert (b[:, 2] < 25.0).sum() == (fine[:, 2] < 25.0).sum() + (a[:, 2] < 25.0).sum() - sum(
+        (head_parts(HeadConfig(spacing_mm=3.0, include_links=False))["nozzle"][:, 2] < 25.0))

@@ -32,15 +32,27 @@ def nozzle_points(mesh_path: str | Path = DEFAULT_NOZZLE, spacing_mm: float = 3.
 
 
 def load_head_points(spacing_mm: float = 3.0, include_links: bool = True,
-                     extra_links: tuple[str, ...] = ()) -> tuple[np.ndarray, str]:
-    """Head points (N, 3) in the tool frame (mm) and a word on where they came from."""
+                     extra_links: tuple[str, ...] = (), tip_spacing_mm: float = 0.0,
+                     tip_zone_mm: float = 25.0) -> tuple[np.ndarray, str]:
+    """Head points (N, 3) in the tool frame (mm) and a word on where they came from. With ``tip_spacing_mm``
+    > 0 the nozzle below ``tip_zone_mm`` (tool z) is sampled at that finer spacing: it moves right next to
+    the printed beads, and a 2 mm bead can reach between samples 3 mm apart (the robot stage's clearance
+    check samples the same zone at 1.5 mm)."""
     try:
-        from ..robot.head import HeadConfig, head_points  # the robot stage's shared model
+        from ..robot.head import HeadConfig, head_parts, head_points  # the robot stage's shared model
     except ImportError:
         return nozzle_points(spacing_mm=spacing_mm), "nozzle mesh (motion-stage sampler)"
     pts = head_points(HeadConfig(spacing_mm=spacing_mm, include_links=include_links,
                                  extra_links=tuple(extra_links)))
     src = "inf3dp_ros.robot.head.head_points"
+    if tip_spacing_mm > 0:
+        coarse = head_parts(HeadConfig(spacing_mm=spacing_mm, include_links=False))["nozzle"]
+        fine = head_parts(HeadConfig(spacing_mm=tip_spacing_mm, include_links=False))["nozzle"]
+        # drop the coarse nozzle samples of the tip zone (rows of ``pts`` equal to them), add the fine ones
+        drop = {tuple(r) for r in np.round(coarse[coarse[:, 2] < tip_zone_mm], 9)}
+        keep = np.array([tuple(r) not in drop for r in np.round(pts, 9)], dtype=bool)
+        pts = np.concatenate([pts[keep], fine[fine[:, 2] < tip_zone_mm]])
+        src += f" (nozzle below {tip_zone_mm:g} mm every {tip_spacing_mm:g} mm)"
     return np.asarray(pts, dtype=np.float64), src + (f" + {', '.join(extra_links)}" if extra_links else "")
 
 
