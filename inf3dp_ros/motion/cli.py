@@ -11,6 +11,12 @@ def add_arguments(p) -> None:
     p.add_argument("--max-refinements", type=int, help="partition refinements before T = g (default 6)")
     p.add_argument("--grid-mm", type=float, help="voxel size of the field grid (default 1.0)")
     p.add_argument("--head-spacing-mm", type=float, help="spacing of head samples (default 3.0)")
+    p.add_argument("--tip-spacing-mm", type=float, metavar="MM",
+                   help="finer spacing of the nozzle's samples below 25 mm, as the robot stage's clearance check "
+                        "(1.5; default 0 = off: about twice the time)")
+    p.add_argument("--path-smooth-mm", type=float, metavar="MM",
+                   help="cut-off wavelength of the final frame smoothing along the print order (default 20; "
+                        "0 = off)")
     p.add_argument("--no-links", action="store_true", help="nozzle only, without the robot's last links")
     p.add_argument("--extra-links", nargs="*", metavar="LINK",
                    help="further robot links in the head model (wrist_1_link); default: those the plan's last "
@@ -36,7 +42,8 @@ def run(args) -> int:
     cfg = MotionConfig()
     over = {"epochs": args.epochs, "max_refinements": args.max_refinements, "grid_mm": args.grid_mm,
             "head_spacing_mm": args.head_spacing_mm, "seed": args.seed, "device": args.device,
-            "time_limit_s": args.time_limit}
+            "time_limit_s": args.time_limit, "head_tip_spacing_mm": args.tip_spacing_mm,
+            "path_smooth_mm": args.path_smooth_mm}
     cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None})
     if args.no_links:
         cfg = replace(cfg, head_include_links=False)
@@ -48,6 +55,8 @@ def run(args) -> int:
 
     if cfg.epochs < 1 or cfg.grid_mm <= 0 or cfg.head_spacing_mm <= 0 or cfg.max_refinements < 0:
         raise InputError("--epochs must be >= 1, --grid-mm and --head-spacing-mm > 0, --max-refinements >= 0")
+    if cfg.head_tip_spacing_mm < 0 or cfg.path_smooth_mm < 0:
+        raise InputError("--tip-spacing-mm and --path-smooth-mm must be >= 0")
     plan = Plan.load(args.plan_dir)
     progress = TqdmProgress(disable=args.quiet)
     install_sigint_cancel(progress)
