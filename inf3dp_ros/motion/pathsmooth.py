@@ -112,12 +112,10 @@ def smooth_along_path(Q: np.ndarray, P: np.ndarray, order: np.ndarray, check_row
     N = len(Q)
     order = np.asarray(order, dtype=np.int64)
     Po = P[order]
-    run0 = run_ids(Po, gap_mm)
     # a frame turn above turn_deg between two waypoints ends the run (the robot stage splits its extrusion
     # runs there too): the spline does not smear a deliberate reorientation over its neighbours
     turn = np.r_[False, _geodesic_deg(Q[order][1:], Q[order][:-1]) > turn_deg]
     run = run_ids(Po, gap_mm, turn)
-    del run0
     cur = align_signs(Q[order], run)  # current (feasible) frames, print order
     steps = np.linalg.norm(np.diff(Po, axis=0), axis=1)
     ok_steps = steps[(run[1:] == run[:-1]) & (steps > 1e-9)]
@@ -132,18 +130,19 @@ def smooth_along_path(Q: np.ndarray, P: np.ndarray, order: np.ndarray, check_row
         z = quat_to_matrix(torch.as_tensor(q)).numpy()[:, :, 2]
         return support_free_lpd(z, shell_o[rows], normal_o[rows], sin_a)
 
-    checked, rnd = 0, 0
+    checked, done = 0, 0
     accepted = cur.copy()
-    for rnd in range(1, rounds + 1):
+    for _ in range(rounds):
         if stop is not None and stop():
             break
+        done += 1
         w = np.where(pinned, pin_weight, 1.0)
         X = smoothing_spline(cur, w, D, lam)
         X /= np.maximum(np.linalg.norm(X, axis=1, keepdims=True), 1e-12)
         X[pinned] = cur[pinned]
         ch = np.flatnonzero(~pinned & (_geodesic_deg(X, cur) > tol_deg))
         if len(ch) == 0:
-            accepted = X
+            accepted = cur.copy()  # nothing moves by more than the tolerance: keep the checked frames
             break
         bad = np.asarray(check_rows(order[ch], X[ch]), dtype=bool) | (~sf(ch, X[ch]) & sf(ch, cur[ch]))
         checked += len(ch)
@@ -155,7 +154,9 @@ def smooth_along_path(Q: np.ndarray, P: np.ndarray, order: np.ndarray, check_row
             ok = ~np.asarray(check_rows(order[rb], mid), dtype=bool) & ~(~sf(rb, mid) & sf(rb, cur[rb]))
             checked += len(rb)
             cur[rb[ok]] = mid[ok]
-        accepted = X.copy()
+        # only checked frames change (a frame within the tolerance of its previous one keeps it, unchecked)
+        accepted = cur.copy()
+        accepted[ch] = X[ch]
         accepted[rb] = cur[rb]  # refused: a feasible frame (half way, or the previous one)
         if progress is not None:
             progress.update(1, checked=len(ch), refused=int(bad.sum()))
@@ -165,6 +166,6 @@ def smooth_along_path(Q: np.ndarray, P: np.ndarray, order: np.ndarray, check_row
     out = np.array(Q, dtype=np.float64, copy=True)
     out[order] = accepted
     moved = int((_geodesic_deg(out, Q) > tol_deg).sum())
-    return PathSmoothResult(quaternion=out, rounds=rnd, pinned=int(pinned.sum()), moved=moved,
+    return PathSmoothResult(quaternion=out, rounds=done, pinned=int(pinned.sum()), moved=moved,
                             candidates_checked=checked, roughness_before_deg=rough0,
                             roughness_after_deg=roughness_deg(accepted, run))

@@ -221,7 +221,7 @@ class MotionProblem:
                 break  # nothing found, and every waypoint left colliding had the dense search already
         return torch.as_tensor(Qn, dtype=torch.float32), chk
 
-    def smooth_path(self, Q: torch.Tensor, chk: CheckResult, best: dict, order: np.ndarray):
+    def smooth_path(self, Q: torch.Tensor, best: dict, order: np.ndarray):
         """Final collision-constrained smoothing of the frames along the print ``order`` (:mod:`.pathsmooth`)
         under the final sequence's exact check; returns the frames, their exact check and statistics."""
         cfg = self.cfg
@@ -417,8 +417,8 @@ class MotionProblem:
         node_region = dec.node_region[self.graph.node]
         order = np.lexsort((np.arange(N), self.graph.layer_rank, node_region))
         ps_stats = {}
-        if cfg.path_smooth_mm > 0 and N > 2:
-            Q, chk, ps_stats = self.smooth_path(Q, chk, best, order)
+        if cfg.path_smooth_mm > 0 and N > 2 and not self.out_of_time():
+            Q, chk, ps_stats = self.smooth_path(Q, best, order)
         q = Q.numpy().astype(np.float64)
         q = q / np.linalg.norm(q, axis=1, keepdims=True)
         q[q[:, 0] < 0] *= -1
