@@ -79,9 +79,10 @@ class TrajectoryConfig:
     """Knot spacing on travel moves (mm)."""
     max_knot_rotation_deg: float = 1.0
     """Largest tool rotation between two joint-spline knots of an extrusion run: where the orientation turns
-    faster, knots are inserted (position interpolated, orientation from a C2 spline of the quaternions, IK of
-    the same branch) and become
-    extruding rows with ``waypoint = -2``, so the joint interpolation keeps the tip on the straight segment."""
+    faster, knots are inserted (position on the path's spline through the waypoints, or on the straight
+    segment next to a corner, see ``corner_angle_deg``; orientation from a C2 spline of the quaternions; IK of
+    the same branch) and become extruding rows with ``waypoint = -2``, so the joint interpolation keeps the
+    tip on the path."""
     max_knot_step_mm: float = 0.0
     """Where the tool turns between two waypoints (> 0.2 degrees), also keep knots this close (mm; 0 = off)."""
     corner_angle_deg: float = 45.0
