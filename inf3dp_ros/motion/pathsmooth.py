@@ -13,9 +13,9 @@ down. Here each extrusion run's frame sequence is low-passed as a smoothing spli
 wavelength at ``L`` mm for a waypoint spacing ``h``), and every smoothed frame is checked exactly. A frame
 that collides, or loses support-freeness at a shell waypoint, is pinned (weight ``pin_weight``) half way
 to its smoothed frame if that is feasible, else to its previous frame, and the spline is solved again so
-that its neighbours bend smoothly around it. After the
-last round a frame still refused keeps its previous frame, so the result is collision-free wherever the
-input was (a waypoint's collision depends only on its own frame).
+that its neighbours bend smoothly around it. After the last round a frame still refused keeps that feasible
+frame, and frames that would move by less than ``tol_deg`` keep theirs unchecked, so the result is
+collision-free wherever the input was (a waypoint's collision depends only on its own frame).
 """
 
 from __future__ import annotations
@@ -102,12 +102,10 @@ def roughness_deg(Qo: np.ndarray, run: np.ndarray, pct: float = 99.0) -> float:
 def smooth_along_path(Q: np.ndarray, P: np.ndarray, order: np.ndarray, check_rows, shell: np.ndarray,
                       normal: np.ndarray, sin_a: float, length_mm: float, gap_mm: float, turn_deg: float = 30.0,
                       rounds: int = 6,
-                      pin_weight: float = 1e6, tol_deg: float = 0.05, free: np.ndarray | None = None,
-                      stop=None, progress=None) -> PathSmoothResult:
+                      pin_weight: float = 1e6, tol_deg: float = 0.05, stop=None, progress=None) -> PathSmoothResult:
     """Smooth the frames ``Q`` (N, 4, waypoint order) along the print ``order`` under the exact check
     ``check_rows(rows, quats) -> collides`` (see the module docstring). Runs end at steps longer than
-    ``gap_mm`` and at frame turns above ``turn_deg``. ``free`` (N,) marks the frames that
-    may change (default: all); the others stay pinned. ``stop()`` ends it early (time limit)."""
+    ``gap_mm`` and at frame turns above ``turn_deg``. ``stop()`` ends it early (time limit)."""
     Q = np.asarray(Q, dtype=np.float64)
     N = len(Q)
     order = np.asarray(order, dtype=np.int64)
@@ -123,7 +121,7 @@ def smooth_along_path(Q: np.ndarray, P: np.ndarray, order: np.ndarray, check_row
     lam = (length_mm / (2 * np.pi * h)) ** 4
     D = second_difference(run)
     rough0 = roughness_deg(cur, run)
-    pinned = np.zeros(N, dtype=bool) if free is None else ~np.asarray(free, dtype=bool)[order]
+    pinned = np.zeros(N, dtype=bool)
     shell_o, normal_o = shell[order], normal[order]
 
     def sf(rows, q):
