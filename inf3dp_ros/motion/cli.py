@@ -13,7 +13,7 @@ def add_arguments(p) -> None:
     p.add_argument("--head-spacing-mm", type=float, help="spacing of head samples (default 3.0)")
     p.add_argument("--tip-spacing-mm", type=float, metavar="MM",
                    help="finer spacing of the nozzle's samples below 25 mm, as the robot stage's clearance check "
-                        "(1.5; default 0 = off: about twice the time)")
+                        "(1.5; default 0 = off: several times slower)")
     p.add_argument("--path-smooth-mm", type=float, metavar="MM",
                    help="cut-off wavelength of the final frame smoothing along the print order (default 20; "
                         "0 = off)")

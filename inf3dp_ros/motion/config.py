@@ -14,9 +14,9 @@ class MotionConfig:
     """Spacing of the head's surface samples (mm)."""
     head_tip_spacing_mm: float = 0.0
     """Finer spacing of the nozzle's samples below ``head_tip_zone_mm`` (0 = off: ``head_spacing_mm``
-    everywhere). 1.5 matches the robot stage's clearance check (a 2 mm bead can reach between samples 3 mm
-    apart, which that check then reports as extruder contacts of a few tenths of a mm), but on the bunny it
-    made the motion stage take over 8 minutes instead of about 4."""
+    everywhere). 1.5 samples as finely as the robot stage's clearance check, but on the bunny it made the
+    motion stage take over 15 minutes instead of about 4, and on the demo plan it took that check's extruder
+    contacts only from 94 to 85."""
     head_tip_zone_mm: float = 25.0
     """Tool z below which the nozzle is sampled at ``head_tip_spacing_mm``."""
     head_include_links: bool = True
