@@ -16,7 +16,7 @@ class MotionConfig:
     """Finer spacing of the nozzle's samples below ``head_tip_zone_mm`` (0 = off: ``head_spacing_mm``
     everywhere). 1.5 samples as finely as the robot stage's clearance check, but on the bunny the motion
     stage then hit its 15-minute limit with 5 waypoints colliding (about 4 minutes to 0 without), and on
-    the demo plan it took that check's extruder contacts only from 94 to 85."""
+    the demo plan it took that check's extruder contacts only from 110 to 85."""
     head_tip_zone_mm: float = 25.0
     """Tool z below which the nozzle is sampled at ``head_tip_spacing_mm``."""
     head_include_links: bool = True
