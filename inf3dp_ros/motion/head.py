@@ -42,17 +42,18 @@ def load_head_points(spacing_mm: float = 3.0, include_links: bool = True,
         from ..robot.head import HeadConfig, head_parts, head_points  # the robot stage's shared model
     except ImportError:
         return nozzle_points(spacing_mm=spacing_mm), "nozzle mesh (motion-stage sampler)"
-    pts = head_points(HeadConfig(spacing_mm=spacing_mm, include_links=include_links,
-                                 extra_links=tuple(extra_links)))
+    cfg = HeadConfig(spacing_mm=spacing_mm, include_links=include_links, extra_links=tuple(extra_links))
     src = "inf3dp_ros.robot.head.head_points"
     if tip_spacing_mm > 0:
-        coarse = head_parts(HeadConfig(spacing_mm=spacing_mm, include_links=False))["nozzle"]
+        # the nozzle's samples of the tip zone replaced by finer ones, the other parts as they are
+        parts = head_parts(cfg)
+        noz = parts["nozzle"]
         fine = head_parts(HeadConfig(spacing_mm=tip_spacing_mm, include_links=False))["nozzle"]
-        # drop the coarse nozzle samples of the tip zone (rows of ``pts`` equal to them), add the fine ones
-        drop = {tuple(r) for r in np.round(coarse[coarse[:, 2] < tip_zone_mm], 9)}
-        keep = np.array([tuple(r) not in drop for r in np.round(pts, 9)], dtype=bool)
-        pts = np.concatenate([pts[keep], fine[fine[:, 2] < tip_zone_mm]])
+        parts["nozzle"] = np.concatenate([noz[noz[:, 2] >= tip_zone_mm], fine[fine[:, 2] < tip_zone_mm]])
+        pts = np.concatenate(list(parts.values()))
         src += f" (nozzle below {tip_zone_mm:g} mm every {tip_spacing_mm:g} mm)"
+    else:
+        pts = head_points(cfg)
     return np.asarray(pts, dtype=np.float64), src + (f" + {', '.join(extra_links)}" if extra_links else "")
 
 

@@ -3,8 +3,8 @@
 Model (part frame, mm):
 
 * **Material** deposited before waypoint ``k`` (motion order): one sphere per earlier waypoint ``j < k``, of the
-  bead's width (diameter ``w_j``, at least its height), lying on the layer below the tip: centred ``w_j/2``
-  below the tip along the layer normal ``n_j`` (``c_j = p_j - w_j/2 n_j``), so its top is the layer surface
+  bead's width (diameter ``d_j = max(w_j, h_j)``), lying on the layer below the tip: centred ``d_j/2``
+  below the tip along the layer normal ``n_j`` (``c_j = p_j - d_j/2 n_j``), so its top is the layer surface
   the tip moves on, as the bead's is. (The nozzle's LPD may be tilted from the layer normal; the bead is
   not.)
 * **Robot**: surface samples of every link's capsules (:data:`~inf3dp_ros.robot.description.RobotSpec.capsules`)
