@@ -49,11 +49,21 @@ def test_kill_restart_and_crash_recovery(tmp_path):
         assert c.spin_until(lambda: any(e.trajectory_id == tid and e.progress > 0.3 for e in execs), 30.0)
 
         # 1. the mock hardware dies mid-print
+        t_kill = time.time_ns()
         mock.kill()
-        c.spin_for(1.0)
-        part = scan(mcap)  # the recorder is still writing: no footer yet, closed chunks readable
+
+        def closed_up_to_kill():
+            # the recorder is still writing: no footer yet, but the chunks it closed (every 0.25 s, also
+            # when nothing new arrives) hold the joint states up to the kill
+            js = scan(mcap).topics["/joint_states"]
+            return js.last_ns >= t_kill - 300_000_000
+        assert c.spin_until(closed_up_to_kill, 10.0), scan(mcap).topics["/joint_states"]
+        part = scan(mcap)
         assert not part.finalised
-        assert part.topics["/joint_states"].count > 500
+        js = part.topics["/joint_states"]
+        # one message per control cycle: 500 Hz of simulated time at speed 2 -> about 1 kHz of wall time
+        span_s = (js.last_ns - js.first_ns) / 1e9
+        assert js.count >= 0.5 * 1000 * span_s and js.count > 50, (js.count, span_s)
         assert part.topics["/scaled_joint_trajectory_controller/joint_trajectory"].count >= 1
         assert rec.alive() and traj.alive()
         # the trajectory node notices (no controller feedback) and ends the stream; it stays responsive
