@@ -39,6 +39,7 @@ from .ik import (
 )
 from .kinematics import dh_frames, fk, ik_closed_form
 from .timing import JointLimits, time_segment
+from .travel import TravelConfig, hop_move, plan_travels, slerp
 
 HEAD_FEEDBACK_LINKS = ("wrist_1_link",)
 """Links whose geometry can go back into the motion stage's head model (see robot/head.py)."""
@@ -77,6 +78,11 @@ class TrajectoryConfig:
     """Long travel moves pass this high above the material printed so far (mm)."""
     travel_step_mm: float = 2.0
     """Knot spacing on travel moves (mm)."""
+    travel_retreats_mm: tuple[float, ...] = (15.0, 40.0, 80.0)
+    """Retreat lengths (mm, along the tool axis) of the replanned travel moves tried where the plain hop
+    collides (see :mod:`inf3dp_ros.robot.travel`)."""
+    verify_travel: bool = True
+    """Check every travel move against the print and replan the colliding ones (else only report them)."""
     max_knot_rotation_deg: float = 1.0
     """Largest tool rotation between two joint-spline knots of an extrusion run: where the orientation turns
     faster, knots are inserted (position on the path's spline through the waypoints, or on the straight
@@ -316,44 +322,10 @@ def _ik_branch_along(spec, T: np.ndarray, branch: int, q_ref: np.ndarray) -> np.
     return seq[1:]
 
 
-def _slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
-    d = float(np.dot(q0, q1))
-    if d < 0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        out = q0[None] + u[:, None] * (q1 - q0)[None]
-    else:
-        th = np.arccos(d)
-        out = (np.sin((1 - u) * th)[:, None] * q0 + np.sin(u * th)[:, None] * q1) / np.sin(th)
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
-
-
 def travel_path(p0, quat0, p1, quat1, z_safe: float, hop: float, step: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Cartesian legs (positions (n,3) mm, quats (n,4)) of a travel move: lift, (rise, transfer, descend), lower."""
-    z0 = quat_to_rot(quat0[None])[0][:, 2]
-    z1 = quat_to_rot(quat1[None])[0][:, 2]
-    a = p0 + hop * z0
-    b = p1 + hop * z1
-    pts = [p0, a]
-    if np.linalg.norm(b - a) > 3 * hop and z_safe > max(a[2], b[2]):
-        pts += [np.array([a[0], a[1], z_safe]), np.array([b[0], b[1], z_safe])]
-    pts += [b, p1]
-    legs = []
-    total = sum(float(np.linalg.norm(pts[i + 1] - pts[i])) for i in range(len(pts) - 1))
-    done = 0.0
-    for i in range(len(pts) - 1):
-        L = float(np.linalg.norm(pts[i + 1] - pts[i]))
-        if L < 1e-6:
-            continue
-        m = max(2, int(np.ceil(L / step)) + 1)
-        u = np.linspace(0, 1, m)
-        P = pts[i][None] + u[:, None] * (pts[i + 1] - pts[i])[None]
-        # orientation: rotate during the transfer legs, by arc-length fraction
-        f = (done + u * L) / max(total, 1e-9)
-        Q = _slerp(quat0, quat1, f)
-        legs.append((P, Q))
-        done += L
-    return legs
+    """Cartesian legs (positions (n,3) mm, quats (n,4)) of the plain travel move: lift, (rise, transfer,
+    descend), lower (:func:`inf3dp_ros.robot.travel.hop_move`; the stage replans it where it collides)."""
+    return hop_move(p0, quat0, p1, quat1, z_safe, hop, step)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -408,12 +380,19 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     run_speeds: list[float] = []
     binding: dict[str, int] = {}  # runs slowed by the joint limits, by the limit that bound
     dense_speed = []  # (t, speed, extruding) for pictures
-    travel_q, travel_k = [], []
-    zmax_printed = -np.inf
     extrude_time = travel_time = 0.0
     vol_path = 0.0
     vol_dense = 0.0
     n_inserted = 0
+    # ---- travel moves (checked against the print, replanned where they collide) ---------------------
+    t0 = time.perf_counter()
+    tcfg = TravelConfig(hop_mm=cfg.hop_mm, clear_mm=cfg.travel_clear_mm, step_mm=cfg.travel_step_mm,
+                        retreats_mm=tuple(cfg.travel_retreats_mm), verify=cfg.verify_travel)
+    travels = plan_travels(spec, path, starts, ends, q_all, T_bp, branch,
+                           lambda legs, qs, qe: _travel_joints(spec, legs, T_bp, branch, qs, qe), tcfg,
+                           cfg.clearance, progress)
+    timings["travel"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     progress.stage("timing", len(starts))
     Mm = mount_m()
     T_pb = np.linalg.inv(T_bp)
@@ -495,13 +474,9 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             run_speeds.append(st.v_run)
         extrude_time += st.duration
         tcur += st.duration
-        zmax_printed = max(zmax_printed, float(path.position[a:b + 1, 2].max()))
         # ---- travel to the next run
         if r + 1 < len(starts):
-            a2 = starts[r + 1]
-            legs = travel_path(path.position[b], path.quat[b], path.position[a2], path.quat[a2],
-                               zmax_printed + cfg.travel_clear_mm, cfg.hop_mm, cfg.travel_step_mm)
-            leg_q = _travel_joints(spec, legs, T_bp, branch, q_all[b], q_all[a2])
+            legs, leg_q = travels.legs[r], travels.leg_q[r]
             q_prev = q_all[b]
             for li, (LP, LQ) in enumerate(legs):
                 ql = leg_q[li]
@@ -518,8 +493,6 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
                 if stt.duration > 0:
                     dense_speed.append(np.column_stack([tcur + stt.dense_t, stt.dense_sd, stt.dense_sd,
                                                         np.zeros(len(stt.dense_t))]))
-                travel_q.append(ql[1:-1])
-                travel_k.append(np.full(max(0, m - 2), a2))
                 tcur += stt.duration
                 travel_time += stt.duration
                 q_prev = ql[-1]
@@ -541,13 +514,6 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     t0 = time.perf_counter()
     cr = check_clearance(spec, ik.q, T_bp, path.position, path.layer_normal, path.width, path.height, cfg.clearance,
                          progress=progress)
-    if travel_q and sum(len(x) for x in travel_q):
-        tq = np.concatenate(travel_q)
-        tk = np.concatenate(travel_k)
-        ctr = check_clearance(spec, tq, T_bp, path.position, path.layer_normal, path.width, path.height,
-                              cfg.clearance, k_of=tk)
-    else:
-        ctr = None
     timings["clearance"] = time.perf_counter() - t0
 
     # ---- metrics -----------------------------------------------------------------------------
@@ -610,9 +576,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         **cr.summary(),
         "colliding_waypoints_arm": int(cr.collides_any(PLACEMENT_BODIES).sum()),
         "colliding_waypoints_head": int(cr.collides_any(TOOL_RIGID_BODIES).sum()),
-        "travel_min_clearance_mm": float(np.nanmin(ctr.clearance_mm)) if ctr is not None else None,
-        "travel_colliding_samples": int(ctr.collides.sum()) if ctr is not None else 0,
-        "travel_colliding_bodies": ctr.colliding_bodies if ctr is not None else {},
+        **travels.metrics(),
         "head_extra_links": feedback_links,
     }
     metrics["ok"] = bool(metrics["unreachable_waypoints"] == 0 and metrics["colliding_waypoints"] == 0
@@ -712,7 +676,7 @@ def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0
                 qi = qsp(si)
                 Qt.append(qi / np.linalg.norm(qi, axis=1, keepdims=True))
             else:
-                Qt.append(_slerp(quat[i], quat[i + 1], u))
+                Qt.append(slerp(quat[i], quat[i + 1], u))
             WH.append(wh[i] + u * (wh[i + 1] - wh[i]))
             WI.append(np.full(m - 1, -2, dtype=wpi.dtype))
         P.append(pos[i + 1][None])

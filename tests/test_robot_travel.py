@@ -1,0 +1,82 @@
+"""Travel moves: candidate geometry, and the replanning of a move whose plain hop collides."""
+
+from types import SimpleNamespace
+
+import numpy as np
+
+import inf3dp_ros.robot.travel as travel
+from inf3dp_ros.robot.clearance import BODY_NAMES
+from inf3dp_ros.robot.ik import quat_to_rot, rot_to_quat
+from inf3dp_ros.robot.travel import TravelConfig, candidate_moves, plan_travels, upright
+
+
+def _tilted(deg: float) -> np.ndarray:
+    """Tool frame whose z axis leans ``deg`` from vertical towards -x."""
+    a = np.radians(deg)
+    R = np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]])
+    return rot_to_quat(R[None])[0]
+
+
+def _axis(q):
+    return quat_to_rot(np.asarray(q)[None])[0][:, 2]
+
+
+def test_candidates_start_and_end_on_the_waypoints_and_back_out_along_the_tool_axis():
+    q0, q1 = _tilted(60.0), _tilted(30.0)
+    p0, p1 = np.zeros(3), np.array([30.0, 5.0, 2.0])
+    moves = candidate_moves(p0, q0, p1, q1, z_safe=10.0, cfg=TravelConfig(retreats_mm=(15.0,)))
+    assert [m[0] for m in moves] == ["hop", "retreat_15", "upright_15"]
+    for name, legs in moves:
+        P = np.concatenate([L[0] for L in legs])
+        Q = np.concatenate([L[1] for L in legs])
+        assert np.allclose(P[0], p0) and np.allclose(P[-1], p1), name
+        assert abs(abs(np.dot(Q[0], q0)) - 1) < 1e-9 and abs(abs(np.dot(Q[-1], q1)) - 1) < 1e-9, name
+        assert np.all(np.linalg.norm(np.diff(P, axis=0), axis=1) <= 2.0 + 1e-9), name  # knot spacing
+        if name == "hop":
+            continue
+        # the first leg backs out 15 mm along the tool axis with the orientation held; the last approaches
+        first, last = legs[0], legs[-1]
+        assert np.allclose(first[0][-1], p0 + 15.0 * _axis(q0))
+        assert np.allclose(np.abs(first[1] @ q0), 1.0)
+        assert np.allclose(last[0][0], p1 + 15.0 * _axis(q1))
+        assert np.allclose(np.abs(last[1] @ q1), 1.0)
+    up = moves[2][1]
+    top = np.concatenate([L[1] for L in up[2:3]])  # the transfer at the top
+    assert np.allclose([_axis(q)[2] for q in top], 1.0)  # travels upright
+    assert np.allclose(_axis(upright(q0)), [0, 0, 1])
+    assert np.allclose(_axis(upright(_tilted(180.0))), [0, 0, 1])  # pointing down: turned over
+
+
+def test_a_colliding_hop_is_replanned(monkeypatch):
+    # two runs on either side of a printed block, the tool leaning away from it; the plain hop's transfer
+    # runs through the block, backing out along the tilted tool axes passes above it
+    q0, q1 = _tilted(60.0), _tilted(-60.0)
+    pos = np.array([[0.0, 0, 0], [1.0, 0, 0], [10.0, 0, 0], [11.0, 0, 0]])
+    path = SimpleNamespace(position=pos, quat=np.array([q0, q0, q1, q1]), layer_normal=np.tile([0, 0, 1.0], (4, 1)),
+                           width=np.ones(4), height=np.ones(4))
+    starts, ends = np.array([0, 2]), np.array([1, 3])
+
+    def joints_of(legs, qs, qe):  # "joints" = the nozzle tip position (a stand-in robot)
+        return [np.c_[L[0], np.zeros((len(L[0]), 3))] for L in legs]
+
+    def fake_check(spec, q, T, p, n, w, h, cfg, k_of=None):
+        x = q[:, :3]
+        inside = (x[:, 0] > 4) & (x[:, 0] < 8) & (x[:, 2] < 6)  # the block
+        cl = np.where(inside, -1.0, 5.0)
+        cb = np.zeros((len(q), len(BODY_NAMES)), bool)
+        cb[:, BODY_NAMES.index("extruder")] = inside
+        return SimpleNamespace(clearance_mm=cl, collides_body=cb)
+
+    monkeypatch.setattr(travel, "check_clearance", fake_check)
+    cfg = TravelConfig(clear_mm=5.0, retreats_mm=(15.0,))
+    tp = plan_travels(None, path, starts, ends, np.zeros((4, 6)), np.eye(4), 0, joints_of, cfg, None)
+    assert tp.candidate_names[tp.candidate[0]] == "retreat_15"
+    assert tp.colliding_knots[0] == 0 and tp.metrics()["travel_colliding_samples"] == 0
+    assert tp.metrics()["travel_replanned_moves"] == 1
+    P = np.concatenate([L[0] for L in tp.legs[0]])
+    assert not np.any((P[:, 0] > 4) & (P[:, 0] < 8) & (P[:, 2] < 6))
+    # unverified: the hop is kept and its collisions are reported
+    tp0 = plan_travels(None, path, starts, ends, np.zeros((4, 6)), np.eye(4), 0, joints_of,
+                       TravelConfig(clear_mm=5.0, verify=False), None)
+    assert tp0.candidate[0] == 0 and tp0.metrics()["travel_colliding_samples"] > 0
+    assert tp0.metrics()["travel_colliding_bodies"] == {"extruder": tp0.metrics()["travel_colliding_samples"]}
