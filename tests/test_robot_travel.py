@@ -56,8 +56,8 @@ def test_a_colliding_hop_is_replanned(monkeypatch):
                            width=np.ones(4), height=np.ones(4))
     starts, ends = np.array([0, 2]), np.array([1, 3])
 
-    def joints_of(legs, qs, qe):  # "joints" = the nozzle tip position (a stand-in robot)
-        return [np.c_[L[0], np.zeros((len(L[0]), 3))] for L in legs]
+    def joints_of(legs, qs, qe, i):  # "joints" = the nozzle tip position (a stand-in robot)
+        return legs, [np.c_[L[0], np.zeros((len(L[0]), 3))] for L in legs]
 
     def fake_check(spec, q, T, p, n, w, h, cfg, k_of=None):
         x = q[:, :3]
@@ -80,3 +80,82 @@ def test_a_colliding_hop_is_replanned(monkeypatch):
                        TravelConfig(clear_mm=5.0, verify=False), None)
     assert tp0.candidate[0] == 0 and tp0.metrics()["travel_colliding_samples"] > 0
     assert tp0.metrics()["travel_colliding_bodies"] == {"extruder": tp0.metrics()["travel_colliding_samples"]}
+
+
+def _plan(tmp_path):
+    from inf3dp_ros.robot.synthetic import layered_cylinder, write_plan
+
+    return write_plan(tmp_path, layered_cylinder(radius_mm=20.0, layers=3, rings=1, spacing_mm=2.0), xaxis="fixed")
+
+
+def test_a_run_colliding_in_the_print_branch_switches_branch(tmp_path, monkeypatch):
+    import inf3dp_ros.robot.pipeline as rp
+    from inf3dp_ros.robot.description import get_robot
+    from inf3dp_ros.robot.ik import Placement, flange_targets
+    from inf3dp_ros.robot.kinematics import fk
+
+    spec = get_robot("ur5e")
+    path = rp.load_print_path(_plan(tmp_path))
+    starts, ends = rp._run_bounds(path)
+    assert len(starts) == 3
+    cfg = rp.TrajectoryConfig()
+    res = rp._score_placement(spec, path, Placement(), cfg, None)
+    b0 = res["ik"].branch
+    wrist0 = np.sign(res["ik"].q[starts[1], 4])
+    run1 = np.arange(starts[1], ends[1] + 1)
+    q_before = res["ik"].q.copy()
+
+    real = rp.check_clearance
+
+    def fake(spec_, q, T, *a, k_of=None, **kw):  # the print's wrist configuration "collides" on run 1
+        out = real(spec_, q, T, *a, k_of=k_of, **kw)
+        hit = np.isin(k_of, run1) & (np.sign(q[:, 4]) == wrist0)
+        out.collides = out.collides | hit
+        return out
+
+    monkeypatch.setattr(rp, "check_clearance", fake)
+    left = rp._switch_run_branches(spec, path, res, run1, cfg)
+    assert len(left) == 0
+    rb = res["run_branch"]
+    assert rb[0] == b0 and rb[2] == b0 and rb[1] != b0
+    q = res["ik"].q
+    assert np.all(np.sign(q[run1, 4]) == -wrist0) and res["ik"].ok.all()
+    # the switched run's joints reach the same tool poses
+    T = flange_targets(path.position, path.quat, Placement().matrix())
+    assert np.abs(fk(spec, q[run1])[:, :3, 3] - T[run1, :3, 3]).max() < 1e-6
+    others = np.setdiff1d(np.arange(len(q)), run1)
+    assert np.array_equal(q[others], q_before[others])  # the other runs keep the print's branch
+
+
+def test_reconfiguration_leg_between_two_branches(tmp_path):
+    import inf3dp_ros.robot.pipeline as rp
+    from inf3dp_ros.robot.description import get_robot
+    from inf3dp_ros.robot.ik import Placement, flange_targets
+    from inf3dp_ros.robot.kinematics import fk, ik_closed_form
+    from inf3dp_ros.robot.travel import retreat_move
+
+    spec = get_robot("ur5e")
+    path = rp.load_print_path(_plan(tmp_path))
+    T_bp = Placement().matrix()
+    a, b = 10, 40
+    Q, V = ik_closed_form(spec, flange_targets(path.position[[a, b]], path.quat[[a, b]], T_bp))
+    ba = int(np.flatnonzero(V[0] & V[1])[0])
+    bb = next(int(k) for k in np.flatnonzero(V[0] & V[1]) if np.sign(Q[0, k, 4]) != np.sign(Q[0, ba, 4]))
+    legs = retreat_move(path.position[a], path.quat[a], path.position[b], path.quat[b], 10.0, 40.0, 2.0, True)
+    legs2, lq = rp._travel_joints(spec, legs, T_bp, ba, Q[0, ba], Q[1, bb], bb, 0.005)
+    assert len(legs2) == len(legs) + 1 and len(lq) == len(legs2)
+    assert all(len(L[0]) == len(x) for L, x in zip(legs2, lq))
+    Qall = np.concatenate(lq)
+    assert np.allclose(Qall[0], Q[0, ba]) and np.allclose(Qall[-1], Q[1, bb])
+    k = next(i for i, x in enumerate(lq) if np.abs(np.diff(x, axis=0)).max() > 0 and np.sign(x[0, 4]) != np.sign(x[-1, 4]))
+    rec = lq[k]
+    assert np.abs(np.diff(rec, axis=0)).max() <= 0.005 + 1e-12  # every knot within the step
+    # both ends of the reconfiguration are the same tool pose (the start of the transfer leg), the knots the
+    # nozzle tip's positions along the joint line; every other leg's knots reach their Cartesian targets
+    tip = legs2[k][0]
+    assert np.allclose(tip[0], tip[-1], atol=1e-6) and np.allclose(tip[0], legs[k][0][0], atol=1e-6)
+    for i, (L, x) in enumerate(zip(legs2, lq)):
+        if i == k:
+            continue
+        Tt = flange_targets(L[0], L[1], T_bp)
+        assert np.abs(fk(spec, x)[:, :3, 3] - Tt[:, :3, 3]).max() < 1e-6, i

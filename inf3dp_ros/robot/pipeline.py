@@ -13,7 +13,7 @@ pictures and metrics. See :mod:`inf3dp_ros.robot.description` for the frames.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -122,6 +122,13 @@ class TrajectoryConfig:
     """Placements tried at most by the search (besides the default)."""
     search_samples: int = 600
     """Waypoints (evenly spread) used to score a placement during the search."""
+    switch_branches: bool = True
+    """Where the print's IK branch makes an arm link collide (e.g. the forearm dipping below the platform at a
+    far-side waypoint), run that extrusion run in another closed-form branch that is clean there, and
+    reconfigure the arm on the travel moves before and after it (a joint-space move away from the part,
+    checked like every travel knot). Never inside a run."""
+    reconfigure_step_rad: float = 0.005
+    """Largest joint change between two knots of a reconfiguration move (the clearance check sees each)."""
     max_full_arm_checks: int = 4
     """Whole-arm checks at every waypoint a placement that is clean on the samples gets before it is accepted
     (the default placement's included)."""
@@ -248,6 +255,59 @@ def _score_placement(spec, path: PrintPath, P: Placement, cfg: TrajectoryConfig,
     return best[1]
 
 
+def _run_bounds(path: PrintPath) -> tuple[np.ndarray, np.ndarray]:
+    n = len(path.position)
+    starts = np.flatnonzero(np.r_[True, path.breaks[1:]])
+    return starts, np.r_[starts[1:] - 1, n - 1]
+
+
+def _switch_run_branches(spec, path: PrintPath, res: dict, rows: np.ndarray, cfg: TrajectoryConfig) -> np.ndarray:
+    """Runs where the placement's branch collides (``rows``) try the other closed-form branches: a run whose
+    every waypoint is reachable (limits, margins, joint steps) and arm-clean in another branch is switched
+    (``res["ik"]`` gets that branch's joints there, ``res["run_branch"]`` the branch of every run). Returns
+    the rows still colliding."""
+    starts, ends = _run_bounds(path)
+    run_of = np.searchsorted(starts, rows, side="right") - 1
+    bad_runs = np.unique(run_of)
+    ik = res["ik"]
+    run_branch = res.get("run_branch")
+    if run_branch is None:
+        run_branch = np.full(len(starts), ik.branch, dtype=np.int64)
+    sub = np.concatenate([np.arange(starts[k], ends[k] + 1) for k in bad_runs])
+    T = flange_targets(path.position[sub], path.quat[sub], res["placement"].matrix())
+    brk = np.zeros(len(sub), dtype=bool)
+    brk[np.r_[0, np.cumsum([ends[k] - starts[k] + 1 for k in bad_runs])[:-1]]] = True  # every run starts anew
+    order = sorted((d for d in ik.branch_scores if d["branch"] != ik.branch),
+                   key=lambda d: (-round(d["elbow_z_m"] / 0.05), d["bad"], -d["margin"]))
+    fixed = np.zeros(len(bad_runs), dtype=bool)
+    q_new = ik.q.copy()
+    reason_new = ik.reason.copy()
+    off = np.r_[0, np.cumsum([ends[k] - starts[k] + 1 for k in bad_runs])]
+    for cand in order:
+        if fixed.all():
+            break
+        ikb = solve_path(spec, T, IKConfig(**{**asdict(cfg.ik), "branch": cand["branch"]}), breaks=brk)
+        todo = [i for i in range(len(bad_runs)) if not fixed[i] and ikb.ok[off[i]:off[i + 1]].all()]
+        if not todo:
+            continue
+        sel = np.concatenate([np.arange(off[i], off[i + 1]) for i in todo])
+        cr = check_clearance(spec, ikb.q[sel], res["placement"].matrix(), path.position, path.layer_normal,
+                             path.width, path.height, cfg.clearance, k_of=sub[sel], only_bodies=PLACEMENT_BODIES)
+        col = np.zeros(len(sub), dtype=bool)
+        col[sel] = cr.collides
+        for i in todo:
+            if not col[off[i]:off[i + 1]].any():
+                fixed[i] = True
+                rr = sub[off[i]:off[i + 1]]
+                q_new[rr] = ikb.q[off[i]:off[i + 1]]
+                reason_new[rr] = ikb.reason[off[i]:off[i + 1]]
+                run_branch[bad_runs[i]] = cand["branch"]
+    if fixed.any():
+        res["ik"] = replace(ik, q=q_new, reason=reason_new, ok=reason_new == 0)
+        res["run_branch"] = run_branch
+    return rows[~np.isin(run_of, bad_runs[fixed])]
+
+
 def _arm_collisions(spec, path: PrintPath, res: dict, cfg: TrajectoryConfig) -> np.ndarray:
     """Rows (print order) where a link a placement can move collides, checked at every waypoint."""
     cr = check_clearance(spec, res["ik"].q, res["placement"].matrix(), path.position, path.layer_normal, path.width,
@@ -278,6 +338,8 @@ def choose_placement(spec, path: PrintPath, cfg: TrajectoryConfig, progress: Pro
         full_checks += 1
         rows = _arm_collisions(spec, path, r, cfg)
         r["full_arm_checked"] = True
+        if len(rows) and cfg.switch_branches:
+            rows = _switch_run_branches(spec, path, r, rows, cfg)
         if len(rows) == 0:
             return True
         hard = np.union1d(hard, rows)
@@ -351,6 +413,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     T_bp = P.matrix()
     ik = sel["ik"]
     branch = ik.branch
+    run_branch = sel.get("run_branch")  # per extrusion run (switched where the print's branch collides)
     timings["ik_placement"] = time.perf_counter() - t0
     progress.stage("ik", 1)
     progress.update(1, branch=branch, reachable=ik.reachable_fraction)
@@ -361,8 +424,9 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     t0 = time.perf_counter()
     lim = JointLimits(v=np.asarray(spec.v_max) * cfg.joint_velocity_scale,
                       a=np.full(6, cfg.joint_accel_rad_s2), j=np.full(6, cfg.joint_jerk_rad_s3))
-    starts = np.flatnonzero(np.r_[True, path.breaks[1:]])
-    ends = np.r_[starts[1:] - 1, n - 1]
+    starts, ends = _run_bounds(path)
+    if run_branch is None:
+        run_branch = np.full(len(starts), branch, dtype=np.int64)
     q_all = ik.q
     if not np.isfinite(q_all).all():
         # unreachable waypoints: interpolate joint values over them so a trajectory can still be shown,
@@ -389,8 +453,9 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     tcfg = TravelConfig(hop_mm=cfg.hop_mm, clear_mm=cfg.travel_clear_mm, step_mm=cfg.travel_step_mm,
                         retreats_mm=tuple(cfg.travel_retreats_mm), verify=cfg.verify_travel)
     travels = plan_travels(spec, path, starts, ends, q_all, T_bp, branch,
-                           lambda legs, qs, qe: _travel_joints(spec, legs, T_bp, branch, qs, qe), tcfg,
-                           cfg.clearance, progress)
+                           lambda legs, qs, qe, i: _travel_joints(spec, legs, T_bp, int(run_branch[i]), qs, qe,
+                                                                  int(run_branch[i + 1]), cfg.reconfigure_step_rad),
+                           tcfg, cfg.clearance, progress)
     timings["travel"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     progress.stage("timing", len(starts))
@@ -398,7 +463,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     T_pb = np.linalg.inv(T_bp)
     for r, (a, b) in enumerate(zip(starts, ends)):
         idx = np.arange(a, b + 1)
-        pos, q_run, wh, wpi = _densify(spec, branch, path.position[idx], path.quat[idx], q_all[idx],
+        pos, q_run, wh, wpi = _densify(spec, int(run_branch[r]), path.position[idx], path.quat[idx], q_all[idx],
                                        path.width[idx] * path.height[idx], path.wp_index[idx], T_bp,
                                        np.radians(cfg.max_knot_rotation_deg), cfg.max_knot_step_mm,
                                        corner_angle=np.radians(cfg.corner_angle_deg),
@@ -480,7 +545,10 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             q_prev = q_all[b]
             for li, (LP, LQ) in enumerate(legs):
                 ql = leg_q[li]
-                sl = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(LP, axis=0), axis=1))]
+                # path parameter: the tip's path length, at least 1 mm per radian of the largest joint change
+                # (a reconfiguration moves the joints a lot and the tip little)
+                dl = np.maximum(np.linalg.norm(np.diff(LP, axis=0), axis=1), np.abs(np.diff(ql, axis=0)).max(1))
+                sl = np.r_[0.0, np.cumsum(dl)]
                 stt = time_segment(sl, ql, cfg.travel_speed_mm_s, cfg.path_accel_mm_s2, cfg.path_jerk_mm_s3, lim,
                                    "slow")
                 for k in peak:
@@ -532,6 +600,8 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "placements_tried": int(sel["tried"]),
         "placement_full_arm_checks": int(sel.get("full_arm_checks", 0)),
         "branch": int(branch),
+        "runs_in_other_branch": int((run_branch != branch).sum()),
+        "branch_changes": int((np.diff(run_branch) != 0).sum()) if len(run_branch) > 1 else 0,
         "reachable_fraction": ik.reachable_fraction,
         "unreachable_waypoints": int((~ik.ok).sum()),
         "unreachable_reasons": reasons,
@@ -717,11 +787,48 @@ def _fill_nan(q: np.ndarray) -> np.ndarray:
     return q
 
 
-def _travel_joints(spec, legs, T_bp, branch: int, q_start: np.ndarray, q_end: np.ndarray) -> list[np.ndarray]:
-    """Joint knots of every travel leg: the IK of the run's branch, continuous from ``q_start`` and landing
-    on ``q_end``. Where the next run's wrap joints sit whole turns away from where the legs arrive (the
-    runs were unwound to stay within the joint limits), the turns are spread over the longest middle leg
-    (the transfer at the safe height): the tool spins about its axis there, each knot a valid IK pose."""
+def _travel_joints(spec, legs, T_bp, branch: int, q_start: np.ndarray, q_end: np.ndarray,
+                   branch_end: int | None = None, reconf_step: float = 0.005):
+    """``(legs, joint knots of every leg)`` of a travel move: the IK of the run's branch, continuous from
+    ``q_start`` and landing on ``q_end``. Where the next run's wrap joints sit whole turns away from where the
+    legs arrive (the runs were unwound to stay within the joint limits), the turns are spread over the longest
+    middle leg (the transfer at the safe height): the tool spins about its axis there, each knot a valid IK
+    pose. When the next run uses another branch (``branch_end``), the arm reconfigures at the start of that
+    leg: a joint-space line (knots at most ``reconf_step`` rad apart) between the two branches' solutions of
+    that pose, inserted as a leg of its own whose positions are the nozzle tip's along it."""
+    if branch_end is not None and branch_end != branch and len(legs) >= 1:
+        mids = list(range(1, len(legs) - 1)) or [0]
+        k = max(mids, key=lambda i: len(legs[i][0]))
+        head = _travel_joints(spec, legs[:k], T_bp, branch, q_start, None)[1] if k > 0 else []
+        P0, Q0 = legs[k][0][:1], legs[k][1][:1]
+        qa = head[-1][-1] if head else q_start  # the print's branch at the start of leg k
+        qb = _ik_branch_along(spec, flange_targets(P0, Q0, T_bp), branch_end, qa)[0]
+        tail_legs, tail_q = legs[k:], None
+        if np.isfinite(qb).all():
+            _, tail_q = _travel_joints(spec, tail_legs, T_bp, branch_end, qb, None)
+        if tail_q is not None:
+            # whole turns of the wrap joints between the tail's arrival and the next run's start go into the
+            # reconfiguration (a joint-space move anyway): the tail keeps exact IK poses and lands on q_end
+            turns = np.zeros(6)
+            for j in WRAP_JOINTS:
+                turns[j] = 2 * np.pi * np.round((q_end[j] - tail_q[-1][-1][j]) / (2 * np.pi))
+            tail_q = [x + turns[None] for x in tail_q]
+            if np.abs(tail_q[-1][-1] - q_end).max() > 1e-6:  # the IK arrived elsewhere (another solution)
+                tail_q = None
+        if tail_q is None:
+            qb = q_end
+            tail_q = [_joint_line(q_end, q_end, len(L[0])) for L in tail_legs]
+        else:
+            tail_q[-1][-1] = q_end
+            qb = tail_q[0][0]
+        m = max(2, int(np.ceil(np.abs(qb - qa).max() / max(reconf_step, 1e-4))) + 1)
+        ql = _joint_line(qa, qb, m)
+        F = fk(spec, ql) @ np.linalg.inv(mount_m())  # tool (nozzle tip) poses in the base frame, m
+        Tp = np.linalg.inv(T_bp) @ F
+        LP, LQ = Tp[:, :3, 3] * 1e3, rot_to_quat(Tp[:, :3, :3])
+        out_legs = list(legs[:k]) + [(LP, LQ)] + list(tail_legs)
+        out_q = list(head) + [ql] + list(tail_q)
+        return out_legs, out_q
     out, q_prev = [], q_start
     for LP, LQ in legs:
         ql = _ik_branch_along(spec, flange_targets(LP, LQ, T_bp), branch, q_prev)
@@ -731,6 +838,8 @@ def _travel_joints(spec, legs, T_bp, branch: int, q_start: np.ndarray, q_end: np
         ql[0] = q_prev
         out.append(ql)
         q_prev = ql[-1]
+    if out and q_end is None:
+        return legs, out
     if out:
         turns = np.zeros(6)
         for j in WRAP_JOINTS:
@@ -743,16 +852,16 @@ def _travel_joints(spec, legs, T_bp, branch: int, q_start: np.ndarray, q_end: np
             for i in range(k + 1, len(out)):
                 out[i] = out[i] + turns[None]
         out[-1][-1] = q_end  # land exactly on the next run's configuration
-        return out
+        return legs, out
     # some leg has no IK solution of the branch: the joints hold, then a straight line in joint space
     # on the last leg (the travel knots' clearance check sees these configurations)
     res, q_prev = [], q_start
     for i, (LP, _) in enumerate(legs):
-        q1 = q_end if i == len(legs) - 1 else q_prev
+        q1 = q_end if (i == len(legs) - 1 and q_end is not None) else q_prev
         ql = _joint_line(q_prev, q1, len(LP))
         res.append(ql)
         q_prev = ql[-1]
-    return res
+    return legs, res
 
 
 def _joint_line(q0, q1, m):

@@ -186,8 +186,9 @@ def plan_travels(spec, path, starts: np.ndarray, ends: np.ndarray, q_all: np.nda
                  branch: int, joints_of, cfg: TravelConfig, clearance: ClearanceConfig, progress=None) -> TravelPlan:
     """The travel move of every boundary between runs ``(ends[r], starts[r + 1])``.
 
-    ``joints_of(legs, q_start, q_end)`` turns Cartesian legs into joint knots (the trajectory stage's IK of
-    its branch). Every knot of the hop moves is checked; with ``cfg.verify`` the moves that collide try the
+    ``joints_of(legs, q_start, q_end, i)`` turns the Cartesian legs of boundary ``i`` into ``(legs, joint
+    knots of every leg)`` (the trajectory stage's IK of the runs' branches; it may insert a reconfiguration
+    leg). Every knot of the hop moves is checked; with ``cfg.verify`` the moves that collide try the
     other candidates in turn and keep the first clean one."""
     B = max(0, len(starts) - 1)
     zrun = np.array([path.position[a:b + 1, 2].max() for a, b in zip(starts, ends)]) if len(starts) else np.zeros(0)
@@ -214,8 +215,7 @@ def plan_travels(spec, path, starts: np.ndarray, ends: np.ndarray, q_all: np.nda
                                     float(z_safe[i]), cfg)
             if names is None:
                 names = [m[0] for m in moves]
-            legs = moves[level][1]
-            made[i] = (legs, joints_of(legs, q_all[b], q_all[a2]))
+            made[i] = joints_of(moves[level][1], q_all[b], q_all[a2], i)
         # every knot but the move's two ends (they are the runs' waypoints, checked with them)
         kq, kk, owner = [], [], []
         for i in pending:
