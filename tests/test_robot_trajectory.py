@@ -352,3 +352,32 @@ def test_a_placement_is_accepted_only_after_the_whole_arm_check_at_every_waypoin
     m = run_trajectory(plan, TrajectoryConfig(search_placement=False, pictures=False, search_samples=2))
     assert m["placement_full_arm_checks"] == 1
     assert m["colliding_waypoints_arm"] > 0 and not m["placement_default_ok"] and not m["ok"]
+
+
+def test_extruder_clearance_from_flange_poses_equals_the_fk_check():
+    """The motion stage checks its tool frames against the bead model without a robot: the extruder's
+    clearance from given flange poses equals the one from FK and a placement, bead by bead."""
+    spec = get_robot("ur5e")
+    rng = np.random.default_rng(3)
+    q = np.array([0.3, -1.6, 1.7, -1.67, -1.57, 0.2]) + rng.normal(0, 0.05, (12, 6))
+    T_bp = np.eye(4)
+    T_bp[:3, 3] = [0.05, -0.02, -0.3]
+    F_part = np.linalg.inv(T_bp)[None] @ fk(spec, q)  # flange in the part frame, metres
+    tip = (F_part @ np.linalg.inv(mount_m()))[:, :3, 3] * 1e3
+    # beads scattered around the nozzles (some inside them), printed in order; waypoint m sees beads < k_of[m]
+    beads = np.repeat(tip, 40, 0) + rng.normal(0, 6.0, (40 * len(tip), 3))
+    n = len(beads)
+    d = np.tile([0, 0, 1.0], (n, 1))
+    w, h = np.full(n, 2.0), np.full(n, 0.8)
+    k_of = np.sort(rng.integers(n // 4, n, len(q)))
+    F_mm = F_part.copy()
+    F_mm[:, :3, 3] *= 1e3
+    cfg = ClearanceConfig()
+    a = check_clearance(spec, q, T_bp, beads, d, w, h, cfg, k_of=k_of, only_bodies=("extruder",))
+    b = check_clearance(spec, np.zeros_like(q), np.eye(4), beads, d, w, h, cfg, k_of=k_of, only_bodies=("extruder",),
+                        flange_part_mm=F_mm)
+    assert a.collides.any() and not a.collides.all()
+    np.testing.assert_allclose(b.part_clearance_mm, a.part_clearance_mm, atol=1e-6)
+    assert np.array_equal(a.collides, b.collides)
+    with pytest.raises(ValueError, match="only the extruder"):
+        check_clearance(spec, q, T_bp, beads, d, w, h, cfg, k_of=k_of, flange_part_mm=F_mm)

@@ -25,7 +25,7 @@ def test_candidates_start_and_end_on_the_waypoints_and_back_out_along_the_tool_a
     q0, q1 = _tilted(60.0), _tilted(30.0)
     p0, p1 = np.zeros(3), np.array([30.0, 5.0, 2.0])
     moves = candidate_moves(p0, q0, p1, q1, z_safe=10.0, cfg=TravelConfig(retreats_mm=(15.0,)))
-    assert [m[0] for m in moves] == ["hop", "retreat_15", "upright_15"]
+    assert [m[0] for m in moves] == ["hop", "retreat_15", "upright_15", "high"]
     for name, legs in moves:
         P = np.concatenate([L[0] for L in legs])
         Q = np.concatenate([L[1] for L in legs])
@@ -36,13 +36,16 @@ def test_candidates_start_and_end_on_the_waypoints_and_back_out_along_the_tool_a
             continue
         # the first leg backs out 15 mm along the tool axis with the orientation held; the last approaches
         first, last = legs[0], legs[-1]
-        assert np.allclose(first[0][-1], p0 + 15.0 * _axis(q0))
+        r = 40.0 if name == "high" else 15.0
+        assert np.allclose(first[0][-1], p0 + r * _axis(q0))
         assert np.allclose(np.abs(first[1] @ q0), 1.0)
-        assert np.allclose(last[0][0], p1 + 15.0 * _axis(q1))
+        assert np.allclose(last[0][0], p1 + r * _axis(q1))
         assert np.allclose(np.abs(last[1] @ q1), 1.0)
     up = moves[2][1]
     top = np.concatenate([L[1] for L in up[2:3]])  # the transfer at the top
     assert np.allclose([_axis(q)[2] for q in top], 1.0)  # travels upright
+    high = moves[3][1]
+    assert np.allclose(high[2][0][:, 2], 10.0 + 250.0)  # the high move's transfer, 250 mm above the print
     assert np.allclose(_axis(upright(q0)), [0, 0, 1])
     assert np.allclose(_axis(upright(_tilted(180.0))), [0, 0, 1])  # pointing down: turned over
 

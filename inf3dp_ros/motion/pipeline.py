@@ -128,6 +128,8 @@ class MotionProblem:
                              material_offset_mm=self.bead_offset_mm)
         return seq, seq.wp_label
 
+    _bead: dict | None = None  # the robot stage's bead model, once the print order is final
+
     def check(self, Q: torch.Tensor) -> CheckResult:
         self.tic()
         r = exact_check(torch.as_tensor(self.P, dtype=torch.float32), Q, self.trainer.Tp, self.trainer.lp,
@@ -135,16 +137,96 @@ class MotionProblem:
                         above_slack_g=self.slack_g, progress=self.progress)
         self.toc("exact_check")
         self.n_checks += 1
+        if self._bead is not None:
+            r = replace(r, collides=r.collides | self.bead_flags_all(Q.numpy().astype(np.float64)))
         return r
 
     def check_rows(self, rows: np.ndarray, Q: np.ndarray) -> np.ndarray:
         """Exact collision flags of waypoints ``rows`` (repeats allowed) with frames ``Q`` (numpy)."""
-        rows = torch.as_tensor(np.asarray(rows, dtype=np.int64))
+        rows_t = torch.as_tensor(np.asarray(rows, dtype=np.int64))
         t = self.trainer
-        r = exact_check(torch.as_tensor(self.P, dtype=torch.float32)[rows], torch.as_tensor(Q, dtype=torch.float32),
-                        t.Tp[rows], t.lp[rows], t.gp[rows], self.grid, self.seq, self.head,
+        r = exact_check(torch.as_tensor(self.P, dtype=torch.float32)[rows_t], torch.as_tensor(Q, dtype=torch.float32),
+                        t.Tp[rows_t], t.lp[rows_t], t.gp[rows_t], self.grid, self.seq, self.head,
                         chunk=self.cfg.check_chunk, above_slack_g=self.slack_g, progress=self.progress)
+        if self._bead is not None:  # the bead model only where the exact check passes
+            out = r.collides.copy()
+            free = np.flatnonzero(~out)
+            out[free] = self.bead_flags(np.asarray(rows, dtype=np.int64)[free], np.asarray(Q, dtype=np.float64)[free])
+            return out
         return r.collides
+
+    # -- the robot stage's material model (beads) ------------------------------------------------------
+    def bead_setup(self, order: np.ndarray) -> bool:
+        """Prepare :meth:`bead_flags` for the print ``order``; False when the robot stage is not available."""
+        try:
+            from ..robot.clearance import ClearanceConfig
+            from ..robot.description import MOUNT_MM, get_robot
+        except ImportError:
+            return False
+        wp = self.wp
+        rank = np.empty(self.N, dtype=np.int64)
+        rank[order] = np.arange(self.N)
+        n = np.asarray(wp["direction"], dtype=np.float64)[order]
+        self._bead = {"rank": rank, "P": self.P[order], "n": n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12),
+                      "w": np.asarray(wp["width"], dtype=np.float64)[order],
+                      "h": np.asarray(wp["height"], dtype=np.float64)[order],
+                      "spec": get_robot("ur5e"), "cfg": ClearanceConfig(), "mount": MOUNT_MM, "Q": None, "flags": None,
+                      # a head given by the caller is the extruder; else the robot stage's own samples
+                      "pts": None if self.inp.head_points_mm is None else np.asarray(self.inp.head_points_mm, float)}
+        return True
+
+    def bead_flags(self, rows: np.ndarray, Q: np.ndarray) -> np.ndarray:
+        """(M,) the extruder at waypoint ``rows[i]`` with frame ``Q[i]`` touches a bead printed before it (the
+        robot stage's check, :func:`inf3dp_ros.robot.clearance.check_clearance`, extruder only)."""
+        from ..robot.clearance import check_clearance
+        from ..robot.ik import quat_to_rot
+
+        b = self._bead
+        M = len(rows)
+        if M == 0:
+            return np.zeros(0, dtype=bool)
+        self.tic()
+        k = b["rank"][rows]
+        s = np.argsort(k, kind="stable")
+        T = np.zeros((M, 4, 4))
+        T[:, :3, :3] = quat_to_rot(Q[s] / np.linalg.norm(Q[s], axis=1, keepdims=True))
+        T[:, :3, 3] = self.P[rows[s]]
+        T[:, 3, 3] = 1.0
+        cr = check_clearance(b["spec"], np.zeros((M, 6)), np.eye(4), b["P"], b["n"], b["w"], b["h"], b["cfg"],
+                             extruder_pts_mm=b["pts"], k_of=k[s], only_bodies=("extruder",),
+                             flange_part_mm=T @ b["mount"])
+        out = np.zeros(M, dtype=bool)
+        out[s] = cr.collides
+        self.toc("bead_check")
+        return out
+
+    def bead_flags_all(self, Q: np.ndarray) -> np.ndarray:
+        """:meth:`bead_flags` of every waypoint, re-checking only the frames changed since the last call."""
+        b = self._bead
+        if b["Q"] is None:
+            changed = np.arange(self.N)
+            b["flags"] = np.zeros(self.N, dtype=bool)
+        else:
+            changed = np.flatnonzero(np.abs(Q - b["Q"]).max(1) > 1e-9)
+        b["flags"][changed] = self.bead_flags(changed, Q[changed])
+        b["Q"] = Q.copy()
+        return b["flags"].copy()
+
+    def verify_beads(self, Q: torch.Tensor, best: dict, order: np.ndarray):
+        """The final check against both material models and the repair of what either flags (see
+        ``MotionConfig.verify_beads``); returns the frames, their check and statistics."""
+        self.seq = best["seq"]
+        self.trainer.set_sequence(best["seq"], best["Tp"], best["lab"], self.gp)
+        if not self.bead_setup(order):
+            return Q, self.check(Q), {"bead_check": "robot stage not available"}
+        self.progress.stage("motion: robot bead check", 1)
+        chk = self.check(Q)
+        before = int(self._bead["flags"].sum())
+        self.progress.update(1, bead_contacts=before)
+        if chk.n_colliding and self.cfg.repair_rounds > 0 and not self.out_of_time():
+            Q, chk = self.repair(Q, chk, Q.numpy().astype(np.float64))
+        after = int(self.bead_flags_all(Q.numpy().astype(np.float64)).sum())
+        return Q, chk, {"bead_contacts_before": before, "bead_contacts_after": after}
 
     def support_free(self, Q: np.ndarray) -> np.ndarray:
         """(N,) the LPD of frames ``Q`` is support-free (always true at infill waypoints)."""
@@ -419,6 +501,9 @@ class MotionProblem:
         ps_stats = {}
         if cfg.path_smooth_mm > 0 and N > 2 and not self.out_of_time():
             Q, chk, ps_stats = self.smooth_path(Q, best, order)
+        if cfg.verify_beads and not self.out_of_time():
+            Q, chk, bead_stats = self.verify_beads(Q, best, order)
+            ps_stats.update(bead_stats)
         q = Q.numpy().astype(np.float64)
         q = q / np.linalg.norm(q, axis=1, keepdims=True)
         q[q[:, 0] < 0] *= -1

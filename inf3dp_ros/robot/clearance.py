@@ -224,7 +224,8 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
                     direction: np.ndarray, width_mm: np.ndarray, height_mm: np.ndarray,
                     cfg: ClearanceConfig = ClearanceConfig(), extruder_pts_mm: np.ndarray | None = None,
                     progress=None, k_of: np.ndarray | None = None,
-                    only_bodies: tuple[str, ...] | None = None) -> ClearanceResult:
+                    only_bodies: tuple[str, ...] | None = None,
+                    flange_part_mm: np.ndarray | None = None) -> ClearanceResult:
     """Clearance of the whole arm for the configurations ``q (M, 6)`` against the beads (waypoint arrays of
     length N, in print order) and the platform.
 
@@ -233,6 +234,9 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     ``direction``: each bead's layer normal (``waypoints.npz`` ``direction``; the bead lies below the tip along
     it). ``q`` rows that are NaN (unreachable) get NaN clearance. ``only_bodies`` (names from :data:`BODY_NAMES`)
     restricts the check to those bodies (the others report ``report_mm``); default: all of them.
+    ``flange_part_mm`` (M, 4, 4): the flange (DH frame 6) poses in the part frame (mm) instead of FK of ``q``
+    and ``T_base_part`` -- for a caller without a robot placement (the motion stage checks its tool frames
+    against this bead model); only the bodies rigid with the flange (``extruder``) may then be checked.
     """
     from scipy.ndimage import minimum_filter
 
@@ -269,6 +273,12 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         use_cluster = np.isin(bodies.body, [BODY_NAMES.index(b) for b in only_bodies])
     else:
         use_cluster = np.ones(len(bodies.body), dtype=bool)
+    if flange_part_mm is not None:
+        flange_part_mm = np.asarray(flange_part_mm, dtype=np.float64)
+        if flange_part_mm.shape != (M, 4, 4):
+            raise ValueError("flange_part_mm must be (M, 4, 4), one pose per row of q")
+        if only_bodies is None or any(b != "extruder" for b in only_bodies):
+            raise ValueError("with flange_part_mm only the extruder can be checked (only_bodies=('extruder',))")
 
     # ---- deposit-time grid (first print index within reach of each voxel), then box-dilated for culling
     g = cfg.grid_mm
@@ -317,13 +327,20 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         r0 = bounds[-1]
         r1 = min(M, r0 + cfg.chunk, int(np.searchsorted(k_of, k_of[r0] + cfg.chunk, side="left")))
         bounds.append(max(r1, r0 + 1))
+    eb_prev = None
     for r0, r1 in zip(bounds[:-1], bounds[1:]):
         kq = k_of[r0:r1]
         qc = q[r0:r1]
         fin = np.isfinite(qc).all(1)
-        F = dh_frames(spec, np.where(fin[:, None], qc, 0.0))  # (m, 7, 4, 4) metres
-        Rw = np.einsum("ij,mfjk->mfik", R_pb, F[:, :, :3, :3])  # part-frame rotation of each DH frame
-        tw = np.einsum("ij,mfj->mfi", R_pb, F[:, :, :3, 3] * 1e3) + T_pb[:3, 3]
+        if flange_part_mm is not None:  # only frame 6 is used (the extruder)
+            Rw = np.repeat(np.eye(3)[None, None], len(qc), 0).repeat(7, 1)
+            tw = np.zeros((len(qc), 7, 3))
+            Rw[:, 6] = flange_part_mm[r0:r1, :3, :3]
+            tw[:, 6] = flange_part_mm[r0:r1, :3, 3]
+        else:
+            F = dh_frames(spec, np.where(fin[:, None], qc, 0.0))  # (m, 7, 4, 4) metres
+            Rw = np.einsum("ij,mfjk->mfik", R_pb, F[:, :, :3, :3])  # part-frame rotation of each DH frame
+            tw = np.einsum("ij,mfj->mfi", R_pb, F[:, :, :3, 3] * 1e3) + T_pb[:3, 3]
         Rc = Rw[:, bodies.frame]  # (m, C, 3, 3)
         tc = tw[:, bodies.frame]
         cc = np.einsum("mcij,cj->mci", Rc, bodies.centers) + tc  # cluster centres (m, C, 3)
@@ -338,7 +355,10 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         # platform (base_link stands on it)
         near_plat = (cc[..., 2] - bodies.radii[None] < cfg.report_mm) & fin[:, None] & (bodies.body[None] != 0) & use_cluster[None]
         ks = int(min(kq.min(), n))
-        eb = _EarlierBeads(centers, rad, ks, int(min(n, max(kq.max(), ks + 1))), ub)
+        ke = int(min(n, max(kq.max(), ks + 1)))
+        if eb_prev is None or eb_prev[0] != (ks, ke):  # many rows at one print index (candidate frames)
+            eb_prev = ((ks, ke), _EarlierBeads(centers, rad, ks, ke, ub))
+        eb = eb_prev[1]
         # level 2: exact distance of the cluster centre to earlier beads, minus the cluster radius
         rows, cols = np.nonzero(near_mat)
         if len(rows):

@@ -455,7 +455,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     travels = plan_travels(spec, path, starts, ends, q_all, T_bp, branch,
                            lambda legs, qs, qe, i: _travel_joints(spec, legs, T_bp, int(run_branch[i]), qs, qe,
                                                                   int(run_branch[i + 1]), cfg.reconfigure_step_rad),
-                           tcfg, cfg.clearance, progress)
+                           tcfg, cfg.clearance, progress, reconfigure=np.diff(run_branch) != 0)
     timings["travel"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     progress.stage("timing", len(starts))
@@ -797,8 +797,9 @@ def _travel_joints(spec, legs, T_bp, branch: int, q_start: np.ndarray, q_end: np
     leg: a joint-space line (knots at most ``reconf_step`` rad apart) between the two branches' solutions of
     that pose, inserted as a leg of its own whose positions are the nozzle tip's along it."""
     if branch_end is not None and branch_end != branch and len(legs) >= 1:
+        # reconfigure at the highest start of a middle leg (the top of the move: away from the part)
         mids = list(range(1, len(legs) - 1)) or [0]
-        k = max(mids, key=lambda i: len(legs[i][0]))
+        k = max(mids, key=lambda i: (round(float(legs[i][0][0, 2]), 3), len(legs[i][0])))
         head = _travel_joints(spec, legs[:k], T_bp, branch, q_start, None)[1] if k > 0 else []
         P0, Q0 = legs[k][0][:1], legs[k][1][:1]
         qa = head[-1][-1] if head else q_start  # the print's branch at the start of leg k

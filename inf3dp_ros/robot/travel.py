@@ -15,6 +15,10 @@ far and the platform, for every link and the extruder, is kept):
    way up (the head is then above its tip, clear of the part below), transfer upright, descend turning to the
    next frame, approach along its tool axis.
 
+3. **high**: back out 40 mm and rise upright to ``high_mm`` above the print before the transfer (where the arm
+   changes IK branch between two runs it reconfigures at the top of the move; the other candidates are
+   usually too low for the swing of the wrist).
+
 Retreat lengths come from ``retreats_mm``; each (kind, length) pair is one candidate. Every candidate is
 turned into joint knots by the IK of the print's branch (continuous; a joint-space line where a leg has no
 IK solution) and checked with :func:`~inf3dp_ros.robot.clearance.check_clearance` (beads printed before the
@@ -47,6 +51,8 @@ class TravelPlan:
     knot_collides_body: np.ndarray  # (K, len(BODY_NAMES)) bool
     candidate_names: list[str] = field(default_factory=list)
     checked_knots: int = 0  # knots checked over every round
+    reconfigure: np.ndarray | None = None  # (B,) the arm changes IK branch on that move
+    next_waypoint: np.ndarray | None = None  # (B,) print index of the waypoint the move leads to
 
     def metrics(self) -> dict:
         K = len(self.knot_clearance_mm)
@@ -64,6 +70,11 @@ class TravelPlan:
             "travel_replanned_moves": int((self.candidate > 0).sum()),
             "travel_candidates_used": used,
             "travel_checked_knots": int(self.checked_knots),
+            "travel_reconfigurations": int(self.reconfigure.sum()) if self.reconfigure is not None else 0,
+            "travel_reconfigurations_colliding": int((self.reconfigure & (self.colliding_knots > 0)).sum())
+            if self.reconfigure is not None else 0,
+            "travel_colliding_next_waypoints": (self.next_waypoint[self.colliding_knots > 0][:50].tolist()
+                                                if self.next_waypoint is not None else []),
         }
 
 
@@ -171,6 +182,9 @@ class TravelConfig:
     step_mm: float = 2.0
     retreats_mm: tuple[float, ...] = (15.0, 40.0, 80.0)
     verify: bool = True
+    high_mm: float = 250.0
+    """The last candidate: back out 40 mm, rise upright to this far above the print, transfer, come back down
+    (where the arm changes IK branch, it reconfigures up there, away from the part)."""
 
 
 def candidate_moves(p0, quat0, p1, quat1, z_safe: float, cfg: TravelConfig) -> list[tuple[str, list[Leg]]]:
@@ -179,11 +193,14 @@ def candidate_moves(p0, quat0, p1, quat1, z_safe: float, cfg: TravelConfig) -> l
     for r in cfg.retreats_mm:
         out.append((f"retreat_{r:g}", retreat_move(p0, quat0, p1, quat1, z_safe, r, cfg.step_mm, False)))
         out.append((f"upright_{r:g}", retreat_move(p0, quat0, p1, quat1, z_safe, r, cfg.step_mm, True)))
+    if cfg.high_mm > 0:
+        out.append(("high", retreat_move(p0, quat0, p1, quat1, z_safe + cfg.high_mm - 40.0, 40.0, cfg.step_mm, True)))
     return out
 
 
 def plan_travels(spec, path, starts: np.ndarray, ends: np.ndarray, q_all: np.ndarray, T_bp: np.ndarray,
-                 branch: int, joints_of, cfg: TravelConfig, clearance: ClearanceConfig, progress=None) -> TravelPlan:
+                 branch: int, joints_of, cfg: TravelConfig, clearance: ClearanceConfig, progress=None,
+                 reconfigure: np.ndarray | None = None) -> TravelPlan:
     """The travel move of every boundary between runs ``(ends[r], starts[r + 1])``.
 
     ``joints_of(legs, q_start, q_end, i)`` turns the Cartesian legs of boundary ``i`` into ``(legs, joint
@@ -204,7 +221,7 @@ def plan_travels(spec, path, starts: np.ndarray, ends: np.ndarray, q_all: np.nda
     pending = np.arange(B)
     checked = 0
     level = 0
-    n_levels = 1 + 2 * len(cfg.retreats_mm) if cfg.verify else 1  # unverified: the hop, checked for the report
+    n_levels = 1 + 2 * len(cfg.retreats_mm) + (cfg.high_mm > 0) if cfg.verify else 1  # unverified: the hop, checked for the report
     if progress is not None:
         progress.stage("travel", n_levels)
     while len(pending):
@@ -257,4 +274,6 @@ def plan_travels(spec, path, starts: np.ndarray, ends: np.ndarray, q_all: np.nda
         legs=legs_all, leg_q=q_all_legs, candidate=cand, colliding_knots=ncol, min_clearance_mm=mincl,
         knot_clearance_mm=np.concatenate(knot_cl) if B else np.zeros(0),
         knot_collides_body=np.concatenate(knot_cb) if B else np.zeros((0, len(BODY_NAMES)), bool),
-        candidate_names=names or ["hop"], checked_knots=checked)
+        candidate_names=names or ["hop"], checked_knots=checked,
+        reconfigure=np.zeros(B, bool) if reconfigure is None else np.asarray(reconfigure, bool),
+        next_waypoint=np.asarray(starts[1:], dtype=np.int64))
