@@ -17,6 +17,10 @@ def add_arguments(p) -> None:
     p.add_argument("--path-smooth-mm", type=float, metavar="MM",
                    help="cut-off wavelength of the final frame smoothing along the print order (default 20; "
                         "0 = off)")
+    p.add_argument("--verify-beads", action="store_true",
+                   help="last, also check the extruder against the robot stage's bead model and repair what it "
+                        "flags (the trajectory stage then finds the extruder clear; about 6 more minutes on "
+                        "the 150 mm bunny)")
     p.add_argument("--no-links", action="store_true", help="nozzle only, without the robot's last links")
     p.add_argument("--extra-links", nargs="*", metavar="LINK",
                    help="further robot links in the head model (wrist_1_link); default: those the plan's last "
@@ -51,6 +55,8 @@ def run(args) -> int:
         cfg = replace(cfg, head_extra_links=tuple(args.extra_links))
     if args.no_pictures:
         cfg = replace(cfg, pictures=False)
+    if args.verify_beads:
+        cfg = replace(cfg, verify_beads=True)
     from ..errors import InputError
 
     if cfg.epochs < 1 or cfg.grid_mm <= 0 or cfg.head_spacing_mm <= 0 or cfg.max_refinements < 0:
@@ -62,8 +68,9 @@ def run(args) -> int:
     install_sigint_cancel(progress)
     m = run_motion(plan, cfg, progress)
     keys = ["waypoints", "head_extra_links", "colliding_before", "colliding_after", "iterations", "regions", "jumps",
-            "support_free_ratio", "lpd_change_deg_per_mm", "self_rotation_change_deg_per_mm", "final_order"]
-    print(json.dumps({k: m[k] for k in keys}, indent=1))
+            "support_free_ratio", "lpd_change_deg_per_mm", "self_rotation_change_deg_per_mm", "final_order",
+            "bead_contacts_before", "bead_contacts_after"]
+    print(json.dumps({k: m[k] for k in keys if k in m}, indent=1))
     if not m["collision_free"]:
         print(f"inf3dp motion: {m['colliding_after']} waypoints still collide (marked in motion.npz 'collides')")
         return 3

@@ -143,12 +143,14 @@ class MotionConfig:
     """Cut-off wavelength (mm) of the final collision-constrained smoothing of the frames along the print
     order (:mod:`.pathsmooth`; 0 = off): jitter shorter than this is removed, so a robot can follow the
     path at constant nozzle speed within its joint acceleration limits."""
-    verify_beads: bool = True
+    verify_beads: bool = False
     """Last, check the extruder against the robot stage's material model too (``inf3dp_ros.robot.clearance``:
     one sphere per earlier waypoint in the final print order, the nozzle sampled every 1.5 mm near the tip)
     and repair the frames it flags under both checks, so that the robot stage's whole-arm check finds the
     extruder clear where this stage does. The two models differ by a fraction of a millimetre (bead spheres
-    vs the offset SDF, region labels near region borders, the head's sampling)."""
+    vs the offset SDF, region labels near region borders, the head's sampling). Off by default: the first
+    pass alone took 385 s on the 150 mm bunny (98,713 waypoints; it found the trajectory stage's 319
+    extruder contacts exactly), against this stage's 5-minute target."""
     path_smooth_rounds: int = 6
     """Rounds of that smoothing (each pins the refused frames and solves again)."""
     path_smooth_gap_mm: float = 3.0

@@ -187,13 +187,15 @@ class _EarlierBeads:
         self.rmax = float(rad.max())
         self.workers = -1  # KD-tree queries on every core (the check is the trajectory stage's largest cost)
 
-    def clearance(self, x: np.ndarray, k_of: np.ndarray) -> np.ndarray:
-        """Lower bound (exact up to the bead-radius spread) of the clearance of ``x`` to beads ``< k_of``."""
+    def clearance(self, x: np.ndarray, k_of: np.ndarray, ub: float | None = None) -> np.ndarray:
+        """Lower bound (exact up to the bead-radius spread) of the clearance of ``x`` to beads ``< k_of``;
+        beads farther than ``ub`` (default: the tree's bound) from a point are not looked at."""
         out = np.full(len(x), np.inf)
         if len(x) == 0:
             return out
+        ub = self.ub if ub is None else ub
         if self.pre is not None:
-            d, i = self.pre.query(x, k=1, distance_upper_bound=self.ub, workers=self.workers)
+            d, i = self.pre.query(x, k=1, distance_upper_bound=ub, workers=self.workers)
             hit = np.isfinite(d)
             out[hit] = d[hit] - self.rad[i[hit]]
         if self.blk is None:
@@ -202,7 +204,7 @@ class _EarlierBeads:
         todo = np.arange(len(x))
         for kq in (self.K, 8 * self.K):
             kq = min(kq, self.blk.n)
-            d, i = self.blk.query(x[todo], k=kq, distance_upper_bound=self.ub, workers=self.workers)
+            d, i = self.blk.query(x[todo], k=kq, distance_upper_bound=ub, workers=self.workers)
             d = d.reshape(len(todo), kq)
             i = i.reshape(len(todo), kq)
             hit = np.isfinite(d)
@@ -388,7 +390,9 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
                 pts = p[mm][:, ~tz] if tz.any() else p[mm]
                 pr = bodies.prad[c][~tz] if tz.any() else bodies.prad[c]
                 kk = kk_all[mm]
-                cl = eb.clearance(pts.reshape(-1, 3), np.repeat(kb[mm], pts.shape[1])).reshape(pts.shape[:2])
+                # points: beads beyond report_mm + the largest bead radius cannot come within report_mm
+                cl = eb.clearance(pts.reshape(-1, 3), np.repeat(kb[mm], pts.shape[1]),
+                                  ub=cfg.report_mm + rmax + float(pr.max(initial=0.0))).reshape(pts.shape[:2])
                 cl = cl - pr[None]
                 record(kk, np.minimum(cl.min(1), cfg.report_mm), b, clear_part, body_part)
         if progress is not None:
