@@ -7,8 +7,8 @@ import numpy as np
 import inf3dp_ros.motion.pipeline as mp
 from inf3dp_ros.motion.config import MotionConfig
 from inf3dp_ros.motion.synthetic import TRANSFORM, box_head, two_branch_print
-from inf3dp_ros.robot.clearance import check_clearance
-from inf3dp_ros.robot.description import MOUNT_MM
+from inf3dp_ros.robot.clearance import ClearanceConfig, check_clearance
+from inf3dp_ros.robot.description import MOUNT_MM, get_robot
 from inf3dp_ros.robot.ik import quat_to_rot
 
 FAST = dict(seq_width=64, seq_steps=200, warmup_steps=40, batch_waypoints=512, epochs=2, steps_per_epoch=1, w_coll=0.0,
@@ -38,9 +38,6 @@ def test_frames_the_bead_model_flags_are_repaired_under_both_checks(monkeypatch)
     n = wp["direction"][order] / np.linalg.norm(wp["direction"][order], axis=1, keepdims=True)
     T = np.zeros((len(P), 4, 4))
     T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = quat_to_rot(q), P, 1.0
-    from inf3dp_ros.robot.clearance import ClearanceConfig
-    from inf3dp_ros.robot.description import get_robot
-
     cr = check_clearance(get_robot("ur5e"), np.zeros((len(P), 6)), np.eye(4), P, n, wp["width"][order],
                          wp["height"][order], ClearanceConfig(safety_mm=0.5), extruder_pts_mm=head,
                          k_of=np.arange(len(P)), only_bodies=("extruder",), flange_part_mm=T @ MOUNT_MM)
