@@ -282,6 +282,8 @@ def _switch_run_branches(spec, path: PrintPath, res: dict, rows: np.ndarray, cfg
     fixed = np.zeros(len(bad_runs), dtype=bool)
     q_new = ik.q.copy()
     reason_new = ik.reason.copy()
+    step_new = ik.step.copy()
+    marg_new = {k: np.array(v, copy=True) for k, v in ik.margins.items()}
     off = np.r_[0, np.cumsum([ends[k] - starts[k] + 1 for k in bad_runs])]
     for cand in order:
         if fixed.all():
@@ -301,9 +303,13 @@ def _switch_run_branches(spec, path: PrintPath, res: dict, rows: np.ndarray, cfg
                 rr = sub[off[i]:off[i + 1]]
                 q_new[rr] = ikb.q[off[i]:off[i + 1]]
                 reason_new[rr] = ikb.reason[off[i]:off[i + 1]]
+                step_new[rr] = ikb.step[off[i]:off[i + 1]]
+                for key, v in marg_new.items():
+                    if key in ikb.margins and len(v) == len(q_new):
+                        v[rr] = ikb.margins[key][off[i]:off[i + 1]]
                 run_branch[bad_runs[i]] = cand["branch"]
     if fixed.any():
-        res["ik"] = replace(ik, q=q_new, reason=reason_new, ok=reason_new == 0)
+        res["ik"] = replace(ik, q=q_new, reason=reason_new, ok=reason_new == 0, step=step_new, margins=marg_new)
         res["run_branch"] = run_branch
     return rows[~np.isin(run_of, bad_runs[fixed])]
 
