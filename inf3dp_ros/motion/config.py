@@ -150,7 +150,8 @@ class MotionConfig:
     extruder clear where this stage does. The two models differ by a fraction of a millimetre (bead spheres
     vs the offset SDF, region labels near region borders, the head's sampling). Off by default: the first
     pass alone took 385 s on the 150 mm bunny (98,713 waypoints; it found the trajectory stage's 319
-    extruder contacts exactly), against this stage's 5-minute target."""
+    extruder contacts exactly), against this stage's 5-minute target; in a full bunny run (sharing the
+    cores) it took 812 s and the time limit stopped the repairs with its 345 contacts left."""
     path_smooth_rounds: int = 6
     """Rounds of that smoothing (each pins the refused frames and solves again)."""
     path_smooth_gap_mm: float = 3.0
