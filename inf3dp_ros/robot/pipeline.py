@@ -5,7 +5,8 @@ tool quaternions), places the part in front of the robot (searching a placement 
 reachable and the whole arm clears the print and the platform), solves the IK along the print, times every
 extrusion run at the commanded nozzle speed (slowing down only in speed zones around the spots where the joint
 limits bind, see :mod:`inf3dp_ros.robot.timing`), adds travel moves (lift along the tool axis, transfer above the
-print, lower), synchronises the extrusion (flow = bead width x height x nozzle speed, zero on travel, with
+print, lower; checked against the print and replanned where they collide, see :mod:`inf3dp_ros.robot.travel`;
+runs whose arm collides in the print's IK branch run in another one, reconfigured on those moves), synchronises the extrusion (flow = bead width x height x nozzle speed, zero on travel, with
 retract/prime), checks the clearance of every link and the extruder, and writes ``trajectory.npz``,
 pictures and metrics. See :mod:`inf3dp_ros.robot.description` for the frames.
 """
@@ -39,7 +40,7 @@ from .ik import (
 )
 from .kinematics import dh_frames, fk, ik_closed_form
 from .timing import JointLimits, time_segment
-from .travel import TravelConfig, hop_move, plan_travels, slerp
+from .travel import TravelConfig, plan_travels, slerp
 
 HEAD_FEEDBACK_LINKS = ("wrist_1_link",)
 """Links whose geometry can go back into the motion stage's head model (see robot/head.py)."""
@@ -388,12 +389,6 @@ def _ik_branch_along(spec, T: np.ndarray, branch: int, q_ref: np.ndarray) -> np.
         seq[:, j] = np.unwrap(seq[:, j])
     # np.unwrap keeps the first element: shift so that seq[0] equals q_ref exactly
     return seq[1:]
-
-
-def travel_path(p0, quat0, p1, quat1, z_safe: float, hop: float, step: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Cartesian legs (positions (n,3) mm, quats (n,4)) of the plain travel move: lift, (rise, transfer,
-    descend), lower (:func:`inf3dp_ros.robot.travel.hop_move`; the stage replans it where it collides)."""
-    return hop_move(p0, quat0, p1, quat1, z_safe, hop, step)
 
 
 # ------------------------------------------------------------------------------------------------
