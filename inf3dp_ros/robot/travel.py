@@ -187,15 +187,27 @@ class TravelConfig:
     (where the arm changes IK branch, it reconfigures up there, away from the part)."""
 
 
+def candidate_names(cfg: TravelConfig) -> list[str]:
+    """Names of the candidate travel moves, in the order they are tried."""
+    names = ["hop"]
+    for r in cfg.retreats_mm:
+        names += [f"retreat_{r:g}", f"upright_{r:g}"]
+    return names + (["high"] if cfg.high_mm > 0 else [])
+
+
+def candidate_move(k: int, p0, quat0, p1, quat1, z_safe: float, cfg: TravelConfig) -> list[Leg]:
+    """Candidate ``k`` of :func:`candidate_names` (only that one is built)."""
+    if k == 0:
+        return hop_move(p0, quat0, p1, quat1, z_safe, cfg.hop_mm, cfg.step_mm)
+    if k <= 2 * len(cfg.retreats_mm):
+        r = cfg.retreats_mm[(k - 1) // 2]
+        return retreat_move(p0, quat0, p1, quat1, z_safe, r, cfg.step_mm, up=(k - 1) % 2 == 1)
+    return retreat_move(p0, quat0, p1, quat1, z_safe + cfg.high_mm - 40.0, 40.0, cfg.step_mm, True)
+
+
 def candidate_moves(p0, quat0, p1, quat1, z_safe: float, cfg: TravelConfig) -> list[tuple[str, list[Leg]]]:
     """Every candidate travel move, in the order they are tried."""
-    out = [("hop", hop_move(p0, quat0, p1, quat1, z_safe, cfg.hop_mm, cfg.step_mm))]
-    for r in cfg.retreats_mm:
-        out.append((f"retreat_{r:g}", retreat_move(p0, quat0, p1, quat1, z_safe, r, cfg.step_mm, False)))
-        out.append((f"upright_{r:g}", retreat_move(p0, quat0, p1, quat1, z_safe, r, cfg.step_mm, True)))
-    if cfg.high_mm > 0:
-        out.append(("high", retreat_move(p0, quat0, p1, quat1, z_safe + cfg.high_mm - 40.0, 40.0, cfg.step_mm, True)))
-    return out
+    return [(n, candidate_move(k, p0, quat0, p1, quat1, z_safe, cfg)) for k, n in enumerate(candidate_names(cfg))]
 
 
 def plan_travels(spec, path, starts: np.ndarray, ends: np.ndarray, q_all: np.ndarray, T_bp: np.ndarray,
@@ -210,7 +222,7 @@ def plan_travels(spec, path, starts: np.ndarray, ends: np.ndarray, q_all: np.nda
     B = max(0, len(starts) - 1)
     zrun = np.array([path.position[a:b + 1, 2].max() for a, b in zip(starts, ends)]) if len(starts) else np.zeros(0)
     z_safe = np.maximum.accumulate(zrun) + cfg.clear_mm if len(zrun) else zrun
-    names: list[str] | None = None
+    names = candidate_names(cfg)
     legs_all: list = [None] * B
     q_all_legs: list = [None] * B
     cand = np.zeros(B, dtype=np.int64)
@@ -221,18 +233,16 @@ def plan_travels(spec, path, starts: np.ndarray, ends: np.ndarray, q_all: np.nda
     pending = np.arange(B)
     checked = 0
     level = 0
-    n_levels = 1 + 2 * len(cfg.retreats_mm) + (cfg.high_mm > 0) if cfg.verify else 1  # unverified: the hop, checked for the report
+    n_levels = len(names) if cfg.verify else 1  # unverified: the hop, checked for the report
     if progress is not None:
         progress.stage("travel", n_levels)
     while len(pending):
         made = {}
         for i in pending:
             b, a2 = ends[i], starts[i + 1]
-            moves = candidate_moves(path.position[b], path.quat[b], path.position[a2], path.quat[a2],
-                                    float(z_safe[i]), cfg)
-            if names is None:
-                names = [m[0] for m in moves]
-            made[i] = joints_of(moves[level][1], q_all[b], q_all[a2], i)
+            legs = candidate_move(level, path.position[b], path.quat[b], path.position[a2], path.quat[a2],
+                                  float(z_safe[i]), cfg)
+            made[i] = joints_of(legs, q_all[b], q_all[a2], i)
         # every knot but the move's two ends (they are the runs' waypoints, checked with them)
         kq, kk, owner = [], [], []
         for i in pending:
@@ -274,6 +284,6 @@ def plan_travels(spec, path, starts: np.ndarray, ends: np.ndarray, q_all: np.nda
         legs=legs_all, leg_q=q_all_legs, candidate=cand, colliding_knots=ncol, min_clearance_mm=mincl,
         knot_clearance_mm=np.concatenate(knot_cl) if B else np.zeros(0),
         knot_collides_body=np.concatenate(knot_cb) if B else np.zeros((0, len(BODY_NAMES)), bool),
-        candidate_names=names or ["hop"], checked_knots=checked,
+        candidate_names=names, checked_knots=checked,
         reconfigure=np.zeros(B, bool) if reconfigure is None else np.asarray(reconfigure, bool),
         next_waypoint=np.asarray(starts[1:], dtype=np.int64))
