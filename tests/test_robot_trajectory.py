@@ -381,3 +381,58 @@ def test_extruder_clearance_from_flange_poses_equals_the_fk_check():
     assert np.array_equal(a.collides, b.collides)
     with pytest.raises(ValueError, match="only the extruder"):
         check_clearance(spec, q, T_bp, beads, d, w, h, cfg, k_of=k_of, flange_part_mm=F_mm)
+
+
+@pytest.mark.parametrize("report_mm", [5.0, 0.01])
+def test_extruder_clearance_equals_brute_force(report_mm):
+    """The culled, KD-tree clearance of the extruder to the beads printed before each waypoint equals the
+    brute-force minimum over every (head sample, earlier bead) pair, capped at the reporting distance --
+    with beads of very different sizes (a few wide ones among many narrow ones), with and without the fine
+    point grid."""
+    from inf3dp_ros.robot.description import MOUNT_MM
+    from inf3dp_ros.robot.head import HeadConfig, head_parts
+
+    spec = get_robot("ur5e")
+    rng = np.random.default_rng(5)
+    m = 10
+    tip = np.stack([np.arange(m) * 150.0, np.zeros(m), np.full(m, 300.0)], 1)  # apart, far above the platform
+    R = np.linalg.qr(rng.normal(size=(m, 3, 3)))[0]
+    Tt = np.tile(np.eye(4), (m, 1, 1))
+    Tt[:, :3, :3] = R
+    Tt[:, :3, 3] = tip
+    ext = head_parts(HeadConfig(spacing_mm=3.0, include_links=False, robot="ur5e"))["nozzle"]
+    # beads along the tool axes of the waypoints, in print order (so each waypoint sees some of them)
+    per = 30
+    s = rng.uniform(-5.0, 40.0, (m, per))
+    beads = (tip[:, None] + s[..., None] * R[:, None, :, 2] + rng.normal(0, 20.0, (m, per, 3))).reshape(-1, 3)
+    # and, printed after every waypoint, a dense clump 5 mm beside each nozzle: the nearest beads of many head
+    # samples are all later ones (with wide beads about, a bound from the farthest of them must not pass
+    # for a contact)
+    side = ext[np.argmin(np.where(np.abs(ext[:, 2] - 8.0) < 1.5, ext[:, 0], np.inf))]
+    clump = side + [-5.0, 0.0, 0.0] + rng.uniform(-1.5, 1.5, (m, 200, 3))
+    clump = np.einsum("mij,mpj->mpi", R, clump) + tip[:, None]
+    beads = np.concatenate([beads.reshape(m, per, 3), clump], 1).reshape(-1, 3)  # cloud i, clump i, cloud i+1...
+    n = len(beads)
+    d = rng.normal(size=(n, 3))
+    w = rng.uniform(0.8, 2.4, n)
+    is_clump = np.tile(np.arange(per + 200) >= per, m)
+    w[rng.choice(np.flatnonzero(~is_clump), 6, replace=False)] = rng.uniform(5.0, 9.0, 6)  # a few wide beads
+    w[is_clump] = 1.0
+    h = np.full(n, 0.6)
+    k_of = (per + 200) * np.arange(m) + rng.integers(0, per, m)  # part of its own cloud printed, its clump later
+    dn = d / np.linalg.norm(d, axis=1, keepdims=True)
+    rad = 0.5 * np.maximum(w, h)
+    cen = beads - rad[:, None] * dn
+    pts = ext[ext[:, 2] >= ClearanceConfig().tip_exclude_mm]
+    bf = []
+    for i in range(m):
+        x = pts @ R[i].T + tip[i]
+        near = np.flatnonzero(np.linalg.norm(cen[:k_of[i]] - tip[i], axis=1) < 200.0)  # the others: > 60 mm away
+        bf.append((np.linalg.norm(x[:, None] - cen[None, near], axis=-1) - rad[None, near]).min())
+    for pg in (0.0, 0.5):
+        cfg = ClearanceConfig(report_mm=report_mm, point_grid_mm=pg)
+        r = check_clearance(spec, np.zeros((m, 6)), np.eye(4), beads, d, w, h, cfg, extruder_pts_mm=ext, k_of=k_of,
+                            only_bodies=("extruder",), flange_part_mm=Tt @ MOUNT_MM)
+        np.testing.assert_allclose(r.part_clearance_mm, np.minimum(bf, report_mm), atol=1e-9, err_msg=str(pg))
+        assert r.collides.any() and not r.collides.all()
+        assert np.array_equal(r.collides, r.part_clearance_mm < 0)

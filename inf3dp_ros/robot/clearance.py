@@ -16,8 +16,9 @@ design and is left out. Checking ~10^4 points at ~10^5 waypoints point by point 
 grouped in clusters (per rigid body, ~``cluster_mm`` cells); a voxel grid stores for every cell the *first*
 print index whose material lies within ``cull_mm`` of it (a box minimum filter of the deposit-time grid), and a
 cluster is checked point by point only when material deposited before ``k`` may be within its radius plus the
-reporting distance. Surviving points get exact distances to the earlier beads (KD-tree, nearest 16, filtered by
-print index; if all 16 are later beads the clearance is reported as at least the 16th distance).
+reporting distance; then each surface sample of it is culled alike on a finer grid (``point_grid_mm``, the
+bead spheres grown by the reporting distance). Surviving points get exact distances to the earlier beads (KD-trees, nearest 8 filtered by print index, more
+where that does not decide; never larger than the true clearance).
 """
 
 from __future__ import annotations
@@ -64,6 +65,14 @@ class ClearanceConfig:
     """Cluster cell size for culling (mm)."""
     chunk: int = 1024
     """Waypoints processed together."""
+    point_grid_mm: float = 0.5
+    """Voxel size of the finer deposit-time grid that culls single surface samples (radius 0) before their
+    exact distances: a sample is measured only if material printed before its waypoint may lie within
+    ``report_mm`` of it. Coarsened automatically to keep the grid under ``point_grid_cells``; used only when
+    ``report_mm`` <= 1 mm (a collision check: with a wider reporting distance it culls little and costs its
+    build; 0 = off)."""
+    point_grid_cells: float = 40e6
+    """Most cells of that grid."""
 
 
 @dataclass
@@ -171,55 +180,122 @@ def _cached(key, make):
     return _CACHE[key]
 
 
-class _EarlierBeads:
-    """Distances from points to the beads printed before a given index, exactly, one block at a time.
+class _BeadSet:
+    """Distances from points to the beads of one subset (sorted global indices ``idx``) printed before a given
+    index, for the waypoints of block ``[s, e)``: a KD-tree over the subset's beads before ``s`` (all earlier)
+    and one over its beads in the block (filtered by index). Each tree is asked for the nearest ``K`` centres,
+    then 8x and 64x as many where the answer is not yet decided: a bead beyond the last one returned is at
+    least ``d_last - rmax`` away, so the result is a lower bound that is exact wherever it is below the
+    reach that was asked for (a conservative check: never a clearance larger than the true one)."""
 
-    For the waypoints of block ``[s, e)``: a KD-tree over all beads before ``s`` (every one of them is earlier:
-    the nearest one is exact) and a KD-tree over the block's own beads, queried for the nearest ``K`` and
-    filtered by index (when all ``K`` are later, the last distance is a lower bound).
-    """
-
-    def __init__(self, centers: np.ndarray, rad: np.ndarray, s: int, e: int, ub: float, K: int = 16):
-        self.rad, self.s, self.ub = rad, s, ub
-        self.pre = cKDTree(centers[:s]) if s > 0 else None
-        self.blk = cKDTree(centers[s:e]) if e > s else None
-        self.K = max(1, min(K, e - s))
-        self.rmax = float(rad.max())
+    def __init__(self, centers, rad, idx, s, e, K=8):
+        self.rad = rad
+        a, b = np.searchsorted(idx, [s, e])
+        self.pre_idx, self.blk_idx = idx[:a], idx[a:b]
+        self.pre = cKDTree(centers[self.pre_idx]) if a > 0 else None
+        self.blk = cKDTree(centers[self.blk_idx]) if b > a else None
+        self.K = K
+        self.rmax = float(rad[idx].max()) if len(idx) else 0.0
         self.workers = -1  # KD-tree queries on every core (the check is the trajectory stage's largest cost)
 
-    def clearance(self, x: np.ndarray, k_of: np.ndarray, ub: float | None = None) -> np.ndarray:
-        """Lower bound (exact up to the bead-radius spread) of the clearance of ``x`` to beads ``< k_of``;
-        beads farther than ``ub`` (default: the tree's bound) from a point are not looked at."""
+    def _query(self, tree, idx, x, k_of, reach):
         out = np.full(len(x), np.inf)
-        if len(x) == 0:
-            return out
-        ub = self.ub if ub is None else ub
-        if self.pre is not None:
-            d, i = self.pre.query(x, k=1, distance_upper_bound=ub, workers=self.workers)
-            hit = np.isfinite(d)
-            out[hit] = d[hit] - self.rad[i[hit]]
-        if self.blk is None:
-            return out
-        cl = np.full(len(x), np.inf)
+        ub = reach + self.rmax
         todo = np.arange(len(x))
-        for kq in (self.K, 8 * self.K):
-            kq = min(kq, self.blk.n)
-            d, i = self.blk.query(x[todo], k=kq, distance_upper_bound=ub, workers=self.workers)
+        for kq in (self.K, 8 * self.K, 64 * self.K):
+            kq = min(kq, tree.n)
+            d, i = tree.query(x[todo], k=kq, distance_upper_bound=ub, workers=self.workers)
             d = d.reshape(len(todo), kq)
             i = i.reshape(len(todo), kq)
             hit = np.isfinite(d)
-            gi = self.s + np.minimum(i, self.blk.n - 1)
-            earlier = hit & (gi < k_of[todo, None])
-            c = np.where(earlier, d - self.rad[gi], np.inf).min(1)
-            cl[todo] = c
-            # all kq neighbours later (and the block has more beads): every earlier bead of the block lies
-            # beyond the last one -> a lower bound, refined by the larger query
-            amb = ~np.isfinite(c) & hit[:, -1] & (kq < self.blk.n)
-            cl[todo[amb]] = d[amb, -1] - self.rmax
+            gi = idx[np.minimum(i, tree.n - 1)]
+            ok = hit if k_of is None else hit & (gi < k_of[todo, None])
+            c = np.where(ok, d - self.rad[gi], np.inf).min(1)
+            full = hit[:, -1] & (kq < tree.n)  # more centres may lie beyond the last one returned
+            bound = np.where(full, d[:, -1] - self.rmax, np.inf)
+            out[todo] = np.minimum(c, bound)
+            amb = full & (bound < c) & (bound < reach)
             todo = todo[amb]
             if len(todo) == 0:
                 break
-        return np.minimum(out, cl)
+        return out
+
+    def clearance(self, x, k_of, reach):
+        out = np.full(len(x), np.inf)
+        if self.pre is not None:
+            out = self._query(self.pre, self.pre_idx, x, None, reach)
+        if self.blk is not None:
+            out = np.minimum(out, self._query(self.blk, self.blk_idx, x, k_of, reach))
+        return out
+
+
+class _EarlierBeads:
+    """Distances from points to the beads printed before a given index, exactly, one block of waypoints
+    ``[s, e)`` at a time (see :class:`_BeadSet`). The few unusually wide beads (radius above the 99.9th
+    percentile) are a set of their own, so that they do not widen every query's search radius."""
+
+    def __init__(self, centers: np.ndarray, rad: np.ndarray, s: int, e: int, ub: float, K: int = 8):
+        self.s, self.ub = s, ub
+        self.rmax = float(rad.max())
+        cap = float(np.quantile(rad, 0.999)) if len(rad) else 0.0
+        wide = rad > cap + 1e-9
+        self.sets = [_BeadSet(centers, rad, np.flatnonzero(m), s, e, K) for m in (~wide, wide) if m.any()]
+
+    def clearance(self, x: np.ndarray, k_of: np.ndarray, ub: float | None = None) -> np.ndarray:
+        """Clearance of ``x`` to beads ``< k_of``: exact where it is below ``ub - rmax`` (default ``ub``: the
+        tree's bound), else a value at least that large (beads farther than that are not looked at)."""
+        out = np.full(len(x), np.inf)
+        if len(x) == 0:
+            return out
+        reach = (self.ub if ub is None else ub) - self.rmax
+        for bs in self.sets:
+            out = np.minimum(out, bs.clearance(x, k_of, reach))
+        return out
+
+
+class _PointGrid:
+    """For every cell of a voxel grid, the first print index of a bead whose sphere grown by ``report_mm``
+    may reach a point of the cell (box-dilated, so conservative): a point in a cell whose value is >= k is
+    at least ``report_mm`` away from every bead printed before k."""
+
+    def __init__(self, centers: np.ndarray, rad: np.ndarray, cfg: "ClearanceConfig"):
+        from scipy.ndimage import minimum_filter
+
+        reach = float(rad.max()) + cfg.report_mm
+        lo = centers.min(0) - reach - 1.0
+        hi = centers.max(0) + reach + 1.0
+        g = float(cfg.point_grid_mm)
+        g = max(g, float(np.prod(hi - lo) / cfg.point_grid_cells) ** (1 / 3))
+        self.g, self.lo = g, lo
+        self.shape = np.ceil((hi - lo) / g).astype(np.int64) + 1
+        big = np.iinfo(np.int32).max
+        ijk = np.floor((centers - lo) / g).astype(np.int64)
+        # a point x in cell v and a bead c within r + report_mm of x: |floor((c - lo)/g) - v| <= ceil(reach/g)
+        # per axis; beads grouped by that half-width (a few wide beads must not widen every bead's box)
+        half = np.ceil((rad + cfg.report_mm) / g).astype(np.int64)
+        self.T = np.full(self.shape, big, dtype=np.int32)
+        for hw in np.unique(half):
+            sel = np.flatnonzero(half == hw)
+            hw = int(hw)
+            a = np.maximum(ijk[sel].min(0) - hw, 0)  # the group's own box of cells
+            b = np.minimum(ijk[sel].max(0) + hw + 1, self.shape)
+            T0 = np.full(b - a, big, dtype=np.int32)
+            np.minimum.at(T0, tuple((ijk[sel] - a).T), sel.astype(np.int32))
+            box = tuple(slice(int(i), int(j)) for i, j in zip(a, b))
+            np.minimum(self.T[box], minimum_filter(T0, size=2 * hw + 1, mode="constant", cval=big), out=self.T[box])
+
+    def may_be_near(self, x: np.ndarray, k: np.ndarray) -> np.ndarray:
+        """(...,) bool: a bead printed before ``k`` may lie within report_mm of ``x`` (..., 3)."""
+        v = np.floor((x - self.lo) / self.g).astype(np.int64)
+        inside = np.all((v >= 0) & (v < self.shape), axis=-1)
+        out = np.zeros(x.shape[:-1], dtype=bool)
+        vi = v[inside]
+        out[inside] = self.T[vi[:, 0], vi[:, 1], vi[:, 2]] < k[inside]
+        return out
+
+
+def _point_grid(centers, rad, cfg):
+    return _PointGrid(centers, rad, cfg) if cfg.point_grid_mm > 0 and cfg.report_mm <= 1.0 else None
 
 
 def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, position_mm: np.ndarray,
@@ -301,6 +377,8 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         return minimum_filter(T0, size=2 * half + 1, mode="constant", cval=big)
 
     Tc = _cached(("grid", _digest(centers), g, cull), build_grid)
+    fine = _cached(("fine", _digest(centers), _digest(rad), cfg.point_grid_mm, cfg.point_grid_cells, cfg.report_mm),
+                   lambda: _point_grid(centers, rad, cfg)) if n else None
     ub = cfg.report_mm + rmax + float(bodies.radii.max())
     clear_part = np.full(M, np.inf)
     clear_plat = np.full(M, np.inf)
@@ -311,7 +389,7 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     T_pb = np.linalg.inv(T_base_part).copy()
     T_pb[:3, 3] *= 1e3  # base (m) -> part (mm) for points given in mm
     R_pb = T_pb[:3, :3]
-    ncl = len(bodies.centers)
+    ucl = np.flatnonzero(use_cluster)
     all_tip = np.array([tz.all() for tz in bodies.tipzone])
     if progress is not None:
         progress.stage("clearance", M)
@@ -343,9 +421,9 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
             F = dh_frames(spec, np.where(fin[:, None], qc, 0.0))  # (m, 7, 4, 4) metres
             Rw = np.einsum("ij,mfjk->mfik", R_pb, F[:, :, :3, :3])  # part-frame rotation of each DH frame
             tw = np.einsum("ij,mfj->mfi", R_pb, F[:, :, :3, 3] * 1e3) + T_pb[:3, 3]
-        Rc = Rw[:, bodies.frame]  # (m, C, 3, 3)
-        tc = tw[:, bodies.frame]
-        cc = np.einsum("mcij,cj->mci", Rc, bodies.centers) + tc  # cluster centres (m, C, 3)
+        Rc = Rw[:, bodies.frame[ucl]]  # (m, C, 3, 3), the clusters checked
+        tc = tw[:, bodies.frame[ucl]]
+        cc = np.einsum("mcij,cj->mci", Rc, bodies.centers[ucl]) + tc  # cluster centres (m, C, 3)
         kidx = kq[:, None]
         # level 1: material deposited before k within `cull` of the cluster centre (deposit-time grid)?
         vox = np.floor((cc - lo) / g).astype(np.int64)
@@ -353,9 +431,9 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         tfirst = np.full(vox.shape[:2], big, dtype=np.int64)
         vi = vox[inside]
         tfirst[inside] = Tc[vi[:, 0], vi[:, 1], vi[:, 2]]
-        near_mat = (tfirst < kidx) & fin[:, None] & ~all_tip[None] & use_cluster[None]
+        near_mat = (tfirst < kidx) & fin[:, None] & ~all_tip[ucl][None]
         # platform (base_link stands on it)
-        near_plat = (cc[..., 2] - bodies.radii[None] < cfg.report_mm) & fin[:, None] & (bodies.body[None] != 0) & use_cluster[None]
+        near_plat = (cc[..., 2] - bodies.radii[ucl][None] < cfg.report_mm) & fin[:, None] & (bodies.body[ucl][None] != 0)
         ks = int(min(kq.min(), n))
         ke = int(min(n, max(kq.max(), ks + 1)))
         if eb_prev is None or eb_prev[0] != (ks, ke):  # many rows at one print index (candidate frames)
@@ -364,17 +442,24 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         # level 2: exact distance of the cluster centre to earlier beads, minus the cluster radius
         rows, cols = np.nonzero(near_mat)
         if len(rows):
-            dc = eb.clearance(cc[rows, cols], kq[rows]) - bodies.radii[cols]
-            keep = dc < cfg.report_mm
+            # clusters grouped by radius (powers of two): each group's search radius is its own largest
+            rc = bodies.radii[ucl[cols]]
+            grp = np.ceil(np.log2(np.maximum(rc, 1.0))).astype(np.int64)
+            keep = np.zeros(len(rows), dtype=bool)
+            for gv in np.unique(grp):
+                sg = np.flatnonzero(grp == gv)
+                dc = eb.clearance(cc[rows[sg], cols[sg]], kq[rows[sg]],
+                                  ub=cfg.report_mm + rmax + float(rc[sg].max())) - rc[sg]
+                keep[sg] = dc < cfg.report_mm
             near_mat[rows[~keep], cols[~keep]] = False
-        for c in range(ncl):
-            rm = near_mat[:, c]
-            rp = near_plat[:, c]
+        for j, c in enumerate(ucl):
+            rm = near_mat[:, j]
+            rp = near_plat[:, j]
             sel = np.flatnonzero(rm | rp)
             if len(sel) == 0:
                 continue
             b = bodies.body[c]
-            p = np.einsum("mij,pj->mpi", Rc[sel, c], bodies.points[c]) + tc[sel, c][:, None, :]  # (r, P, 3)
+            p = np.einsum("mij,pj->mpi", Rc[sel, j], bodies.points[c]) + tc[sel, j][:, None, :]  # (r, P, 3)
             kk_all = r0 + sel
             kb = kq[sel]
             tz = bodies.tipzone[c]
@@ -390,9 +475,17 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
                 pts = p[mm][:, ~tz] if tz.any() else p[mm]
                 pr = bodies.prad[c][~tz] if tz.any() else bodies.prad[c]
                 kk = kk_all[mm]
-                # points: beads beyond report_mm + the largest bead radius cannot come within report_mm
-                cl = eb.clearance(pts.reshape(-1, 3), np.repeat(kb[mm], pts.shape[1]),
-                                  ub=cfg.report_mm + rmax + float(pr.max(initial=0.0))).reshape(pts.shape[:2])
+                kpt = np.broadcast_to(kb[mm][:, None], pts.shape[:2])
+                ubp = cfg.report_mm + rmax + float(pr.max(initial=0.0))
+                if fine is not None and not pr.any():
+                    # surface samples: the fine deposit-time grid says which may come within report_mm
+                    cand = fine.may_be_near(pts, kpt)
+                    cl = np.full(pts.shape[:2], cfg.report_mm)
+                    if cand.any():
+                        cl[cand] = eb.clearance(pts[cand], kpt[cand], ub=ubp)
+                else:
+                    # points: beads beyond report_mm + the largest bead radius cannot come within report_mm
+                    cl = eb.clearance(pts.reshape(-1, 3), kpt.reshape(-1), ub=ubp).reshape(pts.shape[:2])
                 cl = cl - pr[None]
                 record(kk, np.minimum(cl.min(1), cfg.report_mm), b, clear_part, body_part)
         if progress is not None:
