@@ -383,15 +383,18 @@ def test_extruder_clearance_from_flange_poses_equals_the_fk_check():
         check_clearance(spec, q, T_bp, beads, d, w, h, cfg, k_of=k_of, flange_part_mm=F_mm)
 
 
-@pytest.mark.parametrize("report_mm", [5.0, 0.01])
-def test_extruder_clearance_equals_brute_force(report_mm):
+@pytest.mark.parametrize("report_mm,prefix_block", [(5.0, 8192), (0.01, 8192), (0.01, 256)])
+def test_extruder_clearance_equals_brute_force(report_mm, prefix_block, monkeypatch):
     """The culled, KD-tree clearance of the extruder to the beads printed before each waypoint equals the
     brute-force minimum over every (head sample, earlier bead) pair, capped at the reporting distance --
     with beads of very different sizes (a few wide ones among many narrow ones), with and without the fine
-    point grid."""
+    point grid, with all beads in one block tree and split between cached prefix trees and block trees."""
     from inf3dp_ros.robot.description import MOUNT_MM
     from inf3dp_ros.robot.head import HeadConfig, head_parts
 
+    import inf3dp_ros.robot.clearance as clearance
+
+    monkeypatch.setattr(clearance, "PREFIX_BLOCK", prefix_block)  # 256: beads before a block in cached trees
     spec = get_robot("ur5e")
     rng = np.random.default_rng(5)
     m = 10

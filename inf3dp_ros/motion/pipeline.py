@@ -170,7 +170,9 @@ class MotionProblem:
         self._bead = {"rank": rank, "P": self.P[order], "n": n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12),
                       "w": np.asarray(wp["width"], dtype=np.float64)[order],
                       "h": np.asarray(wp["height"], dtype=np.float64)[order],
-                      "spec": get_robot("ur5e"), "cfg": ClearanceConfig(), "mount": MOUNT_MM, "Q": None, "flags": None,
+                      "spec": get_robot("ur5e"), "mount": MOUNT_MM,
+                      # contact only (clearance < 0): a tiny reporting distance lets the check cull tightly
+                      "cfg": ClearanceConfig(report_mm=0.01), "Q": None, "flags": None,
                       # a head given by the caller is the extruder; else the robot stage's own samples
                       "pts": None if self.inp.head_points_mm is None else np.asarray(self.inp.head_points_mm, float)}
         return True

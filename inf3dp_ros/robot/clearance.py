@@ -163,6 +163,22 @@ class _Bodies:
 
 
 _CACHE: dict = {}
+_TREES: dict = {}
+PREFIX_BLOCK = 8192
+"""Rows are checked in groups whose print indices share one multiple of this below them: the KD-tree of the
+beads before that multiple is built once and kept (so many small calls at scattered print indices, as the
+motion stage's repair makes, do not rebuild it), the beads from there on are a small tree per group."""
+
+
+def _cached_tree(key, make, keep_points: int = 12_000_000):
+    """The KD-tree ``make()`` under ``key``; the oldest trees are dropped beyond ``keep_points`` points."""
+    if key not in _TREES:
+        tree = make()
+        size = lambda t: 0 if t is None else t.n  # noqa: E731
+        while _TREES and sum(size(t) for t in _TREES.values()) + size(tree) > keep_points:
+            _TREES.pop(next(iter(_TREES)))
+        _TREES[key] = tree
+    return _TREES[key]
 
 
 def _digest(a: np.ndarray) -> str:
@@ -188,11 +204,13 @@ class _BeadSet:
     least ``d_last - rmax`` away, so the result is a lower bound that is exact wherever it is below the
     reach that was asked for (a conservative check: never a clearance larger than the true one)."""
 
-    def __init__(self, centers, rad, idx, s, e, K=8):
+    def __init__(self, centers, rad, idx, s, e, K=8, key=None):
         self.rad = rad
         a, b = np.searchsorted(idx, [s, e])
         self.pre_idx, self.blk_idx = idx[:a], idx[a:b]
-        self.pre = cKDTree(centers[self.pre_idx]) if a > 0 else None
+        # the tree over everything before s is the expensive one: kept for the next call (key: the beads)
+        make = (lambda: cKDTree(centers[self.pre_idx])) if a > 0 else (lambda: None)
+        self.pre = make() if key is None else _cached_tree((key, s), make)
         self.blk = cKDTree(centers[self.blk_idx]) if b > a else None
         self.K = K
         self.rmax = float(rad[idx].max()) if len(idx) else 0.0
@@ -204,7 +222,8 @@ class _BeadSet:
         todo = np.arange(len(x))
         for kq in (self.K, 8 * self.K, 64 * self.K):
             kq = min(kq, tree.n)
-            d, i = tree.query(x[todo], k=kq, distance_upper_bound=ub, workers=self.workers)
+            # threads pay off only for large queries (starting them costs more than a small query)
+            d, i = tree.query(x[todo], k=kq, distance_upper_bound=ub, workers=self.workers if len(todo) > 20_000 else 1)
             d = d.reshape(len(todo), kq)
             i = i.reshape(len(todo), kq)
             hit = np.isfinite(d)
@@ -234,12 +253,14 @@ class _EarlierBeads:
     ``[s, e)`` at a time (see :class:`_BeadSet`). The few unusually wide beads (radius above the 99.9th
     percentile) are a set of their own, so that they do not widen every query's search radius."""
 
-    def __init__(self, centers: np.ndarray, rad: np.ndarray, s: int, e: int, ub: float, K: int = 8):
+    def __init__(self, centers: np.ndarray, rad: np.ndarray, s: int, e: int, ub: float, K: int = 8,
+                 key: str | None = None):
         self.s, self.ub = s, ub
         self.rmax = float(rad.max())
         cap = float(np.quantile(rad, 0.999)) if len(rad) else 0.0
         wide = rad > cap + 1e-9
-        self.sets = [_BeadSet(centers, rad, np.flatnonzero(m), s, e, K) for m in (~wide, wide) if m.any()]
+        self.sets = [_BeadSet(centers, rad, np.flatnonzero(m), s, e, K, None if key is None else (key, j))
+                     for j, m in enumerate((~wide, wide)) if m.any()]
 
     def clearance(self, x: np.ndarray, k_of: np.ndarray, ub: float | None = None) -> np.ndarray:
         """Clearance of ``x`` to beads ``< k_of``: exact where it is below ``ub - rmax`` (default ``ub``: the
@@ -401,12 +422,15 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         per_body[b] = min(per_body[b], float(vals.min()))
         collide_body[kk[vals < cfg.safety_mm], b] = True
 
-    # chunks of at most `chunk` rows whose print indices span at most `chunk` beads (small block trees)
+    # chunks of at most `chunk` rows within one PREFIX_BLOCK of print indices: the beads before the block's
+    # start are one cached tree, the rest (< PREFIX_BLOCK + chunk beads) a small tree per chunk
     bounds = [0]
     while bounds[-1] < M:
         r0 = bounds[-1]
-        r1 = min(M, r0 + cfg.chunk, int(np.searchsorted(k_of, k_of[r0] + cfg.chunk, side="left")))
+        s2 = (int(k_of[r0]) // PREFIX_BLOCK) * PREFIX_BLOCK
+        r1 = min(M, r0 + cfg.chunk, int(np.searchsorted(k_of, s2 + PREFIX_BLOCK, side="left")))
         bounds.append(max(r1, r0 + 1))
+    bead_key = _digest(np.concatenate([centers.ravel(), rad]))
     eb_prev = None
     for r0, r1 in zip(bounds[:-1], bounds[1:]):
         kq = k_of[r0:r1]
@@ -434,10 +458,10 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         near_mat = (tfirst < kidx) & fin[:, None] & ~all_tip[ucl][None]
         # platform (base_link stands on it)
         near_plat = (cc[..., 2] - bodies.radii[ucl][None] < cfg.report_mm) & fin[:, None] & (bodies.body[ucl][None] != 0)
-        ks = int(min(kq.min(), n))
+        ks = min((int(kq.min()) // PREFIX_BLOCK) * PREFIX_BLOCK, n)
         ke = int(min(n, max(kq.max(), ks + 1)))
         if eb_prev is None or eb_prev[0] != (ks, ke):  # many rows at one print index (candidate frames)
-            eb_prev = ((ks, ke), _EarlierBeads(centers, rad, ks, ke, ub))
+            eb_prev = ((ks, ke), _EarlierBeads(centers, rad, ks, ke, ub, key=bead_key))
         eb = eb_prev[1]
         # level 2: exact distance of the cluster centre to earlier beads, minus the cluster radius
         rows, cols = np.nonzero(near_mat)
