@@ -49,3 +49,51 @@ def test_upward_term_keeps_the_gradient_pointing_up_on_a_sphere():
     on = out[GuidanceConfig().w_upward]
     assert on["downward_fraction"] < 0.05 < 0.5 < out[0.0]["downward_fraction"]
     assert on["support_free_ratio"] > 0.8 and on["base_alignment_mean_cos"] > 0.9
+
+
+class _TableSDF(torch.nn.Module):
+    """Two legs under a slab (normalised units): the slab's middle is reached from the platform only through
+    the legs."""
+
+    def forward(self, x):
+        def box(c, hw):
+            q = (x - torch.tensor(c, dtype=x.dtype)).abs() - torch.tensor(hw, dtype=x.dtype)
+            return ((q.clamp_min(0) ** 2).sum(-1) + 1e-8).sqrt() + q.max(-1).values.clamp_max(0) - 0.04  # rounded
+
+        legs = torch.minimum(box([-0.6, 0, -0.5], [0.12, 0.12, 0.5]), box([0.6, 0, -0.5], [0.12, 0.12, 0.5]))
+        return torch.minimum(legs, box([0, 0, 0.15], [0.8, 0.25, 0.15]))
+
+
+def test_growth_term_makes_the_layers_grow_from_the_base_through_the_part():
+    """With the growth term, ∇g no longer points back towards the base through the part (the sign-free
+    support-free and curvature terms alone leave much of the slab of a table growing towards its legs)."""
+    from inf3dp_ros.fields.siren import ScalarField
+
+    class Table(ScalarField):
+        def __init__(self):
+            super().__init__()
+            self.f = _TableSDF()
+
+        def forward(self, x):
+            return self.f(x)
+
+    sdf = Table()
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-0.95, 0.95, (400_000, 3)).astype(np.float32)
+    with torch.no_grad():
+        phi = sdf(torch.as_tensor(x)).numpy()
+    surf = x[np.abs(phi) < 0.004][:3000]
+    _, gsur = sdf.value_and_grad(torch.as_tensor(surf))
+    surf = surf - (phi[np.abs(phi) < 0.004][:3000, None] * gsur.detach().numpy())  # onto the surface
+    inter = x[phi < -0.02][:3000]
+    data = GuidanceData.build(sdf, surf, inter, base_z_n=-0.9, device="cpu", grow_res=64)
+    out = {}
+    for wg in (0.0, GuidanceConfig().w_grow):
+        torch.manual_seed(0)
+        cfg = GuidanceConfig(net=SirenConfig(width=32, depth=3, omega0=3.0), height_steps=60, warmup_steps=60,
+                             stage1_steps=100, stage2_steps=100, batch=1000, lr=1e-3, w_grow=wg)
+        g, hist = train_guidance(sdf, data, cfg, "cpu")
+        out[wg] = guidance_metrics(g, data, cfg)
+        assert ("stage2/grow" in hist) == (wg > 0)
+    on, off = out[GuidanceConfig().w_grow]["against_growth_fraction"], out[0.0]["against_growth_fraction"]
+    assert on < 0.05 and on < 0.5 * off, (on, off)

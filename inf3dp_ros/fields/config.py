@@ -96,6 +96,12 @@ class GuidanceConfig:
     The print grows from the platform and the head comes from above: where g decreases upwards, material
     printed early hangs above material printed later, which no head orientation clears. Not in the paper
     (its support-free condition is sign-free); 0 disables."""
+    w_grow: float = 5.0
+    """Warm-up and stages 1 and 2: mean relu(-ĝ·∇̂d_b)^2 with d_b the distance through the part from its base
+    band (``inf3dp_ros.fields.growth``): the layers sweep away from the base through the part, so none starts
+    as an island in mid-air. Not in the paper; 0 disables."""
+    grow_grid_res: int = 96
+    """Cells per axis of the grid on which d_b is computed (normalised domain)."""
     singularity_eps: float = 1e-2
     """A surface point is singular when |v_T| < eps · median |v_T|."""
 

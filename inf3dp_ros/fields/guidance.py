@@ -13,7 +13,11 @@
   does not stop ∇g from gaining a normal component; and a weak length term (|∇g| - 1)^2 that keeps the layer
   thickness (∝ 1/|∇g|) within the extruder's range, as the authors' code does with its gradient-length term.
 * stages 1 and 2 also carry an upward term relu(-ĝ·z)^2 (not in the paper, whose support-free condition is
-  sign-free): where ∇g points down, material printed early hangs above material printed later.
+  sign-free): where ∇g points down, material printed early hangs above material printed later;
+* and the warm-up and both stages a growth term relu(-ĝ·∇̂d_b)^2 (not in the paper): d_b is the distance
+  through the part from its base (:mod:`.growth`), so ∇g may not point back towards the base along the part
+  -- without it the sign-free curvature warm-up can start layers as islands in mid-air (local minima of g
+  off the base, unprintable without support).
 """
 
 from __future__ import annotations
@@ -41,10 +45,13 @@ class GuidanceData:
     dconf: torch.Tensor  # (S,) confidence of dmin: anisotropy |k_max - k_min| / (|k_max| + |k_min|)
     interior: torch.Tensor  # (I, 3) points with φ < 0
     base: torch.Tensor  # (B, 3) points of Ω_b (surface and interior, z below the band height)
+    grow_surf: torch.Tensor | None = None  # (S, 3) unit ∇d_b at the surface points (0: undefined), see .growth
+    grow_int: torch.Tensor | None = None  # (I, 3) the same at the interior points
 
     @classmethod
     def build(cls, sdf: ScalarField, surface_pts: np.ndarray, interior_pts: np.ndarray, base_z_n: float,
-              device, chunk: int = 20_000) -> "GuidanceData":
+              device, chunk: int = 20_000, grow_res: int = 0) -> "GuidanceData":
+        """``grow_res`` > 0: also the growth directions (:mod:`.growth`) on a grow_res^3 grid."""
         ns, dms, confs = [], [], []
         for i in range(0, len(surface_pts), chunk):
             x = torch.as_tensor(surface_pts[i:i + chunk], dtype=torch.float32, device=device)
@@ -60,7 +67,15 @@ class GuidanceData:
         base = allp[allp[:, 2] < base_z_n]
         if len(base) < 16:  # very thin band: take the lowest points
             base = allp[allp[:, 2].argsort()[:256]]
-        return cls(surf, torch.cat(ns), torch.cat(dms), torch.cat(confs).clamp(0, 1), interior, base)
+        gs = gi = None
+        if grow_res > 0:
+            from .growth import base_distance
+            from .sdf import evaluate
+
+            bd = base_distance(lambda x: evaluate(sdf, x), base_z_n, res=grow_res)
+            gs = torch.as_tensor(bd.direction(surface_pts), dtype=torch.float32, device=device)
+            gi = torch.as_tensor(bd.direction(interior_pts), dtype=torch.float32, device=device)
+        return cls(surf, torch.cat(ns), torch.cat(dms), torch.cat(confs).clamp(0, 1), interior, base, gs, gi)
 
 
 def _sample(n_total: int, batch: int, gen: torch.Generator, device) -> torch.Tensor:
@@ -103,6 +118,12 @@ def upward_term(gr: torch.Tensor) -> torch.Tensor:
     return torch.relu(-diffops.normalize(gr)[..., 2]) ** 2
 
 
+def grow_term(gr: torch.Tensor, grow: torch.Tensor) -> torch.Tensor:
+    """Per point relu(-ĝ·ĝ_b)^2: zero while ∇g does not point back towards the base through the part
+    (``grow``: unit ∇d_b, zero where undefined)."""
+    return torch.relu(-(diffops.normalize(gr) * grow).sum(-1)) ** 2
+
+
 def support_free_sigmoid(d: torch.Tensor, n: torch.Tensor, sin_a: float, k: float) -> torch.Tensor:
     """Relaxed support-free term σ(k(|d̂·n| - sin α)) per point."""
     return torch.sigmoid(k * ((diffops.normalize(d) * n).sum(-1).abs() - sin_a))
@@ -136,6 +157,7 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
         progress.close_stage()
 
     allp = torch.cat([data.surf, data.interior])
+    use_grow = cfg.w_grow > 0 and data.grow_surf is not None
 
     def height_loss():
         i = _sample(len(allp), cfg.batch, gen, device)
@@ -154,7 +176,10 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
         gr = diffops.gradient(g_field(xs), xs)
         align = data.dconf[i] * (1 - (diffops.normalize(gr) * data.dmin[i]).sum(-1) ** 2)
         xb = data.base[_sample(len(data.base), cfg.batch // 4, gen, device)].clone()
-        return {"base": cfg.w_base * base_term(g_field, xb), "curvature": cfg.w_curvature * align.mean()}
+        terms = {"base": cfg.w_base * base_term(g_field, xb), "curvature": cfg.w_curvature * align.mean()}
+        if use_grow:
+            terms["grow"] = cfg.w_grow * grow_term(gr, data.grow_surf[i]).mean()
+        return terms
 
     run("warmup", cfg.warmup_steps, warmup_loss, g_field)
 
@@ -174,6 +199,8 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
         terms["base"] = cfg.w_base * base_term(g_field, xb)
         if cfg.w_upward > 0:
             terms["upward"] = cfg.w_upward * upward_term(gr).mean()
+        if use_grow:
+            terms["grow"] = cfg.w_grow * grow_term(gr, data.grow_surf[i]).mean()
         return terms
 
     run("stage1", cfg.stage1_steps, stage1_loss, g_field)
@@ -206,6 +233,9 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
             terms["support_free"] = cfg.w_sf_stage2 * support_free_sigmoid(gs, data.n[i], sin_a, cfg.k_sf).mean()
         if cfg.w_upward > 0:
             terms["upward"] = cfg.w_upward * 0.5 * (upward_term(gs).mean() + upward_term(gi).mean())
+        if use_grow:
+            terms["grow"] = cfg.w_grow * 0.5 * (grow_term(gs, data.grow_surf[i]).mean()
+                                                + grow_term(gi, data.grow_int[k]).mean())
         return terms
 
     run("stage2", cfg.stage2_steps, stage2_loss, g_field)
@@ -231,7 +261,12 @@ def guidance_metrics(g_field: ScalarField, data: GuidanceData, cfg: GuidanceConf
     allv = torch.cat([torch.cat(vals), ival])
     med = float(vt.median())
     p1, p99 = (float(torch.quantile(gnorm, q)) for q in (0.01, 0.99))
-    return {
+    extra = {}
+    if data.grow_surf is not None:  # ∇g pointing back towards the base through the part (see .growth)
+        dots = torch.cat([(diffops.normalize(gr) * data.grow_surf).sum(-1), (diffops.normalize(gi) * data.grow_int).sum(-1)])
+        defined = torch.cat([data.grow_surf.norm(dim=-1), data.grow_int.norm(dim=-1)]) > 0
+        extra["against_growth_fraction"] = float((dots[defined] < 0).float().mean()) if defined.any() else 0.0
+    return {**extra,
         "support_free_ratio": float((cosn <= sin_a).float().mean()),
         "singular_points": int((vt < cfg.singularity_eps * med).sum()),
         "singular_fraction": float((vt < cfg.singularity_eps * med).float().mean()),

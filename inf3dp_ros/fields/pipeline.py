@@ -121,7 +121,8 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     surf, _ = part.sample_surface(gc.surface_points, rng)
     interior, phi_int = sample_interior(sdf_field, max(gc.interior_points, cfg.infill.interior_points), rng)
     base_z_n = (gc.base_height_mm - tf.center_mm[2]) / tf.scale_mm
-    gdata = GuidanceData.build(sdf_field, surf, interior[: gc.interior_points], base_z_n, device)
+    gdata = GuidanceData.build(sdf_field, surf, interior[: gc.interior_points], base_z_n, device,
+                               grow_res=gc.grow_grid_res if gc.w_grow > 0 else 0)
     timings["guidance_data"] = time.perf_counter() - t
     t = time.perf_counter()
     g_field, g_hist = train_guidance(sdf_field, gdata, gc, device, cfg.seed, progress)

@@ -136,7 +136,7 @@ def train_sdf(part: Part, cfg: SDFConfig, device, seed: int = 0, progress: Progr
 
 def evaluate(field: ScalarField, x: np.ndarray, batch: int = 100_000, grad: bool = False):
     """φ (and optionally ∇φ) at normalised points, as numpy."""
-    dev = next(field.parameters()).device
+    dev = next(iter(list(field.parameters()) + list(field.buffers())), torch.empty(0)).device  # analytic: CPU
     vals, grads = [], []
     for i in range(0, len(x), batch):
         xb = torch.as_tensor(x[i:i + batch], dtype=torch.float32, device=dev)
