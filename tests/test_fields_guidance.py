@@ -27,6 +27,19 @@ def test_support_free_sigmoid_is_sign_free():
     assert torch.allclose(a, b) and a > 0.99 and c < 0.01
 
 
+def _without_and_with(sdf, data, term: str, history_key: str, **steps):
+    """Guidance metrics of a small g trained with the weight ``term`` at 0 and at its default."""
+    out = []
+    for w in (0.0, getattr(GuidanceConfig(), term)):
+        torch.manual_seed(0)
+        cfg = GuidanceConfig(net=SirenConfig(width=32, depth=3, omega0=3.0), batch=1000, lr=1e-3, **steps,
+                             **{term: w})
+        g, hist = train_guidance(sdf, data, cfg, "cpu")
+        assert (history_key in hist) == (w > 0)
+        out.append(guidance_metrics(g, data, cfg))
+    return out
+
+
 def test_upward_term_keeps_the_gradient_pointing_up_on_a_sphere():
     """The support-free term is sign-free: without the upward term most of a sphere's g decreases upwards
     (measured: 91 % of the samples); with it, ∇g points up."""
@@ -38,16 +51,9 @@ def test_upward_term_keeps_the_gradient_pointing_up_on_a_sphere():
     inter = rng.uniform(-0.6, 0.6, size=(6000, 3))
     inter = inter[np.linalg.norm(inter, axis=1) < 0.55][:2000]
     data = GuidanceData.build(sdf, surf, inter, base_z_n=-0.5, device="cpu")
-    out = {}
-    for wu in (0.0, GuidanceConfig().w_upward):
-        torch.manual_seed(0)
-        cfg = GuidanceConfig(net=SirenConfig(width=32, depth=3, omega0=3.0), height_steps=60, warmup_steps=30,
-                             stage1_steps=60, stage2_steps=60, batch=1000, lr=1e-3, w_upward=wu)
-        g, hist = train_guidance(sdf, data, cfg, "cpu")
-        out[wu] = guidance_metrics(g, data, cfg)
-        assert ("stage1/upward" in hist) == (wu > 0)
-    on = out[GuidanceConfig().w_upward]
-    assert on["downward_fraction"] < 0.05 < 0.5 < out[0.0]["downward_fraction"]
+    off, on = _without_and_with(sdf, data, "w_upward", "stage1/upward", height_steps=60, warmup_steps=30,
+                                stage1_steps=60, stage2_steps=60)
+    assert on["downward_fraction"] < 0.05 < 0.5 < off["downward_fraction"]
     assert on["support_free_ratio"] > 0.8 and on["base_alignment_mean_cos"] > 0.9
 
 
@@ -87,13 +93,7 @@ def test_growth_term_makes_the_layers_grow_from_the_base_through_the_part():
     surf = surf - (phi[np.abs(phi) < 0.004][:3000, None] * gsur.detach().numpy())  # onto the surface
     inter = x[phi < -0.02][:3000]
     data = GuidanceData.build(sdf, surf, inter, base_z_n=-0.9, device="cpu", grow_res=64)
-    out = {}
-    for wg in (0.0, GuidanceConfig().w_grow):
-        torch.manual_seed(0)
-        cfg = GuidanceConfig(net=SirenConfig(width=32, depth=3, omega0=3.0), height_steps=60, warmup_steps=60,
-                             stage1_steps=100, stage2_steps=100, batch=1000, lr=1e-3, w_grow=wg)
-        g, hist = train_guidance(sdf, data, cfg, "cpu")
-        out[wg] = guidance_metrics(g, data, cfg)
-        assert ("stage2/grow" in hist) == (wg > 0)
-    on, off = out[GuidanceConfig().w_grow]["against_growth_fraction"], out[0.0]["against_growth_fraction"]
+    off, on = _without_and_with(sdf, data, "w_grow", "stage2/grow", height_steps=60, warmup_steps=60,
+                                stage1_steps=100, stage2_steps=100)
+    on, off = on["against_growth_fraction"], off["against_growth_fraction"]
     assert on < 0.05 and on < 0.5 * off, (on, off)
