@@ -148,9 +148,9 @@ class MotionConfig:
     one sphere per earlier waypoint in the final print order, the nozzle sampled every 1.5 mm near the tip)
     and repair the frames it flags under both checks, so that the robot stage's whole-arm check finds the
     extruder clear where this stage does. The two models differ by a fraction of a millimetre (bead spheres
-    vs the offset SDF, region labels near region borders, the head's sampling). Off by default; its first
-    pass takes about 43 s on the 150 mm bunny (98,713 waypoints), then the frames it flags are repaired and
-    smoothed under both checks."""
+    vs the offset SDF, region labels near region borders, the head's sampling). Off by default: on the
+    150 mm bunny (98,713 waypoints) it adds about 250 s to this stage's 270 s (first pass 36 s, then the
+    frames it flags are repaired and smoothed under both checks; the smoothing dominates)."""
     path_smooth_rounds: int = 6
     """Rounds of that smoothing (each pins the refused frames and solves again)."""
     path_smooth_gap_mm: float = 3.0
