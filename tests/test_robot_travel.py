@@ -25,8 +25,18 @@ def test_candidates_start_and_end_on_the_waypoints_and_back_out_along_the_tool_a
     q0, q1 = _tilted(60.0), _tilted(30.0)
     p0, p1 = np.zeros(3), np.array([30.0, 5.0, 2.0])
     moves = candidate_moves(p0, q0, p1, q1, z_safe=10.0, cfg=TravelConfig(retreats_mm=(15.0,)))
-    assert [m[0] for m in moves] == ["hop", "retreat_15", "upright_15", "high"]
-    for name, legs in moves:
+    assert [m[0] for m in moves] == ["hop", "retreat_15", "upright_15", "high", "lift_40", "lift_250"]
+    for name, legs in moves[4:]:
+        # lifts: straight up with the orientation held, transfer at the top turning, straight down held
+        P = np.concatenate([L[0] for L in legs])
+        assert np.allclose(P[0], p0) and np.allclose(P[-1], p1), name
+        h = float(name.split("_")[1])
+        rise, top, down = legs
+        assert np.allclose(rise[0][:, :2], p0[:2]) and np.allclose(rise[0][-1, 2], 10.0 + h)
+        assert np.allclose(np.abs(rise[1] @ q0), 1.0) and np.allclose(np.abs(down[1] @ q1), 1.0)
+        assert np.allclose(down[0][:, :2], p1[:2]) and np.allclose(top[0][:, 2], 10.0 + h)
+        assert np.all(np.linalg.norm(np.diff(P, axis=0), axis=1) <= 2.0 + 1e-9), name
+    for name, legs in moves[:4]:
         P = np.concatenate([L[0] for L in legs])
         Q = np.concatenate([L[1] for L in legs])
         assert np.allclose(P[0], p0) and np.allclose(P[-1], p1), name

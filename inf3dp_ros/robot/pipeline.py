@@ -788,27 +788,62 @@ def _fill_nan(q: np.ndarray) -> np.ndarray:
     return q
 
 
+def _legs_ik(spec, legs, T_bp, branch: int, q_start: np.ndarray) -> list | None:
+    """Joint knots of every leg in ``branch``, continuous from ``q_start``; None where the branch has no
+    solution along them."""
+    out, q_prev = [], q_start
+    for LP, LQ in legs:
+        ql = _ik_branch_along(spec, flange_targets(LP, LQ, T_bp), branch, q_prev)
+        if not np.isfinite(ql).all():
+            return None
+        ql[0] = q_prev
+        out.append(ql)
+        q_prev = ql[-1]
+    return out
+
+
+def _with_reconfiguration(spec, legs, k, head, tail_q, qa, qb, T_bp, reconf_step):
+    """The move's legs and knots with a joint-space line ``qa -> qb`` (knots <= ``reconf_step`` rad apart)
+    inserted before leg ``k``, its positions and orientations the nozzle tip's along it."""
+    m = max(2, int(np.ceil(np.abs(qb - qa).max() / max(reconf_step, 1e-4))) + 1)
+    ql = _joint_line(qa, qb, m)
+    F = fk(spec, ql) @ np.linalg.inv(mount_m())  # tool (nozzle tip) poses in the base frame, m
+    Tp = np.linalg.inv(T_bp) @ F
+    LP, LQ = Tp[:, :3, 3] * 1e3, rot_to_quat(Tp[:, :3, :3])
+    return list(legs[:k]) + [(LP, LQ)] + list(legs[k:]), list(head) + [ql] + list(tail_q)
+
+
 def _travel_joints(spec, legs, T_bp, branch: int, q_start: np.ndarray, q_end: np.ndarray,
                    branch_end: int | None = None, reconf_step: float = 0.005):
     """``(legs, joint knots of every leg)`` of a travel move: the IK of the run's branch, continuous from
     ``q_start`` and landing on ``q_end``. Where the next run's wrap joints sit whole turns away from where the
     legs arrive (the runs were unwound to stay within the joint limits), the turns are spread over the longest
     middle leg (the transfer at the safe height): the tool spins about its axis there, each knot a valid IK
-    pose. When the next run uses another branch (``branch_end``), the arm reconfigures at the start of that
-    leg: a joint-space line (knots at most ``reconf_step`` rad apart) between the two branches' solutions of
-    that pose, inserted as a leg of its own whose positions are the nozzle tip's along it."""
+    pose. When the next run uses another branch (``branch_end``), the arm reconfigures at the start of a
+    middle leg -- the highest one (the earliest of equally high ones) where the run's branch follows the legs
+    before it and the next run's branch the legs after it: a joint-space line (knots at most ``reconf_step``
+    rad apart) between the two branches' solutions of that pose, inserted as a leg of its own whose positions
+    are the nozzle tip's along it. Where no leg start allows that, the line goes from the highest start the
+    run's branch reaches straight to the next run's configuration (the clearance check sees it)."""
     if branch_end is not None and branch_end != branch and len(legs) >= 1:
-        # reconfigure at the highest start of a middle leg (the top of the move: away from the part)
+        # reconfigure at the top of the move, away from the part: the middle legs' starts from the highest
+        # (the earliest of equally high ones: before the tool turns towards the next run's orientation),
+        # the first where both branches' IK follow their legs (a branch cannot follow the tool through its
+        # wrist singularity, e.g. while the tool turns upright)
         mids = list(range(1, len(legs) - 1)) or [0]
-        k = max(mids, key=lambda i: (round(float(legs[i][0][0, 2]), 3), len(legs[i][0])))
-        head = _travel_joints(spec, legs[:k], T_bp, branch, q_start, None)[1] if k > 0 else []
-        P0, Q0 = legs[k][0][:1], legs[k][1][:1]
-        qa = head[-1][-1] if head else q_start  # the print's branch at the start of leg k
-        qb = _ik_branch_along(spec, flange_targets(P0, Q0, T_bp), branch_end, qa)[0]
-        tail_legs, tail_q = legs[k:], None
-        if np.isfinite(qb).all():
-            _, tail_q = _travel_joints(spec, tail_legs, T_bp, branch_end, qb, None)
-        if tail_q is not None:
+        order = sorted(mids, key=lambda i: (-round(float(legs[i][0][0, 2]), 0), i))
+        for k in order:
+            head = _legs_ik(spec, legs[:k], T_bp, branch, q_start) if k > 0 else []
+            if head is None:
+                continue
+            P0, Q0 = legs[k][0][:1], legs[k][1][:1]
+            qa = head[-1][-1] if head else q_start  # the print's branch at the start of leg k
+            qb = _ik_branch_along(spec, flange_targets(P0, Q0, T_bp), branch_end, qa)[0]
+            if not np.isfinite(qb).all():
+                continue
+            tail_q = _legs_ik(spec, legs[k:], T_bp, branch_end, qb)
+            if tail_q is None:
+                continue
             # whole turns of the wrap joints between the tail's arrival and the next run's start go into the
             # reconfiguration (a joint-space move anyway): the tail keeps exact IK poses and lands on q_end
             turns = np.zeros(6)
@@ -816,30 +851,17 @@ def _travel_joints(spec, legs, T_bp, branch: int, q_start: np.ndarray, q_end: np
                 turns[j] = 2 * np.pi * np.round((q_end[j] - tail_q[-1][-1][j]) / (2 * np.pi))
             tail_q = [x + turns[None] for x in tail_q]
             if np.abs(tail_q[-1][-1] - q_end).max() > 1e-6:  # the IK arrived elsewhere (another solution)
-                tail_q = None
-        if tail_q is None:
-            qb = q_end
-            tail_q = [_joint_line(q_end, q_end, len(L[0])) for L in tail_legs]
-        else:
+                continue
             tail_q[-1][-1] = q_end
-            qb = tail_q[0][0]
-        m = max(2, int(np.ceil(np.abs(qb - qa).max() / max(reconf_step, 1e-4))) + 1)
-        ql = _joint_line(qa, qb, m)
-        F = fk(spec, ql) @ np.linalg.inv(mount_m())  # tool (nozzle tip) poses in the base frame, m
-        Tp = np.linalg.inv(T_bp) @ F
-        LP, LQ = Tp[:, :3, 3] * 1e3, rot_to_quat(Tp[:, :3, :3])
-        out_legs = list(legs[:k]) + [(LP, LQ)] + list(tail_legs)
-        out_q = list(head) + [ql] + list(tail_q)
-        return out_legs, out_q
-    out, q_prev = [], q_start
-    for LP, LQ in legs:
-        ql = _ik_branch_along(spec, flange_targets(LP, LQ, T_bp), branch, q_prev)
-        if not np.isfinite(ql).all():
-            out = None
-            break
-        ql[0] = q_prev
-        out.append(ql)
-        q_prev = ql[-1]
+            return _with_reconfiguration(spec, legs, k, head, tail_q, qa, tail_q[0][0], T_bp, reconf_step)
+        # no leg start where both branches follow: a joint-space line from the highest start of a middle leg
+        # (where the print's branch gets) straight to the next run's start
+        k = order[0]
+        head = _travel_joints(spec, legs[:k], T_bp, branch, q_start, None)[1] if k > 0 else []
+        qa = head[-1][-1] if head else q_start
+        tail_q = [_joint_line(q_end, q_end, len(L[0])) for L in legs[k:]]
+        return _with_reconfiguration(spec, legs, k, head, tail_q, qa, q_end, T_bp, reconf_step)
+    out = _legs_ik(spec, legs, T_bp, branch, q_start)
     if out and q_end is None:
         return legs, out
     if out:

@@ -173,6 +173,16 @@ def retreat_move(p0, quat0, p1, quat1, z_safe: float, r: float, step: float, up:
     return _legs(pts, quats, [False] + [True] * nmid + [False], step)
 
 
+def lift_move(p0, quat0, p1, quat1, z_top: float, step: float) -> list[Leg]:
+    """Rise straight up (world z) to ``z_top`` with the tool's orientation held, transfer there while it turns
+    to the next one, come straight down onto ``p1`` with that held: the wrist keeps its distance from the
+    robot's base on the way up and down (backing out along a tool axis that points towards the robot can
+    leave the workspace), and an IK branch change happens at the top before the tool turns."""
+    a = np.array([p0[0], p0[1], max(z_top, p0[2])])
+    b = np.array([p1[0], p1[1], max(z_top, p1[2])])
+    return _legs([p0, a, b, p1], [quat0, quat0, quat1, quat1], [False, True, False], step)
+
+
 @dataclass
 class TravelConfig:
     """How travel moves are made and checked."""
@@ -183,8 +193,11 @@ class TravelConfig:
     retreats_mm: tuple[float, ...] = (15.0, 40.0, 80.0)
     verify: bool = True
     high_mm: float = 250.0
-    """The last candidate: back out 40 mm, rise upright to this far above the print, transfer, come back down
+    """Candidate ``high``: back out 40 mm, rise upright to this far above the print, transfer, come back down
     (where the arm changes IK branch, it reconfigures up there, away from the part)."""
+    lifts_mm: tuple[float, ...] = (40.0, 250.0)
+    """The last candidates (``lift_H``): straight up to H above the print with the orientation held, transfer,
+    straight down (:func:`lift_move`)."""
 
 
 def candidate_names(cfg: TravelConfig) -> list[str]:
@@ -192,7 +205,7 @@ def candidate_names(cfg: TravelConfig) -> list[str]:
     names = ["hop"]
     for r in cfg.retreats_mm:
         names += [f"retreat_{r:g}", f"upright_{r:g}"]
-    return names + (["high"] if cfg.high_mm > 0 else [])
+    return names + (["high"] if cfg.high_mm > 0 else []) + [f"lift_{h:g}" for h in cfg.lifts_mm]
 
 
 def candidate_move(k: int, p0, quat0, p1, quat1, z_safe: float, cfg: TravelConfig) -> list[Leg]:
@@ -202,7 +215,12 @@ def candidate_move(k: int, p0, quat0, p1, quat1, z_safe: float, cfg: TravelConfi
     if k <= 2 * len(cfg.retreats_mm):
         r = cfg.retreats_mm[(k - 1) // 2]
         return retreat_move(p0, quat0, p1, quat1, z_safe, r, cfg.step_mm, up=(k - 1) % 2 == 1)
-    return retreat_move(p0, quat0, p1, quat1, z_safe + cfg.high_mm - 40.0, 40.0, cfg.step_mm, True)
+    k -= 2 * len(cfg.retreats_mm) + 1
+    if cfg.high_mm > 0:
+        if k == 0:
+            return retreat_move(p0, quat0, p1, quat1, z_safe + cfg.high_mm - 40.0, 40.0, cfg.step_mm, True)
+        k -= 1
+    return lift_move(p0, quat0, p1, quat1, z_safe + cfg.lifts_mm[k], cfg.step_mm)
 
 
 def candidate_moves(p0, quat0, p1, quat1, z_safe: float, cfg: TravelConfig) -> list[tuple[str, list[Leg]]]:
