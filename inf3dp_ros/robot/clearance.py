@@ -397,8 +397,9 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         half = int(np.ceil(cull / g))
         return minimum_filter(T0, size=2 * half + 1, mode="constant", cval=big)
 
-    Tc = _cached(("grid", _digest(centers), g, cull), build_grid)
-    fine = _cached(("fine", _digest(centers), _digest(rad), cfg.point_grid_mm, cfg.point_grid_cells, cfg.report_mm),
+    bead_key = _digest(np.concatenate([centers.ravel(), rad]))  # the beads, once per call (hashing costs)
+    Tc = _cached(("grid", bead_key, g, cull), build_grid)
+    fine = _cached(("fine", bead_key, cfg.point_grid_mm, cfg.point_grid_cells, cfg.report_mm),
                    lambda: _point_grid(centers, rad, cfg)) if n else None
     ub = cfg.report_mm + rmax + float(bodies.radii.max())
     clear_part = np.full(M, np.inf)
@@ -430,7 +431,6 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         s2 = (int(k_of[r0]) // PREFIX_BLOCK) * PREFIX_BLOCK
         r1 = min(M, r0 + cfg.chunk, int(np.searchsorted(k_of, s2 + PREFIX_BLOCK, side="left")))
         bounds.append(max(r1, r0 + 1))
-    bead_key = _digest(np.concatenate([centers.ravel(), rad]))
     eb_prev = None
     for r0, r1 in zip(bounds[:-1], bounds[1:]):
         kq = k_of[r0:r1]
