@@ -23,7 +23,7 @@ def test_head_points_basic_shape_and_tip():
 
 def test_nozzle_samples_lie_on_and_cover_the_mesh():
     mesh = trimesh.load(NOZZLE_MESH, force="mesh")
-    cfg = HeadConfig(include_links=False, spacing_mm=3.0)
+    cfg = HeadConfig(include_links=False, spacing_mm=3.0, interior_below_mm=0.0)  # the surface samples
     P = head_points(cfg)
     import igl
 
@@ -32,7 +32,7 @@ def test_nozzle_samples_lie_on_and_cover_the_mesh():
     q, _ = trimesh.sample.sample_surface(mesh, 5000, seed=3)
     gap, _ = cKDTree(P).query(q)
     assert gap.max() < cfg.spacing_mm  # no hole wider than the spacing
-    assert len(head_points(HeadConfig(include_links=False, spacing_mm=6.0))) < len(P)
+    assert len(head_points(HeadConfig(include_links=False, spacing_mm=6.0, interior_below_mm=0.0))) < len(P)
 
 
 def test_links_placed_by_the_mount():
@@ -95,3 +95,52 @@ def test_motion_head_with_a_finer_tip_zone():
     fine = head_parts(HeadConfig(spacing_mm=1.5, include_links=False))["nozzle"]
     assert (b[:, 2] < 25.0).sum() == (fine[:, 2] < 25.0).sum() + (a[:, 2] < 25.0).sum() - sum(
         (head_parts(HeadConfig(spacing_mm=3.0, include_links=False))["nozzle"][:, 2] < 25.0))
+
+
+def test_interior_lattice_of_analytic_solids():
+    """Lattice points inside a box are exactly those of the analytic box; inside a (faceted) sphere, every
+    point is within the sphere and every point well inside it is found; ``z_below`` cuts the lattice."""
+    from inf3dp_ros.robot.head import interior_lattice
+
+    box = trimesh.creation.box(extents=(10.0, 6.0, 8.0))
+    P = interior_lattice(box.vertices, box.faces, 1.0)
+    assert len(P) == 10 * 6 * 8  # cells centred on half-integer offsets
+    assert (np.abs(P) < [5, 3, 4]).all()
+    assert len(interior_lattice(box.vertices, box.faces, 1.0, z_below=0.0)) == 10 * 6 * 4
+    sph = trimesh.creation.icosphere(subdivisions=4, radius=10.0)
+    s = 0.7
+    P = interior_lattice(sph.vertices, sph.faces, s)
+    assert (np.linalg.norm(P, axis=1) < 10.0).all()
+    lo = sph.vertices.min(0)
+    ax = [np.arange(lo[i] + 0.5 * s, 10.0, s) for i in range(3)]
+    G = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
+    deep = np.linalg.norm(G, axis=1) < 9.9  # the facets lie within 0.04 mm of the sphere
+    assert deep.sum() <= len(P) <= (np.linalg.norm(G, axis=1) < 10.0).sum()
+
+
+def test_an_open_nozzle_mesh_has_no_interior(tmp_path):
+    box = trimesh.creation.box(extents=(10.0, 6.0, 8.0))
+    path = tmp_path / "open.ply"
+    trimesh.Trimesh(box.vertices, box.faces[:-2]).export(path)
+    with pytest.raises(ValueError, match="not closed"):
+        head_points(HeadConfig(nozzle_mesh=str(path), include_links=False))
+    assert len(head_points(HeadConfig(nozzle_mesh=str(path), include_links=False, interior_below_mm=0.0))) > 0
+
+
+def test_nozzle_interior_samples():
+    """The nozzle's samples fill its solid below ``interior_below_mm`` (0: surface only)."""
+    mesh = trimesh.load(NOZZLE_MESH, force="mesh")
+    surf = head_parts(HeadConfig(include_links=False, spacing_mm=1.5, interior_below_mm=0.0))["nozzle"]
+    full = head_parts(HeadConfig(include_links=False, spacing_mm=1.5))["nozzle"]
+    extra = len(full) - len(surf)
+    inner = full[len(surf):]
+    assert extra > 0 and (inner[:, 2] < 25.0).all()
+    import igl
+
+    V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
+    assert (igl.winding_number(V, F, inner) > 0.99).all()  # all of them inside the closed mesh
+    # as many as the solid's volume below 25 mm (Monte Carlo, by winding numbers) has lattice cells
+    lo, hi = V.min(0), np.minimum(V.max(0), [np.inf, np.inf, 25.0])
+    x = np.random.default_rng(0).uniform(lo, hi, (40000, 3))
+    vol = np.prod(hi - lo) * (igl.winding_number(V, F, x) > 0.5).mean()
+    assert extra * 1.5**3 == pytest.approx(vol, rel=0.1)

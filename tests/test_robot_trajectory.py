@@ -439,3 +439,28 @@ def test_extruder_clearance_equals_brute_force(report_mm, prefix_block, monkeypa
         np.testing.assert_allclose(r.part_clearance_mm, np.minimum(bf, report_mm), atol=1e-9, err_msg=str(pg))
         assert r.collides.any() and not r.collides.all()
         assert np.array_equal(r.collides, r.part_clearance_mm < 0)
+
+
+def test_beads_engulfed_by_the_nozzle_are_contacts():
+    """The end of a run lying inside the nozzle's solid, farther than its radius from every surface sample
+    (a chain of beads entering between two samples), is a contact: the default extruder model samples the
+    nozzle's interior too (the bunny's trajectory stage met this before that)."""
+    from inf3dp_ros.robot.description import MOUNT_MM
+    from inf3dp_ros.robot.head import HeadConfig, head_parts
+
+    spec = get_robot("ur5e")
+    Tt = np.eye(4)
+    Tt[:3, 3] = [0.0, 0.0, 300.0]
+    # 8 beads (radius 0.9 mm) on an arc inside the nozzle at tool z 12..16 mm, 5 mm off the axis (its wall
+    # is ~9 mm out there), printed before the waypoint, far above the platform
+    a = np.linspace(0.0, 1.2, 8)
+    beads = np.stack([5.0 * np.cos(a), 5.0 * np.sin(a), 12.0 + 4.0 * a / 1.2 + 0.9], 1) + Tt[:3, 3]
+    d = np.tile([0, 0, 1.0], (8, 1))
+    w, h = np.full(8, 1.8), np.full(8, 0.6)
+    args = (spec, np.zeros((1, 6)), np.eye(4), beads, d, w, h, ClearanceConfig(report_mm=5.0))
+    kw = dict(k_of=np.array([8]), only_bodies=("extruder",), flange_part_mm=(Tt @ MOUNT_MM)[None])
+    surf = head_parts(HeadConfig(spacing_mm=1.5, include_links=False, interior_below_mm=0.0))["nozzle"]
+    r_surf = check_clearance(*args, extruder_pts_mm=surf, **kw)
+    assert r_surf.part_clearance_mm[0] > 1.0 and not r_surf.collides[0]  # every surface sample is clear
+    r = check_clearance(*args, **kw)
+    assert r.collides[0] and r.part_clearance_mm[0] < -0.5

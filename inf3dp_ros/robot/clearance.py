@@ -8,7 +8,9 @@ Model (part frame, mm):
   the tip moves on, as the bead's is. (The nozzle's LPD may be tilted from the layer normal; the bead is
   not.)
 * **Robot**: surface samples of every link's capsules (:data:`~inf3dp_ros.robot.description.RobotSpec.capsules`)
-  and of the extruder + adapter, rigid in their DH frames, placed by FK and ``T_base_part``.
+  and of the extruder + adapter, rigid in their DH frames, placed by FK and ``T_base_part``; the nozzle's solid
+  below the tip zone's top (``tip_zone_mm``) is filled with a lattice of samples too, so that beads it
+  engulfs count (:attr:`~inf3dp_ros.robot.head.HeadConfig.interior_below_mm`).
 * **Platform**: the plane z = 0 (every link except ``base_link``, which stands on it).
 
 The nozzle's own tip zone (tool z < ``tip_exclude_mm``) touches the bead it deposits and the layer below by

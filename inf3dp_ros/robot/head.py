@@ -59,28 +59,90 @@ class HeadConfig:
     """Further link geometry (see :data:`EXTRA_LINKS`), added when the whole-arm check finds it colliding."""
     robot: str = "ur5e"
     """Robot whose link dimensions are used (``ur5e``, ``ur5``, ``ur10``)."""
+    interior_below_mm: float = 25.0
+    """The nozzle's *interior* is sampled too (a lattice at ``spacing_mm``) below this tool z (0 = surface
+    only; inf = the whole solid). Surface samples alone miss material the nozzle engulfs: the end of a run
+    (a chain of beads ~2 mm wide) can cross the surface between two samples and lie inside the solid, far
+    from every one of them -- the trajectory stage found the bunny's nozzle around the last 12 beads of the
+    run before with every surface sample clear. Below 25 mm the nozzle is small and works among the beads."""
 
 
 def head_points(cfg: HeadConfig = HeadConfig()) -> np.ndarray:
-    """Surface samples of the head (nozzle + mounted links) in the tool frame: ``(N, 3)`` float64, mm.
+    """Samples of the head (nozzle surface and lower interior + mounted links) in the tool frame: ``(N, 3)`` float64, mm.
 
     Deterministic for a given config (cached). The returned array is a fresh copy.
     """
-    cfg = HeadConfig(
-        nozzle_mesh=str(cfg.nozzle_mesh), spacing_mm=float(cfg.spacing_mm), include_links=bool(cfg.include_links),
-        extra_links=tuple(cfg.extra_links), robot=cfg.robot,
-    )
+    cfg = _normal(cfg)
     return np.array(_head_parts(cfg)[0], copy=True)
 
 
 def head_parts(cfg: HeadConfig = HeadConfig()) -> dict[str, np.ndarray]:
     """The same samples split by part name (``nozzle``, ``adapter``, ``wrist_3_link``...)."""
-    cfg = HeadConfig(
-        nozzle_mesh=str(cfg.nozzle_mesh), spacing_mm=float(cfg.spacing_mm), include_links=bool(cfg.include_links),
-        extra_links=tuple(cfg.extra_links), robot=cfg.robot,
-    )
+    cfg = _normal(cfg)
     pts, labels, names = _head_parts(cfg)
     return {n: pts[labels == i].copy() for i, n in enumerate(names)}
+
+
+def _normal(cfg: HeadConfig) -> HeadConfig:
+    """The config with plain field types (a hashable cache key)."""
+    return HeadConfig(
+        nozzle_mesh=str(cfg.nozzle_mesh), spacing_mm=float(cfg.spacing_mm), include_links=bool(cfg.include_links),
+        extra_links=tuple(cfg.extra_links), robot=cfg.robot, interior_below_mm=float(cfg.interior_below_mm),
+    )
+
+
+def interior_lattice(vertices: np.ndarray, faces: np.ndarray, spacing: float, z_below: float = np.inf) -> np.ndarray:
+    """Points of a cubic lattice (``spacing`` mm) inside a closed triangle mesh, with z below ``z_below``.
+
+    Inside-ness by ray parity: every lattice column (x, y) is intersected with every triangle (a 2D
+    point-in-triangle test), and a lattice point is inside where an odd number of crossings lies above it.
+    The columns sit on half-spacing offsets slightly perturbed so that no column meets an edge or a vertex."""
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    lo, hi = V.min(0), V.max(0)
+    xs = np.arange(lo[0] + 0.5 * spacing, hi[0], spacing) + 1.234567e-4 * spacing
+    ys = np.arange(lo[1] + 0.5 * spacing, hi[1], spacing) + 2.345678e-4 * spacing
+    zs = np.arange(lo[2] + 0.5 * spacing, min(hi[2], z_below), spacing)
+    if len(xs) == 0 or len(ys) == 0 or len(zs) == 0:
+        return np.zeros((0, 3))
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    C = np.stack([X.ravel(), Y.ravel()], 1)
+    T = V[F]  # (F, 3, 3)
+    a, b, c = T[:, 0], T[:, 1], T[:, 2]
+    out = []
+    for s in range(0, len(C), 256):
+        p = C[s:s + 256, None, :]  # (m, 1, 2)
+
+        def cross(u, v):
+            return (u[..., 0] - p[..., 0]) * (v[..., 1] - p[..., 1]) - (u[..., 1] - p[..., 1]) * (v[..., 0] - p[..., 0])
+
+        d0, d1, d2 = cross(a[None, :, :2], b[None, :, :2]), cross(b[None, :, :2], c[None, :, :2]), \
+            cross(c[None, :, :2], a[None, :, :2])
+        hit = ((d0 > 0) & (d1 > 0) & (d2 > 0)) | ((d0 < 0) & (d1 < 0) & (d2 < 0))
+        area = d0 + d1 + d2  # twice the signed projected area
+        with np.errstate(invalid="ignore", divide="ignore"):
+            # barycentric weights of the column in the projected triangle: d1 -> a, d2 -> b, d0 -> c
+            zc = (d1 * a[None, :, 2] + d2 * b[None, :, 2] + d0 * c[None, :, 2]) / area
+        for m in range(p.shape[0]):
+            zh = np.sort(zc[m][hit[m]])
+            if len(zh) == 0:
+                continue
+            above = len(zh) - np.searchsorted(zh, zs)  # crossings above each lattice z
+            ins = zs[above % 2 == 1]
+            if len(ins):
+                out.append(np.stack([np.full(len(ins), C[s + m, 0]), np.full(len(ins), C[s + m, 1]), ins], 1))
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+@lru_cache(maxsize=16)
+def _nozzle_interior(path: str, spacing: float, z_below: float) -> np.ndarray:
+    import trimesh
+
+    mesh = trimesh.load(Path(path), force="mesh")
+    if not mesh.is_watertight:
+        raise ValueError(f"nozzle mesh {path} is not closed: its interior cannot be sampled "
+                         "(HeadConfig.interior_below_mm = 0 samples its surface only)")
+    return interior_lattice(mesh.vertices, mesh.faces, spacing, z_below)
 
 
 @lru_cache(maxsize=16)
@@ -126,7 +188,10 @@ def _head_parts(cfg: HeadConfig) -> tuple[np.ndarray, np.ndarray, tuple[str, ...
             "arm are handled by the part placement in the trajectory stage")
     spec = get_robot(cfg.robot)
     s = cfg.spacing_mm
-    parts: list[tuple[str, np.ndarray]] = [("nozzle", _nozzle_samples(cfg.nozzle_mesh, s))]
+    noz = _nozzle_samples(cfg.nozzle_mesh, s)
+    if cfg.interior_below_mm > 0:
+        noz = np.concatenate([noz, _nozzle_interior(cfg.nozzle_mesh, s, cfg.interior_below_mm)])
+    parts: list[tuple[str, np.ndarray]] = [("nozzle", noz)]
     d5, d6 = spec.d[4], spec.d[5]
     if cfg.include_links:
         parts.append(("adapter", sample_capsule_surface((0, 0, HEAD_TOP_MM), (0, 0, HEAD_TOP_MM + ADAPTER_MM),
@@ -181,4 +246,4 @@ def head_config_for_plan(plan, base: HeadConfig | None = None) -> HeadConfig:
     extra = tuple(dict.fromkeys(tuple(base.extra_links) + tuple(fb.get("head_extra_links", ()))))
     extra = tuple(n for n in extra if n in EXTRA_LINKS)
     return HeadConfig(nozzle_mesh=base.nozzle_mesh, spacing_mm=base.spacing_mm, include_links=base.include_links,
-                      extra_links=extra, robot=base.robot)
+                      extra_links=extra, robot=base.robot, interior_below_mm=base.interior_below_mm)
