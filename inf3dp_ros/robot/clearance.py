@@ -49,8 +49,14 @@ class ClearanceConfig:
 
     link_spacing_mm: float = 12.0
     """Sample spacing on the link capsules (mm)."""
-    nozzle_spacing_mm: float = 4.0
-    """Sample spacing on the extruder and adapter (mm)."""
+    nozzle_spacing_mm: float = 1.5
+    """Sample spacing on the extruder's surface above ``tip_zone_mm`` and on the adapter (mm). The beads are
+    about 2 mm wide: one can sink into the nozzle's side unseen between samples 4 mm apart (on the bunny's
+    plan 4 mm found 8 extruder contacts at waypoints, 1.5 mm 360, most of them under 0.25 mm deep; a
+    sphere of radius 1.25 mm can still sink ~0.6 mm between samples 1.5 mm apart)."""
+    interior_spacing_mm: float = 4.0
+    """Spacing of the lattice of samples that fills the nozzle's solid above ``tip_zone_mm`` (below it the
+    lattice is ``tip_spacing_mm`` apart): beads the nozzle engulfs are contacts (0 = the surface only)."""
     tip_spacing_mm: float = 1.5
     """Finer sample spacing on the extruder's lower part (below ``tip_zone_mm``), where it comes closest."""
     tip_zone_mm: float = 25.0
@@ -317,6 +323,24 @@ class _PointGrid:
         return out
 
 
+def extruder_samples(robot: str, cfg: ClearanceConfig) -> np.ndarray:
+    """The extruder's samples used by :func:`check_clearance` (tool frame, mm): the nozzle's surface every
+    ``tip_spacing_mm`` below ``tip_zone_mm`` and every ``nozzle_spacing_mm`` above, its solid filled with
+    lattices as far apart (``interior_spacing_mm`` above the tip zone), and the adapter plate."""
+    from .head import HeadConfig, _nozzle_interior, head_parts
+
+    zc = cfg.tip_zone_mm
+    hp = head_parts(HeadConfig(spacing_mm=cfg.nozzle_spacing_mm, include_links=True, robot=robot,
+                               interior_below_mm=0.0))
+    fine = head_parts(HeadConfig(spacing_mm=cfg.tip_spacing_mm, include_links=False, robot=robot,
+                                 interior_below_mm=zc))["nozzle"]
+    parts = [hp["nozzle"][hp["nozzle"][:, 2] >= zc], fine[fine[:, 2] < zc], hp["adapter"]]
+    if cfg.interior_spacing_mm > 0:
+        inner = _nozzle_interior(HeadConfig().nozzle_mesh, float(cfg.interior_spacing_mm), np.inf)
+        parts.append(inner[inner[:, 2] >= zc])
+    return np.concatenate(parts)
+
+
 def _point_grid(centers, rad, cfg):
     return _PointGrid(centers, rad, cfg) if cfg.point_grid_mm > 0 and cfg.report_mm <= 1.0 else None
 
@@ -357,13 +381,7 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     rad = 0.5 * np.maximum(w, h)
     centers = pos - rad[:, None] * d
     if extruder_pts_mm is None:
-        from .head import HeadConfig, head_parts
-
-        hp = head_parts(HeadConfig(spacing_mm=cfg.nozzle_spacing_mm, include_links=True, robot=spec.name))
-        fine = head_parts(HeadConfig(spacing_mm=cfg.tip_spacing_mm, include_links=False, robot=spec.name))["nozzle"]
-        zc = cfg.tip_zone_mm
-        extruder_pts_mm = np.concatenate([hp["nozzle"][hp["nozzle"][:, 2] >= zc], fine[fine[:, 2] < zc],
-                                          hp["adapter"]])
+        extruder_pts_mm = extruder_samples(spec.name, cfg)
     ext = np.asarray(extruder_pts_mm, dtype=np.float64)
     bkey = ("bodies", spec.name, cfg.link_spacing_mm, cfg.cluster_mm, cfg.tip_exclude_mm, _digest(ext))
     bodies = _cached(bkey, lambda: _Bodies(spec, cfg, ext, ext[:, 2] < cfg.tip_exclude_mm))
