@@ -97,6 +97,25 @@ def test_motion_head_with_a_finer_tip_zone():
         (head_parts(HeadConfig(spacing_mm=3.0, include_links=False))["nozzle"][:, 2] < 25.0))
 
 
+def test_motion_head_with_a_finer_band():
+    """The nozzle's samples in a band of tool z are replaced by finer ones; nothing changes outside it, and
+    with a finer tip zone too the band starts where the zone ends."""
+    from inf3dp_ros.motion.head import load_head_points
+
+    a, _ = load_head_points(3.0, True, ())
+    b, src = load_head_points(3.0, True, (), band_spacing_mm=1.5, band_mm=(24.0, 32.0))
+    assert "24-32 mm every 1.5 mm" in src
+    out_a = a[(a[:, 2] < 24.0) | (a[:, 2] >= 32.0)]
+    out_b = b[(b[:, 2] < 24.0) | (b[:, 2] >= 32.0)]
+    assert np.array_equal(np.sort(out_a, axis=0), np.sort(out_b, axis=0))
+    fine = head_parts(HeadConfig(spacing_mm=1.5, include_links=False))["nozzle"]
+    in_band = lambda p: (p[:, 2] >= 24.0) & (p[:, 2] < 32.0)  # noqa: E731
+    assert in_band(b).sum() == in_band(fine).sum() > 3 * in_band(a).sum()
+    c, src = load_head_points(3.0, True, (), tip_spacing_mm=1.5, tip_zone_mm=28.0, band_spacing_mm=1.5)
+    assert "28-32 mm" in src and ((c[:, 2] >= 28.0) & (c[:, 2] < 32.0)).sum() == (
+        (fine[:, 2] >= 28.0) & (fine[:, 2] < 32.0)).sum()
+
+
 def test_interior_lattice_of_analytic_solids():
     """Lattice points inside a box are exactly those of the analytic box; inside a (faceted) sphere, every
     point is within the sphere and every point well inside it is found; ``z_below`` cuts the lattice."""

@@ -19,6 +19,14 @@ class MotionConfig:
     the demo plan it took that check's extruder contacts only from 110 to 85."""
     head_tip_zone_mm: float = 25.0
     """Tool z below which the nozzle is sampled at ``head_tip_spacing_mm``."""
+    head_band_spacing_mm: float = 1.5
+    """Spacing of the nozzle's samples with tool z in ``head_band_mm`` (0 = ``head_spacing_mm``): the bottom
+    face of the extruder's wide block (44 x 64 mm, 26 mm above the tip) passes over the shell beads at the
+    part's walls while the nozzle prints the infill next to them; with 3 mm samples there, 2 mm beads sink in
+    between (on the bunny's plan the robot stage found 328 of its 348 extruder contacts there; the motion
+    stage's own check of that plan: 141 colliding waypoints with 3 mm, 862 with 1.5 mm)."""
+    head_band_mm: tuple[float, float] = (24.0, 32.0)
+    """Tool z range sampled at ``head_band_spacing_mm``."""
     head_include_links: bool = True
     """Include the robot's last links/flange in the head model (when the robot stage provides them)."""
     head_extra_links: tuple[str, ...] | None = None

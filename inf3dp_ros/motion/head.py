@@ -33,25 +33,43 @@ def nozzle_points(mesh_path: str | Path = DEFAULT_NOZZLE, spacing_mm: float = 3.
 
 def load_head_points(spacing_mm: float = 3.0, include_links: bool = True,
                      extra_links: tuple[str, ...] = (), tip_spacing_mm: float = 0.0,
-                     tip_zone_mm: float = 25.0) -> tuple[np.ndarray, str]:
+                     tip_zone_mm: float = 25.0, band_spacing_mm: float = 0.0,
+                     band_mm: tuple[float, float] = (24.0, 32.0)) -> tuple[np.ndarray, str]:
     """Head points (N, 3) in the tool frame (mm) and a word on where they came from. With ``tip_spacing_mm``
     > 0 the nozzle below ``tip_zone_mm`` (tool z) is sampled at that finer spacing: it moves right next to
     the printed beads, and a 2 mm bead can reach between samples 3 mm apart (the robot stage's clearance
-    check samples the same zone at 1.5 mm)."""
+    check samples the same zone at 1.5 mm). With ``band_spacing_mm`` > 0 the nozzle's samples with tool z in
+    ``band_mm`` are replaced by ones that far apart (the wide block's bottom face, where the robot stage's
+    check found most contacts that 3 mm samples let through)."""
     try:
         from ..robot.head import HeadConfig, head_parts, head_points  # the robot stage's shared model
     except ImportError:
         return nozzle_points(spacing_mm=spacing_mm), "nozzle mesh (motion-stage sampler)"
     cfg = HeadConfig(spacing_mm=spacing_mm, include_links=include_links, extra_links=tuple(extra_links))
     src = "inf3dp_ros.robot.head.head_points"
+    zones = []  # (z0, z1, spacing): the nozzle's samples there replaced by finer ones
     if tip_spacing_mm > 0:
-        # the nozzle's samples of the tip zone replaced by finer ones, the other parts as they are
+        zones.append((-np.inf, float(tip_zone_mm), float(tip_spacing_mm)))
+        src += f" (nozzle below {tip_zone_mm:g} mm every {tip_spacing_mm:g} mm)"
+    if band_spacing_mm > 0:
+        z0, z1 = float(band_mm[0]), float(band_mm[1])
+        if tip_spacing_mm > 0:
+            z0 = max(z0, float(tip_zone_mm))
+        if z1 > z0:
+            zones.append((z0, z1, float(band_spacing_mm)))
+            src += f" (nozzle at {z0:g}-{z1:g} mm every {band_spacing_mm:g} mm)"
+    if zones:
         parts = head_parts(cfg)
         noz = parts["nozzle"]
-        fine = head_parts(HeadConfig(spacing_mm=tip_spacing_mm, include_links=False))["nozzle"]
-        parts["nozzle"] = np.concatenate([noz[noz[:, 2] >= tip_zone_mm], fine[fine[:, 2] < tip_zone_mm]])
+        keep = np.ones(len(noz), dtype=bool)
+        pieces = []
+        for z0, z1, sp in zones:
+            keep &= ~((noz[:, 2] >= z0) & (noz[:, 2] < z1))
+            # the finer samples of the zone (surface, and the solid's lattice where the default has one)
+            fine = head_parts(HeadConfig(spacing_mm=sp, include_links=False, interior_below_mm=cfg.interior_below_mm))["nozzle"]
+            pieces.append(fine[(fine[:, 2] >= z0) & (fine[:, 2] < z1)])
+        parts["nozzle"] = np.concatenate([noz[keep]] + pieces)
         pts = np.concatenate(list(parts.values()))
-        src += f" (nozzle below {tip_zone_mm:g} mm every {tip_spacing_mm:g} mm)"
     else:
         pts = head_points(cfg)
     return np.asarray(pts, dtype=np.float64), src + (f" + {', '.join(extra_links)}" if extra_links else "")

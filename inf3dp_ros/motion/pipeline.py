@@ -344,7 +344,8 @@ class MotionProblem:
             hp, src = np.asarray(inp.head_points_mm, dtype=np.float64), inp.head_source or "given"
         else:
             hp, src = load_head_points(cfg.head_spacing_mm, cfg.head_include_links, tuple(cfg.head_extra_links or ()),
-                                       tip_spacing_mm=cfg.head_tip_spacing_mm, tip_zone_mm=cfg.head_tip_zone_mm)
+                                       tip_spacing_mm=cfg.head_tip_spacing_mm, tip_zone_mm=cfg.head_tip_zone_mm,
+                                       band_spacing_mm=cfg.head_band_spacing_mm, band_mm=tuple(cfg.head_band_mm))
         self.head = HeadClusters.build(hp, cell_mm=cfg.cluster_mm, tip_clearance_mm=cfg.tip_clearance_mm,
                                        super_cell_mm=cfg.super_cluster_mm)
         self.toc("head")
