@@ -80,3 +80,20 @@ def test_local_candidates_are_rotations_sorted_by_angle():
     assert np.all(np.diff(ang) >= -1e-12) and ang[0] > 0
     tilt = np.degrees(np.arccos(np.clip(R[:, 2, 2], -1, 1)))
     assert set(np.round(tilt).astype(int)) == {0, 10, 30}
+
+
+def test_repaired_frames_stay_within_the_tilt_limit():
+    """Frames the repair and the smoothing choose keep their LPD within ``max_lpd_tilt_deg`` of the vertical
+    (the robot's reach); without the limit the same print gets frames beyond it."""
+    def tilts(limit):
+        cfg = MotionConfig(**{**FIXED_Q, "repair_rounds": 3, "max_refinements": 0, "max_lpd_tilt_deg": limit})
+        res = plan_motion(_inputs(), cfg)
+        q = res.quaternion
+        z = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)
+        return np.degrees(np.arccos(np.clip(z, -1, 1))), res.metrics
+
+    free, _ = tilts(180.0)
+    assert free.max() > 25.0
+    lim, m = tilts(20.0)
+    assert lim.max() <= 20.0 + 1e-3  # the field's frames here are vertical: every tilt is a chosen one
+    assert m["repaired_waypoints"] > 0

@@ -90,6 +90,13 @@ class MotionConfig:
     """Weight of the collision term: mean penetration depth (mm) of the penetrating sampled head points."""
     w_sf: float = 1.0
     """Weight of the support-free term sigmoid(k_SF (|LPD·n| - sin alpha)) over shell waypoints."""
+    max_lpd_tilt_deg: float = 70.0
+    """Most angle between the LPD and the vertical (part +z) of a frame chosen by the repair or the
+    smoothing (180 = no limit; the field's own frames are not held to it). Frames nearly horizontal bring
+    a UR5e's wrist and forearm down to the platform: on the bunny, repaired frames 73-97 degrees from the
+    vertical made the robot stage find 208 waypoints with the forearm and wrist 1 below the platform (up
+    to 56 mm) at the best placement it found; the field's frames are within 70 degrees at 99 % of the
+    waypoints."""
     sf_angle_deg: float = 40.0
     """Support-free angle alpha (PLA: 40 degrees)."""
     k_sf: float = 30.0

@@ -142,18 +142,31 @@ class MotionProblem:
         return r
 
     def check_rows(self, rows: np.ndarray, Q: np.ndarray) -> np.ndarray:
-        """Exact collision flags of waypoints ``rows`` (repeats allowed) with frames ``Q`` (numpy)."""
-        rows_t = torch.as_tensor(np.asarray(rows, dtype=np.int64))
+        """Exact collision flags of waypoints ``rows`` (repeats allowed) with frames ``Q`` (numpy), for the
+        candidate frames of the repair and the smoothing: a frame whose LPD is tilted more than
+        ``MotionConfig.max_lpd_tilt_deg`` from the vertical counts as colliding too (the robot's arm)."""
+        Q = np.asarray(Q, dtype=np.float64)
+        out = np.zeros(len(Q), dtype=bool)
+        if self.cfg.max_lpd_tilt_deg < 180.0:
+            # z component of the tool's z axis R(q) e_z (quaternion w, x, y, z)
+            zz = 1.0 - 2.0 * (Q[:, 1] ** 2 + Q[:, 2] ** 2) / np.maximum((Q ** 2).sum(1), 1e-300)
+            out = zz < np.cos(np.radians(self.cfg.max_lpd_tilt_deg))
+        todo = np.flatnonzero(~out)
+        if len(todo) == 0:
+            return out
+        rows = np.asarray(rows, dtype=np.int64)[todo]
+        Qt = Q[todo]
+        rows_t = torch.as_tensor(rows)
         t = self.trainer
-        r = exact_check(torch.as_tensor(self.P, dtype=torch.float32)[rows_t], torch.as_tensor(Q, dtype=torch.float32),
+        r = exact_check(torch.as_tensor(self.P, dtype=torch.float32)[rows_t], torch.as_tensor(Qt, dtype=torch.float32),
                         t.Tp[rows_t], t.lp[rows_t], t.gp[rows_t], self.grid, self.seq, self.head,
                         chunk=self.cfg.check_chunk, above_slack_g=self.slack_g, progress=self.progress)
+        col = r.collides.copy()
         if self._bead is not None:  # the bead model only where the exact check passes
-            out = r.collides.copy()
-            free = np.flatnonzero(~out)
-            out[free] = self.bead_flags(np.asarray(rows, dtype=np.int64)[free], np.asarray(Q, dtype=np.float64)[free])
-            return out
-        return r.collides
+            free = np.flatnonzero(~col)
+            col[free] = self.bead_flags(rows[free], Qt[free])
+        out[todo] = col
+        return out
 
     # -- the robot stage's material model (beads) ------------------------------------------------------
     def bead_setup(self, order: np.ndarray) -> bool:
