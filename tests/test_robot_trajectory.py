@@ -464,3 +464,28 @@ def test_beads_engulfed_by_the_nozzle_are_contacts():
     assert r_surf.part_clearance_mm[0] > 1.0 and not r_surf.collides[0]  # every surface sample is clear
     r = check_clearance(*args, **kw)
     assert r.collides[0] and r.part_clearance_mm[0] < -0.5
+
+
+def test_extruder_at_its_own_reporting_distance_finds_the_same_contacts():
+    """The whole-arm check with the extruder reported only up to ``extruder_report_mm`` flags the same rows
+    and bodies as one check at ``report_mm``, with the same clearances wherever they are below that."""
+    spec = get_robot("ur5e")
+    rng = np.random.default_rng(3)
+    q = np.array([0.3, -1.6, 1.7, -1.67, -1.57, 0.2]) + rng.normal(0, 0.05, (12, 6))
+    T_bp = np.eye(4)
+    T_bp[:3, 3] = [0.05, -0.02, -0.3]
+    F_part = np.linalg.inv(T_bp)[None] @ fk(spec, q)
+    tip = (F_part @ np.linalg.inv(mount_m()))[:, :3, 3] * 1e3
+    beads = np.repeat(tip, 40, 0) + rng.normal(0, 6.0, (40 * len(tip), 3))
+    n = len(beads)
+    d = np.tile([0, 0, 1.0], (n, 1))
+    w, h = np.full(n, 2.0), np.full(n, 0.8)
+    k_of = np.sort(rng.integers(n // 4, n, len(q)))
+    one = check_clearance(spec, q, T_bp, beads, d, w, h, ClearanceConfig(extruder_report_mm=5.0), k_of=k_of)
+    two = check_clearance(spec, q, T_bp, beads, d, w, h, ClearanceConfig(extruder_report_mm=1.0), k_of=k_of)
+    assert one.collides.any() and not one.collides.all()
+    assert np.array_equal(one.collides_body, two.collides_body) and np.array_equal(one.collides, two.collides)
+    low = one.clearance_mm < 1.0
+    np.testing.assert_allclose(two.clearance_mm[low], one.clearance_mm[low], atol=1e-9)
+    assert (two.clearance_mm[~low] >= 1.0 - 1e-9).all()
+    assert two.per_body_min_mm["forearm_link"] == one.per_body_min_mm["forearm_link"]

@@ -81,6 +81,10 @@ class ClearanceConfig:
     build; 0 = off)."""
     point_grid_cells: float = 40e6
     """Most cells of that grid."""
+    extruder_report_mm: float = 1.0
+    """The extruder's clearances are computed exactly up to this distance when it is below ``report_mm``
+    (beyond, reported as >= it): its ~31k samples sit next to the beads all the time, so a 5 mm reach made
+    the bunny's waypoint check 10 minutes long; contacts are found alike."""
 
 
 @dataclass
@@ -323,6 +327,23 @@ class _PointGrid:
         return out
 
 
+def _merge(a: ClearanceResult, b: ClearanceResult, report_mm: float) -> ClearanceResult:
+    """One result from the check of the links (``a``) and of the extruder (``b``, maybe with a shorter
+    reporting distance: a value at its cap means "at least that", and is reported as it is)."""
+    part = np.fmin(a.part_clearance_mm, b.part_clearance_mm)
+    plat = np.fmin(a.platform_clearance_mm, b.platform_clearance_mm)
+    # the closest body: where b reports less than a, b's; the bodies each check looked at only
+    body = np.where(np.fmin(b.part_clearance_mm, b.platform_clearance_mm) < np.fmin(a.part_clearance_mm,
+                    a.platform_clearance_mm), b.body, a.body)
+    cb = a.collides_body | b.collides_body
+    per = {n: (b if n == "extruder" else a).per_body_min_mm[n] for n in BODY_NAMES}  # each body's own check
+    return ClearanceResult(
+        clearance_mm=np.fmin(part, plat), body=body, part_clearance_mm=part, platform_clearance_mm=plat,
+        per_body_min_mm=per, collides=cb.any(1),
+        colliding_bodies={BODY_NAMES[i]: int(cb[:, i].sum()) for i in range(len(BODY_NAMES)) if cb[:, i].any()},
+        collides_body=cb)
+
+
 def extruder_samples(robot: str, cfg: ClearanceConfig) -> np.ndarray:
     """The extruder's samples used by :func:`check_clearance` (tool frame, mm): the nozzle's surface every
     ``tip_spacing_mm`` below ``tip_zone_mm`` and every ``nozzle_spacing_mm`` above, its solid filled with
@@ -364,6 +385,19 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     against this bead model); only the bodies rigid with the flange (``extruder``) may then be checked.
     """
     from scipy.ndimage import minimum_filter
+
+    wanted = BODY_NAMES if only_bodies is None else tuple(only_bodies)
+    if ("extruder" in wanted and len(wanted) > 1 and cfg.extruder_report_mm < cfg.report_mm
+            and flange_part_mm is None):
+        # the extruder at its own (shorter) reporting distance, the links at report_mm; then merged
+        from dataclasses import replace as _replace
+
+        kw = dict(extruder_pts_mm=extruder_pts_mm, progress=progress, k_of=k_of)
+        a = check_clearance(spec, q, T_base_part, position_mm, direction, width_mm, height_mm, cfg,
+                            only_bodies=tuple(b for b in wanted if b != "extruder"), **kw)
+        b = check_clearance(spec, q, T_base_part, position_mm, direction, width_mm, height_mm,
+                            _replace(cfg, report_mm=cfg.extruder_report_mm), only_bodies=("extruder",), **kw)
+        return _merge(a, b, cfg.report_mm)
 
     pos = np.asarray(position_mm, dtype=np.float64)
     n = len(pos)
