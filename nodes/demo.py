@@ -28,9 +28,10 @@ HELP = "run the whole suite (planner, trajectory, mock hardware, recorder) on th
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = REPO / "examples" / "models" / "cheburashka.obj"
 DEMO_MOTION_OPTIONS = {"time_limit_s": 100.0}
-# a coarser sampling of the extruder's lower 25 mm in the whole-arm check (2.5 mm instead of 1.5 mm: about a
-# third of the check's time; the motion stage has checked the extruder exactly against φ_T already)
-DEMO_TRAJECTORY_OPTIONS = {"max_placements": 16, "search_samples": 250, "clearance": {"tip_spacing_mm": 2.5}}
+# a coarser sampling of the extruder in the whole-arm check (2.5 mm instead of 1.5 mm: the check's largest
+# cost; the motion stage has checked the extruder against φ_T already)
+DEMO_TRAJECTORY_OPTIONS = {"max_placements": 16, "search_samples": 250,
+                           "clearance": {"tip_spacing_mm": 2.5, "nozzle_spacing_mm": 2.5}}
 DEMO_TOOLPATH_OPTIONS = {"spacing_mm": 2.0, "layer_height_mm": 1.0, "bead_width_mm": 2.0}
 AUTO_EXECUTE_S = 120.0  # --speed auto: aim at about this much wall time for the print
 # The CPU preset with 600 instead of 3000 SDF steps (the demo's nodes share the 2 cores with the training);
