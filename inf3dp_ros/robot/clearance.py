@@ -9,8 +9,8 @@ Model (part frame, mm):
   not.)
 * **Robot**: surface samples of every link's capsules (:data:`~inf3dp_ros.robot.description.RobotSpec.capsules`)
   and of the extruder + adapter, rigid in their DH frames, placed by FK and ``T_base_part``; the nozzle's solid
-  below the tip zone's top (``tip_zone_mm``) is filled with a lattice of samples too, so that beads it
-  engulfs count (:attr:`~inf3dp_ros.robot.head.HeadConfig.interior_below_mm`).
+  is filled with lattices of samples too (``tip_spacing_mm`` apart below ``tip_zone_mm``,
+  ``interior_spacing_mm`` above), so that beads it engulfs count (:func:`extruder_samples`).
 * **Platform**: the plane z = 0 (every link except ``base_link``, which stands on it).
 
 The nozzle's own tip zone (tool z < ``tip_exclude_mm``) touches the bead it deposits and the layer below by
@@ -327,7 +327,7 @@ class _PointGrid:
         return out
 
 
-def _merge(a: ClearanceResult, b: ClearanceResult, report_mm: float) -> ClearanceResult:
+def _merge(a: ClearanceResult, b: ClearanceResult) -> ClearanceResult:
     """One result from the check of the links (``a``) and of the extruder (``b``, maybe with a shorter
     reporting distance: a value at its cap means "at least that", and is reported as it is)."""
     part = np.fmin(a.part_clearance_mm, b.part_clearance_mm)
@@ -397,7 +397,7 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
                             only_bodies=tuple(b for b in wanted if b != "extruder"), **kw)
         b = check_clearance(spec, q, T_base_part, position_mm, direction, width_mm, height_mm,
                             _replace(cfg, report_mm=cfg.extruder_report_mm), only_bodies=("extruder",), **kw)
-        return _merge(a, b, cfg.report_mm)
+        return _merge(a, b)
 
     pos = np.asarray(position_mm, dtype=np.float64)
     n = len(pos)
