@@ -165,7 +165,7 @@ def test_clearance_distance_and_collisions():
     d = np.tile([0, 0, 1.0], (n, 1))
     w = np.full(n, 1.0)
     h = np.full(n, 1e-6)
-    cfg = ClearanceConfig(report_mm=8.0)
+    cfg = ClearanceConfig(report_mm=8.0, extruder_report_mm=8.0)
     # lift everything off the platform
     T_bp = np.eye(4)
     T_bp[2, 3] = -1.0  # part frame 1 m above the base: platform far below

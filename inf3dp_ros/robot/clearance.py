@@ -327,14 +327,15 @@ class _PointGrid:
         return out
 
 
-def _merge(a: ClearanceResult, b: ClearanceResult) -> ClearanceResult:
-    """One result from the check of the links (``a``) and of the extruder (``b``, maybe with a shorter
-    reporting distance: a value at its cap means "at least that", and is reported as it is)."""
+def _merge(a: ClearanceResult, b: ClearanceResult, cap_b: float) -> ClearanceResult:
+    """One result from the check of the links (``a``) and of the extruder (``b``, reported up to ``cap_b``:
+    a value at the cap means "at least that"; the merged clearance keeps it, a lower bound). The closest
+    body is the extruder only where it reports a value below its cap and below the links'."""
     part = np.fmin(a.part_clearance_mm, b.part_clearance_mm)
     plat = np.fmin(a.platform_clearance_mm, b.platform_clearance_mm)
-    # the closest body: where b reports less than a, b's; the bodies each check looked at only
-    body = np.where(np.fmin(b.part_clearance_mm, b.platform_clearance_mm) < np.fmin(a.part_clearance_mm,
-                    a.platform_clearance_mm), b.body, a.body)
+    va = np.fmin(a.part_clearance_mm, a.platform_clearance_mm)
+    vb = np.fmin(b.part_clearance_mm, b.platform_clearance_mm)
+    body = np.where((vb < cap_b - 1e-12) & (vb < va), b.body, a.body)
     cb = a.collides_body | b.collides_body
     per = {n: (b if n == "extruder" else a).per_body_min_mm[n] for n in BODY_NAMES}  # each body's own check
     return ClearanceResult(
@@ -397,7 +398,7 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
                             only_bodies=tuple(b for b in wanted if b != "extruder"), **kw)
         b = check_clearance(spec, q, T_base_part, position_mm, direction, width_mm, height_mm,
                             _replace(cfg, report_mm=cfg.extruder_report_mm), only_bodies=("extruder",), **kw)
-        return _merge(a, b)
+        return _merge(a, b, cfg.extruder_report_mm)
 
     pos = np.asarray(position_mm, dtype=np.float64)
     n = len(pos)
