@@ -354,9 +354,9 @@ def test_a_placement_is_accepted_only_after_the_whole_arm_check_at_every_waypoin
     assert m["colliding_waypoints_arm"] > 0 and not m["placement_default_ok"] and not m["ok"]
 
 
-def test_extruder_clearance_from_flange_poses_equals_the_fk_check():
-    """The motion stage checks its tool frames against the bead model without a robot: the extruder's
-    clearance from given flange poses equals the one from FK and a placement, bead by bead."""
+def _beads_around_nozzles():
+    """12 arm configurations near the default pose and 40 beads scattered around each nozzle (some inside
+    it), printed in order; waypoint m sees the beads before ``k_of[m]``."""
     spec = get_robot("ur5e")
     rng = np.random.default_rng(3)
     q = np.array([0.3, -1.6, 1.7, -1.67, -1.57, 0.2]) + rng.normal(0, 0.05, (12, 6))
@@ -364,12 +364,18 @@ def test_extruder_clearance_from_flange_poses_equals_the_fk_check():
     T_bp[:3, 3] = [0.05, -0.02, -0.3]
     F_part = np.linalg.inv(T_bp)[None] @ fk(spec, q)  # flange in the part frame, metres
     tip = (F_part @ np.linalg.inv(mount_m()))[:, :3, 3] * 1e3
-    # beads scattered around the nozzles (some inside them), printed in order; waypoint m sees beads < k_of[m]
     beads = np.repeat(tip, 40, 0) + rng.normal(0, 6.0, (40 * len(tip), 3))
     n = len(beads)
     d = np.tile([0, 0, 1.0], (n, 1))
     w, h = np.full(n, 2.0), np.full(n, 0.8)
     k_of = np.sort(rng.integers(n // 4, n, len(q)))
+    return spec, q, T_bp, F_part, beads, d, w, h, k_of
+
+
+def test_extruder_clearance_from_flange_poses_equals_the_fk_check():
+    """The motion stage checks its tool frames against the bead model without a robot: the extruder's
+    clearance from given flange poses equals the one from FK and a placement, bead by bead."""
+    spec, q, T_bp, F_part, beads, d, w, h, k_of = _beads_around_nozzles()
     F_mm = F_part.copy()
     F_mm[:, :3, 3] *= 1e3
     cfg = ClearanceConfig()
@@ -469,18 +475,7 @@ def test_beads_engulfed_by_the_nozzle_are_contacts():
 def test_extruder_at_its_own_reporting_distance_finds_the_same_contacts():
     """The whole-arm check with the extruder reported only up to ``extruder_report_mm`` flags the same rows
     and bodies as one check at ``report_mm``, with the same clearances wherever they are below that."""
-    spec = get_robot("ur5e")
-    rng = np.random.default_rng(3)
-    q = np.array([0.3, -1.6, 1.7, -1.67, -1.57, 0.2]) + rng.normal(0, 0.05, (12, 6))
-    T_bp = np.eye(4)
-    T_bp[:3, 3] = [0.05, -0.02, -0.3]
-    F_part = np.linalg.inv(T_bp)[None] @ fk(spec, q)
-    tip = (F_part @ np.linalg.inv(mount_m()))[:, :3, 3] * 1e3
-    beads = np.repeat(tip, 40, 0) + rng.normal(0, 6.0, (40 * len(tip), 3))
-    n = len(beads)
-    d = np.tile([0, 0, 1.0], (n, 1))
-    w, h = np.full(n, 2.0), np.full(n, 0.8)
-    k_of = np.sort(rng.integers(n // 4, n, len(q)))
+    spec, q, T_bp, _, beads, d, w, h, k_of = _beads_around_nozzles()
     one = check_clearance(spec, q, T_bp, beads, d, w, h, ClearanceConfig(extruder_report_mm=5.0), k_of=k_of)
     two = check_clearance(spec, q, T_bp, beads, d, w, h, ClearanceConfig(extruder_report_mm=1.0), k_of=k_of)
     assert one.collides.any() and not one.collides.all()
