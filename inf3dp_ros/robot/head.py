@@ -96,7 +96,9 @@ def interior_lattice(vertices: np.ndarray, faces: np.ndarray, spacing: float, z_
 
     Inside-ness by ray parity: every lattice column (x, y) is intersected with every triangle (a 2D
     point-in-triangle test), and a lattice point is inside where an odd number of crossings lies above it.
-    The columns sit on half-spacing offsets slightly perturbed so that no column meets an edge or a vertex."""
+    The columns sit on half-spacing offsets, perturbed by a small irrational-looking fraction of the spacing
+    so that a column running exactly through an edge or a vertex (a crossing counted twice or not at all)
+    is unlikely; the tests compare the result with analytic solids and with winding numbers."""
     V = np.asarray(vertices, dtype=np.float64)
     F = np.asarray(faces, dtype=np.int64)
     lo, hi = V.min(0), V.max(0)
