@@ -19,8 +19,7 @@ def add_arguments(p) -> None:
                         "0 = off)")
     p.add_argument("--verify-beads", action="store_true",
                    help="last, also check the extruder against the robot stage's bead model and repair what it "
-                        "flags, so that the trajectory stage finds the extruder clear (adds about 4 minutes on the "
-                        "150 mm bunny)")
+                        "flags (on the 150 mm bunny: 330 contacts left 5; 982 s instead of 439 s)")
     p.add_argument("--no-links", action="store_true", help="nozzle only, without the robot's last links")
     p.add_argument("--extra-links", nargs="*", metavar="LINK",
                    help="further robot links in the head model (wrist_1_link); default: those the plan's last "

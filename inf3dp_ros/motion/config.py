@@ -95,8 +95,7 @@ class MotionConfig:
     smoothing (180 = no limit; the field's own frames are not held to it). Frames nearly horizontal bring
     a UR5e's wrist and forearm down to the platform: on the bunny, repaired frames 73-97 degrees from the
     vertical made the robot stage find 208 waypoints with the forearm and wrist 1 below the platform (up
-    to 56 mm) at the best placement it found; the field's frames are within 70 degrees at 99 % of the
-    waypoints."""
+    to 56 mm) at the best placement it found; 99 % of that plan's frames were within 70 degrees."""
     sf_angle_deg: float = 40.0
     """Support-free angle alpha (PLA: 40 degrees)."""
     k_sf: float = 30.0
@@ -160,12 +159,13 @@ class MotionConfig:
     path at constant nozzle speed within its joint acceleration limits."""
     verify_beads: bool = False
     """Last, check the extruder against the robot stage's material model too (``inf3dp_ros.robot.clearance``:
-    one sphere per earlier waypoint in the final print order, the nozzle sampled every 1.5 mm near the tip)
+    one sphere per earlier waypoint in the final print order, the extruder sampled every 1.5 mm, its solid
+    filled)
     and repair the frames it flags under both checks, so that the robot stage's whole-arm check finds the
     extruder clear where this stage does. The two models differ by a fraction of a millimetre (bead spheres
     vs the offset SDF, region labels near region borders, the head's sampling). Off by default: on the
-    150 mm bunny (98,713 waypoints) it adds about 250 s to this stage's 270 s (first pass 36 s, then the
-    frames it flags are repaired and smoothed under both checks; the smoothing dominates)."""
+    150 mm bunny (98,713 waypoints, session 8, idle) the stage took 982 s with it against 439 s without
+    (330 bead contacts repaired to 5; the bead checks of the repair and the smoothing took 389 s)."""
     path_smooth_rounds: int = 6
     """Rounds of that smoothing (each pins the refused frames and solves again)."""
     path_smooth_gap_mm: float = 3.0

@@ -52,7 +52,7 @@ class ClearanceConfig:
     nozzle_spacing_mm: float = 1.5
     """Sample spacing on the extruder's surface above ``tip_zone_mm`` and on the adapter (mm). The beads are
     about 2 mm wide: one can sink into the nozzle's side unseen between samples 4 mm apart (on the bunny's
-    plan 4 mm found 8 extruder contacts at waypoints, 1.5 mm 360, most of them under 0.25 mm deep; a
+    plan 4 mm found 8 extruder contacts at waypoints, 1.5 mm 348, most of them under 0.26 mm deep; a
     sphere of radius 1.25 mm can still sink ~0.6 mm between samples 1.5 mm apart)."""
     interior_spacing_mm: float = 4.0
     """Spacing of the lattice of samples that fills the nozzle's solid above ``tip_zone_mm`` (below it the
