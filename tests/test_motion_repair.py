@@ -40,6 +40,30 @@ def test_smoothing_spreads_a_repair_and_keeps_every_frame_collision_free():
     assert res.moves_accepted > 0 and res.moves_rejected > 0  # moves into the wall were refused
 
 
+def test_smoothing_moves_only_the_movable_frames():
+    # the scene above, every frame off its base by 10 degrees (smoothed some other way): unmasked, the
+    # smoothing relaxes frames far from the wall too; with a mask around the repaired span only those move
+    x = np.arange(0.0, 51.0)
+    P = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
+    need = (x >= 20) & (x <= 30)
+
+    def check_rows(rows, q):
+        return need[rows] & (_tilt_of(np.asarray(q)) < 30.0 - 1e-9)
+
+    base = _tilt_frames(np.zeros(len(x)))
+    Q = _tilt_frames(np.where(need, 30.0, 10.0))
+    shell = np.zeros(len(x), dtype=bool)
+    kw = dict(radius_mm=2.5, neighbours=4, iterations=200)
+    free = smooth_frames(Q, P, base, np.flatnonzero(need), check_rows, shell, np.zeros((len(x), 3)), 0.64, **kw)
+    assert abs(_tilt_of(free.quaternion)[0]) < 5.0  # relaxed towards the base far away
+    movable = (x >= 15) & (x <= 35)
+    res = smooth_frames(Q, P, base, np.flatnonzero(need), check_rows, shell, np.zeros((len(x), 3)), 0.64,
+                        movable=movable, **kw)
+    assert np.array_equal(res.quaternion[~movable], Q[~movable])  # untouched outside the mask
+    assert not np.allclose(res.quaternion[movable & ~need], Q[movable & ~need])  # smoothed inside it
+    assert not check_rows(np.arange(len(x)), res.quaternion).any()
+
+
 def test_dense_search_around_the_layer_normal_finds_a_far_frame():
     # one waypoint whose only collision-free frames have their LPD within 4 degrees of a direction 150
     # degrees away from the current LPD: the local set (tilts up to 60 degrees) cannot reach it, the same

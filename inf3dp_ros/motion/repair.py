@@ -159,7 +159,7 @@ def _geodesic_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndarray, check_rows,
                   shell: np.ndarray, normal: np.ndarray, sin_a: float, radius_mm: float, neighbours: int = 12,
                   iterations: int = 30, step: float = 0.7, anchor: float = 0.1, tol_deg: float = 0.25,
-                  stop=None, progress=None) -> SmoothResult:
+                  stop=None, progress=None, movable: np.ndarray | None = None) -> SmoothResult:
     """Collision-constrained smoothing of the tool frames around the waypoints ``seeds`` (the repaired ones).
 
     A repaired frame is the nearest collision-free frame of its waypoint alone, so it differs from its
@@ -171,6 +171,9 @@ def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndar
     the step). Active frames: the seeds and their neighbours, then the neighbours of every frame that moved.
     So the result is collision-free wherever ``Q`` was, and the tilt that a repair needs spreads smoothly
     into the neighbourhood instead of a jump between two waypoints. ``stop()`` ends it early (time limit).
+    ``movable`` (N,) bool: only these frames may move (default: all). Frames that are not at this
+    smoothing's fixed point (e.g. smoothed along the path instead) keep the active set growing from
+    iteration to iteration; a mask around the seeds keeps the work local.
     """
     from scipy.spatial import cKDTree
 
@@ -186,9 +189,11 @@ def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndar
     def sf_of(rows, q):
         return support_free_lpd(quat_to_matrix(torch.as_tensor(q)).numpy()[:, :, 2], shell[rows], normal[rows], sin_a)
 
+    allow = np.ones(N, dtype=bool) if movable is None else np.asarray(movable, dtype=bool)
     active = np.zeros(N, dtype=bool)
     active[seeds] = True
     active[nb[seeds][has[seeds]]] = True
+    active &= allow
     acc = rej = checked = 0
     it = 0
     for it in range(1, iterations + 1):
@@ -229,6 +234,7 @@ def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndar
         active = np.zeros(N, dtype=bool)
         active[mv] = True
         active[nb[mv][has[mv]]] = True
+        active &= allow
         if progress is not None:
             progress.update(1, moved=int(moved.sum()), active=len(rows))
         if not moved.any():
