@@ -42,4 +42,4 @@ def test_frames_the_bead_model_flags_are_repaired_under_both_checks(monkeypatch)
                          wp["height"][order], ClearanceConfig(safety_mm=0.5), extruder_pts_mm=head,
                          k_of=np.arange(len(P)), only_bodies=("extruder",), flange_part_mm=T @ MOUNT_MM)
     assert not cr.collides.any()
-    assert not MotionConfig().verify_beads  # opt-in (its cost on large prints, see the config docstring)
+    assert MotionConfig().verify_beads  # on by default: the robot stage's check then agrees

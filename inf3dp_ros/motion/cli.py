@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 HELP = "plan collision-free print motion (partition, sequence T, quaternion field) -> DIR/motion.npz"
 
 
@@ -17,9 +19,10 @@ def add_arguments(p) -> None:
     p.add_argument("--path-smooth-mm", type=float, metavar="MM",
                    help="cut-off wavelength of the final frame smoothing along the print order (default 20; "
                         "0 = off)")
-    p.add_argument("--verify-beads", action="store_true",
+    p.add_argument("--verify-beads", action=argparse.BooleanOptionalAction, default=None,
                    help="last, also check the extruder against the robot stage's bead model and repair what it "
-                        "flags (on the 150 mm bunny: 330 contacts left 5; 982 s instead of 439 s)")
+                        "flags (default on; --no-verify-beads skips it: faster, but the robot stage then finds "
+                        "extruder contacts, 386 on a 150 mm bunny)")
     p.add_argument("--no-links", action="store_true", help="nozzle only, without the robot's last links")
     p.add_argument("--extra-links", nargs="*", metavar="LINK",
                    help="further robot links in the head model (wrist_1_link); default: those the plan's last "
@@ -54,8 +57,8 @@ def run(args) -> int:
         cfg = replace(cfg, head_extra_links=tuple(args.extra_links))
     if args.no_pictures:
         cfg = replace(cfg, pictures=False)
-    if args.verify_beads:
-        cfg = replace(cfg, verify_beads=True)
+    if args.verify_beads is not None:
+        cfg = replace(cfg, verify_beads=bool(args.verify_beads))
     from ..errors import InputError
 
     if cfg.epochs < 1 or cfg.grid_mm <= 0 or cfg.head_spacing_mm <= 0 or cfg.max_refinements < 0:

@@ -157,15 +157,22 @@ class MotionConfig:
     """Cut-off wavelength (mm) of the final collision-constrained smoothing of the frames along the print
     order (:mod:`.pathsmooth`; 0 = off): jitter shorter than this is removed, so a robot can follow the
     path at constant nozzle speed within its joint acceleration limits."""
-    verify_beads: bool = False
+    verify_beads: bool = True
     """Last, check the extruder against the robot stage's material model too (``inf3dp_ros.robot.clearance``:
     one sphere per earlier waypoint in the final print order, the extruder sampled every 1.5 mm, its solid
-    filled)
-    and repair the frames it flags under both checks, so that the robot stage's whole-arm check finds the
-    extruder clear where this stage does. The two models differ by a fraction of a millimetre (bead spheres
-    vs the offset SDF, region labels near region borders, the head's sampling). Off by default: on the
-    150 mm bunny (98,713 waypoints, session 8, idle) the stage took 982 s with it against 439 s without
-    (330 bead contacts repaired to 5; the bead checks of the repair and the smoothing took 389 s)."""
+    filled) and repair the frames it flags under both checks, so that the robot stage's whole-arm check finds
+    the extruder clear where this stage does. The two models differ by a fraction of a millimetre (bead
+    spheres vs the offset SDF; the SDF model's current layer holds only the material below the layer's
+    g value, so the upper half of the beads just laid is missing; the head's sampling). The check runs even
+    when ``time_limit_s`` has run out (its contacts are then reported as colliding); the repair only within
+    it. Without it the robot stage found 386 extruder contacts on a 150 mm bunny plan (session 8); with it,
+    on session 9's bunny (97,962 waypoints), 240 bead contacts were repaired to 0 and the robot stage found
+    none (see the README for the time it adds)."""
+    bead_smooth_radius_mm: float = 15.0
+    """In the repair of what the bead check flags, only frames within this distance (mm) of a repaired
+    waypoint are smoothed (0 = no limit): the frames were smoothed along the path already, so an
+    unlimited smoothing keeps spreading over the whole print (on the bunny it grew to 30k frames per
+    iteration and was two thirds of the bead phase's time)."""
     path_smooth_rounds: int = 6
     """Rounds of that smoothing (each pins the refused frames and solves again)."""
     path_smooth_gap_mm: float = 3.0

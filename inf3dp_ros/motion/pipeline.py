@@ -114,10 +114,12 @@ class MotionProblem:
         self.repair_stats = {"candidates_checked": 0, "rounds": 0, "smooth_moves": 0, "smooth_checked": 0}
 
     def tic(self):
-        self._t = time.perf_counter()
+        """Start timing a phase; phases nest (the bead checks inside a repair count in both)."""
+        self._ts = getattr(self, "_ts", [])
+        self._ts.append(time.perf_counter())
 
     def toc(self, name):
-        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - self._t
+        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - self._ts.pop()
 
     def sequence_for(self, dec: Decomposition, mode: str) -> tuple[Sequence, np.ndarray]:
         """The sequence of a decomposition (``mode="height"``: T = g, one region)."""
@@ -300,10 +302,17 @@ class MotionProblem:
             if len(fixed_rows) and cfg.smooth_iterations > 0:
                 self.progress.stage(f"motion: frame smoothing (round {rnd + 1})", cfg.smooth_iterations)
                 self.tic()
+                movable = None
+                if self._bead is not None and cfg.bead_smooth_radius_mm > 0:
+                    # the bead phase: the frames are final elsewhere, smooth only around the repaired ones
+                    movable = np.zeros(self.N, dtype=bool)
+                    near = self._tree().query_ball_point(self.P[fixed_rows], cfg.bead_smooth_radius_mm)
+                    movable[np.concatenate([np.asarray(x, dtype=np.int64) for x in near])] = True
                 sm = smooth_frames(Qn, self.P, base, fixed_rows, self.check_rows, self.shell, self.normal, sin_a,
                                    radius_mm=self.smooth_radius_mm, neighbours=cfg.smooth_neighbours,
                                    iterations=cfg.smooth_iterations, step=cfg.smooth_step,
-                                   anchor=cfg.smooth_anchor, stop=self.out_of_time, progress=self.progress)
+                                   anchor=cfg.smooth_anchor, stop=self.out_of_time, progress=self.progress,
+                                   movable=movable)
                 self.toc("smooth")
                 Qn = sm.quaternion
                 self.repair_stats["smooth_moves"] += sm.moves_accepted
@@ -317,6 +326,14 @@ class MotionProblem:
             if len(fixed_rows) == 0 and not (chk.collides & ~searched_dense).any():
                 break  # nothing found, and every waypoint left colliding had the dense search already
         return torch.as_tensor(Qn, dtype=torch.float32), chk
+
+    def _tree(self):
+        """KD-tree of the waypoint positions (built once)."""
+        if getattr(self, "_kdtree", None) is None:
+            from scipy.spatial import cKDTree
+
+            self._kdtree = cKDTree(self.P)
+        return self._kdtree
 
     def smooth_path(self, Q: torch.Tensor, best: dict, order: np.ndarray):
         """Final collision-constrained smoothing of the frames along the print ``order`` (:mod:`.pathsmooth`)
@@ -517,7 +534,7 @@ class MotionProblem:
         ps_stats = {}
         if cfg.path_smooth_mm > 0 and N > 2 and not self.out_of_time():
             Q, chk, ps_stats = self.smooth_path(Q, best, order)
-        if cfg.verify_beads and not self.out_of_time():
+        if cfg.verify_beads:  # the check even when out of time (its contacts are reported), the repair within it
             Q, chk, bead_stats = self.verify_beads(Q, best, order)
             ps_stats.update(bead_stats)
         q = Q.numpy().astype(np.float64)
