@@ -28,10 +28,9 @@ HELP = "run the whole suite (planner, trajectory, mock hardware, recorder) on th
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = REPO / "examples" / "models" / "cheburashka.obj"
 DEMO_MOTION_OPTIONS = {"time_limit_s": 100.0}
-# a coarser sampling of the extruder in the whole-arm check (2.5 mm instead of 1.5 mm: the check's largest
-# cost; the motion stage has checked the extruder against φ_T already)
-DEMO_TRAJECTORY_OPTIONS = {"max_placements": 16, "search_samples": 250,
-                           "clearance": {"tip_spacing_mm": 2.5, "nozzle_spacing_mm": 2.5}}
+# a smaller placement search; the whole-arm check samples the extruder as the motion stage's bead check does
+# (the library's defaults), so the two find the same contacts
+DEMO_TRAJECTORY_OPTIONS = {"max_placements": 16, "search_samples": 250}
 DEMO_TOOLPATH_OPTIONS = {"spacing_mm": 2.0, "layer_height_mm": 1.0, "bead_width_mm": 2.0}
 AUTO_EXECUTE_S = 120.0  # --speed auto: aim at about this much wall time for the print
 # The CPU preset with 600 instead of 3000 SDF steps (the demo's nodes share the 2 cores with the training);
@@ -57,8 +56,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="JSON options for ~/plan_motion (default: the library's, with at most 100 s of "
                         "optimisation)")
     p.add_argument("--trajectory-options", default=json.dumps(DEMO_TRAJECTORY_OPTIONS),
-                   help="JSON options for ~/compute_trajectory (default: a smaller placement search and a 2.5 mm "
-                        "extruder sampling in the whole-arm check)")
+                   help="JSON options for ~/compute_trajectory (default: a smaller placement search)")
     p.add_argument("--resume", action="store_true",
                    help="skip the planning stages already recorded in DIR/plan (after an interrupted demo)")
     p.add_argument("--from-plan", default=None, help="execute this existing plan (with trajectory.npz) instead")
