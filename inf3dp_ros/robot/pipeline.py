@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Literal
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import CubicSpline, make_interp_spline
 
 from ..errors import InputError, PlanError
 from ..plan import Plan, atomic_savez
@@ -38,7 +38,7 @@ from .ik import (
     solve_path,
     summarize_reasons,
 )
-from .kinematics import dh_frames, fk, ik_closed_form
+from .kinematics import dh_frames, fk, ik_closed_form, jacobian
 from .timing import JointLimits, time_segment
 from .travel import TravelConfig, plan_travels, slerp
 
@@ -105,6 +105,12 @@ class TrajectoryConfig:
     that the timing's path parameter is the curve's arc length."""
     curve_angle_deg: float = 10.0
     """Turn at a waypoint above which ``curve_knot_step_mm`` applies."""
+    knot_speed_tol: float = 0.005
+    """Where the joint spline through the knots moves the nozzle tip more than this fraction faster or slower
+    than the knots' arc length says (the IK is not linear between two knots), the knots between those two
+    waypoints are made twice as dense, up to four times (0 = off). On session 9's bunny plans the largest
+    nozzle-speed deviation at the commanded speed was 2.0 % without it: a 2 mm segment whose joints moved
+    0.027 rad."""
     max_gap_mm: float = 3.0
     """Consecutive waypoints farther apart than this are joined by a travel move even without a flag."""
     max_run_rotation_deg: float = 30.0
@@ -439,6 +445,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     speed_dev_cmd, speed_dev_run, slow_len, print_len = [], [], 0.0, 0.0
     speed_dev_full: list[float] = []  # runs at the commanded speed only
     speed_dev_at_cmd: list[float] = []  # every sample at the commanded speed (outside ramps and zones)
+    worst_at_cmd: dict = {}  # where the largest of them is
     dev_all: list[np.ndarray] = []
     ramp_time = cruise_time = below_len = zone_len = 0.0
     n_zones = zone_fallback = 0
@@ -470,7 +477,8 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
                                        corner_angle=np.radians(cfg.corner_angle_deg),
                                        corner_step_mm=cfg.corner_knot_step_mm,
                                        curve_step_mm=cfg.curve_knot_step_mm,
-                                       curve_angle=np.radians(cfg.curve_angle_deg))
+                                       curve_angle=np.radians(cfg.curve_angle_deg),
+                                       speed_tol=cfg.knot_speed_tol)
         n_inserted += int((wpi == -2).sum())
         seg_len = np.r_[0.0, np.linalg.norm(np.diff(pos, axis=0), axis=1)]
         s = np.cumsum(seg_len)
@@ -513,8 +521,16 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             cruise_time += float(dtd[at_cmd].sum())
             below_len += float((0.5 * (sdd[1:] + sdd[:-1]) * dtd)[~at_cmd].sum())
             if at_cmd.any():
-                speed_dev_at_cmd.append(float(np.abs(vn[at_cmd] / cfg.speed_mm_s - 1).max()))
-                dev_all.append(np.abs(vn[at_cmd] / cfg.speed_mm_s - 1))
+                dv = np.abs(vn / cfg.speed_mm_s - 1)
+                ia = int(np.flatnonzero(at_cmd)[np.argmax(dv[at_cmd])])
+                speed_dev_at_cmd.append(float(dv[ia]))
+                dev_all.append(dv[at_cmd])
+                if dv[ia] >= worst_at_cmd.get("deviation", -1.0):
+                    # where: the last waypoint of the run at or before the sample (inserted knots are -2)
+                    kw = np.flatnonzero((s <= sdn[ia] + 1e-9) & (wpi >= 0))
+                    worst_at_cmd.update(deviation=float(dv[ia]), run=r,
+                                        waypoint=int(wpi[kw[-1]]) if len(kw) else int(path.wp_index[a]),
+                                        position_mm=[round(float(v), 3) for v in 0.5 * (tip[ia] + tip[ia + 1])])
             if cfg.limit_mode == "zones" and st.mode == "ruckig" and st.v_run < cfg.speed_mm_s * 0.999:
                 zone_fallback += 1  # no zone layout within the limits: the whole run held at one speed
             if st.zones:
@@ -628,6 +644,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "nozzle_speed_dev_max_unslowed_runs": max(speed_dev_full) if speed_dev_full else None,
         "nozzle_speed_dev_at_command_max": max(speed_dev_at_cmd) if speed_dev_at_cmd else None,
         "nozzle_speed_dev_at_command_p99": float(np.quantile(np.concatenate(dev_all), 0.99)) if dev_all else None,
+        "nozzle_speed_dev_at_command_worst": worst_at_cmd or None,
         "ramp_time_fraction": ramp_time / (ramp_time + cruise_time) if ramp_time + cruise_time > 0 else 0.0,
         "below_command_length_fraction": below_len / print_len if print_len > 0 else 0.0,
         "speed_zones": n_zones,
@@ -682,7 +699,70 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
 
 
 def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0.0, min_angle=np.radians(0.2),
-             corner_angle=0.0, corner_step_mm=0.0, curve_step_mm=0.0, curve_angle=np.radians(10.0)):
+             corner_angle=0.0, corner_step_mm=0.0, curve_step_mm=0.0, curve_angle=np.radians(10.0),
+             speed_tol=0.0, rounds: int = 4):
+    """Insert joint-spline knots between the waypoints of one extrusion run (:func:`_densify_once`), then,
+    with ``speed_tol`` > 0, halve the knot spacing of every segment between two waypoints where the joint
+    spline through the knots (natural cubic in the knots' arc length, as the timing and the speed check use
+    it) moves the nozzle tip at a rate ``|d tip / d s|`` more than ``speed_tol`` off 1, up to ``rounds``
+    times: a 2 mm segment whose joints move 0.03 rad made the tip 2.5 % slow in mid-segment on the bunny."""
+    extra = np.ones(max(len(pos) - 1, 0), dtype=np.int64)
+    kw = dict(min_angle=min_angle, corner_angle=corner_angle, corner_step_mm=corner_step_mm,
+              curve_step_mm=curve_step_mm, curve_angle=curve_angle)
+    out = _densify_once(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm, extra=extra, **kw)
+    if speed_tol <= 0 or len(pos) < 2:
+        return out
+    for _ in range(rounds):
+        bad = _tip_rate_segments(spec, out[0], out[1], out[3], T_bp, speed_tol)
+        if bad is None or not bad.any():
+            break
+        extra = np.where(bad, 2 * np.maximum(extra, _knots_per_segment(out[3])), extra)
+        nxt = _densify_once(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm, extra=extra, **kw)
+        if len(nxt[0]) <= len(out[0]):
+            break  # the branch cannot follow the finer knots (or nothing changed): keep what there is
+        out = nxt
+    return out
+
+
+def _knots_per_segment(wi: np.ndarray) -> np.ndarray:
+    """(n - 1,) knot intervals between consecutive waypoints (rows with ``wi != -2``) of a densified run."""
+    k = np.flatnonzero(wi != -2)
+    return np.diff(k)
+
+
+def _tip_rate_segments(spec, P, qk, wi, T_bp, tol, sub: int = 4) -> np.ndarray | None:
+    """(n - 1,) bool per segment between two waypoints: somewhere on it the joint spline through the knots
+    ``qk`` moves the tip at a rate ``|d tip / d s|`` (the Jacobian times the spline's derivative, at ``sub``
+    points per knot interval and at the knots) off 1 mm per mm of the knots' arc length by more than ``tol``."""
+    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    s = np.r_[0.0, np.cumsum(seg)]
+    keep = np.r_[True, seg > 1e-6]
+    if keep.sum() < 2:
+        return None
+    sk, qq = s[keep], qk[keep]
+    sp = CubicSpline(sk, qq, axis=0, bc_type="natural") if len(sk) >= 4 else make_interp_spline(
+        sk, qq, k=min(len(sk) - 1, 3), axis=0)
+    u = (sk[:-1, None] + np.linspace(0.0, 1.0, sub + 1)[None] * np.diff(sk)[:, None])  # (K - 1, sub + 1)
+    uf = u.reshape(-1)
+    F = dh_frames(spec, sp(uf))
+    J = jacobian(spec, None, frames=F)
+    dq = sp.derivative()(uf)  # rad per mm
+    v = np.einsum("nij,nj->ni", J[:, :3], dq)
+    w = np.einsum("nij,nj->ni", J[:, 3:], dq)
+    r_tip = (F[:, 6] @ mount_m())[:, :3, 3] - F[:, 6, :3, 3]
+    rate = np.linalg.norm(v + np.cross(w, r_tip), axis=1).reshape(u.shape) * 1e3  # mm per mm
+    bad_iv = np.abs(rate - 1.0).max(1) > tol  # per kept knot interval
+    kidx = np.flatnonzero(keep)  # knot index of each kept knot
+    wp_k = np.flatnonzero(wi != -2)  # knot index of each waypoint
+    seg_of = np.clip(np.searchsorted(wp_k, kidx[:-1], side="right") - 1, 0, len(wp_k) - 2)
+    out = np.zeros(len(wp_k) - 1, dtype=bool)
+    out[seg_of[bad_iv]] = True
+    return out
+
+
+def _densify_once(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0.0,
+                  min_angle=np.radians(0.2), corner_angle=0.0, corner_step_mm=0.0, curve_step_mm=0.0,
+                  curve_angle=np.radians(10.0), extra: np.ndarray | None = None):
     """Insert joint-spline knots between the waypoints of one extrusion run.
 
     The waypoints sample smooth curves (iso-curves resampled at a fixed spacing), so between two of them the
@@ -693,9 +773,12 @@ def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0
     where the tool turns more than ``max_angle`` between consecutive waypoints; where it turns at all (more
     than ``min_angle``) they are kept at most ``max_step_mm`` apart; next to a vertex where the path turns
     more than ``curve_angle`` they are kept at most ``curve_step_mm`` apart, so that the knots' arc length
-    (the timing's path parameter) is the curve's and the nozzle speed stays the commanded one."""
+    (the timing's path parameter) is the curve's and the nozzle speed stays the commanded one. ``extra``
+    (n - 1,): at least this many knot intervals per segment."""
     n = len(pos)
-    if n < 2 or (max_angle <= 0 and corner_step_mm <= 0 and curve_step_mm <= 0):
+    if extra is None:
+        extra = np.ones(max(n - 1, 0), dtype=np.int64)
+    if n < 2 or (max_angle <= 0 and corner_step_mm <= 0 and curve_step_mm <= 0 and extra.max() <= 1):
         return pos, q, wh, wpi
     dots = np.abs(np.sum(quat[1:] * quat[:-1], axis=1)).clip(0.0, 1.0)
     ang = 2 * np.arccos(dots)
@@ -717,6 +800,7 @@ def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0
     if max_step_mm > 0:
         turning = ang > min_angle
         nsub = np.where(turning, np.maximum(nsub, np.ceil(Ls / max_step_mm).astype(int)), nsub)
+    nsub = np.maximum(nsub, extra)
     if nsub.max() <= 1:
         return pos, q, wh, wpi
     s_w = np.r_[0.0, np.cumsum(np.maximum(Ls, 1e-9))]
