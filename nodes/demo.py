@@ -46,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", default="auto",
                    help="simulated seconds per wall second of the mock hardware, at most 10 (the fastest the recorder "
                         "was measured to keep up with); default auto: aims at about 2 min of wall time for the print "
-                        "(1x to 10x; a longer print takes longer at 10x: the bundled one about 3 min)")
+                        "(1x to 10x; a longer print takes longer at 10x: the bundled one about 3.5 min)")
     p.add_argument("--fields-options", default=json.dumps(DEMO_FIELDS_OPTIONS),
                    help="JSON options for ~/train_fields (default: the CPU preset, shortened so that the demo "
                         "fits in 10 minutes on 2 cores; pass '{\"preset\": \"cpu\"}' for the full CPU preset)")

@@ -487,39 +487,26 @@ def test_extruder_at_its_own_reporting_distance_finds_the_same_contacts():
     assert two.per_body_min_mm["forearm_link"] == one.per_body_min_mm["forearm_link"]
 
 
-def test_knots_are_added_where_the_joint_spline_moves_the_tip_off_the_path_rate():
-    """Waypoints 60 mm apart on a straight line: the joint spline through them (no knots inserted: the tool
-    does not turn) moves the tip up to ~1.7 % slower than its arc length says; with ``speed_tol`` the
-    segments where it is off by more than 0.5 % get denser knots until the rate (measured independently on
-    a fine grid by forward kinematics) is within about that everywhere."""
-    from scipy.interpolate import CubicSpline
+def test_knots_are_added_where_the_tip_speed_is_off_the_command(tmp_path):
+    """Waypoints 60 mm apart on a straight line, one run: the joint spline through them (the tool does not
+    turn, so no knot is inserted) moves the tip up to ~1.7 % off the commanded speed; with
+    ``knot_speed_tol`` the segments where it is off by more than 0.5 % get denser knots and the run is timed
+    again, until the speed (forward kinematics of the timed spline) is within that."""
+    from inf3dp_ros.robot.synthetic import _waypoints
 
-    from inf3dp_ros.robot.ik import flange_targets, solve_path
-    from inf3dp_ros.robot.pipeline import _densify, _tip_rate_segments
-
-    spec = get_robot("ur5e")
     n, h = 6, 60.0
     x = np.arange(n) * h
     pos = np.column_stack([x - x.mean(), np.zeros(n), np.full(n, 20.0)])
-    quat = np.tile([1.0, 0, 0, 0], (n, 1))
-    T_bp = Placement().matrix()
-    ik = solve_path(spec, flange_targets(pos, quat, T_bp))
-    assert ik.ok.all()
-
-    def fine_rate(P, qk):
-        s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))]
-        u = np.linspace(0.0, s[-1], 30001)
-        tip = (np.linalg.inv(T_bp) @ fk(spec, CubicSpline(s, qk, axis=0, bc_type="natural")(u)) @ mount_m())
-        return np.linalg.norm(np.diff(tip[:, :3, 3] * 1e3, axis=0), axis=1) / np.diff(u)
-
-    args = (spec, ik.branch, pos, quat, ik.q, np.ones(n), np.arange(n), T_bp, np.radians(1.0))
-    P0, q0, _, w0 = _densify(*args)
-    r0 = fine_rate(P0, q0)
-    assert len(P0) == n and np.abs(r0 - 1).max() > 0.01
-    assert _tip_rate_segments(spec, P0, q0, w0, T_bp, 0.005).any()
-    P1, q1, _, w1 = _densify(*args, speed_tol=0.005)
-    r1 = fine_rate(P1, q1)
-    assert len(P1) > n and np.abs(r1 - 1).max() < 0.006
-    assert not _tip_rate_segments(spec, P1, q1, w1, T_bp, 0.005).any()
-    assert np.array_equal(P1[w1 != -2], pos)  # the waypoints are kept, knots only inserted between them
-    assert np.allclose(P1[:, 1:], pos[0, 1:])  # on the line (the position spline of a line is the line)
+    wp = _waypoints(pos, np.tile([0.0, 0, 1], (n, 1)), np.tile([1.0, 0, 0], (n, 1)), np.zeros(n, bool),
+                    np.zeros(n, int), np.zeros(n, int), 1.0, 0.5)
+    plan = write_plan(tmp_path / "p", wp, xaxis="fixed")
+    kw = dict(speed_mm_s=20.0, pictures=False, max_gap_mm=100.0)
+    m0 = run_trajectory(plan, TrajectoryConfig(**kw, knot_speed_tol=0.0))
+    assert m0["extrusion_runs"] == 1 and m0["inserted_knots"] == 0
+    assert m0["nozzle_speed_dev_at_command_max"] > 0.01
+    m = run_trajectory(plan, TrajectoryConfig(**kw))
+    assert m["knot_refinements"] >= 1 and m["inserted_knots"] > 0
+    assert m["nozzle_speed_dev_at_command_max"] < 0.005 + 1e-3  # the tolerance (+ the 0.1 % cruise band)
+    z = np.load(plan.path("trajectory.npz"))
+    kept = z["waypoint"][z["waypoint"] >= 0]
+    assert np.array_equal(np.unique(kept), np.arange(n))  # every waypoint is still a knot

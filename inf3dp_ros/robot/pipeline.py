@@ -106,11 +106,15 @@ class TrajectoryConfig:
     curve_angle_deg: float = 10.0
     """Turn at a waypoint above which ``curve_knot_step_mm`` applies."""
     knot_speed_tol: float = 0.005
-    """Where the joint spline through the knots moves the nozzle tip more than this fraction faster or slower
-    than the knots' arc length says (the IK is not linear between two knots), the knots between those two
-    waypoints are made twice as dense, up to four times (0 = off). On session 9's bunny plans the largest
-    nozzle-speed deviation at the commanded speed was 2.0 % without it: a 2 mm segment whose joints moved
-    0.027 rad."""
+    """Where the nozzle tip's speed (forward kinematics of the timed joint spline) is off the command by more
+    than this fraction while the timing is at the command, the knots between the two waypoints around it are
+    made twice as dense and the run is timed again, up to ``knot_speed_rounds`` times (0 = off): the joint
+    spline between two knots bends the tip's path rate where the IK is not linear. On session 9's bunny plan
+    the largest deviation at the commanded speed was 2.0 % without it (a 2 mm segment whose joints moved
+    0.027 rad). Only those runs get the knots: denser knots everywhere (by the path rate alone) doubled the
+    demo's print time, the joint limits binding more often where the speed is below the command anyway."""
+    knot_speed_rounds: int = 4
+    """Most re-timings of one run for ``knot_speed_tol``."""
     max_gap_mm: float = 3.0
     """Consecutive waypoints farther apart than this are joined by a travel move even without a flag."""
     max_run_rotation_deg: float = 30.0
@@ -456,6 +460,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     vol_path = 0.0
     vol_dense = 0.0
     n_inserted = 0
+    n_refined = 0  # runs timed again with denser knots (knot_speed_tol)
     # ---- travel moves (checked against the print, replanned where they collide) ---------------------
     t0 = time.perf_counter()
     tcfg = TravelConfig(hop_mm=cfg.hop_mm, clear_mm=cfg.travel_clear_mm, step_mm=cfg.travel_step_mm,
@@ -471,20 +476,41 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     T_pb = np.linalg.inv(T_bp)
     for r, (a, b) in enumerate(zip(starts, ends)):
         idx = np.arange(a, b + 1)
-        pos, q_run, wh, wpi = _densify(spec, int(run_branch[r]), path.position[idx], path.quat[idx], q_all[idx],
-                                       path.width[idx] * path.height[idx], path.wp_index[idx], T_bp,
-                                       np.radians(cfg.max_knot_rotation_deg), cfg.max_knot_step_mm,
-                                       corner_angle=np.radians(cfg.corner_angle_deg),
-                                       corner_step_mm=cfg.corner_knot_step_mm,
-                                       curve_step_mm=cfg.curve_knot_step_mm,
-                                       curve_angle=np.radians(cfg.curve_angle_deg),
-                                       speed_tol=cfg.knot_speed_tol)
+        extra = np.ones(len(idx) - 1, dtype=np.int64)
+        for attempt in range(cfg.knot_speed_rounds + 1):
+            pos, q_run, wh, wpi = _densify(spec, int(run_branch[r]), path.position[idx], path.quat[idx],
+                                           q_all[idx], path.width[idx] * path.height[idx], path.wp_index[idx],
+                                           T_bp, np.radians(cfg.max_knot_rotation_deg), cfg.max_knot_step_mm,
+                                           corner_angle=np.radians(cfg.corner_angle_deg),
+                                           corner_step_mm=cfg.corner_knot_step_mm,
+                                           curve_step_mm=cfg.curve_knot_step_mm,
+                                           curve_angle=np.radians(cfg.curve_angle_deg), extra=extra)
+            seg_len = np.r_[0.0, np.linalg.norm(np.diff(pos, axis=0), axis=1)]
+            s = np.cumsum(seg_len)
+            keep = np.r_[True, seg_len[1:] > 1e-6]
+            st = time_segment(s[keep], q_run[keep], cfg.speed_mm_s, cfg.path_accel_mm_s2, cfg.path_jerk_mm_s3,
+                              lim, cfg.limit_mode)
+            if cfg.knot_speed_tol <= 0 or attempt == cfg.knot_speed_rounds or st.duration <= 0 or keep.sum() < 2:
+                break
+            # the tip speed where the profile is at the command: the segments between two waypoints where it
+            # is off by more than the tolerance get twice the knots (the joint spline then bends the path
+            # rate less), and the run is timed again
+            td, sdn, sdd, _, vn = _tip_speed(spec, T_pb, Mm, s[keep], q_run[keep], st)
+            at_cmd = (sdd[1:] >= 0.999 * cfg.speed_mm_s) & (sdd[:-1] >= 0.999 * cfg.speed_mm_s)
+            off = at_cmd & (np.abs(vn / cfg.speed_mm_s - 1) > cfg.knot_speed_tol)
+            if not off.any():
+                break
+            wp_s = s[wpi != -2]  # arc length of each waypoint
+            seg = np.clip(np.searchsorted(wp_s, 0.5 * (sdn[1:] + sdn[:-1])[off], side="right") - 1, 0,
+                          len(extra) - 1)
+            grow = np.zeros(len(extra), dtype=bool)
+            grow[seg] = True
+            new_extra = np.where(grow, 2 * np.maximum(extra, _knots_per_segment(wpi)), extra)
+            if np.array_equal(new_extra, extra):
+                break
+            extra = new_extra
+            n_refined += 1
         n_inserted += int((wpi == -2).sum())
-        seg_len = np.r_[0.0, np.linalg.norm(np.diff(pos, axis=0), axis=1)]
-        s = np.cumsum(seg_len)
-        keep = np.r_[True, seg_len[1:] > 1e-6]
-        st = time_segment(s[keep], q_run[keep], cfg.speed_mm_s, cfg.path_accel_mm_s2, cfg.path_jerk_mm_s3,
-                          lim, cfg.limit_mode)
         t_k = np.interp(s, s[keep], st.t) if keep.sum() > 1 else np.zeros(len(s))
         sd_k = np.interp(s, s[keep], st.sd) if keep.sum() > 1 else np.zeros(len(s))
         qd_k = st.qd[np.cumsum(keep) - 1]
@@ -503,15 +529,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             peak[k] = np.maximum(peak[k], getattr(st, f"peak_{k}"))
         if st.duration > 0:
             # actual nozzle speed from FK along the timed spline, outside the ramps
-            from scipy.interpolate import CubicSpline, make_interp_spline
-
-            ss, qq = s[keep], q_run[keep]
-            sp = CubicSpline(ss, qq, axis=0, bc_type="natural") if len(ss) >= 4 else make_interp_spline(
-                ss, qq, k=min(len(ss) - 1, 3), axis=0)
-            step = max(1, len(st.dense_t) // 20000)
-            td, sdn, sdd = st.dense_t[::step], st.dense_s[::step], st.dense_sd[::step]
-            tip = (T_pb @ fk(spec, sp(np.clip(sdn, 0, ss[-1]))) @ Mm)[:, :3, 3] * 1e3
-            vn = np.linalg.norm(np.diff(tip, axis=0), axis=1) / np.maximum(np.diff(td), 1e-12)
+            td, sdn, sdd, tip, vn = _tip_speed(spec, T_pb, Mm, s[keep], q_run[keep], st)
             mid_sd = 0.5 * (sdd[1:] + sdd[:-1])
             cruise = (sdd[1:] >= 0.999 * st.v_run) & (sdd[:-1] >= 0.999 * st.v_run)
             # ramp = every sample where the 1-DOF profile is not at the commanded cruise speed
@@ -612,6 +630,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "reorientation_breaks": path.reorientation_breaks,
         "rows": int(len(t)),
         "inserted_knots": n_inserted,
+        "knot_refinements": n_refined,
         "placement": asdict(P),
         "placement_default_ok": bool(sel["default_ok"]),
         "placements_tried": int(sel["tried"]),
@@ -698,71 +717,27 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     return metrics
 
 
-def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0.0, min_angle=np.radians(0.2),
-             corner_angle=0.0, corner_step_mm=0.0, curve_step_mm=0.0, curve_angle=np.radians(10.0),
-             speed_tol=0.0, rounds: int = 4):
-    """Insert joint-spline knots between the waypoints of one extrusion run (:func:`_densify_once`), then,
-    with ``speed_tol`` > 0, halve the knot spacing of every segment between two waypoints where the joint
-    spline through the knots (natural cubic in the knots' arc length, as the timing and the speed check use
-    it) moves the nozzle tip at a rate ``|d tip / d s|`` more than ``speed_tol`` off 1, up to ``rounds``
-    times: a 2 mm segment whose joints move 0.03 rad made the tip 2.5 % slow in mid-segment on the bunny."""
-    extra = np.ones(max(len(pos) - 1, 0), dtype=np.int64)
-    kw = dict(min_angle=min_angle, corner_angle=corner_angle, corner_step_mm=corner_step_mm,
-              curve_step_mm=curve_step_mm, curve_angle=curve_angle)
-    out = _densify_once(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm, extra=extra, **kw)
-    if speed_tol <= 0 or len(pos) < 2:
-        return out
-    for _ in range(rounds):
-        bad = _tip_rate_segments(spec, out[0], out[1], out[3], T_bp, speed_tol)
-        if bad is None or not bad.any():
-            break
-        extra = np.where(bad, 2 * np.maximum(extra, _knots_per_segment(out[3])), extra)
-        nxt = _densify_once(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm, extra=extra, **kw)
-        if len(nxt[0]) <= len(out[0]):
-            break  # the branch cannot follow the finer knots (or nothing changed): keep what there is
-        out = nxt
-    return out
+def _tip_speed(spec, T_pb, Mm, ss, qq, st):
+    """The nozzle tip's speed along a timed run (forward kinematics of the joint spline through the knots
+    ``qq`` at arc lengths ``ss``, at the timing's dense samples, at most ~20k of them): ``(t, s, s_dot, tip
+    positions mm, speed between consecutive samples mm/s)``."""
+    sp = CubicSpline(ss, qq, axis=0, bc_type="natural") if len(ss) >= 4 else make_interp_spline(
+        ss, qq, k=min(len(ss) - 1, 3), axis=0)
+    step = max(1, len(st.dense_t) // 20000)
+    td, sdn, sdd = st.dense_t[::step], st.dense_s[::step], st.dense_sd[::step]
+    tip = (T_pb @ fk(spec, sp(np.clip(sdn, 0, ss[-1]))) @ Mm)[:, :3, 3] * 1e3
+    vn = np.linalg.norm(np.diff(tip, axis=0), axis=1) / np.maximum(np.diff(td), 1e-12)
+    return td, sdn, sdd, tip, vn
 
 
 def _knots_per_segment(wi: np.ndarray) -> np.ndarray:
     """(n - 1,) knot intervals between consecutive waypoints (rows with ``wi != -2``) of a densified run."""
-    k = np.flatnonzero(wi != -2)
-    return np.diff(k)
+    return np.diff(np.flatnonzero(wi != -2))
 
 
-def _tip_rate_segments(spec, P, qk, wi, T_bp, tol, sub: int = 4) -> np.ndarray | None:
-    """(n - 1,) bool per segment between two waypoints: somewhere on it the joint spline through the knots
-    ``qk`` moves the tip at a rate ``|d tip / d s|`` (the Jacobian times the spline's derivative, at ``sub``
-    points per knot interval and at the knots) off 1 mm per mm of the knots' arc length by more than ``tol``."""
-    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
-    s = np.r_[0.0, np.cumsum(seg)]
-    keep = np.r_[True, seg > 1e-6]
-    if keep.sum() < 2:
-        return None
-    sk, qq = s[keep], qk[keep]
-    sp = CubicSpline(sk, qq, axis=0, bc_type="natural") if len(sk) >= 4 else make_interp_spline(
-        sk, qq, k=min(len(sk) - 1, 3), axis=0)
-    u = (sk[:-1, None] + np.linspace(0.0, 1.0, sub + 1)[None] * np.diff(sk)[:, None])  # (K - 1, sub + 1)
-    uf = u.reshape(-1)
-    F = dh_frames(spec, sp(uf))
-    J = jacobian(spec, None, frames=F)
-    dq = sp.derivative()(uf)  # rad per mm
-    v = np.einsum("nij,nj->ni", J[:, :3], dq)
-    w = np.einsum("nij,nj->ni", J[:, 3:], dq)
-    r_tip = (F[:, 6] @ mount_m())[:, :3, 3] - F[:, 6, :3, 3]
-    rate = np.linalg.norm(v + np.cross(w, r_tip), axis=1).reshape(u.shape) * 1e3  # mm per mm
-    bad_iv = np.abs(rate - 1.0).max(1) > tol  # per kept knot interval
-    kidx = np.flatnonzero(keep)  # knot index of each kept knot
-    wp_k = np.flatnonzero(wi != -2)  # knot index of each waypoint
-    seg_of = np.clip(np.searchsorted(wp_k, kidx[:-1], side="right") - 1, 0, len(wp_k) - 2)
-    out = np.zeros(len(wp_k) - 1, dtype=bool)
-    out[seg_of[bad_iv]] = True
-    return out
-
-
-def _densify_once(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0.0,
-                  min_angle=np.radians(0.2), corner_angle=0.0, corner_step_mm=0.0, curve_step_mm=0.0,
-                  curve_angle=np.radians(10.0), extra: np.ndarray | None = None):
+def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0.0,
+             min_angle=np.radians(0.2), corner_angle=0.0, corner_step_mm=0.0, curve_step_mm=0.0,
+             curve_angle=np.radians(10.0), extra: np.ndarray | None = None):
     """Insert joint-spline knots between the waypoints of one extrusion run.
 
     The waypoints sample smooth curves (iso-curves resampled at a fixed spacing), so between two of them the
