@@ -17,9 +17,10 @@ def _tilt_of(q: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(z[:, 0], z[:, 2]))
 
 
-def test_smoothing_spreads_a_repair_and_keeps_every_frame_collision_free():
-    # waypoints 1 mm apart on a line; those in [20, 30] mm need an LPD tilted >= 30 degrees about y (a wall on
-    # the other side), the others are free at any tilt
+def _wall_scene():
+    """Waypoints 1 mm apart on a line; those in [20, 30] mm need an LPD tilted >= 30 degrees about y (a wall
+    on the other side), the others are free at any tilt. Returns x, positions, that span, the check, the
+    base frames (LPD +z) and the shell flags (none)."""
     x = np.arange(0.0, 51.0)
     P = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
     need = (x >= 20) & (x <= 30)
@@ -27,10 +28,13 @@ def test_smoothing_spreads_a_repair_and_keeps_every_frame_collision_free():
     def check_rows(rows, q):
         return need[rows] & (_tilt_of(np.asarray(q)) < 30.0 - 1e-9)
 
-    base = _tilt_frames(np.zeros(len(x)))
+    return x, P, need, check_rows, _tilt_frames(np.zeros(len(x))), np.zeros(len(x), dtype=bool)
+
+
+def test_smoothing_spreads_a_repair_and_keeps_every_frame_collision_free():
+    x, P, need, check_rows, base, shell = _wall_scene()
     Q = base.copy()
     Q[need] = _tilt_frames(np.full(need.sum(), 30.0))  # the repair's result: a 30 degree jump at both ends
-    shell = np.zeros(len(x), dtype=bool)
     res = smooth_frames(Q, P, base, np.flatnonzero(need), check_rows, shell, np.zeros((len(x), 3)), 0.64,
                         radius_mm=2.5, neighbours=4, iterations=200)
     t = _tilt_of(res.quaternion)
@@ -41,18 +45,10 @@ def test_smoothing_spreads_a_repair_and_keeps_every_frame_collision_free():
 
 
 def test_smoothing_moves_only_the_movable_frames():
-    # the scene above, every frame off its base by 10 degrees (smoothed some other way): unmasked, the
+    # the same scene, every frame off its base by 10 degrees (smoothed some other way): unmasked, the
     # smoothing relaxes frames far from the wall too; with a mask around the repaired span only those move
-    x = np.arange(0.0, 51.0)
-    P = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
-    need = (x >= 20) & (x <= 30)
-
-    def check_rows(rows, q):
-        return need[rows] & (_tilt_of(np.asarray(q)) < 30.0 - 1e-9)
-
-    base = _tilt_frames(np.zeros(len(x)))
+    x, P, need, check_rows, base, shell = _wall_scene()
     Q = _tilt_frames(np.where(need, 30.0, 10.0))
-    shell = np.zeros(len(x), dtype=bool)
     kw = dict(radius_mm=2.5, neighbours=4, iterations=200)
     free = smooth_frames(Q, P, base, np.flatnonzero(need), check_rows, shell, np.zeros((len(x), 3)), 0.64, **kw)
     assert abs(_tilt_of(free.quaternion)[0]) < 5.0  # relaxed towards the base far away
