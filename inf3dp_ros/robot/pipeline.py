@@ -477,19 +477,26 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     for r, (a, b) in enumerate(zip(starts, ends)):
         idx = np.arange(a, b + 1)
         extra = np.ones(len(idx) - 1, dtype=np.int64)
+        prev = None
         for attempt in range(cfg.knot_speed_rounds + 1):
-            pos, q_run, wh, wpi = _densify(spec, int(run_branch[r]), path.position[idx], path.quat[idx],
-                                           q_all[idx], path.width[idx] * path.height[idx], path.wp_index[idx],
-                                           T_bp, np.radians(cfg.max_knot_rotation_deg), cfg.max_knot_step_mm,
-                                           corner_angle=np.radians(cfg.corner_angle_deg),
-                                           corner_step_mm=cfg.corner_knot_step_mm,
-                                           curve_step_mm=cfg.curve_knot_step_mm,
-                                           curve_angle=np.radians(cfg.curve_angle_deg), extra=extra)
+            dens = _densify(spec, int(run_branch[r]), path.position[idx], path.quat[idx], q_all[idx],
+                            path.width[idx] * path.height[idx], path.wp_index[idx], T_bp,
+                            np.radians(cfg.max_knot_rotation_deg), cfg.max_knot_step_mm,
+                            corner_angle=np.radians(cfg.corner_angle_deg), corner_step_mm=cfg.corner_knot_step_mm,
+                            curve_step_mm=cfg.curve_knot_step_mm, curve_angle=np.radians(cfg.curve_angle_deg),
+                            extra=extra)
+            if prev is not None and len(dens[0]) <= len(prev[0][0]):
+                # the branch's IK cannot take the finer knots (densify fell back): keep the last timing
+                (pos, q_run, wh, wpi), seg_len, s, keep, st = prev
+                n_refined -= 1
+                break
+            pos, q_run, wh, wpi = dens
             seg_len = np.r_[0.0, np.linalg.norm(np.diff(pos, axis=0), axis=1)]
             s = np.cumsum(seg_len)
             keep = np.r_[True, seg_len[1:] > 1e-6]
             st = time_segment(s[keep], q_run[keep], cfg.speed_mm_s, cfg.path_accel_mm_s2, cfg.path_jerk_mm_s3,
                               lim, cfg.limit_mode)
+            prev = (dens, seg_len, s, keep, st)
             if cfg.knot_speed_tol <= 0 or attempt == cfg.knot_speed_rounds or st.duration <= 0 or keep.sum() < 2:
                 break
             # the tip speed where the profile is at the command: the segments between two waypoints where it
