@@ -172,7 +172,7 @@ class MotionConfig:
     """In the repair of what the bead check flags, only frames within this distance (mm) of a repaired
     waypoint are smoothed (0 = no limit): the frames were smoothed along the path already, so an
     unlimited smoothing keeps spreading over the whole print (on the bunny it grew to 30k frames per
-    iteration and was two thirds of the bead phase's time)."""
+    iteration and was more than half of the bead phase's 313 s, under a profiler)."""
     path_smooth_rounds: int = 6
     """Rounds of that smoothing (each pins the refused frames and solves again)."""
     path_smooth_gap_mm: float = 3.0
