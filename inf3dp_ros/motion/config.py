@@ -165,9 +165,9 @@ class MotionConfig:
     spheres vs the offset SDF; the SDF model's current layer holds only the material below the layer's
     g value, so the upper half of the beads just laid is missing; the head's sampling). The check runs even
     when ``time_limit_s`` has run out (its contacts are then reported as colliding); the repair only within
-    it. Without it the robot stage found 386 extruder contacts on a 150 mm bunny plan (session 8); with it,
-    on session 9's bunny (97,962 waypoints), 240 bead contacts were repaired to 0 and the robot stage found
-    none (see the README for the time it adds)."""
+    it. On session 9's 150 mm bunny (97,962 waypoints, idle): with it 348 s, 240 bead contacts repaired to
+    0, and the robot stage found no collision; without it 161 s, and the robot stage found the extruder
+    touching beads at those 240 waypoints."""
     bead_smooth_radius_mm: float = 15.0
     """In the repair of what the bead check flags, only frames within this distance (mm) of a repaired
     waypoint are smoothed (0 = no limit): the frames were smoothed along the path already, so an
