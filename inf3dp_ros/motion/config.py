@@ -167,7 +167,7 @@ class MotionConfig:
     when ``time_limit_s`` has run out (its contacts are then reported as colliding); the repair only within
     it. On session 9's 150 mm bunny (97,962 waypoints, idle): with it 348 s, 240 bead contacts repaired to
     0, and the robot stage found no collision; without it 161 s, and the robot stage found the extruder
-    touching beads at those 240 waypoints."""
+    touching beads at 240 waypoints (the same count)."""
     bead_smooth_radius_mm: float = 15.0
     """In the repair of what the bead check flags, only frames within this distance (mm) of a repaired
     waypoint are smoothed (0 = no limit): the frames were smoothed along the path already, so an
