@@ -478,6 +478,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         idx = np.arange(a, b + 1)
         extra = np.ones(len(idx) - 1, dtype=np.int64)
         prev = None
+        speed = None  # the tip speed of the current timing, once measured (reused by the metrics below)
         for attempt in range(cfg.knot_speed_rounds + 1):
             dens = _densify(spec, int(run_branch[r]), path.position[idx], path.quat[idx], q_all[idx],
                             path.width[idx] * path.height[idx], path.wp_index[idx], T_bp,
@@ -487,7 +488,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
                             extra=extra)
             if prev is not None and len(dens[0]) <= len(prev[0][0]):
                 # the branch's IK cannot take the finer knots (densify fell back): keep the last timing
-                (pos, q_run, wh, wpi), seg_len, s, keep, st = prev
+                (pos, q_run, wh, wpi), seg_len, s, keep, st, speed = prev
                 n_refined -= 1
                 break
             pos, q_run, wh, wpi = dens
@@ -496,13 +497,16 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             keep = np.r_[True, seg_len[1:] > 1e-6]
             st = time_segment(s[keep], q_run[keep], cfg.speed_mm_s, cfg.path_accel_mm_s2, cfg.path_jerk_mm_s3,
                               lim, cfg.limit_mode)
-            prev = (dens, seg_len, s, keep, st)
+            speed = None
+            prev = (dens, seg_len, s, keep, st, speed)
             if cfg.knot_speed_tol <= 0 or attempt == cfg.knot_speed_rounds or st.duration <= 0 or keep.sum() < 2:
                 break
             # the tip speed where the profile is at the command: the segments between two waypoints where it
             # is off by more than the tolerance get twice the knots (the joint spline then bends the path
             # rate less), and the run is timed again
-            td, sdn, sdd, _, vn = _tip_speed(spec, T_pb, Mm, s[keep], q_run[keep], st)
+            speed = _tip_speed(spec, T_pb, Mm, s[keep], q_run[keep], st)
+            prev = prev[:-1] + (speed,)
+            td, sdn, sdd, _, vn = speed
             at_cmd = (sdd[1:] >= 0.999 * cfg.speed_mm_s) & (sdd[:-1] >= 0.999 * cfg.speed_mm_s)
             off = at_cmd & (np.abs(vn / cfg.speed_mm_s - 1) > cfg.knot_speed_tol)
             if not off.any():
@@ -536,7 +540,8 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             peak[k] = np.maximum(peak[k], getattr(st, f"peak_{k}"))
         if st.duration > 0:
             # actual nozzle speed from FK along the timed spline, outside the ramps
-            td, sdn, sdd, tip, vn = _tip_speed(spec, T_pb, Mm, s[keep], q_run[keep], st)
+            td, sdn, sdd, tip, vn = speed if speed is not None else _tip_speed(spec, T_pb, Mm, s[keep],
+                                                                                q_run[keep], st)
             mid_sd = 0.5 * (sdd[1:] + sdd[:-1])
             cruise = (sdd[1:] >= 0.999 * st.v_run) & (sdd[:-1] >= 0.999 * st.v_run)
             # ramp = every sample where the 1-DOF profile is not at the commanded cruise speed
