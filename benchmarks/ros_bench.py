@@ -40,10 +40,10 @@ def pct(a, q):
 def bench_stream(tmp: Path, duration: float, speed: float) -> None:
     from inf3dp_msgs.msg import ExecutionState
     from inf3dp_msgs.srv import GetStatus
+    from ros_fixtures import Client, NodeProc, private_ros_env
     from sensor_msgs.msg import JointState
 
     from inf3dp_ros.ros_io.mcap_io import read_messages
-    from ros_fixtures import Client, NodeProc, private_ros_env
 
     env = private_ros_env()
     mcap = tmp / "bench.mcap"

@@ -44,8 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
             if e.name and (e.name == modname or modname.startswith(e.name + ".") or e.name.startswith(modname)):
                 continue  # stage not installed / not built yet
             raise
-        add = getattr(mod, f"add_{name}_arguments", None) or getattr(mod, "add_arguments")
-        runner = getattr(mod, f"run_{name}", None) or getattr(mod, "run")
+        add = getattr(mod, f"add_{name}_arguments", None) or mod.add_arguments
+        runner = getattr(mod, f"run_{name}", None) or mod.run
         helptext = getattr(mod, f"HELP_{name.upper()}", None) or getattr(mod, "HELP", "")
         p = sub.add_parser(name, help=helptext, description=helptext)
         add(p)

@@ -50,7 +50,7 @@ class PartTransform:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "PartTransform":
+    def from_dict(cls, d: dict[str, Any]) -> PartTransform:
         return cls(
             scale_mm=float(d["scale_mm"]),
             center_mm=tuple(float(v) for v in d["center_mm"]),
@@ -122,7 +122,7 @@ class Plan:
     # -- creation / loading -------------------------------------------------------------------
     @classmethod
     def create(cls, root: str | Path, source: str, transform: PartTransform, height_mm: float,
-               input_kind: str) -> "Plan":
+               input_kind: str) -> Plan:
         root = Path(root)
         root.mkdir(parents=True, exist_ok=True)
         meta = {
@@ -140,7 +140,7 @@ class Plan:
         return plan
 
     @classmethod
-    def load(cls, root: str | Path) -> "Plan":
+    def load(cls, root: str | Path) -> Plan:
         root = Path(root)
         f = root / PLAN_FILE
         if not f.is_file():

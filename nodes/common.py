@@ -5,7 +5,8 @@ from __future__ import annotations
 import importlib
 import os
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from inf3dp_ros.ros_io.mcap_io import QosSpec
 

@@ -176,10 +176,9 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
     from inf3dp_msgs.msg import ExecutionState, Progress
     from inf3dp_msgs.srv import ComputeTrajectory, GenerateWaypoints, PlanMotion, TrainFields
     from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
     from nodes.common import spin_until
-
-    from rclpy.signals import SignalHandlerOptions
 
     args = demo.args
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)  # Ctrl-C / SIGTERM handled by run()
@@ -414,8 +413,8 @@ def _picture(path: Path, mcap: Path, timings: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-    from rclpy.serialization import deserialize_message
     from inf3dp_msgs.msg import ExtruderState
+    from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
 
     from inf3dp_ros.ros_io.mcap_io import read_messages

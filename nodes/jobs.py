@@ -9,8 +9,9 @@ import os
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from inf3dp_ros.errors import Cancelled, Inf3dpError, InputError
 from inf3dp_ros.progress import Progress

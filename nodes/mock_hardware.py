@@ -29,8 +29,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from inf3dp_ros.ros_io.stream import Limits, check_points, rot_to_quat, ur5e_fk
-from inf3dp_ros.ros_io.topics import (CONTROL_RATE_HZ, EXECUTION_TOPIC, EXTRUSION_TRAJECTORY_TOPIC,
-                                      JOINT_NAMES, JOINT_TRAJECTORY_TOPIC, SUITE_TOPICS)
+from inf3dp_ros.ros_io.topics import (
+    CONTROL_RATE_HZ,
+    EXECUTION_TOPIC,
+    EXTRUSION_TRAJECTORY_TOPIC,
+    JOINT_NAMES,
+    JOINT_TRAJECTORY_TOPIC,
+    SUITE_TOPICS,
+)
 
 HOME_Q = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 MAX_SPEED = 10.0

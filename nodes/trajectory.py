@@ -27,8 +27,13 @@ from pathlib import Path
 import numpy as np
 
 from inf3dp_ros.errors import InputError, PlanError
-from inf3dp_ros.ros_io.topics import (EXECUTION_TOPIC, EXTRUSION_TRAJECTORY_TOPIC, JOINT_NAMES,
-                                      JOINT_TRAJECTORY_TOPIC, SUITE_TOPICS)
+from inf3dp_ros.ros_io.topics import (
+    EXECUTION_TOPIC,
+    EXTRUSION_TRAJECTORY_TOPIC,
+    JOINT_NAMES,
+    JOINT_TRAJECTORY_TOPIC,
+    SUITE_TOPICS,
+)
 
 
 def robot_description() -> str:
@@ -80,7 +85,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def run_node(args, ros) -> int:
     import rclpy
-    from inf3dp_msgs.msg import ExecutionState, ExtrusionTrajectory, Progress as ProgressMsg
+    from builtin_interfaces.msg import Duration
+    from inf3dp_msgs.msg import ExecutionState, ExtrusionTrajectory
+    from inf3dp_msgs.msg import Progress as ProgressMsg
     from inf3dp_msgs.srv import ComputeTrajectory, GetStatus
     from rclpy.callback_groups import ReentrantCallbackGroup
     from rclpy.executors import MultiThreadedExecutor
@@ -89,12 +96,11 @@ def run_node(args, ros) -> int:
     from std_msgs.msg import String
     from std_srvs.srv import Trigger
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-    from builtin_interfaces.msg import Duration
 
-    from nodes.common import check_ros_env, install_shutdown_signals, qos_profile, stamp_from_ns
-    from nodes.jobs import JobRunner, completed_stages, metrics_json, progress_msg, resolve_under
     from inf3dp_ros.ros_io.options import parse_options
     from inf3dp_ros.ros_io.stream import approach, concat, load_trajectory, make_chunks, sample
+    from nodes.common import check_ros_env, install_shutdown_signals, qos_profile, stamp_from_ns
+    from nodes.jobs import JobRunner, completed_stages, metrics_json, progress_msg, resolve_under
 
     check_ros_env()
     rclpy.init(args=["--ros-args", *ros[1:]] if ros else None, signal_handler_options=SignalHandlerOptions.NO)

@@ -46,7 +46,7 @@ class NodeProc:
         self.log = Path(log_dir) / f"{self.name}.log"
         self.proc: subprocess.Popen | None = None
 
-    def start(self) -> "NodeProc":
+    def start(self) -> NodeProc:
         f = open(self.log, "ab")
         self.proc = subprocess.Popen([sys.executable, "-m", self.module, *self.args], cwd=REPO, env=self.env,
                                      stdout=f, stderr=subprocess.STDOUT)

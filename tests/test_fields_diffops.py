@@ -2,13 +2,11 @@
 
 import math
 
-import numpy as np
 import pytest
 import torch
 
 from inf3dp_ros.fields import diffops
 from inf3dp_ros.fields.analytic import QuadraticField, SphereSDF, TorusSDF
-
 
 
 @pytest.fixture(autouse=True)

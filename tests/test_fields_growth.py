@@ -28,7 +28,7 @@ def test_growth_goes_up_the_legs_and_in_from_them_under_the_slab():
     # distance through the part: up a leg (about 1.0 from the band at -0.95 plus the leg top) then across
     dist = bd.distance(np.array([[-0.6, 0, -0.5], [0.0, 0, 0.05]]))
     assert abs(dist[0] - 0.45) < 0.06
-    assert 0.95 + 0.5 < dist[1] + 0.1 and dist[1] < 0.95 + 0.7  # longer than straight up: it goes round
+    assert dist[1] + 0.1 > 0.95 + 0.5 and dist[1] < 0.95 + 0.7  # longer than straight up: it goes round
     # a piece not connected to the base has no growth direction (the term leaves it alone)
     assert np.all(bd.direction(np.array([[0, 0.6, 0.7]])) == 0)
     assert np.isnan(bd.distance(np.array([[0, 0.6, 0.7]])))[0]

@@ -10,9 +10,9 @@ import torch
 from inf3dp_ros.errors import InputError, PlanError
 from inf3dp_ros.motion.config import MotionConfig
 from inf3dp_ros.motion.partition import band_thresholds, build_graph, chains, decompose
-from inf3dp_ros.motion.pipeline import MotionInputs, plan_motion, run_motion, validate_waypoints
+from inf3dp_ros.motion.pipeline import run_motion, validate_waypoints
 from inf3dp_ros.motion.quat import frames_from_directions, matrix_to_quat, quat_axes, quat_to_matrix
-from inf3dp_ros.motion.synthetic import TRANSFORM, box_head, cylinder_print, two_branch_print
+from inf3dp_ros.motion.synthetic import TRANSFORM, cylinder_print, two_branch_print
 from inf3dp_ros.plan import Plan, atomic_savez
 
 

@@ -94,7 +94,7 @@ def test_motion_head_with_a_finer_tip_zone():
     # the coarse samples of the zone are replaced, not kept beside the fine ones
     fine = head_parts(HeadConfig(spacing_mm=1.5, include_links=False))["nozzle"]
     assert (b[:, 2] < 25.0).sum() == (fine[:, 2] < 25.0).sum() + (a[:, 2] < 25.0).sum() - sum(
-        (head_parts(HeadConfig(spacing_mm=3.0, include_links=False))["nozzle"][:, 2] < 25.0))
+        head_parts(HeadConfig(spacing_mm=3.0, include_links=False))["nozzle"][:, 2] < 25.0)
 
 
 def test_motion_head_with_a_finer_band():

@@ -396,10 +396,9 @@ def test_extruder_clearance_equals_brute_force(report_mm, prefix_block, monkeypa
     brute-force minimum over every (head sample, earlier bead) pair, capped at the reporting distance --
     with beads of very different sizes (a few wide ones among many narrow ones), with and without the fine
     point grid, with all beads in one block tree and split between cached prefix trees and block trees."""
+    import inf3dp_ros.robot.clearance as clearance
     from inf3dp_ros.robot.description import MOUNT_MM
     from inf3dp_ros.robot.head import HeadConfig, head_parts
-
-    import inf3dp_ros.robot.clearance as clearance
 
     monkeypatch.setattr(clearance, "PREFIX_BLOCK", prefix_block)  # 256: beads before a block in cached trees
     spec = get_robot("ur5e")

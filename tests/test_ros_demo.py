@@ -8,7 +8,6 @@ import subprocess
 import sys
 
 import pytest
-
 from ros_fixtures import REPO, make_tiny_plan, private_ros_env, ros_available
 
 pytestmark = [pytest.mark.ros, pytest.mark.skipif(not ros_available(), reason="rclpy / inf3dp_msgs not installed")]

@@ -8,7 +8,6 @@ import signal
 import time
 
 import pytest
-
 from ros_fixtures import Client, NodeProc, make_tiny_plan, private_ros_env, ros_available
 
 pytestmark = [pytest.mark.ros, pytest.mark.skipif(not ros_available(), reason="rclpy / inf3dp_msgs not installed")]

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from ros_fixtures import REPO, Client, NodeProc, make_tiny_plan, private_ros_env, ros_available
 
 pytestmark = [pytest.mark.ros, pytest.mark.skipif(not ros_available(), reason="rclpy / inf3dp_msgs not installed")]
@@ -237,11 +236,11 @@ def test_bad_requests_are_refused(suite):
 
 
 def test_mock_hardware_refuses_invalid_commands(suite):
+    from builtin_interfaces.msg import Duration
     from inf3dp_msgs.msg import ExecutionState
     from sensor_msgs.msg import JointState
     from std_srvs.srv import Trigger
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-    from builtin_interfaces.msg import Duration
 
     from inf3dp_ros.ros_io.topics import JOINT_NAMES
 
@@ -367,9 +366,7 @@ def test_replay_republishes_with_timing(tmp_path):
     """Replay in a domain of its own: a recorded stream comes back with its spacing (rate 2 -> half)."""
     import os
 
-    import numpy as np
     from rosbags.typesys import Stores, get_typestore
-    from std_msgs.msg import String
 
     from inf3dp_ros.ros_io.mcap_io import BagWriter, QosSpec
 

@@ -82,9 +82,8 @@ def test_mcap_truncated_file_is_readable_and_recoverable(tmp_path):
         fh.write(b"\x06\xff\xff\x00\x00")
     s = mcap_io.scan(f)
     assert not s.finalised and s.truncated and s.topics["/joint_states"].count == 2000
-    with pytest.raises(Exception):
-        with AnyReader([f]):
-            pass
+    with pytest.raises(Exception), AnyReader([f]):
+        pass
     fixed = mcap_io.recover(f, tmp_path / "fixed.mcap")
     assert fixed.finalised and fixed.message_count == 2000
     with AnyReader([tmp_path / "fixed.mcap"]) as r:

@@ -10,7 +10,7 @@ from inf3dp_ros.cli import main
 from inf3dp_ros.fields.analytic import LinearField, SphereSDF
 from inf3dp_ros.fields.io import save_field
 from inf3dp_ros.fields.siren import ScalarField, Siren, SirenConfig
-from inf3dp_ros.plan import Plan, PartTransform
+from inf3dp_ros.plan import PartTransform, Plan
 from inf3dp_ros.toolpath.pipeline import CSV_HEADER, load_waypoints
 
 SCALE = 20.0

@@ -50,7 +50,7 @@ class GuidanceData:
 
     @classmethod
     def build(cls, sdf: ScalarField, surface_pts: np.ndarray, interior_pts: np.ndarray, base_z_n: float,
-              device, chunk: int = 20_000, grow_res: int = 0) -> "GuidanceData":
+              device, chunk: int = 20_000, grow_res: int = 0) -> GuidanceData:
         """``grow_res`` > 0: also the growth directions (:mod:`.growth`) on a grow_res^3 grid."""
         ns, dms, confs = [], [], []
         for i in range(0, len(surface_pts), chunk):

@@ -46,7 +46,7 @@ class SDFData:
     space_d: torch.Tensor | None  # exact signed distances (supervised) or None
 
     @classmethod
-    def build(cls, part: Part, cfg: SDFConfig, rng: np.random.Generator, device) -> "SDFData":
+    def build(cls, part: Part, cfg: SDFConfig, rng: np.random.Generator, device) -> SDFData:
         sp, sn = part.sample_surface(cfg.pool_surface, rng)
         n_uniform = cfg.pool_space // 2
         n_near = cfg.pool_space - n_uniform

@@ -120,7 +120,7 @@ class FieldGrid:
 
     @classmethod
     def build(cls, sdf, guidance, transform: PartTransform, lo_mm, hi_mm, h: float = 1.0,
-              margin_mm: float = 3.0, device: torch.device | str = "cpu", progress=None) -> "FieldGrid":
+              margin_mm: float = 3.0, device: torch.device | str = "cpu", progress=None) -> FieldGrid:
         """Evaluate ``sdf`` (normalised units, times ``scale_mm`` = mm) and ``guidance`` over the box
         [lo, hi] (mm) grown by ``margin_mm``: both fields on a grid of spacing 2h, upsampled, then phi
         re-evaluated at spacing h where it is within 4h of the surface."""

@@ -111,7 +111,7 @@ class HeadClusters:
 
     @classmethod
     def build(cls, pts: np.ndarray, cell_mm: float = 10.0, tip_clearance_mm: float = 0.5,
-              super_cell_mm: float = 40.0, max_points: int = 24) -> "HeadClusters":
+              super_cell_mm: float = 40.0, max_points: int = 24) -> HeadClusters:
         """Cluster ``pts`` by cubic cells of ``cell_mm`` (and the clusters by cells of ``super_cell_mm``).
         Points closer than ``tip_clearance_mm`` to the tip along +z (the orifice that touches the bead it
         deposits) are left out."""

@@ -121,8 +121,9 @@ def write_pictures(root, inp, res, cfg) -> list[str]:
     files.append("motion_collisions.png")
     order_picture(root / "motion_order.png", P, res.order, res.region)
     files.append("motion_order.png")
-    from .quat import quat_axes
     import torch
+
+    from .quat import quat_axes
 
     z, _ = quat_axes(torch.as_tensor(ex["q_unordered"]))
     lpd_histograms(root / "motion_lpd.png", ex["direction"], z.numpy(), ex["normal"], ex["shell"], cfg.sf_angle_deg)

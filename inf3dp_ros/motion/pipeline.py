@@ -31,12 +31,12 @@ from ..progress import Progress
 from .config import MotionConfig
 from .grid import FieldGrid, eval_field_grad
 from .head import HeadClusters, load_head_points
-from .partition import Decomposition, PartitionGraph, band_thresholds, build_graph, chains, decompose
+from .partition import Decomposition, band_thresholds, build_graph, chains, decompose
+from .pathsmooth import smooth_along_path
 from .qfield import MotionTrainer
 from .quat import frames_from_directions, quat_axes
-from .sequence import ChainField, Sequence, build_sequence
-from .pathsmooth import smooth_along_path
 from .repair import _geodesic_deg, local_candidates, repair_orientations, smooth_frames, support_free_lpd
+from .sequence import ChainField, Sequence, build_sequence
 from .tvsdf import CheckResult, exact_check
 
 REQUIRED = ("position", "direction", "kind", "layer")
@@ -361,7 +361,7 @@ class MotionProblem:
         self.time_limited = bool(lim is not None and time.perf_counter() - self.t0 > lim)
         return self.time_limited
 
-    def setup(self) -> "MotionProblem":
+    def setup(self) -> MotionProblem:
         cfg, inp, progress = self.cfg, self.inp, self.progress
         torch.manual_seed(cfg.seed)
         self.wp = wp = validate_waypoints(inp.waypoints)

@@ -90,7 +90,7 @@ class ChainField:
     @classmethod
     def train(cls, grid: FieldGrid, transform, wp_pos_mm, wp_g, wp_chain, n_chains: int, slack_g: float,
               width: int = 256, steps: int = 400, lr: float = 1e-3, seed: int = 0, progress=None,
-              snap_radius_mm: float = 0.0) -> "ChainField":
+              snap_radius_mm: float = 0.0) -> ChainField:
         """Train the classifier and label the material voxels. Voxels within ``snap_radius_mm`` of a
         waypoint of their own layer (g within half a layer) take that waypoint's exact label where the
         classifier disagrees, so the check does not rely on a misclassified voxel next to the toolpath;

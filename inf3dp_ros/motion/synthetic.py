@@ -50,7 +50,7 @@ def _rings(cx, cy, r_mm, z_mm, spacing=1.0, infill=True, layer_id=0):
     pts, kind = [shell], [np.zeros(n, dtype=np.int64)]
     if infill:
         X, Y = np.meshgrid(np.arange(-r_mm + 1.5, r_mm - 1, 1.0), np.arange(-r_mm + 1.5, r_mm - 1, 3.0))
-        m = X ** 2 + Y ** 2 < (r_mm - 1.5) ** 2
+        m = (r_mm - 1.5) ** 2 > X ** 2 + Y ** 2
         ins = np.stack([cx + X[m], cy + Y[m], np.full(m.sum(), z_mm)], 1)
         pts.append(ins)
         kind.append(np.ones(len(ins), dtype=np.int64))

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .description import LINK_NAMES, MOUNT_MM, RobotSpec, link_point_samples
+from .description import LINK_NAMES, MOUNT_MM, RobotSpec
 from .kinematics import dh_frames
 
 BODY_NAMES: tuple[str, ...] = LINK_NAMES + ("extruder",)
@@ -158,7 +158,7 @@ class _Bodies:
                 add_cells(sp, np.zeros(len(sp)), cap.link, cap.link)
                 continue
             end = p1
-            if cap.kind == "half" and L > r:  # flat end at p1: spheres up to p1 - r, surface samples after
+            if cap.kind == "half" and r < L:  # flat end at p1: spheres up to p1 - r, surface samples after
                 end = p0 + (p1 - p0) * (L - r) / L
                 sp = sample_capsule_surface(end, p1, r, cfg.link_spacing_mm, "cylinder")
                 add_cells(sp, np.zeros(len(sp)), cap.link, cap.link)
@@ -291,7 +291,7 @@ class _PointGrid:
     may reach a point of the cell (box-dilated, so conservative): a point in a cell whose value is >= k is
     at least ``report_mm`` away from every bead printed before k."""
 
-    def __init__(self, centers: np.ndarray, rad: np.ndarray, cfg: "ClearanceConfig"):
+    def __init__(self, centers: np.ndarray, rad: np.ndarray, cfg: ClearanceConfig):
         from scipy.ndimage import minimum_filter
 
         reach = float(rad.max()) + cfg.report_mm

@@ -38,7 +38,7 @@ from .ik import (
     solve_path,
     summarize_reasons,
 )
-from .kinematics import dh_frames, fk, ik_closed_form, jacobian
+from .kinematics import dh_frames, fk, ik_closed_form
 from .timing import JointLimits, time_segment
 from .travel import TravelConfig, plan_travels, slerp
 

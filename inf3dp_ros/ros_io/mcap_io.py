@@ -15,9 +15,10 @@ them (streaming, without the summary) and :func:`recover` rewrites them into a f
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Literal
+from typing import Literal
 
 from ..errors import InputError
 from .msgdefs import message_definition, normalize_type, type_hash
@@ -50,7 +51,7 @@ class QosSpec:
         )
 
     @classmethod
-    def from_yaml(cls, text: str) -> "QosSpec":
+    def from_yaml(cls, text: str) -> QosSpec:
         """Parse the first profile of an ``offered_qos_profiles`` string (int or string enums)."""
         import yaml
 
@@ -234,7 +235,7 @@ class BagWriter:
             ]
         return "\n".join(lines) + "\n"
 
-    def __enter__(self) -> "BagWriter":
+    def __enter__(self) -> BagWriter:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -284,8 +285,8 @@ def read_messages(path: str | Path, topics: list[str] | None = None,
                   _status: dict | None = None) -> Iterator[RawMessage]:
     """All complete messages of an MCAP file in file order (also after a crash: stops at the first incomplete
     record). ``topics`` restricts the output to those topics."""
-    from mcap.stream_reader import StreamReader
     from mcap.records import Channel, Chunk, Message, Schema
+    from mcap.stream_reader import StreamReader
 
     p = Path(path)
     if not p.is_file():

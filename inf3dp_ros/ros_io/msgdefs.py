@@ -48,7 +48,7 @@ def normalize_type(name: str) -> str:
     raise InputError(f"not a ROS message type name: {name!r} (expected pkg/msg/Type)")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def msg_text(type_name: str) -> str:
     """The ``.msg`` file text of ``pkg/msg/Type``."""
     pkg, kind, typ = normalize_type(type_name).split("/")
@@ -88,7 +88,7 @@ def dependencies(type_name: str, text: str | None = None) -> list[str]:
     return out
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def message_definition(type_name: str) -> str:
     """rosbag2-style concatenated definition of ``pkg/msg/Type`` (the MCAP ``ros2msg`` schema data)."""
     type_name = normalize_type(type_name)
@@ -109,7 +109,7 @@ def message_definition(type_name: str) -> str:
     return "\n".join(parts) + "\n"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def type_hash(type_name: str) -> str:
     """RIHS01 type hash of ``pkg/msg/Type`` from the ``.json`` type description shipped beside the ``.msg``
     ("" when not found)."""

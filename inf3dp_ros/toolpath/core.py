@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 
 import numpy as np
 import torch
@@ -24,8 +25,16 @@ import torch
 from ..errors import InputError
 from ..plan import PartTransform
 from .config import ToolpathConfig
-from .grid import (Grid, Polylines, chain_segments, contour_segments, eval_values, eval_values_grads,
-                   marching_cubes, prepare_field)
+from .grid import (
+    Grid,
+    Polylines,
+    chain_segments,
+    contour_segments,
+    eval_values,
+    eval_values_grads,
+    marching_cubes,
+    prepare_field,
+)
 from .order import order_curves
 from .project import project
 from .resample import resample, spacings
@@ -749,9 +758,7 @@ def _singular_clusters(verts, E, g, singular) -> list[dict]:
         rmask = lab[inside_v] == c
         nb = outside_v[rmask]
         gmax, gmin = g[members].max(), g[members].min()
-        if len(nb) == 0:
-            typ = "max"
-        elif (g[nb] < gmax).all():
+        if len(nb) == 0 or (g[nb] < gmax).all():
             typ = "max"
         elif (g[nb] > gmin).all():
             typ = "min"

@@ -344,7 +344,7 @@ class Polylines:
     def lengths(self) -> np.ndarray:
         return curve_lengths(self.points, self.offsets, self.closed)
 
-    def select(self, keep: np.ndarray) -> "Polylines":
+    def select(self, keep: np.ndarray) -> Polylines:
         keep = np.asarray(keep, dtype=bool)
         sizes = self.sizes()
         pmask = np.repeat(keep, sizes)
@@ -353,12 +353,12 @@ class Polylines:
                          self.start_clip[keep], self.end_clip[keep])
 
     @staticmethod
-    def empty() -> "Polylines":
+    def empty() -> Polylines:
         return Polylines(np.zeros((0, 3)), np.zeros(1, np.int64), np.zeros(0, bool), np.zeros(0, np.int64),
                          np.zeros(0, bool), np.zeros(0, bool))
 
     @staticmethod
-    def concat(parts: list["Polylines"]) -> "Polylines":
+    def concat(parts: list[Polylines]) -> Polylines:
         parts = [p for p in parts if p.count]
         if not parts:
             return Polylines.empty()

@@ -16,8 +16,9 @@ def _segments(pos, travel, curve, keep):
 
 
 def _save(fig, path: Path) -> None:
-    from ..plan import atomic_write_bytes
     import io
+
+    from ..plan import atomic_write_bytes
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)

@@ -41,7 +41,7 @@ def resample(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray, spacin
     sp = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (C,))
     nseg = np.maximum(1, np.rint(L / sp)).astype(np.int64)
     nseg = np.where(closed, np.maximum(nseg, min_points_closed), nseg)
-    exact = (~closed) & (L < exact_below * sp)
+    exact = (~closed) & (exact_below * sp > L)
     nfull = np.floor(L / sp).astype(np.int64)
     rem = L - nfull * sp
     merge = exact & (nfull >= 1) & (rem < merge_tol * sp)
