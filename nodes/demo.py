@@ -45,11 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=float, default=70.0, help="part height in mm (default 70)")
     p.add_argument("--speed", default="auto",
                    help="simulated seconds per wall second of the mock hardware, at most 10 (the fastest the recorder "
-                        "was measured to keep up with); default auto: aims at about 2 min of wall time for the print "
-                        "(1x to 10x; a longer print takes longer at 10x: the bundled one about 3.5 min)")
+                        "keeps up with without loss); default auto: aims at about 2 min of wall time for the print "
+                        "(1x to 10x; a longer print takes longer at 10x)")
     p.add_argument("--fields-options", default=json.dumps(DEMO_FIELDS_OPTIONS),
                    help="JSON options for ~/train_fields (default: the CPU preset, shortened so that the demo "
-                        "fits in 10 minutes on 2 cores; pass '{\"preset\": \"cpu\"}' for the full CPU preset)")
+                        "fits in minutes on a few CPU cores; pass '{\"preset\": \"cpu\"}' for the full CPU preset)")
     p.add_argument("--toolpath-options", default=json.dumps(DEMO_TOOLPATH_OPTIONS),
                    help="JSON options for ~/generate_waypoints (default: 2 mm beads and spacing, 1 mm layers)")
     p.add_argument("--motion-options", default=json.dumps(DEMO_MOTION_OPTIONS),

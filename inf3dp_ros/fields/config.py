@@ -13,14 +13,14 @@ class SDFConfig:
     """Training of the SDF φ (paper §4.1)."""
 
     net: SirenConfig = field(default_factory=lambda: SirenConfig(width=128, depth=4, omega0=60.0))
-    """4x128 with a first-layer frequency of 60: on the bunny at 150 mm (1500 steps) omega0 = 30 left a mean
-    surface error of 0.074 mm, 45 gave 0.062 mm, 60 gave 0.061 mm (with the other defaults of that time)."""
+    """4x128 with a first-layer frequency of 60: a higher first-layer frequency than the paper's 30 lets the
+    small network fit a part's fine detail; exact distances supervise the values, so it does not ring."""
     steps: int = 3000
-    """Optimisation steps (bunny at 150 mm, 2 cores: 1500 steps gave 0.047 / 0.214 mm mean / p99 surface error
-    in 102 s, 3000 steps 0.042 / 0.190 mm in 189 s)."""
+    """Optimisation steps (the paper trains about 80k steps of a 5x256 network; the supervised 4x128 one
+    needs a few thousand)."""
     lr: float = 2e-3
-    """Initial Adam learning rate (cosine decay to ``lr_min``); 5e-4 -> 1e-3 -> 2e-3 took the bunny's mean
-    surface error from 0.057 to 0.046 to 0.044 mm (omega0 60, w_normal = w_eikonal = 10)."""
+    """Initial Adam learning rate (cosine decay to ``lr_min``; higher than the paper's 1e-4, which suits the
+    much longer schedule of its larger network)."""
     lr_min: float = 1e-5
     lr_warmup: float = 0.1
     """Fraction of the steps over which the learning rate ramps up linearly from ~0 to ``lr``."""
@@ -33,8 +33,8 @@ class SDFConfig:
     w_dist: float = 3000.0
     """Weight of |φ| on the surface."""
     w_normal: float = 10.0
-    """Weight of 1 - cos(∇φ, n) on the surface (100 -> 10 with w_eikonal 50 -> 10: 0.061 -> 0.057 mm on the
-    bunny; with exact distances supervising the values, strong gradient terms only compete with them)."""
+    """Weight of 1 - cos(∇φ, n) on the surface (the paper: 200; with exact distances supervising the values,
+    strong gradient terms only compete with them)."""
     w_offsurface: float = 100.0
     """Weight of exp(-γ|φ|) off the surface (unsupervised inputs only)."""
     gamma: float = 100.0

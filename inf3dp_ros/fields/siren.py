@@ -1,10 +1,10 @@
-"""SIREN network (Sitzmann et al. 2020) with an analytic forward-mode input Jacobian.
+"""SIREN network (Sitzmann et al. 2020) and the scalar-field wrapper every field is evaluated through.
 
 ``Siren(SirenConfig(width=128, depth=4))`` has ``depth`` linear layers: ``depth - 1`` sine layers of
 ``width`` units and a linear output layer. The paper's preset is width 256, depth 5, omega_0 = 30.
 
-Gradients come from autograd: measured here, a forward-mode Jacobian propagated through the layers
-(the obvious "analytic" alternative) was 3-4x slower on the CPU than autograd's double backward.
+Gradients come from autograd: a forward-mode Jacobian propagated through the layers (the obvious
+"analytic" alternative) is slower on the CPU than autograd's double backward for these widths.
 """
 
 from __future__ import annotations

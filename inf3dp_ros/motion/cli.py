@@ -21,8 +21,8 @@ def add_arguments(p) -> None:
                         "0 = off)")
     p.add_argument("--verify-beads", action=argparse.BooleanOptionalAction, default=None,
                    help="last, also check the extruder against the robot stage's bead model and repair what it "
-                        "flags (default on; --no-verify-beads skips it: on a 150 mm bunny 161 s instead of 348 s, "
-                        "but the robot stage then found the extruder touching beads at 240 waypoints)")
+                        "flags (default on; --no-verify-beads skips it: about twice as fast, but the robot stage "
+                        "may then find the extruder touching beads)")
     p.add_argument("--no-links", action="store_true", help="nozzle only, without the robot's last links")
     p.add_argument("--extra-links", nargs="*", metavar="LINK",
                    help="further robot links in the head model (wrist_1_link); default: those the plan's last "

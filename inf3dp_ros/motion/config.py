@@ -14,17 +14,15 @@ class MotionConfig:
     """Spacing of the head's surface samples (mm)."""
     head_tip_spacing_mm: float = 0.0
     """Finer spacing of the nozzle's samples below ``head_tip_zone_mm`` (0 = off: ``head_spacing_mm``
-    everywhere). 1.5 samples as finely as the robot stage's clearance check, but on the bunny the motion
-    stage then hit its 15-minute limit with 5 waypoints colliding (about 4 minutes to 0 without), and on
-    the demo plan it took that check's extruder contacts only from 110 to 85."""
+    everywhere). 1.5 samples as finely as the robot stage's clearance check; it makes the stage several
+    times slower, and ``verify_beads`` closes the remaining difference between the two checks cheaper."""
     head_tip_zone_mm: float = 25.0
     """Tool z below which the nozzle is sampled at ``head_tip_spacing_mm``."""
     head_band_spacing_mm: float = 1.5
     """Spacing of the nozzle's samples with tool z in ``head_band_mm`` (0 = ``head_spacing_mm``): the bottom
     face of the extruder's wide block (44 x 64 mm, 26 mm above the tip) passes over the shell beads at the
     part's walls while the nozzle prints the infill next to them; with 3 mm samples there, 2 mm beads sink in
-    between (on the bunny's plan the robot stage found 328 of its 348 extruder contacts there; the motion
-    stage's own check of that plan: 141 colliding waypoints with 3 mm, 862 with 1.5 mm)."""
+    between unseen."""
     head_band_mm: tuple[float, float] = (24.0, 32.0)
     """Tool z range sampled at ``head_band_spacing_mm``."""
     head_include_links: bool = True
@@ -93,9 +91,7 @@ class MotionConfig:
     max_lpd_tilt_deg: float = 70.0
     """Most angle between the LPD and the vertical (part +z) of a frame chosen by the repair or the
     smoothing (180 = no limit; the field's own frames are not held to it). Frames nearly horizontal bring
-    a UR5e's wrist and forearm down to the platform: on the bunny, repaired frames 73-97 degrees from the
-    vertical made the robot stage find 208 waypoints with the forearm and wrist 1 below the platform (up
-    to 56 mm) at the best placement it found; 99 % of that plan's frames were within 70 degrees."""
+    a UR5e's wrist and forearm down to the platform, where no placement of the part clears them."""
     sf_angle_deg: float = 40.0
     """Support-free angle alpha (PLA: 40 degrees)."""
     k_sf: float = 30.0
@@ -165,14 +161,12 @@ class MotionConfig:
     spheres vs the offset SDF; the SDF model's current layer holds only the material below the layer's
     g value, so the upper half of the beads just laid is missing; the head's sampling). The check runs even
     when ``time_limit_s`` has run out (its contacts are then reported as colliding); the repair only within
-    it. On session 9's 150 mm bunny (97,962 waypoints, idle): with it 348 s, 240 bead contacts repaired to
-    0, and the robot stage found no collision; without it 161 s, and the robot stage found the extruder
-    touching beads at 240 waypoints (the same count)."""
+    it. Without it the stage is about twice as fast, but the robot stage may find the extruder touching
+    beads that this stage's own check passes."""
     bead_smooth_radius_mm: float = 15.0
     """In the repair of what the bead check flags, only frames within this distance (mm) of a repaired
     waypoint are smoothed (0 = no limit): the frames were smoothed along the path already, so an
-    unlimited smoothing keeps spreading over the whole print (on the bunny it grew to 30k frames per
-    iteration and was more than half of the bead phase's 313 s, under a profiler)."""
+    unlimited smoothing keeps spreading over the whole print and dominates the bead phase's time."""
     path_smooth_rounds: int = 6
     """Rounds of that smoothing (each pins the refused frames and solves again)."""
     path_smooth_gap_mm: float = 3.0

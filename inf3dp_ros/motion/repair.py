@@ -7,9 +7,9 @@ its own tool frame (φ_T depends on the print order, not on the other waypoints'
 colliding waypoint can be repaired on its own: candidate tool frames around the current one (the LPD tilted
 by a few angles in several azimuths, and rotations about the LPD, which matter for an asymmetric nozzle) are
 checked exactly with φ_T, and the collision-free candidate with the smallest rotation from the current frame
-is kept, preferring candidates whose LPD is still support-free at shell waypoints. The motion stage then
-fine-tunes q towards the repaired frames so that neighbouring waypoints follow smoothly, and keeps the
-repaired frame at any waypoint the field still cannot fit without colliding.
+is kept, preferring candidates whose LPD is still support-free at shell waypoints. The frames around the
+repaired ones are then smoothed under the same check (:func:`smooth_frames`), so that a repair's tilt spreads
+over its neighbourhood instead of jumping between two waypoints.
 """
 
 from __future__ import annotations

@@ -51,9 +51,9 @@ class ClearanceConfig:
     """Sample spacing on the link capsules (mm)."""
     nozzle_spacing_mm: float = 1.5
     """Sample spacing on the extruder's surface above ``tip_zone_mm`` and on the adapter (mm). The beads are
-    about 2 mm wide: one can sink into the nozzle's side unseen between samples 4 mm apart (on the bunny's
-    plan 4 mm found 8 extruder contacts at waypoints, 1.5 mm 348, most of them under 0.26 mm deep; a
-    sphere of radius 1.25 mm can still sink ~0.6 mm between samples 1.5 mm apart)."""
+    about 2 mm wide: one can sink into the nozzle's side unseen between samples 4 mm apart; a sphere of
+    radius r sinks at most r - sqrt(r^2 - (s/sqrt(2))^2) between samples s apart (~0.6 mm for r = 1.25 mm,
+    s = 1.5 mm)."""
     interior_spacing_mm: float = 4.0
     """Spacing of the lattice of samples that fills the nozzle's solid above ``tip_zone_mm`` (below it the
     lattice is ``tip_spacing_mm`` apart): beads the nozzle engulfs are contacts (0 = the surface only)."""
@@ -83,8 +83,8 @@ class ClearanceConfig:
     """Most cells of that grid."""
     extruder_report_mm: float = 1.0
     """The extruder's clearances are computed exactly up to this distance when it is below ``report_mm``
-    (beyond, reported as >= it): its ~31k samples sit next to the beads all the time, so a 5 mm reach made
-    the bunny's waypoint check 10 minutes long; contacts are found alike."""
+    (beyond, reported as >= it): its tens of thousands of samples sit next to the beads all the time, so a
+    reach as long as the links' would dominate the check's time; contacts are found alike."""
 
 
 @dataclass

@@ -63,8 +63,7 @@ class HeadConfig:
     """The nozzle's *interior* is sampled too (a lattice at ``spacing_mm``) below this tool z (0 = surface
     only; inf = the whole solid). Surface samples alone miss material the nozzle engulfs: the end of a run
     (a chain of beads ~2 mm wide) can cross the surface between two samples and lie inside the solid, far
-    from every one of them -- the trajectory stage found the bunny's nozzle around the last 12 beads of the
-    run before with every surface sample clear. Below 25 mm the nozzle is small and works among the beads."""
+    from every one of them. Below 25 mm the nozzle is small and works among the beads."""
 
 
 def head_points(cfg: HeadConfig = HeadConfig()) -> np.ndarray:

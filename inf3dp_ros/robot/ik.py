@@ -8,8 +8,8 @@ the robot base frame at ``T_base_part`` (metres). The flange pose the IK solves 
     T_base_tool0 = T_base_part * T_part_tool(mm -> m) * MOUNT        (MOUNT = tool0 in the tool frame)
 
 Method: the closed-form UR solution gives all 8 branches for every waypoint at once (vectorised); the branch
-(shoulder/wrist/elbow family) is chosen once for the path (all reachable, within limits, smallest joint steps,
-largest singularity margin); angles are unwrapped along the path and shifted by 2 pi into the joint limits;
+(shoulder/wrist/elbow family) is chosen once for the path (fewest bad waypoints, then the highest elbow,
+then the largest singularity margin); angles are unwrapped along the path and shifted by 2 pi into the joint limits;
 a batched damped-least-squares step polishes any residual, and Pinocchio verifies the result (FK on its model).
 Waypoints the chosen family cannot reach, that break a limit or a singularity margin, are reported.
 """

@@ -18,6 +18,9 @@ far and the platform, for every link and the extruder, is kept):
 3. **high**: back out 40 mm and rise upright to ``high_mm`` above the print before the transfer (where the arm
    changes IK branch between two runs it reconfigures at the top of the move; the other candidates are
    usually too low for the swing of the wrist).
+4. **lift** ``h`` mm (``lifts_mm``): rise straight up to ``h`` above the print with the orientation held, turn
+   during the transfer and come straight down (backing out along a tool axis that points towards the robot
+   can leave its workspace; a vertical lift does not).
 
 Retreat lengths come from ``retreats_mm``; each (kind, length) pair is one candidate. Every candidate is
 turned into joint knots by the IK of the print's branch (continuous; a joint-space line where a leg has no

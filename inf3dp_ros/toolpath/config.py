@@ -46,7 +46,7 @@ class ToolpathConfig:
     layer is tangent to the surface: tops of branches, bottoms, saddles)."""
     insert_singular_levels: bool = True
     """At a local maximum/minimum of g on the surface that the regular layers leave uncovered by more
-    than half a layer, add a local layer (only in that cap) so the cap is neither gouged nor collapsed."""
+    than a quarter layer, add a local layer (only in that cap) so the cap is neither gouged nor collapsed."""
     tolerance: float = 1e-7
     """Projection stops when every waypoint is within this distance (normalised, first order
     |c|/‖∇c‖) of each constraint surface. With float32 evaluations it is at least 3e-6 (the
@@ -74,13 +74,13 @@ class ToolpathConfig:
     """Refuse (before the expensive work) when the estimated waypoint count is larger."""
     precision: Literal["auto", "float32", "float64"] = "auto"
     """Floating point type of the field evaluations (positions and the solver are float64).
-    ``auto``: float32 for trained networks (2x faster on a CPU, residuals still reach ~1e-7),
+    ``auto``: float32 for trained networks (faster on a CPU; residuals still reach ~1e-7),
     float64 for analytic fields."""
     device: str = "auto"
     """Torch device for the field evaluations: ``auto`` (CUDA when present), ``cpu``, ``cuda``..."""
     batch_size: int = 16384
-    """Points per field evaluation batch (bounds the memory; on this 2-core CPU 8k-16k point batches
-    of a 4×128 SIREN ran 5-10 % faster than 32k-64k ones, the activations staying in cache)."""
+    """Points per field evaluation batch (bounds the memory; batches of 8k-16k points keep a small SIREN's
+    activations in the CPU's cache)."""
     pictures: bool = True
     """Write PNG pictures into the plan directory."""
     csv: bool = False

@@ -21,8 +21,7 @@ import torch
 class FastSiren(torch.nn.Module):
     """Inference-only evaluation of a SIREN :class:`ScalarField`: ω folded into the weights, fused
     bias-add, in-place sine, and a hand-written reverse pass for the input gradient (no autograd
-    graph). Measured on this machine: 1.4x (value + gradient) to 1.5x (value) faster per CPU-second
-    than ``ScalarField`` for 4×128 networks; same results to float rounding."""
+    graph): faster per CPU-second than ``ScalarField``, with the same results to float rounding."""
 
     def __init__(self, net, dtype: torch.dtype, device: torch.device):
         super().__init__()
