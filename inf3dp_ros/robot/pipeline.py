@@ -109,10 +109,9 @@ class TrajectoryConfig:
     """Where the nozzle tip's speed (forward kinematics of the timed joint spline) is off the command by more
     than this fraction while the timing is at the command, the knots between the two waypoints around it are
     made twice as dense and the run is timed again, up to ``knot_speed_rounds`` times (0 = off): the joint
-    spline between two knots bends the tip's path rate where the IK is not linear. On session 9's bunny plan
-    the largest deviation at the commanded speed was 2.0 % without it (a 2 mm segment whose joints moved
-    0.027 rad). Only those runs get the knots: denser knots everywhere (by the path rate alone) doubled the
-    demo's print time, the joint limits binding more often where the speed is below the command anyway."""
+    spline between two knots bends the tip's path rate where the IK is not linear. Only those runs get the
+    knots: denser knots everywhere (by the path rate alone) make the joint limits bind more often and the
+    print much longer."""
     knot_speed_rounds: int = 4
     """Most re-timings of one run for ``knot_speed_tol``."""
     max_gap_mm: float = 3.0
@@ -699,7 +698,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "head_extra_links": feedback_links,
     }
     metrics["ok"] = bool(metrics["unreachable_waypoints"] == 0 and metrics["colliding_waypoints"] == 0
-                         and metrics["limits_ok"])
+                         and metrics.get("travel_colliding_moves", 0) == 0 and metrics["limits_ok"])
 
     # ---- outputs -----------------------------------------------------------------------------
     T_bp_m = T_bp.copy()
