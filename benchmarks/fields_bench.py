@@ -1,13 +1,13 @@
 #!/usr/bin/env python3
-"""Fields-stage benchmark (issue 2): the Stanford bunny at 150 mm (mesh) and its scan (point cloud).
+"""Fields-stage benchmark: the Stanford bunny at 150 mm (mesh) and its scan (point cloud).
 
 Prints time per stage, SDF surface error (mean / p99 |φ| in mm at points sampled on the input mesh), sign
 agreement with the winding-number sign on a 64^3 grid (points > 1 mm from the surface), support-free ratio,
 singularity count, and for the scan the input points' distance to φ = 0. Each figure is printed next to
 its target; the baseline measured in the same run is the cost of one SDF training step of the default
-(cpu) network against the paper's 5x256 network.
+(cpu) network against the paper's 5x256 network. The figures go to ``benchmarks/results/fields.json``/``.md``.
 
-    .venv/bin/python benchmarks/fields_bench.py [--out out/bench] [--skip-scan]
+    .venv/bin/python benchmarks/fields_bench.py [--out out/bench_fields] [--skip-scan]
 """
 
 from __future__ import annotations
@@ -19,6 +19,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from results import Recorder  # noqa: E402
 
 
 def step_time(width: int, depth: int, n: int = 12_000, reps: int = 5) -> float:
@@ -53,6 +57,7 @@ def main() -> int:
     from inf3dp_ros.fields.pipeline import run_fields
     from inf3dp_ros.progress import TqdmProgress
 
+    rec = Recorder("fields")
     t_cpu, t_paper = step_time(128, 4), step_time(256, 5)
     print(f"baseline: one SDF step on 12k points: cpu preset 4x128 {t_cpu*1e3:.0f} ms, paper 5x256 "
           f"{t_paper*1e3:.0f} ms (ratio {t_paper/t_cpu:.1f}x)")
@@ -66,8 +71,8 @@ def main() -> int:
     m, tm = st["metrics"], st["timings_s"]
     print("\n== stanford-bunny.obj, 150 mm, preset cpu ==")
     print("time per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in tm.items()))
-    print(f"wall time all fields (SDF + guidance + cross infill): {wall:.1f} s   target <= 360 s   "
-          f"ratio {wall/360:.2f}")
+    print(f"wall time all fields (SDF + guidance + cross infill): {wall:.1f} s   target <= 90 s   "
+          f"ratio {wall/90:.2f}")
     s = m["sdf"]
     print(f"SDF surface error mean {s['surface_error_mean_mm']:.4f} mm  target <= 0.05  ratio "
           f"{s['surface_error_mean_mm']/0.05:.2f}")
@@ -81,6 +86,13 @@ def main() -> int:
         print(f"infill {k}: beta {im['beta_deg']:g} deg, support-free {100*im['support_free_ratio']:.2f} %, "
               f"density rel. error {im['density_rel_error_mean']:.3f}")
     rows["bunny"] = {"wall_s": wall, **st}
+    rec.headline("bunny mesh 150 mm: fields (SDF + guidance + infill)", round(wall, 1), "s", "<= 90 s")
+    rec.headline("bunny mesh: SDF error on the input surface, mean / p99",
+                 f"{s['surface_error_mean_mm']:.3f} / {s['surface_error_p99_mm']:.3f}", "mm", "<= 0.05 / 0.2 mm")
+    rec.headline("bunny mesh: SDF sign right (grid points > 1 mm away)", round(100 * s["sign_agreement"], 4), "%",
+                 ">= 99.9 %")
+    rec.headline("bunny mesh: guidance support-free ratio on the surface", round(100 * g["support_free_ratio"], 2),
+                 "%")
     if not args.skip_scan:
         t = time.perf_counter()
         plan = run_fields(models / "bunny_scan.xyz", Path(args.out) / "bunny_scan150",
@@ -95,7 +107,11 @@ def main() -> int:
         g = st["metrics"]["guidance"]
         print(f"guidance: support-free ratio {100*g['support_free_ratio']:.2f} %, singular points {g['singular_points']}")
         rows["scan"] = {"wall_s": wall, **st}
+        rec.headline("bunny scan 150 mm: fields", round(wall, 1), "s", "<= 60 s")
+        rec.headline("bunny scan: input points' distance to the SDF's zero set, mean / p99",
+                     f"{s['input_points_distance_mean_mm']:.3f} / {s['input_points_distance_p99_mm']:.3f}", "mm")
     (Path(args.out) / "fields_bench.json").write_text(json.dumps(rows, indent=2, default=str))
+    rec.write({"step_time_s": {"cpu_4x128": t_cpu, "paper_5x256": t_paper}, **rows})
     return 0
 
 

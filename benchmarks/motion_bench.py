@@ -5,6 +5,7 @@ For each model: fields (``cpu`` preset) and toolpath are made once into ``out/be
 colliding waypoints before/after, support-free ratio, regions/jumps, LPD and self-rotation change.
 A baseline measured in the same run: the exact check of the initial sequence with q = grad g frames
 (no training), timed per waypoint, so the stage's cost is reported relative to one check.
+The figures go to ``benchmarks/results/motion.json``/``.md``.
 
     .venv/bin/python benchmarks/motion_bench.py [--models bunny cow cheburashka] [--height 150]
         [--layer-height 1.0] [--bead-width 2.0] [--spacing 2.0] [--epochs 40] [--out out/bench_motion]
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -79,8 +81,12 @@ def main() -> None:
     ap.add_argument("--plans", nargs="+", help="run on these existing plan directories (with waypoints) instead")
     ap.add_argument("--time-limit", type=float, default=None, help="motion-stage time limit (s)")
     args = ap.parse_args()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from results import Recorder
 
     from inf3dp_ros.motion.config import MotionConfig
+
+    rec = Recorder("motion")
     from inf3dp_ros.motion.pipeline import run_motion
 
     cfg = MotionConfig()
@@ -118,6 +124,11 @@ def main() -> None:
         print(f"{r['model']:<12} {r['waypoints']:<7} {r['colliding_before']:<6} {r['colliding_after']:<5} "
               f"{r['iterations']:<5} {r['regions']:<7} {r['jumps']:<5} {r['support_free_ratio']:.4f} "
               f"{r['motion_s']:<9} ({r['motion_over_one_check']})")
+        rec.headline(f"{r['model']} ({r['waypoints']:,} waypoints): colliding before / after",
+                     f"{r['colliding_before']:,} / {r['colliding_after']:,}", "", "0 after")
+        rec.headline(f"{r['model']}: motion stage", r["motion_s"], "s")
+    rec.write({"rows": rows, "config": {"height_mm": args.height, "layer_height_mm": args.layer_height,
+                                        "bead_width_mm": args.bead_width, "spacing_mm": args.spacing}})
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ field), tool +x kept as level as possible.
 Figures printed: IK solves/s for the vectorised closed form (8 branches), with the batched DLS polish, the
 whole path solver (branch choice, unwrap, limits, margins), and the Pinocchio warm-started DLS baseline
 measured in the same run (ratio); then the trajectory metrics against the issue's targets.
+The figures go to ``benchmarks/results/robot.json``/``.md``.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from inf3dp_ros.robot.description import get_robot  # noqa: E402
 from inf3dp_ros.robot.ik import Placement, flange_targets, rot_to_quat, solve_path  # noqa: E402
@@ -210,6 +212,9 @@ def main() -> int:
     ap.add_argument("--skip-ik", action="store_true")
     ap.add_argument("--skip-trajectory", action="store_true")
     a = ap.parse_args()
+    from results import Recorder
+
+    rec = Recorder("robot")
     res = {}
     if not a.skip_ik:
         res["ik"] = bench_ik(a.poses)
@@ -217,7 +222,26 @@ def main() -> int:
     if not a.skip_trajectory:
         res["trajectory"] = bench_trajectory(a.plan, a.speed, a.smooth, a.limit_mode, a.corner_step)
         print(json.dumps({"trajectory": res["trajectory"]}, indent=2, default=str), flush=True)
+    _headlines(rec, res)
+    rec.write(res)
     return 0
+
+
+def _headlines(rec, res: dict) -> None:
+    ik = res.get("ik")
+    if ik:
+        m = min(ik["poses"], 200_000)
+        rec.headline(f"IK path solver (first {m:,} poses of the {ik['poses']:,}-pose path)",
+                     round(ik["path_solver_per_cpu_s"]), "solves/CPU-s", ">= 200,000")
+        rec.headline("IK: path solver against Pinocchio's warm-started DLS (same run)",
+                     round(ik["speedup_path_solver_vs_pinocchio_cpu"], 1), "x")
+    tr = res.get("trajectory")
+    if tr:
+        src = "the bunny proxy" if str(tr["source"]).startswith("bunny proxy") else Path(str(tr["source"])).name
+        rec.headline(f"trajectory stage on {src}: wall time", round(tr["wall_s"], 1), "s")
+        rec.headline(f"trajectory stage on {src}: ok / reachable", f"{tr['ok']} / {100 * tr['reachable_fraction']:.2f} %")
+        rec.headline(f"trajectory stage on {src}: nozzle speed at the command, worst deviation",
+                     round(100 * tr["nozzle_speed_dev_at_command_max"], 2), "%")
 
 
 if __name__ == "__main__":

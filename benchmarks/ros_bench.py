@@ -11,7 +11,8 @@
    mcap Writer into memory without compression, same messages.
 4. --demo: `inf3dp demo --from-plan` on a synthetic 20 s plan; --demo-full: the full demo on the bundled
    example; wall time split by stage (from summary.json).
-Targets: /joint_states >= 495 Hz, no gap > 10 ms in the MCAP over 60 s, zero lost, demo <= 10 min.
+Targets: /joint_states >= 495 Hz, no gap > 10 ms in the MCAP over 60 s, zero lost, demo <= 300 s.
+The figures go to ``benchmarks/results/ros.json``/``.md``.
 """
 
 from __future__ import annotations
@@ -31,13 +32,14 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 
 def pct(a, q):
     return float(np.percentile(a, q)) if len(a) else float("nan")
 
 
-def bench_stream(tmp: Path, duration: float, speed: float) -> None:
+def bench_stream(tmp: Path, duration: float, speed: float) -> dict:
     from inf3dp_msgs.msg import ExecutionState
     from inf3dp_msgs.srv import GetStatus
     from ros_fixtures import Client, NodeProc, private_ros_env
@@ -116,9 +118,14 @@ def bench_stream(tmp: Path, duration: float, speed: float) -> None:
     print(f"  lost between publisher and recorder over the recorded span: {expected - len(st)} by stamps, "
           f"{rec_stats['lost_by_sequence_number']} by DDS sequence numbers (target 0); published in total "
           f"{published} (the ones before the recorder matched are not counted)")
+    return {"duration_s": duration, "speed": speed, "receiver_rate_hz": (len(w) - 1) / (w[-1] - w[0]),
+            "service_rtt_p50_ms": pct(rtts, 50), "service_rtt_p99_ms": pct(rtts, 99),
+            "recorded": len(st), "recorded_rate_hz": (len(st) - 1) / span, "stamp_gap_max_ms": float(gap_s.max()),
+            "stamp_gaps_over_10ms": int((gap_s > 10).sum()), "lost_by_stamps": expected - len(st),
+            "lost_by_sequence_number": rec_stats["lost_by_sequence_number"]}
 
 
-def bench_mcap_write(tmp: Path, n: int = 50_000) -> None:
+def bench_mcap_write(tmp: Path, n: int = 50_000) -> dict:
     from mcap.writer import CompressionType, Writer
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import JointState
@@ -157,9 +164,11 @@ def bench_mcap_write(tmp: Path, n: int = 50_000) -> None:
           f"{n / ours:,.0f} msg/s = {size / ours / 1e6:.1f} MB/s, file {fsize / 1e6:.2f} MB; "
           f"baseline plain mcap Writer in memory, uncompressed {n / base:,.0f} msg/s; ratio {base / ours:.2f}; "
           f"needed at 500 Hz x the maximum speed 10: 5,000 msg/s")
+    return {"messages": n, "bagwriter_msg_per_s": n / ours, "plain_writer_msg_per_s": n / base,
+            "file_mb": fsize / 1e6}
 
 
-def bench_demo(tmp: Path, full: bool) -> None:
+def bench_demo(tmp: Path, full: bool) -> dict:
     out = tmp / ("demo_full" if full else "demo")
     cmd = [sys.executable, "-m", "inf3dp_ros.cli", "demo", "--out", str(out)]
     if not full:
@@ -174,13 +183,16 @@ def bench_demo(tmp: Path, full: bool) -> None:
         s = json.loads((out / "summary.json").read_text())
     except (OSError, ValueError):
         print(f"[demo] failed (rc {r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
-        return
+        return {"rc": r.returncode, "wall_s": wall, "success": False}
     ti = ", ".join(f"{k} {v:.1f} s" for k, v in s["timings_s"].items())
     print(f"[demo{' full' if full else ' from-plan'}] rc {r.returncode}, success {s['success']}, wall {wall:.1f} s "
           f"(target <= 600 s): {ti}")
     js = s.get("recorder", {}).get("joint_states", {})
     print(f"  recorded /joint_states: {js.get('messages')} msgs, {js.get('rate_hz_on_stamps', 0):.2f} Hz on stamps, "
           f"largest gap {js.get('largest_gap_ms')} ms, lost {s.get('joint_states_lost_in_recording')}")
+    return {"rc": r.returncode, "wall_s": wall, "success": s["success"], "timings_s": s["timings_s"],
+            "joint_states": js, "lost": s.get("joint_states_lost_in_recording"),
+            "plan_quality": s.get("plan_quality")}
 
 
 def main() -> int:
@@ -191,14 +203,25 @@ def main() -> int:
     ap.add_argument("--demo-full", action="store_true", help="also time the full demo on the bundled example")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from results import Recorder
+
+    rec = Recorder("ros")
+    res = {}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        bench_mcap_write(tmp)
-        bench_stream(tmp, args.duration, args.speed)
+        res["mcap_write"] = bench_mcap_write(tmp)
+        res["stream"] = st = bench_stream(tmp, args.duration, args.speed)
+        rec.headline(f"/joint_states recorded over {args.duration:g} s, rate", round(st["recorded_rate_hz"], 2),
+                     "Hz", ">= 495 Hz")
+        rec.headline("/joint_states: stamp gaps > 10 ms / lost", f"{st['stamp_gaps_over_10ms']} / "
+                     f"{st['lost_by_sequence_number']}", "", "0 / 0")
         if args.demo:
-            bench_demo(tmp, False)
+            res["demo_from_plan"] = bench_demo(tmp, False)
         if args.demo_full:
-            bench_demo(tmp, True)
+            res["demo"] = dm = bench_demo(tmp, True)
+            rec.headline("`inf3dp demo` end to end", round(dm["wall_s"], 1), "s", "<= 300 s")
+            rec.headline("`inf3dp demo`: success", dm["success"])
+    rec.write(res)
     return 0
 
 

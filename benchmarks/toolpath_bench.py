@@ -8,6 +8,7 @@ shared, so CPU time shows the cost without waiting for the cores), shell waypoin
 input mesh (mean/p99 mm, libigl; also without the waypoints that span the open mesh's holes, whose
 closest mesh point lies on a hole's rim), the projection residual onto φ = 0 (mm) and the SDF's own error on
 the mesh (|φ| at mesh surface samples, mm) to tell the two apart, spacing deviation, bead height range.
+The figures go to ``benchmarks/results/toolpath.json``/``.md``.
 
 Plans: ``--plan150`` defaults to ``out/bunny150`` when it holds fields, else ``out/tp_bench/bunny150``
 (trained with ``run_fields`` when ``--train`` is given). The 300 mm plan is the 150 mm plan's fields
@@ -29,6 +30,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
 class MeshSDF:
@@ -260,6 +262,9 @@ def main() -> int:
     if a.child:
         print(json.dumps(child(json.loads(a.child))))
         return 0
+    from results import Recorder
+
+    rec = Recorder("toolpath")
     p150 = Path(a.plan150) if a.plan150 else (ROOT / "out" / "bunny150" if has_fields(ROOT / "out" / "bunny150")
                                                else ROOT / "out" / "tp_bench" / "bunny150")
     if not has_fields(p150) and not (a.only and all("exact" in k for k in a.only)):
@@ -325,6 +330,15 @@ def main() -> int:
         print(f"| {r['label']} | {r['waypoints']:,} ({r['shell']:,} shell) | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | "
               f"{r['wp_per_s']:,.0f} | {r['wp_per_cpu_s']:,.0f} | {ratio:.2f} | {r['peak_rss_mb']:.0f} | {mesh} | {sdfm} | "
               f"{sp} | {r['height_mm'][0]:.2f}–{r['height_mm'][4]:.2f} |")
+    main_run = next((r for r in results if "defaults" in r["label"] and "error" not in r and "exact" not in r["label"]
+                     and "mesh_dist_surface_mean_mm" in r), None)
+    if main_run:
+        rec.headline(f"{main_run['label']}: waypoints", main_run["waypoints"])
+        rec.headline(f"{main_run['label']}: throughput", round(main_run["wp_per_s"]), "waypoints/s",
+                     ">= 100,000 waypoints/s")
+        rec.headline(f"{main_run['label']}: shell waypoints to the input mesh, mean / p99",
+                     f"{main_run['mesh_dist_surface_mean_mm']:.4f} / {main_run['mesh_dist_surface_p99_mm']:.4f}", "mm")
+    rec.write({"runs": results, "floor": base})
     return 0
 
 
