@@ -98,7 +98,6 @@ def test_head_in_printed_material_detected_above_layer_not(cylinder):
     P = wp["position"]
     i = int(np.flatnonzero(np.isclose(P[:, 2], 15.5) & (wp["kind"] == 0))[0])
     down = np.diag([1.0, -1.0, -1.0])  # LPD = -z: the head dives into the printed part
-    side = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]])  # LPD = -x
     inward = -P[i, :2] / np.linalg.norm(P[i, :2])
     zc = np.array([inward[0], inward[1], 0.0])  # LPD horizontal into the part
     xc = np.array([0.0, 0.0, 1.0])

@@ -246,7 +246,7 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
 def guidance_metrics(g_field: ScalarField, data: GuidanceData, cfg: GuidanceConfig) -> dict:
     """Support-free ratio of ∇g on the surface, singularity count, |∇g| range, g range."""
     sin_a = math.sin(math.radians(cfg.support_free_angle_deg))
-    vs, gs, vals = [], [], []
+    vs, vals = [], []
     for j in range(0, len(data.surf), 20_000):
         val, gr = g_field.value_and_grad(data.surf[j:j + 20_000])
         vs.append(gr)

@@ -98,8 +98,6 @@ def exact_check(P: torch.Tensor, Q: torch.Tensor, Tp: torch.Tensor, lp: torch.Te
     pts = torch.as_tensor(head.points, dtype=torch.float32)
     valid = torch.as_tensor(head.valid)
     cnt_c = valid.sum(1)  # real points per cluster
-    start_c = torch.cumsum(cnt_c, 0) - cnt_c
-    pts_flat = pts[valid]  # row-major: cluster by cluster
     lo = torch.as_tensor(grid.origin, dtype=torch.float32)
     hi = torch.as_tensor(grid.upper, dtype=torch.float32)
     collides = np.zeros(N, dtype=bool)
@@ -152,7 +150,6 @@ def exact_check(P: torch.Tensor, Q: torch.Tensor, Tp: torch.Tensor, lp: torch.Te
             if len(wi) == 0:
                 continue
             # the near pairs' head points: one batched transform per pair (padded to the largest cluster)
-            npair = len(wi)
             Rw = R[wi]
             Xp = torch.baddbmm(p[wi][:, None, :], pts[ci], Rw.transpose(1, 2))  # (npair, P, 3) part frame
             vp = valid[ci]  # (npair, P)
@@ -190,6 +187,9 @@ def exact_check(P: torch.Tensor, Q: torch.Tensor, Tp: torch.Tensor, lp: torch.Te
             near_col.append(hit_pair.numpy())
             if progress is not None:
                 progress.check()
-    cat = (lambda a, dt: np.concatenate(a) if a else np.zeros(0, dtype=dt))
+
+    def cat(a, dt):
+        return np.concatenate(a) if a else np.zeros(0, dtype=dt)
+
     return CheckResult(collides, npts, plat, foreign, cat(near_w, np.int64), cat(near_c, np.int64),
                        cat(near_col, bool))

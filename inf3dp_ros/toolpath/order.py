@@ -21,7 +21,6 @@ def order_curves(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray, la
     C = len(offsets) - 1
     if C == 0:
         return np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64)
-    sizes = np.diff(offsets)
     pieces: list[np.ndarray] = []
     src: list[int] = []
     cur = None

@@ -100,7 +100,6 @@ def snap_to_mesh(mesh: MeshSurface, x_n: np.ndarray, targets: np.ndarray, tangen
 
     x0 = np.asarray(x_n, dtype=np.float64)
     M = len(x0)
-    scale = float(transform.scale_mm)
     targets = np.asarray(targets, dtype=np.float64)
     t = np.asarray(tangent_n, dtype=np.float64)
     t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
