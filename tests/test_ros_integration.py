@@ -180,7 +180,7 @@ def _check_recording(path: Path, tid: str, chunk_count: int) -> None:
     n = 0
     flows = []
     with open(path, "rb") as f:
-        for schema, channel, message, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+        for _, channel, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
             n += 1
             if channel.topic == "/inf3dp/extruder/state":
                 flows.append(msg.flow)

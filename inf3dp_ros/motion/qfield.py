@@ -93,7 +93,7 @@ class MotionTrainer:
         lr0 = self.opt.param_groups[0]["lr"]
         for g_ in self.opt.param_groups:
             g_["lr"] = max(lr0, 1e-3)
-        for it in range(steps):
+        for _ in range(steps):
             sel = self._sample(self.cfg.batch_waypoints, len(self.P))
             z, x = quat_axes(self.model(self.Pn[sel]))
             terms = {"align_z": (1 - (z * self.d[sel]).sum(1)).mean(),

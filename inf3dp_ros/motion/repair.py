@@ -195,11 +195,12 @@ def smooth_frames(Q: np.ndarray, P: np.ndarray, base: np.ndarray, seeds: np.ndar
     active[nb[seeds][has[seeds]]] = True
     active &= allow
     acc = rej = checked = 0
-    it = 0
-    for it in range(1, iterations + 1):
+    it = 0  # iterations run
+    for _ in range(iterations):
         rows = np.flatnonzero(active)
         if len(rows) == 0 or (stop is not None and stop()):
             break
+        it += 1
         q = Q[rows]
         qn = Q[nbc[rows]]  # (R, k, 4)
         s = np.sign((qn * q[:, None]).sum(-1))

@@ -112,14 +112,14 @@ def interior_lattice(vertices: np.ndarray, faces: np.ndarray, spacing: float, z_
     T = V[F]  # (F, 3, 3)
     a, b, c = T[:, 0], T[:, 1], T[:, 2]
     out = []
+
+    def cross(u, v, p):
+        return (u[..., 0] - p[..., 0]) * (v[..., 1] - p[..., 1]) - (u[..., 1] - p[..., 1]) * (v[..., 0] - p[..., 0])
+
+    a2, b2, c2 = a[None, :, :2], b[None, :, :2], c[None, :, :2]
     for s in range(0, len(C), 256):
         p = C[s:s + 256, None, :]  # (m, 1, 2)
-
-        def cross(u, v):
-            return (u[..., 0] - p[..., 0]) * (v[..., 1] - p[..., 1]) - (u[..., 1] - p[..., 1]) * (v[..., 0] - p[..., 0])
-
-        d0, d1, d2 = cross(a[None, :, :2], b[None, :, :2]), cross(b[None, :, :2], c[None, :, :2]), \
-            cross(c[None, :, :2], a[None, :, :2])
+        d0, d1, d2 = cross(a2, b2, p), cross(b2, c2, p), cross(c2, a2, p)
         hit = ((d0 > 0) & (d1 > 0) & (d2 > 0)) | ((d0 < 0) & (d1 < 0) & (d2 < 0))
         area = d0 + d1 + d2  # twice the signed projected area
         with np.errstate(invalid="ignore", divide="ignore"):

@@ -274,7 +274,7 @@ class ChainProfile:
         out = np.empty((len(t), 3))
         t0s = np.array([p[0] for p in self.pieces])
         k = np.clip(np.searchsorted(t0s, t, side="right") - 1, 0, len(self.pieces) - 1)
-        for i, (t0, s0, T, L, tr, v) in enumerate(self.pieces):
+        for i, (t0, s0, T, _, tr, v) in enumerate(self.pieces):
             m = k == i
             if not m.any():
                 continue
