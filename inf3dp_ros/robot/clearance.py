@@ -369,7 +369,7 @@ def _point_grid(centers, rad, cfg):
 
 def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, position_mm: np.ndarray,
                     direction: np.ndarray, width_mm: np.ndarray, height_mm: np.ndarray,
-                    cfg: ClearanceConfig = ClearanceConfig(), extruder_pts_mm: np.ndarray | None = None,
+                    cfg: ClearanceConfig | None = None, extruder_pts_mm: np.ndarray | None = None,
                     progress=None, k_of: np.ndarray | None = None,
                     only_bodies: tuple[str, ...] | None = None,
                     flange_part_mm: np.ndarray | None = None) -> ClearanceResult:
@@ -387,6 +387,7 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     """
     from scipy.ndimage import minimum_filter
 
+    cfg = ClearanceConfig() if cfg is None else cfg
     wanted = BODY_NAMES if only_bodies is None else tuple(only_bodies)
     if ("extruder" in wanted and len(wanted) > 1 and cfg.extruder_report_mm < cfg.report_mm
             and flange_part_mm is None):

@@ -334,8 +334,8 @@ class _SubPoses:
         return out[np.searchsorted(self.rows, rows)]
 
 
-def solve_path(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig = IKConfig(), breaks: np.ndarray | None = None,
-               home: np.ndarray | None = None, polish: bool = True) -> PathIK:
+def solve_path(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig | None = None,
+               breaks: np.ndarray | None = None, home: np.ndarray | None = None, polish: bool = True) -> PathIK:
     """IK for flange poses ``T_flange (N, 4, 4)`` (base frame, m) along a path.
 
     The branch is chosen by (fewest bad waypoints, highest elbow, largest singularity margin);
@@ -343,6 +343,7 @@ def solve_path(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig = IKConfig()
 
     ``breaks[i]`` true means a travel move precedes waypoint ``i`` (its joint step is not limited).
     """
+    cfg = IKConfig() if cfg is None else cfg
     T_flange = np.asarray(T_flange, dtype=np.float64)
     n = len(T_flange)
     Q, V = ik_closed_form(spec, T_flange)

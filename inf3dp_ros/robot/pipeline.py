@@ -374,11 +374,10 @@ def choose_placement(spec, path: PrintPath, cfg: TrajectoryConfig, progress: Pro
         for P in cands:
             r = _score_placement(spec, path, P, cfg, np.union1d(sample, hard))
             tried += 1
-            if r["bad"] == 0 and r["collisions"] == 0:
-                if verified(r):
-                    best = r
-                    progress.update(1, bad=0, collisions=0)
-                    break
+            if r["bad"] == 0 and r["collisions"] == 0 and verified(r):
+                best = r
+                progress.update(1, bad=0, collisions=0)
+                break
             if key(r) < key(best):
                 best = r
             progress.update(1, bad=best["bad"], collisions=best["collisions"])
@@ -589,9 +588,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         # ---- travel to the next run
         if r + 1 < len(starts):
             legs, leg_q = travels.legs[r], travels.leg_q[r]
-            q_prev = q_all[b]
-            for li, (LP, LQ) in enumerate(legs):
-                ql = leg_q[li]
+            for (LP, _), ql in zip(legs, leg_q):
                 # path parameter: the tip's path length, at least 1 mm per radian of the largest joint change
                 # (a reconfiguration moves the joints a lot and the tip little)
                 dl = np.maximum(np.linalg.norm(np.diff(LP, axis=0), axis=1), np.abs(np.diff(ql, axis=0)).max(1))
@@ -610,7 +607,6 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
                                                         np.zeros(len(stt.dense_t))]))
                 tcur += stt.duration
                 travel_time += stt.duration
-                q_prev = ql[-1]
         progress.update(1)
     out = {k: np.concatenate(v) if v else np.zeros(0) for k, v in rows.items()}
     timings["timing"] = time.perf_counter() - t0
@@ -747,9 +743,13 @@ def _knots_per_segment(wi: np.ndarray) -> np.ndarray:
     return np.diff(np.flatnonzero(wi != -2))
 
 
+_DENSIFY_MIN_ANGLE = np.radians(0.2)  # rad
+_DENSIFY_CURVE_ANGLE = np.radians(10.0)  # rad
+
+
 def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0.0,
-             min_angle=np.radians(0.2), corner_angle=0.0, corner_step_mm=0.0, curve_step_mm=0.0,
-             curve_angle=np.radians(10.0), extra: np.ndarray | None = None):
+             min_angle=_DENSIFY_MIN_ANGLE, corner_angle=0.0, corner_step_mm=0.0, curve_step_mm=0.0,
+             curve_angle=_DENSIFY_CURVE_ANGLE, extra: np.ndarray | None = None):
     """Insert joint-spline knots between the waypoints of one extrusion run.
 
     The waypoints sample smooth curves (iso-curves resampled at a fixed spacing), so between two of them the
