@@ -55,18 +55,18 @@ class MeshSDF:
                 import igl
 
                 P = np.ascontiguousarray(x.detach().cpu().double().numpy())
-                S, I, C, _ = igl.signed_distance(P, self.V, self.F, igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
-                return P, S, I, C
+                S, face, C, _ = igl.signed_distance(P, self.V, self.F, igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+                return P, S, face, C
 
             def forward(self, x):
                 _, S, _, _ = self._sd(x)
                 return torch.as_tensor(S, dtype=x.dtype, device=x.device)
 
             def value_and_grad(self, x, create_graph=False):
-                P, S, I, C = self._sd(x)
+                P, S, face, C = self._sd(x)
                 d = P - C
                 n = np.linalg.norm(d, axis=1, keepdims=True)
-                g = np.where(n > 1e-9, np.sign(S)[:, None] * d / np.maximum(n, 1e-300), self.FN[I])
+                g = np.where(n > 1e-9, np.sign(S)[:, None] * d / np.maximum(n, 1e-300), self.FN[face])
                 return (torch.as_tensor(S, dtype=x.dtype, device=x.device),
                         torch.as_tensor(g, dtype=x.dtype, device=x.device))
 

@@ -82,10 +82,9 @@ class Demo:
         return env
 
     def start(self, name: str, module: str, argv: list[str], env: dict) -> None:
-        log = open(self.out / "logs" / f"{name}.log", "wb")
-        self.procs[name] = subprocess.Popen([sys.executable, "-m", module, *argv], env=env, cwd=REPO,
-                                            stdout=log, stderr=subprocess.STDOUT)
-        log.close()
+        with open(self.out / "logs" / f"{name}.log", "wb") as log:  # the child keeps its own descriptor
+            self.procs[name] = subprocess.Popen([sys.executable, "-m", module, *argv], env=env, cwd=REPO,
+                                                stdout=log, stderr=subprocess.STDOUT)
 
     def stop_all(self) -> None:
         for name in ("planner", "trajectory", "mock"):

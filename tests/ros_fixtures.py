@@ -47,10 +47,9 @@ class NodeProc:
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> NodeProc:
-        f = open(self.log, "ab")
-        self.proc = subprocess.Popen([sys.executable, "-m", self.module, *self.args], cwd=REPO, env=self.env,
-                                     stdout=f, stderr=subprocess.STDOUT)
-        f.close()
+        with open(self.log, "ab") as f:  # the child keeps its own descriptor
+            self.proc = subprocess.Popen([sys.executable, "-m", self.module, *self.args], cwd=REPO, env=self.env,
+                                         stdout=f, stderr=subprocess.STDOUT)
         return self
 
     def alive(self) -> bool:

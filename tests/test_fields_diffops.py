@@ -31,8 +31,8 @@ def test_gradient_hessian_laplacian_of_sphere_sdf():
     g = diffops.gradient(y, x)
     assert torch.allclose(g, x / r, atol=1e-10)
     H = diffops.hessian(y, x)
-    I = torch.eye(3, dtype=x.dtype)
-    H_exact = (I[None] - (x / r)[:, :, None] * (x / r)[:, None, :]) / r[:, :, None]
+    eye = torch.eye(3, dtype=x.dtype)
+    H_exact = (eye[None] - (x / r)[:, :, None] * (x / r)[:, None, :]) / r[:, :, None]
     assert torch.allclose(H, H_exact, atol=1e-8)
     lap = diffops.laplacian(y, x)
     assert torch.allclose(lap, 2.0 / r[:, 0], atol=1e-8)

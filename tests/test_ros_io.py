@@ -69,7 +69,7 @@ def test_mcap_roundtrip_rosbags_and_mcap_ros2(tmp_path):
 
 
 def test_mcap_truncated_file_is_readable_and_recoverable(tmp_path):
-    from rosbags.highlevel import AnyReader
+    from rosbags.highlevel import AnyReader, AnyReaderError
 
     f = tmp_path / "crash.mcap"
     w = mcap_io.BagWriter(f, chunk_size=8 * 1024)
@@ -82,7 +82,7 @@ def test_mcap_truncated_file_is_readable_and_recoverable(tmp_path):
         fh.write(b"\x06\xff\xff\x00\x00")
     s = mcap_io.scan(f)
     assert not s.finalised and s.truncated and s.topics["/joint_states"].count == 2000
-    with pytest.raises(Exception), AnyReader([f]):
+    with pytest.raises(AnyReaderError, match="magic"), AnyReader([f]):
         pass
     fixed = mcap_io.recover(f, tmp_path / "fixed.mcap")
     assert fixed.finalised and fixed.message_count == 2000

@@ -232,7 +232,7 @@ def link_point_samples(robot: str, spacing_m: float) -> tuple[np.ndarray, np.nda
         pts.append(p)
         idx.append(np.full(len(p), c.link, dtype=np.int64))
     P = np.concatenate(pts)
-    I = np.concatenate(idx)
+    link_index = np.concatenate(idx)
     P.setflags(write=False)
-    I.setflags(write=False)
-    return P, I
+    link_index.setflags(write=False)
+    return P, link_index

@@ -43,7 +43,7 @@ def write_pictures(tp, out_dir: Path, max_segments: int = 150_000) -> list[str]:
     # 1. toolpath coloured by layer
     stride = max(1, int(np.ceil(N / max_segments)))
     keep = np.zeros(N, dtype=bool)
-    keep[::stride] = True if stride == 1 else False
+    keep[::stride] = stride == 1
     if stride > 1:  # whole layers, every stride-th layer (keeps curves intact)
         L = np.unique(layer)
         keep = np.isin(layer, L[::stride])
