@@ -93,7 +93,8 @@ def main() -> int:
         print(f"input points' distance to phi=0: mean {s['input_points_distance_mean_mm']:.4f} mm, p99 "
               f"{s['input_points_distance_p99_mm']:.4f} mm, max {s['input_points_distance_max_mm']:.3f} mm")
         g = st["metrics"]["guidance"]
-        print(f"guidance: support-free ratio {100*g['support_free_ratio']:.2f} %, singular points {g['singular_points']}")
+        print(f"guidance: support-free ratio {100*g['support_free_ratio']:.2f} %, "
+              f"singular points {g['singular_points']}")
         rows["scan"] = {"wall_s": wall, **st}
     (Path(args.out) / "fields_bench.json").write_text(json.dumps(rows, indent=2, default=str))
     return 0

@@ -183,15 +183,18 @@ def bench_trajectory(plan_dir: str | None, speed: float, smooth_mm: int = 41, li
                                               corner_knot_step_mm=corner_step_mm))
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     keys = ["waypoints", "extrusion_runs", "slowed_runs_by_limit", "min_run_speed_mm_s",
-            "nozzle_speed_dev_max_unslowed_runs", "nozzle_speed_dev_vs_run_max", "placement", "placement_default_ok", "branch", "reachable_fraction",
+            "nozzle_speed_dev_max_unslowed_runs", "nozzle_speed_dev_vs_run_max", "placement", "placement_default_ok",
+            "branch", "reachable_fraction",
             "unreachable_reasons", "max_joint_step_rad", "min_wrist_margin", "peak_qd", "peak_qdd", "peak_qddd",
             "limit_qd", "limit_qdd", "limit_qddd", "limits_ok", "nozzle_speed_dev_max", "slowed_length_fraction",
             "nozzle_speed_dev_at_command_max", "nozzle_speed_dev_at_command_p99", "ramp_time_fraction",
-            "below_command_length_fraction", "speed_zones", "speed_zone_length_fraction", "zone_fallback_runs", "inserted_knots",
+            "below_command_length_fraction", "speed_zones", "speed_zone_length_fraction", "zone_fallback_runs",
+            "inserted_knots",
             "volume_rel_err", "print_duration_s", "extruding_time_s", "travel_time_s", "min_clearance_mm",
             "colliding_waypoints", "colliding_bodies", "travel_colliding_samples", "head_extra_links",
             "pinocchio_max_tip_err_mm", "ok"]
-    out = {"source": source, "limit_mode": limit_mode, "corner_step_mm": corner_step_mm, "plan_copy": str(tmp / "plan"), "wall_s": wall, "cpu_s": cpu,
+    out = {"source": source, "limit_mode": limit_mode, "corner_step_mm": corner_step_mm, "plan_copy": str(tmp / "plan"),
+           "wall_s": wall, "cpu_s": cpu,
            "timings_s": plan.stage("trajectory")["timings_s"]}
     out.update({k: m.get(k) for k in keys})
     return out

@@ -139,7 +139,8 @@ def bench_mcap_write(tmp: Path, n: int = 50_000) -> None:
     t = time.perf_counter()
     w = Writer(io.BytesIO(), compression=CompressionType.NONE)
     w.start("ros2")
-    sid = w.register_schema("sensor_msgs/msg/JointState", "ros2msg", message_definition("sensor_msgs/msg/JointState").encode())
+    sid = w.register_schema("sensor_msgs/msg/JointState", "ros2msg",
+                            message_definition("sensor_msgs/msg/JointState").encode())
     cid = w.register_channel("/joint_states", "cdr", sid)
     for i, d in enumerate(datas):
         w.add_message(cid, i * 2_000_000, d, i * 2_000_000)

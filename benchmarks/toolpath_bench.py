@@ -96,7 +96,8 @@ def exact_child(spec: dict) -> dict:
     d2, _, _ = igl.point_mesh_squared_distance(sh, part.vertices_mm, part.faces.astype(np.int64))
     dm = np.sqrt(d2)
     m = tp.metrics
-    return {"label": spec["label"], "waypoints": len(tp), "shell": m["shell_waypoints"], "infill": m["infill_waypoints"],
+    return {"label": spec["label"], "waypoints": len(tp), "shell": m["shell_waypoints"],
+            "infill": m["infill_waypoints"],
             "wall_s": wall, "cpu_s": cpu, "wp_per_s": len(tp) / wall, "wp_per_cpu_s": len(tp) / cpu,
             "mesh_dist_mean_mm": float(dm.mean()), "mesh_dist_p99_mm": float(np.percentile(dm, 99)),
             "mesh_dist_max_mm": float(dm.max()), "spacing_5pct_all": m["spacing_within_5pct_of_target"],
@@ -186,7 +187,8 @@ def child(spec: dict) -> dict:
         pts_n, _ = part.sample_surface(200_000, rng)
         with torch.no_grad():
             ph = sdf(torch.as_tensor(pts_n, dtype=torch.float32)).double().numpy() * plan.transform.scale_mm
-        out["sdf_on_mesh_mean_mm"], out["sdf_on_mesh_p99_mm"] = float(np.abs(ph).mean()), float(np.percentile(np.abs(ph), 99))
+        out["sdf_on_mesh_mean_mm"] = float(np.abs(ph).mean())
+        out["sdf_on_mesh_p99_mm"] = float(np.percentile(np.abs(ph), 99))
     if spec.get("baseline"):
         # the evaluation floor measured in the same process: one value+gradient and one value of φ and
         # of g per waypoint (a one-step projection), float32, 32768-point batches
@@ -218,7 +220,7 @@ def run_child(spec: dict, timeout: float) -> dict:
 
 
 def has_fields(d: Path) -> bool:
-    return (d / "plan.json").is_file() and (d / "fields" / "sdf.pt").is_file() and (d / "fields" / "guidance.pt").is_file()
+    return all(p.is_file() for p in (d / "plan.json", d / "fields" / "sdf.pt", d / "fields" / "guidance.pt"))
 
 
 def scaled_copy(src: Path, dst: Path, factor: float) -> Path:
@@ -271,7 +273,12 @@ def main() -> int:
         from inf3dp_ros.fields.pipeline import run_fields
 
         run_fields(ROOT / "examples" / "models" / "stanford-bunny.obj", p150, preset("cpu", height_mm=150.0, up="y"))
-    p300 = Path(a.plan300) if a.plan300 else p150 if not has_fields(p150) else scaled_copy(p150, ROOT / "out" / "tp_bench" / p150.name.replace("150", "300"), 2.0)
+    if a.plan300:
+        p300 = Path(a.plan300)
+    elif not has_fields(p150):
+        p300 = p150
+    else:
+        p300 = scaled_copy(p150, ROOT / "out" / "tp_bench" / p150.name.replace("150", "300"), 2.0)
     dev = {"device": a.device}
     runs = [
         {"label": f"{p150.name} shell+infill (defaults)", "plan": str(p150), "cfg": {**dev}, "mesh_error": True,
@@ -301,8 +308,8 @@ def main() -> int:
         print(json.dumps(r), flush=True)
     base = next((r for r in results if "floor_wp_per_cpu_s" in r), None)
     if base is None and has_fields(p150) and any("wp_per_cpu_s" in r for r in results):
-        fl = run_child({"label": "floor", "plan": str(p150), "cfg": {**dev, "infill": False, "spacing_mm": 4.0,
-                                                                      "layer_height_mm": 4.0}, "baseline": True}, a.timeout)
+        floor_cfg = {**dev, "infill": False, "spacing_mm": 4.0, "layer_height_mm": 4.0}
+        fl = run_child({"label": "floor", "plan": str(p150), "cfg": floor_cfg, "baseline": True}, a.timeout)
         base = fl if "floor_wp_per_cpu_s" in fl else None
     if base:
         print(f"\nbaseline (same run): evaluation floor of the {p150.name} fields = {base['floor_wp_per_cpu_s']:,.0f} "
@@ -318,12 +325,14 @@ def main() -> int:
         if "mesh_dist_surface_mean_mm" in r:
             mesh += (f" (without the {100 * r['hole_closing_fraction']:.1f} % spanning holes: "
                      f"{r['mesh_dist_surface_mean_mm']:.3f} / {r['mesh_dist_surface_p99_mm']:.3f})")
-        sdfm = (f"{r['sdf_on_mesh_mean_mm']:.3f} / {r['sdf_on_mesh_p99_mm']:.3f}" if "sdf_on_mesh_mean_mm" in r else "–")
+        sdfm = (f"{r['sdf_on_mesh_mean_mm']:.3f} / {r['sdf_on_mesh_p99_mm']:.3f}"
+                if "sdf_on_mesh_mean_mm" in r else "–")
         sp = "/".join("–" if r.get(k) is None else f"{100 * r[k]:.1f}%" for k in
                       ("spacing_5pct_all", "spacing_5pct_shell", "spacing_5pct_infill"))
         ratio = r["wp_per_cpu_s"] / base["floor_wp_per_cpu_s"] if base else float("nan")
         print(f"| {r['label']} | {r['waypoints']:,} ({r['shell']:,} shell) | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | "
-              f"{r['wp_per_s']:,.0f} | {r['wp_per_cpu_s']:,.0f} | {ratio:.2f} | {r['peak_rss_mb']:.0f} | {mesh} | {sdfm} | "
+              f"{r['wp_per_s']:,.0f} | {r['wp_per_cpu_s']:,.0f} | {ratio:.2f} | {r['peak_rss_mb']:.0f} | "
+              f"{mesh} | {sdfm} | "
               f"{sp} | {r['height_mm'][0]:.2f}–{r['height_mm'][4]:.2f} |")
     return 0
 

@@ -122,7 +122,8 @@ def run(args) -> int:
         except ValueError:
             raise InputError(f"--speed must be a number or auto, not {args.speed!r}") from None
     if args.speed != "auto" and not (0 < args.speed <= 10):
-        raise InputError("--speed must be in (0, 10]: beyond that the recorder was measured to lose /joint_states messages")
+        raise InputError("--speed must be in (0, 10]: beyond that the recorder was measured to lose "
+                         "/joint_states messages")
     if not args.height > 0:
         raise InputError("--height must be positive (mm)")
     demo = Demo(args)

@@ -18,7 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="MCAP file written by the recorder (or by ros2 bag record -s mcap)")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
     p.add_argument("--topics", nargs="+", default=None, help="replay only these topics")
-    p.add_argument("--wait", type=float, default=1.0, help="wait up to this many seconds for each topic to have a subscriber before playing (default 1)")
+    p.add_argument("--wait", type=float, default=1.0,
+                   help="wait up to this many seconds for each topic to have a subscriber before playing (default 1)")
     p.add_argument("--quiet", action="store_true")
 
 

@@ -8,8 +8,8 @@ from inf3dp_ros.motion.synthetic import TRANSFORM, box_head, two_branch_print
 
 # q cannot move (no collision term, almost no steps, no orientation repair): only the partition can remove
 # the collisions
-FIXED_Q = dict(seq_width=64, seq_steps=300, warmup_steps=60, batch_waypoints=1024, epochs=2, steps_per_epoch=1, w_coll=0.0,
-               w_sf=0.0, w_smooth_lpd=0.0, w_smooth_rot=0.0, patience=1, pictures=False, repair_rounds=0)
+FIXED_Q = dict(seq_width=64, seq_steps=300, warmup_steps=60, batch_waypoints=1024, epochs=2, steps_per_epoch=1,
+               w_coll=0.0, w_sf=0.0, w_smooth_lpd=0.0, w_smooth_rot=0.0, patience=1, pictures=False, repair_rounds=0)
 
 
 def _inputs(**kw):

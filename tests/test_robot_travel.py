@@ -160,7 +160,8 @@ def test_reconfiguration_leg_between_two_branches(tmp_path):
     assert all(len(L[0]) == len(x) for L, x in zip(legs2, lq))
     Qall = np.concatenate(lq)
     assert np.allclose(Qall[0], Q[0, ba]) and np.allclose(Qall[-1], Q[1, bb])
-    k = next(i for i, x in enumerate(lq) if np.abs(np.diff(x, axis=0)).max() > 0 and np.sign(x[0, 4]) != np.sign(x[-1, 4]))
+    k = next(i for i, x in enumerate(lq)
+             if np.abs(np.diff(x, axis=0)).max() > 0 and np.sign(x[0, 4]) != np.sign(x[-1, 4]))
     rec = lq[k]
     assert np.abs(np.diff(rec, axis=0)).max() <= 0.005 + 1e-12  # every knot within the step
     # both ends of the reconfiguration are the same tool pose (the start of the transfer leg), the knots the

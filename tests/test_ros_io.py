@@ -19,7 +19,8 @@ def _cdr_joint_states(n: int):
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_JAZZY)
-    JS, H, T = (ts.types[k] for k in ("sensor_msgs/msg/JointState", "std_msgs/msg/Header", "builtin_interfaces/msg/Time"))
+    JS, H, T = (ts.types[k]
+                for k in ("sensor_msgs/msg/JointState", "std_msgs/msg/Header", "builtin_interfaces/msg/Time"))
     out = []
     for i in range(n):
         m = JS(header=H(stamp=T(sec=i // 500, nanosec=(i % 500) * 2_000_000), frame_id=""), name=["a"] * 6,

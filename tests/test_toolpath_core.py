@@ -220,7 +220,8 @@ def test_projection_converges_fast_and_survives_parallel_gradients():
     assert np.abs(np.linalg.norm(r.x, axis=1) - 0.5).max() < 1e-9
     assert np.abs(r.x[:, 2] - u).max() < 1e-9
     # closest point: the projection keeps the azimuth of the start point
-    assert np.abs(np.angle(np.exp(1j * (np.arctan2(r.x[:, 1], r.x[:, 0]) - np.arctan2(x0[:, 1], x0[:, 0]))))).max() < 1e-6
+    dphi = np.arctan2(r.x[:, 1], r.x[:, 0]) - np.arctan2(x0[:, 1], x0[:, 0])
+    assert np.abs(np.angle(np.exp(1j * dphi))).max() < 1e-6
     # starting from approximate gradients (a neighbour's, here the exact ones rotated by ~3 degrees):
     # the same points, as accurately
     Jx = r.grads + 0.05 * rng.normal(size=r.grads.shape) * np.linalg.norm(r.grads, axis=2, keepdims=True)

@@ -62,7 +62,8 @@ def run(args) -> int:
     for name in ("sdf_steps", "guidance_steps", "infill_steps"):
         v = getattr(args, name)
         if v is not None and v < (1 if name == "sdf_steps" else 0):
-            raise InputError(f"--{name.replace('_', '-')} must be {'positive' if name == 'sdf_steps' else 'non-negative'}, got {v}")
+            sign = "positive" if name == "sdf_steps" else "non-negative"
+            raise InputError(f"--{name.replace('_', '-')} must be {sign}, got {v}")
     cfg = build_config(args)
     progress = TqdmProgress(disable=args.quiet)
     install_sigint_cancel(progress)

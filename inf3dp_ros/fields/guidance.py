@@ -228,7 +228,8 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
             "base": cfg.w_base * base_term(g_field, xb),
         }
         if cfg.w_length > 0:
-            terms["length"] = cfg.w_length * 0.5 * (((gs.norm(dim=-1) - 1) ** 2).mean() + ((gi.norm(dim=-1) - 1) ** 2).mean())
+            terms["length"] = cfg.w_length * 0.5 * (((gs.norm(dim=-1) - 1) ** 2).mean()
+                                                    + ((gi.norm(dim=-1) - 1) ** 2).mean())
         if cfg.w_sf_stage2 > 0:
             terms["support_free"] = cfg.w_sf_stage2 * support_free_sigmoid(gs, data.n[i], sin_a, cfg.k_sf).mean()
         if cfg.w_upward > 0:
@@ -255,15 +256,18 @@ def guidance_metrics(g_field: ScalarField, data: GuidanceData, cfg: GuidanceConf
     n = data.n
     cosn = (diffops.normalize(gr) * n).sum(-1).abs()
     vt = (gr - (gr * n).sum(-1, keepdim=True) * n).norm(dim=-1)
-    gi = torch.cat([g_field.value_and_grad(data.interior[j:j + 20_000])[1] for j in range(0, len(data.interior), 20_000)])
+    gi = torch.cat([g_field.value_and_grad(data.interior[j:j + 20_000])[1]
+                    for j in range(0, len(data.interior), 20_000)])
     gnorm = torch.cat([gr.norm(dim=-1), gi.norm(dim=-1)])
     ival = torch.cat([g_field(data.interior[j:j + 20_000]).detach() for j in range(0, len(data.interior), 20_000)])
     allv = torch.cat([torch.cat(vals), ival])
     med = float(vt.median())
     p1, p99 = (float(torch.quantile(gnorm, q)) for q in (0.01, 0.99))
+    gb = torch.cat([g_field.value_and_grad(data.base[j:j + 20_000])[1] for j in range(0, len(data.base), 20_000)])
     extra = {}
     if data.grow_surf is not None:  # ∇g pointing back towards the base through the part (see .growth)
-        dots = torch.cat([(diffops.normalize(gr) * data.grow_surf).sum(-1), (diffops.normalize(gi) * data.grow_int).sum(-1)])
+        dots = torch.cat([(diffops.normalize(gr) * data.grow_surf).sum(-1),
+                          (diffops.normalize(gi) * data.grow_int).sum(-1)])
         defined = torch.cat([data.grow_surf.norm(dim=-1), data.grow_int.norm(dim=-1)]) > 0
         extra["against_growth_fraction"] = float((dots[defined] < 0).float().mean()) if defined.any() else 0.0
     return {**extra,
@@ -277,5 +281,5 @@ def guidance_metrics(g_field: ScalarField, data: GuidanceData, cfg: GuidanceConf
         "g_min": float(allv.min()),
         "g_max": float(allv.max()),
         "downward_fraction": float((torch.cat([gr, gi])[:, 2] < 0).float().mean()),
-        "base_alignment_mean_cos": float(diffops.normalize(torch.cat([g_field.value_and_grad(data.base[j:j + 20_000])[1] for j in range(0, len(data.base), 20_000)]))[:, 2].mean()),
+        "base_alignment_mean_cos": float(diffops.normalize(gb)[:, 2].mean()),
     }

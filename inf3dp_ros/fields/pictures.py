@@ -24,7 +24,8 @@ def sdf_slices(path: Path, sdf_eval, transform, extent_mm: np.ndarray, res: int 
     pad = 0.1 * (hi - lo)
     lo, hi = lo - pad, hi + pad
     fig, axes = plt.subplots(1, 2, figsize=(11, 5))
-    for ax, (a, b, fixed, name) in zip(axes, [(0, 2, (1, 0.0), "y = 0"), (0, 1, (2, 0.5 * (lo[2] + hi[2])), "mid-height")]):
+    sections = [(0, 2, (1, 0.0), "y = 0"), (0, 1, (2, 0.5 * (lo[2] + hi[2])), "mid-height")]
+    for ax, (a, b, fixed, name) in zip(axes, sections):
         u = np.linspace(lo[a], hi[a], res)
         v = np.linspace(lo[b], hi[b], res)
         U, V = np.meshgrid(u, v)

@@ -66,7 +66,8 @@ def load_head_points(spacing_mm: float = 3.0, include_links: bool = True,
         for z0, z1, sp in zones:
             keep &= ~((noz[:, 2] >= z0) & (noz[:, 2] < z1))
             # the finer samples of the zone (surface, and the solid's lattice where the default has one)
-            fine = head_parts(HeadConfig(spacing_mm=sp, include_links=False, interior_below_mm=cfg.interior_below_mm))["nozzle"]
+            zone_cfg = HeadConfig(spacing_mm=sp, include_links=False, interior_below_mm=cfg.interior_below_mm)
+            fine = head_parts(zone_cfg)["nozzle"]
             pieces.append(fine[(fine[:, 2] >= z0) & (fine[:, 2] < z1)])
         parts["nozzle"] = np.concatenate([noz[keep]] + pieces)
         pts = np.concatenate(list(parts.values()))

@@ -182,7 +182,8 @@ class MotionProblem:
         rank = np.empty(self.N, dtype=np.int64)
         rank[order] = np.arange(self.N)
         n = np.asarray(wp["direction"], dtype=np.float64)[order]
-        self._bead = {"rank": rank, "P": self.P[order], "n": n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12),
+        n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        self._bead = {"rank": rank, "P": self.P[order], "n": n,
                       "w": np.asarray(wp["width"], dtype=np.float64)[order],
                       "h": np.asarray(wp["height"], dtype=np.float64)[order],
                       "spec": get_robot("ur5e"), "mount": MOUNT_MM,

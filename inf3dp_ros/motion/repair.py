@@ -76,7 +76,8 @@ def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.n
     preference. ``need_sf`` (C,): rows for which only a support-free candidate counts (rows that are
     collision-free already but whose LPD is not support-free). ``centres`` (C, 3, 3): further frames that the
     local set is also applied around (e.g. the layer-normal frame), ranked by their rotation from the current
-    frame like the others. ``stop()``: when it returns true the search ends early (time limit). Candidates: the local set of :func:`local_candidates` around the current frame, plus
+    frame like the others. ``stop()``: when it returns true the search ends early (time limit). Candidates: the
+    local set of :func:`local_candidates` around the current frame, plus
     (``vertical``) the frames whose LPD is world +z, at every spin. At most ``budget`` candidate checks.
     """
     rows = np.asarray(rows, dtype=np.int64)

@@ -2,7 +2,8 @@
 
 A point x is *printed* when the print has reached waypoint p iff it is material (phi(x) < delta, labelled by
 the partition field; delta = ``Sequence.material_offset_mm``, half the bead width in the motion stage, as the
-shell beads are centred on the surface) and T(x) < T(p); phi below is measured from that offset surface. The platform (z < 0 mm) is an obstacle at every time. phi_T is
+shell beads are centred on the surface) and T(x) < T(p); phi below is measured from that offset surface. The
+platform (z < 0 mm) is an obstacle at every time. phi_T is
 negative exactly on printed material or below the platform, so its sign is the predicate itself; its
 magnitude follows Algorithm 1: min(-phi, d_k) over top surfaces of printed regions in
 B(p, x) = {l(x) <= k <= l(p)} that are exposed above x (checked with the projected point

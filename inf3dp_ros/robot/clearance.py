@@ -19,7 +19,8 @@ grouped in clusters (per rigid body, ~``cluster_mm`` cells); a voxel grid stores
 print index whose material lies within ``cull_mm`` of it (a box minimum filter of the deposit-time grid), and a
 cluster is checked point by point only when material deposited before ``k`` may be within its radius plus the
 reporting distance; then each surface sample of it is culled alike on a finer grid (``point_grid_mm``, the
-bead spheres grown by the reporting distance). Surviving points get exact distances to the earlier beads (KD-trees, nearest 8 filtered by print index, more
+bead spheres grown by the reporting distance). Surviving points get exact distances to the earlier beads (KD-trees,
+nearest 8 filtered by print index, more
 where that does not decide; never larger than the true clearance).
 """
 
@@ -513,7 +514,8 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         tfirst[inside] = Tc[vi[:, 0], vi[:, 1], vi[:, 2]]
         near_mat = (tfirst < kidx) & fin[:, None] & ~all_tip[ucl][None]
         # platform (base_link stands on it)
-        near_plat = (cc[..., 2] - bodies.radii[ucl][None] < cfg.report_mm) & fin[:, None] & (bodies.body[ucl][None] != 0)
+        near_plat = ((cc[..., 2] - bodies.radii[ucl][None] < cfg.report_mm) & fin[:, None]
+                     & (bodies.body[ucl][None] != 0))
         ks = min((int(kq.min()) // PREFIX_BLOCK) * PREFIX_BLOCK, n)
         ke = int(min(n, max(kq.max(), ks + 1)))
         if eb_prev is None or eb_prev[0] != (ks, ke):  # many rows at one print index (candidate frames)

@@ -68,7 +68,8 @@ class HeadConfig:
 
 
 def head_points(cfg: HeadConfig = HeadConfig()) -> np.ndarray:
-    """Samples of the head (nozzle surface and lower interior + mounted links) in the tool frame: ``(N, 3)`` float64, mm.
+    """Samples of the head (nozzle surface and lower interior + mounted links) in the tool frame: ``(N, 3)``
+    float64, mm.
 
     Deterministic for a given config (cached). The returned array is a fresh copy.
     """

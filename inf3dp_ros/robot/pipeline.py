@@ -6,7 +6,8 @@ reachable and the whole arm clears the print and the platform), solves the IK al
 extrusion run at the commanded nozzle speed (slowing down only in speed zones around the spots where the joint
 limits bind, see :mod:`inf3dp_ros.robot.timing`), adds travel moves (lift along the tool axis, transfer above the
 print, lower; checked against the print and replanned where they collide, see :mod:`inf3dp_ros.robot.travel`;
-runs whose arm collides in the print's IK branch run in another one, reconfigured on those moves), synchronises the extrusion (flow = bead width x height x nozzle speed, zero on travel, with
+runs whose arm collides in the print's IK branch run in another one, reconfigured on those moves), synchronises the
+extrusion (flow = bead width x height x nozzle speed, zero on travel, with
 retract/prime), checks the clearance of every link and the extruder, and writes ``trajectory.npz``,
 pictures and metrics. See :mod:`inf3dp_ros.robot.description` for the frames.
 """

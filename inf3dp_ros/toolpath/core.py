@@ -491,7 +491,8 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
         "snap_resampled_curves": int(snap_stats.resampled_curves) if snap_stats is not None else 0,
         "snap_move_mean_mm": float(snap_stats.move_mm[snap_stats.snapped].mean())
         if snap_stats is not None and snap_stats.snapped.any() else 0.0,
-        "snap_move_max_mm": float(snap_stats.move_mm.max()) if snap_stats is not None and len(snap_stats.move_mm) else 0.0,
+        "snap_move_max_mm": float(snap_stats.move_mm.max())
+        if snap_stats is not None and len(snap_stats.move_mm) else 0.0,
         "shell_mesh_distance_mean_mm": float(snap_stats.mesh_distance_mm.mean()) if snap_stats is not None else None,
         "shell_mesh_distance_p99_mm": float(np.percentile(snap_stats.mesh_distance_mm, 99))
         if snap_stats is not None and len(snap_stats.mesh_distance_mm) else None,

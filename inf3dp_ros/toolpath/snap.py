@@ -93,7 +93,8 @@ def snap_to_mesh(mesh: MeshSurface, x_n: np.ndarray, targets: np.ndarray, tangen
     conditions ∇g·δ = u - g, t·δ = -t·(x - x0), n·δ = 0 (n: the closest face's normal, so the step stays
     in the face's plane). ∇g is taken once, at the start (``grad_n``: the projection's, else evaluated
     at ``x_n``): the moves are a fraction of a millimetre, over which ∇g does not change enough to slow
-    the iteration down, and each round then needs only values of g. A row is accepted once the closest-point distance, |g - u|/‖∇g‖ and the
+    the iteration down, and each round then needs only values of g. A row is accepted once the closest-point
+    distance, |g - u|/‖∇g‖ and the
     distance from its plane are all within the tolerance (normalised ``tol_n``; twice it for g, whose
     float32 evaluation carries ~1e-6 of noise)."""
     from .grid import eval_values, eval_values_grads
