@@ -13,7 +13,7 @@ import sys
 
 from .errors import Cancelled, Inf3dpError
 
-# name -> module implementing it (missing modules are simply not offered)
+# name -> module implementing it
 SUBCOMMANDS: dict[str, str] = {
     "fields": "inf3dp_ros.fields.cli",
     "toolpath": "inf3dp_ros.toolpath.cli",
@@ -38,12 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"inf3dp_ros {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, modname in SUBCOMMANDS.items():
-        try:
-            mod = importlib.import_module(modname)
-        except ModuleNotFoundError as e:
-            if e.name and (e.name == modname or modname.startswith(e.name + ".") or e.name.startswith(modname)):
-                continue  # stage not installed / not built yet
-            raise
+        mod = importlib.import_module(modname)
         add = getattr(mod, f"add_{name}_arguments", None) or mod.add_arguments
         runner = getattr(mod, f"run_{name}", None) or mod.run
         helptext = getattr(mod, f"HELP_{name.upper()}", None) or getattr(mod, "HELP", "")

@@ -184,9 +184,7 @@ def run_node(args, ros) -> int:
                 raise InputError(f"up = {req.up!r} must be one of x, y, z, -x, -y, -z")
             from inf3dp_ros.fields import pipeline as fp
 
-            cfg_cls = getattr(fp, "FieldsConfig", None)
-            if cfg_cls is None:
-                from inf3dp_ros.fields.config import FieldsConfig as cfg_cls
+            cfg_cls = fp.FieldsConfig
             preset = options.pop("preset", None)
             base = None
             if preset is not None:
@@ -205,9 +203,6 @@ def run_node(args, ros) -> int:
             cfg = dataclasses.replace(cfg, **extra)
         except InputError as e:
             resp.success, resp.message = False, str(e)
-            return resp
-        except ImportError as e:
-            resp.success, resp.message = False, f"the fields stage is not available: {e}"
             return resp
         resp.plan_dir = ""
 
@@ -242,9 +237,6 @@ def run_node(args, ros) -> int:
                 cfg = build_config(getattr(mod, cfgname), options)
             except (InputError, PlanError) as e:
                 resp.success, resp.message = False, str(e)
-                return resp
-            except ImportError as e:
-                resp.success, resp.message = False, f"the {request} stage is not available: {e}"
                 return resp
 
             def work(plan_dir, progress):

@@ -62,10 +62,8 @@ def compute(plan_dir: Path, options: dict, progress) -> dict:
         if not (plan_dir / "trajectory.npz").is_file():
             raise PlanError(f"{plan_dir} has no trajectory.npz to reuse; compute it first")
         return dict(plan.meta.get("stages", {}).get("trajectory", {}).get("metrics", {}))
-    try:
-        from inf3dp_ros.robot import pipeline as rp
-    except ImportError as e:
-        raise PlanError(f"the robot stage is not available in this installation ({e})") from None
+    from inf3dp_ros.robot import pipeline as rp
+
     cfg = build_config(rp.TrajectoryConfig, options)
     return rp.run_trajectory(plan, cfg, progress) or {}
 

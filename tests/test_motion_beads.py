@@ -25,10 +25,9 @@ def _strict_scene(monkeypatch, margin_mm: float = 0.5):
     setup = mp.MotionProblem.bead_setup
 
     def stricter(self, order):
-        ok = setup(self, order)
+        setup(self, order)
         self._bead["cfg"] = replace(self._bead["cfg"], safety_mm=margin_mm,
                                     report_mm=max(self._bead["cfg"].report_mm, margin_mm))
-        return ok
 
     monkeypatch.setattr(mp.MotionProblem, "bead_setup", stricter)
     return inp, wp, head

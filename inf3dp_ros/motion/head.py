@@ -1,34 +1,16 @@
 """The printing head M_e as points in the tool frame, grouped into clusters for fast culling.
 
-The geometry comes from ``inf3dp_ros.robot.head.head_points`` (shared with the robot stage) when it is
-available; otherwise the nozzle mesh ``robot/rect_nozzle.ply`` is sampled here (same frame: mm, tip at the
-origin, +z = local printing direction into the head, +x = self-rotation axis).
+The geometry comes from ``inf3dp_ros.robot.head.head_points`` (shared with the robot stage; frame: mm, tip at
+the origin, +z = local printing direction into the head, +x = self-rotation axis).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_NOZZLE = REPO_ROOT / "robot" / "rect_nozzle.ply"
-
-
-def nozzle_points(mesh_path: str | Path = DEFAULT_NOZZLE, spacing_mm: float = 3.0, seed: int = 0) -> np.ndarray:
-    """Points (N, 3) mm on the nozzle mesh surface, about ``spacing_mm`` apart (fallback sampler)."""
-    import trimesh
-
-    p = Path(mesh_path)
-    if not p.is_file():
-        raise InputError(f"nozzle mesh {p} not found")
-    mesh = trimesh.load(p, force="mesh")
-    n = max(64, int(mesh.area / (spacing_mm ** 2)))
-    pts, _ = trimesh.sample.sample_surface_even(mesh, n, radius=0.7 * spacing_mm, seed=seed)
-    return np.vstack([np.asarray(pts, dtype=np.float64), mesh.vertices[mesh.vertices[:, 2] < 3.0]])
 
 
 def load_head_points(spacing_mm: float = 3.0, include_links: bool = True,
@@ -41,10 +23,8 @@ def load_head_points(spacing_mm: float = 3.0, include_links: bool = True,
     check samples the same zone at 1.5 mm). With ``band_spacing_mm`` > 0 the nozzle's samples with tool z in
     ``band_mm`` are replaced by ones that far apart (the wide block's bottom face, where the robot stage's
     check found most contacts that 3 mm samples let through)."""
-    try:
-        from ..robot.head import HeadConfig, head_parts, head_points  # the robot stage's shared model
-    except ImportError:
-        return nozzle_points(spacing_mm=spacing_mm), "nozzle mesh (motion-stage sampler)"
+    from ..robot.head import HeadConfig, head_parts, head_points  # the robot stage's shared model
+
     cfg = HeadConfig(spacing_mm=spacing_mm, include_links=include_links, extra_links=tuple(extra_links))
     src = "inf3dp_ros.robot.head.head_points"
     zones = []  # (z0, z1, spacing): the nozzle's samples there replaced by finer ones

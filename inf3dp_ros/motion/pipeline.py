@@ -171,13 +171,11 @@ class MotionProblem:
         return out
 
     # -- the robot stage's material model (beads) ------------------------------------------------------
-    def bead_setup(self, order: np.ndarray) -> bool:
-        """Prepare :meth:`bead_flags` for the print ``order``; False when the robot stage is not available."""
-        try:
-            from ..robot.clearance import ClearanceConfig
-            from ..robot.description import MOUNT_MM, get_robot
-        except ImportError:
-            return False
+    def bead_setup(self, order: np.ndarray) -> None:
+        """Prepare :meth:`bead_flags` for the print ``order``."""
+        from ..robot.clearance import ClearanceConfig
+        from ..robot.description import MOUNT_MM, get_robot
+
         wp = self.wp
         rank = np.empty(self.N, dtype=np.int64)
         rank[order] = np.arange(self.N)
@@ -191,7 +189,6 @@ class MotionProblem:
                       "cfg": ClearanceConfig(report_mm=0.01), "Q": None, "flags": None,
                       # a head given by the caller is the extruder; else the robot stage's own samples
                       "pts": None if self.inp.head_points_mm is None else np.asarray(self.inp.head_points_mm, float)}
-        return True
 
     def bead_flags(self, rows: np.ndarray, Q: np.ndarray) -> np.ndarray:
         """(M,) the extruder at waypoint ``rows[i]`` with frame ``Q[i]`` touches a bead printed before it (the
@@ -235,8 +232,7 @@ class MotionProblem:
         ``MotionConfig.verify_beads``); returns the frames, their check and statistics."""
         self.seq = best["seq"]
         self.trainer.set_sequence(best["seq"], best["Tp"], best["lab"], self.gp)
-        if not self.bead_setup(order):
-            return Q, self.check(Q), {"bead_check": "robot stage not available"}
+        self.bead_setup(order)
         self.progress.stage("motion: robot bead check", 1)
         chk = self.check(Q)
         before = int(self._bead["flags"].sum())

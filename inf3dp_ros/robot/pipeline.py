@@ -967,10 +967,8 @@ def _joint_line(q0, q1, m):
 
 def _pinocchio_check(robot: str, q: np.ndarray, path: PrintPath, T_bp: np.ndarray, k: int = 400) -> float | None:
     """Nozzle-tip position error (mm) of Pinocchio's FK at a spread of waypoints against the targets."""
-    try:
-        from .model import load_model, pin_fk
-    except ImportError:  # pragma: no cover
-        return None
+    from .model import load_model, pin_fk
+
     rows = _subsample(len(q), k)
     rows = rows[np.isfinite(q[rows]).all(1)]
     if len(rows) == 0:
