@@ -423,10 +423,9 @@ def _picture(path: Path, mcap: Path, timings: dict) -> None:
     for m in read_messages(mcap, ["/joint_states", "/inf3dp/extruder/state"]):
         if m.topic == "/joint_states":
             sec, nsec = struct.unpack_from("<iI", m.data, 4)
-            if len(t) % 10 == 0 or True:
-                js = deserialize_message(m.data, JointState)
-                t.append(sec + nsec * 1e-9)
-                q.append(js.position)
+            js = deserialize_message(m.data, JointState)
+            t.append(sec + nsec * 1e-9)
+            q.append(js.position)
         else:
             e = deserialize_message(m.data, ExtruderState)
             te.append(e.header.stamp.sec + e.header.stamp.nanosec * 1e-9)

@@ -79,20 +79,6 @@ class FieldGrid:
         gg = out[2:].T.reshape(shp + (3,))
         return phi, g, gg
 
-    def nearest_index(self, x: np.ndarray | torch.Tensor):
-        """Nearest voxel (ix, iy, iz) of points (mm) and a mask of points inside the grid."""
-        if isinstance(x, torch.Tensor):
-            u = (x.float() - self._origin) * (1.0 / self.h) + 0.5
-            hi = self._hi_f
-            inside = (u[..., 0] >= 0) & (u[..., 1] >= 0) & (u[..., 2] >= 0) & \
-                (u[..., 0] < hi[0]) & (u[..., 1] < hi[1]) & (u[..., 2] < hi[2])
-            idx = torch.minimum(u.clamp_min(0), self._hi_c).long()
-            return idx, inside
-        idx = np.rint((np.asarray(x) - self.origin) / self.h).astype(np.int64)
-        hi = np.asarray(self.shape) - 1
-        inside = ((idx >= 0) & (idx <= hi)).all(-1)
-        return np.clip(idx, 0, hi), inside
-
     def flat_index(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Linear index (C order) of the nearest voxel of points ``x`` (..., 3) mm, clamped into the grid, and
         a mask of points inside it: one gather instead of three for per-voxel lookups."""
@@ -113,10 +99,6 @@ class FieldGrid:
         idx = u.long()
         ny, nz = self.shape[1], self.shape[2]
         return (idx[..., 0] * ny + idx[..., 1]) * nz + idx[..., 2]
-
-    def voxel_centers(self) -> np.ndarray:
-        axes = [self.origin[k] + np.arange(self.shape[k]) * self.h for k in range(3)]
-        return np.stack(np.meshgrid(*axes, indexing="ij"), -1)
 
     @classmethod
     def build(cls, sdf, guidance, transform: PartTransform, lo_mm, hi_mm, h: float = 1.0,

@@ -196,12 +196,7 @@ def decompose(graph: PartitionGraph, cuts=(), base: tuple[np.ndarray, list] | No
     regions = [[] for _ in range(len(uniq))]
     for v in order_nodes:
         regions[node_region[v]].append(int(v))
-    dec = Decomposition(node_region=node_region.reshape(-1), chains=regions, cuts=cuts)
-    dec.node_chain = node_chain
-    dec.region_band = uniq // n_chain
-    dec.region_chain = uniq % n_chain
-    dec.n_chains = n_chain
-    return dec
+    return Decomposition(node_region=node_region.reshape(-1), chains=regions, cuts=cuts)
 
 
 def band_thresholds(graph: PartitionGraph, cuts) -> np.ndarray:

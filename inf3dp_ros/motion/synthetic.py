@@ -43,7 +43,7 @@ def _n(mm_z):
     return (mm_z - 50.0) / 50.0
 
 
-def _rings(cx, cy, r_mm, z_mm, spacing=1.0, infill=True, layer_id=0):
+def _rings(cx, cy, r_mm, z_mm, spacing=1.0, infill=True):
     n = max(8, int(2 * np.pi * r_mm / spacing))
     t = np.linspace(0, 2 * np.pi, n, endpoint=False)
     shell = np.stack([cx + r_mm * np.cos(t), cy + r_mm * np.sin(t), np.full(n, z_mm)], 1)

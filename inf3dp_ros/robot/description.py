@@ -21,13 +21,10 @@ Conventions (all documented here once, used by every module of :mod:`inf3dp_ros.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
-
-RobotName = Literal["ur5e", "ur5", "ur10"]
 
 JOINT_NAMES: tuple[str, ...] = (
     "shoulder_pan_joint",
@@ -217,22 +214,3 @@ def sample_capsule_surface(p0, p1, radius: float, spacing: float, kind: str = "c
                 ring_k = np.cos(aa)[:, None] * u + np.sin(aa)[:, None] * v
                 pts.append(c + sgn * radius * np.sin(phi) * w + rr * ring_k)
     return np.concatenate(pts, axis=0)
-
-
-@lru_cache(maxsize=32)
-def link_point_samples(robot: str, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Surface samples of every link's capsules in the link's DH frame.
-
-    Returns ``(points (P, 3) m, link_index (P,))``.
-    """
-    spec = get_robot(robot)
-    pts, idx = [], []
-    for c in spec.capsules:
-        p = sample_capsule_surface(c.p0, c.p1, c.radius, spacing_m, c.kind)
-        pts.append(p)
-        idx.append(np.full(len(p), c.link, dtype=np.int64))
-    P = np.concatenate(pts)
-    link_index = np.concatenate(idx)
-    P.setflags(write=False)
-    link_index.setflags(write=False)
-    return P, link_index

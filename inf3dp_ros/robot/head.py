@@ -39,8 +39,6 @@ from .description import (
     sample_capsule_surface,
 )
 
-HEAD_LINKS: tuple[str, ...] = ("adapter", "wrist_3_link", "wrist_2_link")
-"""Parts included when ``include_links`` is true (besides the nozzle)."""
 EXTRA_LINKS: tuple[str, ...] = ("wrist_1_link",)
 """Names accepted in :attr:`HeadConfig.extra_links`."""
 

@@ -12,8 +12,6 @@ import numpy as np
 
 from .description import RobotSpec
 
-N_BRANCHES = 8
-
 
 def dh_frames(spec: RobotSpec, q: np.ndarray) -> np.ndarray:
     """Poses of DH frames 0..6 in the base frame: ``(N, 7, 4, 4)`` for ``q`` of shape ``(N, 6)``."""
@@ -182,12 +180,6 @@ def dls_polish(spec: RobotSpec, q: np.ndarray, T_target: np.ndarray, iters: int 
         y = np.linalg.solve(JJt, e[..., None])[..., 0]
         q[todo] += np.einsum("nji,nj->ni", J, y)
     return q, ep, er
-
-
-def manipulability(spec: RobotSpec, q: np.ndarray) -> np.ndarray:
-    """Yoshikawa measure sqrt(det(J J^T)) of the flange Jacobian (N,)."""
-    J = jacobian(spec, q)
-    return np.sqrt(np.maximum(np.linalg.det(J @ np.swapaxes(J, 1, 2)), 0.0))
 
 
 def singularity_margins(spec: RobotSpec, q: np.ndarray) -> dict[str, np.ndarray]:

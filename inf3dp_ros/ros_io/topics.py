@@ -13,7 +13,6 @@ CONTROL_RATE_HZ = 500.0
 PLANNER_NODE = "/inf3dp/planner"
 TRAJECTORY_NODE = "/inf3dp/trajectory"
 MOCK_HARDWARE_NODE = "/inf3dp/mock_hardware"
-RECORDER_NODE = "/inf3dp/recorder"
 
 JOINT_TRAJECTORY_TOPIC = "/scaled_joint_trajectory_controller/joint_trajectory"
 EXTRUSION_TRAJECTORY_TOPIC = "/inf3dp/extruder/trajectory"
@@ -21,7 +20,6 @@ EXECUTION_TOPIC = MOCK_HARDWARE_NODE + "/execution"
 
 RELIABLE_DEEP = QosSpec(depth=1000)
 LATCHED = QosSpec(durability="transient_local", depth=1)
-DEFAULT = QosSpec(depth=10)
 STREAM = QosSpec(depth=100)
 
 # topic -> (type, QoS offered by the suite's publisher)
