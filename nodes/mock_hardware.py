@@ -84,6 +84,7 @@ class MockController:
         self.accepted: OrderedDict[int, bool] = OrderedDict()
         self.last_key = 0
         self.exec_key = 0
+        self.duplicates = 0
         self.more_expected = False  # the last executed chunk says more chunks follow
 
     # -- commands ---------------------------------------------------------------------------------
@@ -105,6 +106,7 @@ class MockController:
                 self._stop("stopped by an empty JointTrajectory")
                 return ""
             if self.is_duplicate(msg):
+                self.duplicates += 1
                 return ""
             names = list(msg.joint_names)
             if sorted(names) != sorted(JOINT_NAMES):
