@@ -38,6 +38,11 @@ class BaseDistance:
         nrm = np.linalg.norm(v, axis=1, keepdims=True)
         return np.where(nrm > 0.3, v / np.maximum(nrm, 1e-12), 0.0)
 
+    def distance(self, x: np.ndarray) -> np.ndarray:
+        """(N,) d_b at normalised points (nearest cell; NaN where undefined)."""
+        idx = np.clip(np.round((np.asarray(x) - self.lo) / self.h).astype(np.int64), 0, np.array(self.d.shape) - 1)
+        return self.d[idx[:, 0], idx[:, 1], idx[:, 2]]
+
 
 def base_distance(phi_fn, base_z: float, res: int = 96, lo: float = -1.05, hi: float = 1.05) -> BaseDistance:
     """d_b of the part ``phi_fn(x) < 0`` (``phi_fn``: (N, 3) normalised points -> (N,) SDF, normalised units)
