@@ -82,10 +82,9 @@ class Demo:
         return env
 
     def start(self, name: str, module: str, argv: list[str], env: dict) -> None:
-        log = open(self.out / "logs" / f"{name}.log", "wb")
-        self.procs[name] = subprocess.Popen([sys.executable, "-m", module, *argv], env=env, cwd=REPO,
-                                            stdout=log, stderr=subprocess.STDOUT)
-        log.close()
+        with open(self.out / "logs" / f"{name}.log", "wb") as log:  # the child keeps its own descriptor
+            self.procs[name] = subprocess.Popen([sys.executable, "-m", module, *argv], env=env, cwd=REPO,
+                                                stdout=log, stderr=subprocess.STDOUT)
 
     def stop_all(self) -> None:
         for name in ("planner", "trajectory", "mock"):
@@ -123,7 +122,8 @@ def run(args) -> int:
         except ValueError:
             raise InputError(f"--speed must be a number or auto, not {args.speed!r}") from None
     if args.speed != "auto" and not (0 < args.speed <= 10):
-        raise InputError("--speed must be in (0, 10]: beyond that the recorder was measured to lose /joint_states messages")
+        raise InputError("--speed must be in (0, 10]: beyond that the recorder was measured to lose "
+                         "/joint_states messages")
     if not args.height > 0:
         raise InputError("--height must be positive (mm)")
     demo = Demo(args)
@@ -423,10 +423,9 @@ def _picture(path: Path, mcap: Path, timings: dict) -> None:
     for m in read_messages(mcap, ["/joint_states", "/inf3dp/extruder/state"]):
         if m.topic == "/joint_states":
             sec, nsec = struct.unpack_from("<iI", m.data, 4)
-            if len(t) % 10 == 0 or True:
-                js = deserialize_message(m.data, JointState)
-                t.append(sec + nsec * 1e-9)
-                q.append(js.position)
+            js = deserialize_message(m.data, JointState)
+            t.append(sec + nsec * 1e-9)
+            q.append(js.position)
         else:
             e = deserialize_message(m.data, ExtruderState)
             te.append(e.header.stamp.sec + e.header.stamp.nanosec * 1e-9)

@@ -19,7 +19,8 @@ def _cdr_joint_states(n: int):
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_JAZZY)
-    JS, H, T = (ts.types[k] for k in ("sensor_msgs/msg/JointState", "std_msgs/msg/Header", "builtin_interfaces/msg/Time"))
+    JS, H, T = (ts.types[k]
+                for k in ("sensor_msgs/msg/JointState", "std_msgs/msg/Header", "builtin_interfaces/msg/Time"))
     out = []
     for i in range(n):
         m = JS(header=H(stamp=T(sec=i // 500, nanosec=(i % 500) * 2_000_000), frame_id=""), name=["a"] * 6,
@@ -69,7 +70,7 @@ def test_mcap_roundtrip_rosbags_and_mcap_ros2(tmp_path):
 
 
 def test_mcap_truncated_file_is_readable_and_recoverable(tmp_path):
-    from rosbags.highlevel import AnyReader
+    from rosbags.highlevel import AnyReader, AnyReaderError
 
     f = tmp_path / "crash.mcap"
     w = mcap_io.BagWriter(f, chunk_size=8 * 1024)
@@ -82,7 +83,7 @@ def test_mcap_truncated_file_is_readable_and_recoverable(tmp_path):
         fh.write(b"\x06\xff\xff\x00\x00")
     s = mcap_io.scan(f)
     assert not s.finalised and s.truncated and s.topics["/joint_states"].count == 2000
-    with pytest.raises(Exception), AnyReader([f]):
+    with pytest.raises(AnyReaderError, match="magic"), AnyReader([f]):
         pass
     fixed = mcap_io.recover(f, tmp_path / "fixed.mcap")
     assert fixed.finalised and fixed.message_count == 2000
