@@ -242,7 +242,8 @@ def _headlines(rec, res: dict) -> None:
     if tr:
         src = "the bunny proxy" if str(tr["source"]).startswith("bunny proxy") else Path(str(tr["source"])).name
         rec.headline(f"trajectory stage on {src}: wall time", round(tr["wall_s"], 1), "s")
-        rec.headline(f"trajectory stage on {src}: ok / reachable", f"{tr['ok']} / {100 * tr['reachable_fraction']:.2f} %")
+        rec.headline(f"trajectory stage on {src}: ok / reachable",
+                     f"{tr['ok']} / {100 * tr['reachable_fraction']:.2f} %")
         rec.headline(f"trajectory stage on {src}: nozzle speed at the command, worst deviation",
                      round(100 * tr["nozzle_speed_dev_at_command_max"], 2), "%")
 

@@ -1,12 +1,12 @@
 """The partition field l(x, g(x)) and the print sequence T = g + l * S.
 
-The learned part is a classifier of the partition's continuous chains: a ReLU MLP (x, y, z, g) -> W ->
-W -> C (W = ``MotionConfig.seq_width``) trained with cross-entropy on the waypoints' chain labels (paper §5.3). At a query point the
-arg-max is taken over the chains whose g-range holds g(x) (half a layer of slack), which removes confusions
-across heights. Refinement cuts the chains into bands of g; the region is the (band, chain) pair, numbered
-band-major, so l(x, g) = L[band(g), chain(x, g)]. S = g_max - g_min + margin, so regions never interleave:
-region l is printed completely before l + 1. Comparisons of T are done lexicographically on (l, g),
-which is exact for any number of regions. ``mode="height"`` is the worst case T = g (one region).
+The learned part is a classifier of the partition's continuous chains: a ReLU MLP (x, y, z, g) -> W -> W -> C
+(W = ``MotionConfig.seq_width``) trained with cross-entropy on the waypoints' chain labels (paper §5.3). At a
+query point the arg-max is taken over the chains whose g-range holds g(x) (half a layer of slack), which
+removes confusions across heights. Refinement cuts the chains into bands of g; the region is the (band, chain)
+pair, numbered band-major, so l(x, g) = L[band(g), chain(x, g)]. S = g_max - g_min + margin, so regions never
+interleave: region l is printed completely before l + 1. Comparisons of T are done lexicographically on (l,
+g), which is exact for any number of regions. ``mode="height"`` is the worst case T = g (one region).
 
 Waypoints always use their exact labels (the classifier's accuracy on them is reported); the field labels
 the arbitrary head points of the collision check through a label grid of the material voxels.
