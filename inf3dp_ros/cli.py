@@ -70,6 +70,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("inf3dp: interrupted; files already written are kept", file=sys.stderr)
         return 130
+    except OSError as e:  # a disk that fills up, a directory removed under a running stage...
+        where = f" ({e.filename})" if getattr(e, "filename", None) else ""
+        print(f"inf3dp: error: {e.strerror or e}{where}; files already written are kept", file=sys.stderr)
+        return 1
 
 
 def install_sigint_cancel(progress) -> None:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 import torch
 
 
@@ -11,12 +9,12 @@ def pick_device(requested: str | None = None) -> torch.device:
     """Return the torch device to use.
 
     ``requested`` may be ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``None``/``"auto"`` (CUDA when available).
-    The environment variable ``INF3DP_DEVICE`` overrides ``"auto"``.
+    The environment variable ``INF3DP_DEVICE`` overrides ``"auto"``. A device this machine does not have
+    raises :class:`~inf3dp_ros.errors.InputError` (see :func:`inf3dp_ros.validation.check_device`).
     """
-    req = requested or os.environ.get("INF3DP_DEVICE") or "auto"
+    from .validation import check_device
+
+    req = check_device(requested)
     if req == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(req)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError(f"device {req!r} requested but CUDA is not available")
-    return dev
+    return torch.device(req)

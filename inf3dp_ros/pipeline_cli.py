@@ -23,52 +23,65 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="last stage to run")
 
 
-def run(args) -> int:
+STAGES = ["toolpath", "motion", "trajectory"]
+
+
+def prepare(args):
+    """Check every option of every stage to run, and ``--out``, before any work (InputError naming the option
+    and its valid range): ``(fields config, out, toolpath config, motion config, trajectory config)``."""
     from dataclasses import replace
 
+    from .fields.cli import prepare as prepare_fields
+    from .motion.config import MotionConfig
+    from .robot.pipeline import TrajectoryConfig
+    from .toolpath.config import ToolpathConfig
+
+    pictures = not args.no_pictures
+    tcfg = ToolpathConfig(infill=args.infill != "none", pictures=pictures, device=args.device)
+    if args.spacing is not None:
+        tcfg = replace(tcfg, spacing_mm=args.spacing)
+    if args.layer_height is not None:
+        tcfg = replace(tcfg, layer_height_mm=args.layer_height)
+    mcfg = MotionConfig(pictures=pictures, device=args.device)
+    rcfg = TrajectoryConfig(robot=args.robot, pictures=pictures)
+    if args.speed is not None:
+        rcfg = replace(rcfg, speed_mm_s=args.speed)
+    last = STAGES.index(args.stop_after) if args.stop_after in STAGES else -1
+    for i, c in enumerate((tcfg, mcfg, rcfg)):
+        if i <= last:
+            c.validate()
+    fcfg, out = prepare_fields(args, robot=args.robot if last >= 2 else None)
+    return fcfg, out, tcfg, mcfg, rcfg
+
+
+def run(args) -> int:
     from .cli import install_sigint_cancel
-    from .errors import InputError
-    from .fields.cli import build_config
     from .fields.pipeline import run_fields
     from .progress import TqdmProgress
 
-    out = Path(args.out)
-    if (out / "plan.json").exists() and not args.overwrite:
-        raise InputError(f"{out} already holds a plan; pass --overwrite or choose another --out")
+    fcfg, out, tcfg, mcfg, rcfg = prepare(args)
     progress = TqdmProgress(disable=args.quiet)
     install_sigint_cancel(progress)
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    plan = run_fields(args.model, out, build_config(args), progress)
+    plan = run_fields(args.model, out, fcfg, progress, overwrite=args.overwrite)
     timings["fields"] = time.perf_counter() - t
-    stages = ["toolpath", "motion", "trajectory"]
-    last = stages.index(args.stop_after) if args.stop_after in stages else -1
+    last = STAGES.index(args.stop_after) if args.stop_after in STAGES else -1
     if last >= 0:
-        from .toolpath.config import ToolpathConfig
         from .toolpath.pipeline import run_toolpath
 
-        tcfg = ToolpathConfig()
-        if args.spacing is not None:
-            tcfg = replace(tcfg, spacing_mm=args.spacing)
-        if args.layer_height is not None:
-            tcfg = replace(tcfg, layer_height_mm=args.layer_height)
-        tcfg = replace(tcfg, infill=args.infill != "none")
         t = time.perf_counter()
         run_toolpath(plan, tcfg, progress)
         timings["toolpath"] = time.perf_counter() - t
     if last >= 1:
-        from .motion.config import MotionConfig
         from .motion.pipeline import run_motion
 
         t = time.perf_counter()
-        run_motion(plan, MotionConfig(), progress)
+        run_motion(plan, mcfg, progress)
         timings["motion"] = time.perf_counter() - t
     if last >= 2:
-        from .robot.pipeline import TrajectoryConfig, run_trajectory
+        from .robot.pipeline import run_trajectory
 
-        rcfg = TrajectoryConfig(robot=args.robot)
-        if args.speed is not None:
-            rcfg = replace(rcfg, speed_mm_s=args.speed)
         t = time.perf_counter()
         run_trajectory(plan, rcfg, progress)
         timings["trajectory"] = time.perf_counter() - t
@@ -81,11 +94,16 @@ def run(args) -> int:
             print(f"inf3dp plan: the arm's {', '.join(sorted(new - have))} collided; planning the motion again "
                   "with it in the head model")
             t = time.perf_counter()
-            run_motion(plan, MotionConfig(), progress)
+            run_motion(plan, mcfg, progress)
             timings["motion_again"] = time.perf_counter() - t
             t = time.perf_counter()
             run_trajectory(plan, rcfg, progress)
             timings["trajectory_again"] = time.perf_counter() - t
+    if last >= 2:
+        import sys
+
+        for w in plan.stage("trajectory")["metrics"].get("warnings", ()):
+            print(f"inf3dp plan: warning: {w}", file=sys.stderr)
     print(json.dumps({"plan": str(out), "timings_s": {k: round(v, 1) for k, v in timings.items()},
                       "stages": list(plan.meta.get("stages", {}))}, indent=2))
     return 0

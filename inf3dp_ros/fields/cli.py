@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from ..validation import Range
+
 HELP = "train the SDF, guidance and infill fields of a part (mesh or point cloud with normals) into a plan dir"
 
 
@@ -27,7 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:N]")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing plan directory's fields")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing plan directory's fields, or write the plan into an existing directory "
+                        "that holds other files (none of them is removed)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -50,23 +54,38 @@ def build_config(args):
     return cfg
 
 
+def prepare(args, robot: str | None = None):
+    """Check every option and ``--out`` before any work (InputError naming the option and its valid range);
+    returns ``(FieldsConfig, out directory)``. ``robot``: the robot the plan is for (its reach bounds
+    ``--height``; ``None``: any supported robot)."""
+    from ..errors import InputError
+    from ..validation import COUNT, NON_NEGATIVE_COUNT, check_number, check_output_dir, height_range, is_plan_dir
+
+    check_number("--height", args.height, height_range(robot))
+    for name, rng in (("sdf_steps", COUNT), ("guidance_steps", NON_NEGATIVE_COUNT),
+                      ("infill_steps", NON_NEGATIVE_COUNT)):
+        v = getattr(args, name)
+        if v is not None:
+            check_number(f"--{name.replace('_', '-')}", v, rng)
+    check_number("--seed", args.seed, Range(0, 2**32 - 1, integer=True))
+    cfg = build_config(args)
+    cfg.validate()
+    out = Path(args.out)
+    if is_plan_dir(out) and not args.overwrite:
+        raise InputError(f"{out} already holds a plan; pass --overwrite to retrain its fields, or choose another --out")
+    check_output_dir(out, allow_other=args.overwrite)
+    return cfg, out
+
+
 def run(args) -> int:
     from ..cli import install_sigint_cancel
-    from ..errors import InputError
     from ..progress import TqdmProgress
     from .pipeline import run_fields
 
-    out = Path(args.out)
-    if (out / "plan.json").exists() and not args.overwrite:
-        raise InputError(f"{out} already holds a plan; pass --overwrite to retrain its fields, or choose another --out")
-    for name in ("sdf_steps", "guidance_steps", "infill_steps"):
-        v = getattr(args, name)
-        if v is not None and v < (1 if name == "sdf_steps" else 0):
-            raise InputError(f"--{name.replace('_', '-')} must be {'positive' if name == 'sdf_steps' else 'non-negative'}, got {v}")
-    cfg = build_config(args)
+    cfg, out = prepare(args)
     progress = TqdmProgress(disable=args.quiet)
     install_sigint_cancel(progress)
-    plan = run_fields(args.model, out, cfg, progress)
+    plan = run_fields(args.model, out, cfg, progress, overwrite=args.overwrite)
     st = plan.stage("fields")
     m, t = st["metrics"], st["timings_s"]
     summary = {"plan": str(out), "timings_s": {k: round(v, 2) for k, v in t.items()}, "sdf": m["sdf"],

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import Literal
 
+from ..errors import InputError
+from ..validation import COUNT, FRACTION, NON_NEGATIVE_COUNT, POSITIVE, Range
 from .siren import SirenConfig
 
 
@@ -160,6 +162,23 @@ class FieldsConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def validate(self) -> None:
+        """Refuse (InputError, naming the field and its valid range) what the stage cannot run with: a
+        non-finite or out-of-range number, a part taller than any supported robot reaches, an unknown
+        choice, a device this machine does not have."""
+        from ..validation import check_choice, check_dataclass, check_device, check_number, height_range
+
+        check_choice("preset", self.preset, ("cpu", "paper"))
+        check_choice("up", self.up, ("x", "y", "z", "-x", "-y", "-z"))
+        check_choice("infill.pattern", self.infill.pattern, ("none", "cross", "diamond", "hex"))
+        check_choice("infill.density", self.infill.density, ("constant", "feature"))
+        check_number("height_mm", self.height_mm, height_range(None))
+        check_dataclass(self, FIELDS_RANGES)
+        d = [float(v) for v in self.infill.d_ref]
+        if len(d) != 3 or sum(v * v for v in d) < 1e-12:
+            raise InputError(f"infill.d_ref = {list(self.infill.d_ref)} must be a non-zero 3-vector")
+        self.device = check_device(self.device)
+
 
 def preset(name: Literal["cpu", "paper"], **overrides) -> FieldsConfig:
     """The ``cpu`` preset (4×128 SDF, short schedules: minutes on 2 cores) or the ``paper`` preset
@@ -182,3 +201,31 @@ def preset(name: Literal["cpu", "paper"], **overrides) -> FieldsConfig:
     else:
         raise ValueError(f"unknown preset {name!r}; use 'cpu' or 'paper'")
     return replace(cfg, **overrides) if overrides else cfg
+
+
+def _net_ranges(prefix: str) -> dict[str, Range]:
+    return {f"{prefix}.width": COUNT, f"{prefix}.depth": Range(2, None, integer=True),
+            f"{prefix}.in_features": Range(3, 3, integer=True), f"{prefix}.out_features": Range(1, 1, integer=True),
+            f"{prefix}.omega0": POSITIVE, f"{prefix}.omega_hidden": POSITIVE}
+
+
+FIELDS_RANGES: dict[str, Range] = {
+    "seed": Range(0, 2**32 - 1, integer=True),
+    **{f"{s}.{k}": r for s in ("sdf", "sdf_scan") for k, r in (
+        ("steps", COUNT), ("lr", POSITIVE), ("lr_min", POSITIVE), ("lr_warmup", FRACTION),
+        ("surface_batch", COUNT), ("space_batch", COUNT), ("laplacian_until", FRACTION),
+        ("laplacian_batch", COUNT), ("near_sigma", POSITIVE), ("pool_surface", COUNT), ("pool_space", COUNT),
+        ("gamma", POSITIVE))},
+    **_net_ranges("sdf.net"), **_net_ranges("sdf_scan.net"), **_net_ranges("guidance.net"),
+    **_net_ranges("infill.net"),
+    "guidance.height_steps": NON_NEGATIVE_COUNT, "guidance.warmup_steps": NON_NEGATIVE_COUNT,
+    "guidance.stage1_steps": NON_NEGATIVE_COUNT, "guidance.stage2_steps": NON_NEGATIVE_COUNT,
+    "guidance.lr": POSITIVE, "guidance.surface_points": COUNT, "guidance.interior_points": COUNT,
+    "guidance.batch": COUNT, "guidance.support_free_angle_deg": Range(0.0, 90.0, lo_open=True, unit="degrees"),
+    "guidance.fd_eps": POSITIVE, "guidance.grow_grid_res": Range(8, None, integer=True),
+    "guidance.singularity_eps": POSITIVE,
+    "infill.steps": NON_NEGATIVE_COUNT, "infill.lr": POSITIVE, "infill.batch": COUNT,
+    "infill.interior_points": COUNT, "infill.rho": POSITIVE, "infill.d_ref": Range(),
+    "infill.beta_deg": Range(-360.0, 360.0, unit="degrees"),
+}
+"""Valid ranges of the fields stage's settings (the others: finite, non-negative where the default is)."""

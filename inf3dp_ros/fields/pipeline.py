@@ -20,29 +20,13 @@ from ..errors import InputError
 from ..geometry.part import Part, PartConfig, load_part
 from ..plan import PART_MESH_FILE, Plan, atomic_savez
 from ..progress import Progress
+from ..validation import check_output_dir
 from . import pictures
 from .config import FieldsConfig
 from .guidance import GuidanceData, guidance_metrics, train_guidance
 from .infill import train_infill
 from .io import save_field
 from .sdf import evaluate, exact_signed_distance, train_sdf
-
-
-def _validate(cfg: FieldsConfig) -> None:
-    checks = {
-        "height_mm": cfg.height_mm,
-        "sdf.steps": cfg.sdf.steps,
-        "sdf_scan.steps": cfg.sdf_scan.steps,
-        "guidance.batch": cfg.guidance.batch,
-        "infill.rho": cfg.infill.rho,
-    }
-    for name, v in checks.items():
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise InputError(f"{name} must be a positive finite number, got {v!r}")
-    for name in ("warmup_steps", "stage1_steps", "stage2_steps"):
-        v = getattr(cfg.guidance, name)
-        if not (isinstance(v, int) and v >= 0):
-            raise InputError(f"guidance.{name} must be a non-negative integer, got {v!r}")
 
 
 def sample_interior(sdf_field, n: int, rng: np.random.Generator, max_rounds: int = 50) -> tuple[np.ndarray, np.ndarray]:
@@ -90,12 +74,17 @@ def sdf_metrics(part: Part, sdf_field, rng: np.random.Generator, grid_res: int =
 
 
 def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None = None,
-               progress: Progress | None = None) -> Plan:
-    """Train every field of ``model`` into the plan directory ``out_dir``; returns the :class:`Plan`."""
+               progress: Progress | None = None, overwrite: bool = False) -> Plan:
+    """Train every field of ``model`` into the plan directory ``out_dir``; returns the :class:`Plan`.
+
+    ``out_dir`` must be new, empty or an existing plan (whose fields are replaced); a directory holding
+    other files only with ``overwrite`` (the plan's files are then written among them). Options and the
+    directory are checked before anything is written (:class:`InputError`)."""
     cfg = cfg or FieldsConfig()
     progress = progress or Progress()
-    _validate(cfg)
+    cfg.validate()
     part = load_part(model, PartConfig(height_mm=cfg.height_mm, up=cfg.up))
+    check_output_dir(out_dir, allow_other=overwrite, what="plan directory")
     device = pick_device(cfg.device)
     rng = np.random.default_rng(cfg.seed)
     timings: dict[str, float] = {}

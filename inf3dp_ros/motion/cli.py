@@ -35,15 +35,11 @@ def add_arguments(p) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def run(args) -> int:
-    import json
+def build_config(args):
+    """The :class:`MotionConfig` the options give, checked (InputError naming the option and its range)."""
     from dataclasses import replace
 
-    from ..cli import install_sigint_cancel
-    from ..plan import Plan
-    from ..progress import TqdmProgress
     from .config import MotionConfig
-    from .pipeline import run_motion
 
     cfg = MotionConfig()
     over = {"epochs": args.epochs, "max_refinements": args.max_refinements, "grid_mm": args.grid_mm,
@@ -59,12 +55,19 @@ def run(args) -> int:
         cfg = replace(cfg, pictures=False)
     if args.verify_beads is not None:
         cfg = replace(cfg, verify_beads=bool(args.verify_beads))
-    from ..errors import InputError
+    cfg.validate()
+    return cfg
 
-    if cfg.epochs < 1 or cfg.grid_mm <= 0 or cfg.head_spacing_mm <= 0 or cfg.max_refinements < 0:
-        raise InputError("--epochs must be >= 1, --grid-mm and --head-spacing-mm > 0, --max-refinements >= 0")
-    if cfg.head_tip_spacing_mm < 0 or cfg.path_smooth_mm < 0:
-        raise InputError("--tip-spacing-mm and --path-smooth-mm must be >= 0")
+
+def run(args) -> int:
+    import json
+
+    from ..cli import install_sigint_cancel
+    from ..plan import Plan
+    from ..progress import TqdmProgress
+    from .pipeline import run_motion
+
+    cfg = build_config(args)
     plan = Plan.load(args.plan_dir)
     progress = TqdmProgress(disable=args.quiet)
     install_sigint_cancel(progress)

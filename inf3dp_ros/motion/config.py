@@ -195,3 +195,44 @@ class MotionConfig:
     """Random seed (training is deterministic for a given seed and thread count)."""
     device: str = "auto"
     """Torch device: auto, cpu, cuda, cuda:N."""
+
+    def validate(self) -> None:
+        """Refuse (InputError, naming the option and its valid range) what the stage cannot run with."""
+        from ..errors import InputError
+        from ..validation import check_dataclass, check_device
+
+        check_dataclass(self, MOTION_RANGES)
+        lo, hi = self.head_band_mm
+        if not lo < hi:
+            raise InputError(f"head_band_mm = {list(self.head_band_mm)} must be (low, high) with low < high")
+        self.device = check_device(self.device)
+
+
+def _ranges():
+    from ..validation import COUNT, FRACTION, NON_NEGATIVE, NON_NEGATIVE_COUNT, POSITIVE, Range
+
+    mm = Range(0.0, None, lo_open=True, unit="mm")
+    mm0 = Range(0.0, None, unit="mm")
+    return {
+        "head_spacing_mm": mm, "head_tip_spacing_mm": mm0, "head_tip_zone_mm": mm0, "head_band_spacing_mm": mm0,
+        "head_band_mm": mm0, "bead_offset_mm": mm0, "tip_clearance_mm": mm0, "cluster_mm": mm,
+        "super_cluster_mm": mm, "grid_mm": mm, "edge_factor": POSITIVE, "connect_radius_mm": mm,
+        "seq_width": COUNT, "seq_steps": COUNT, "seq_lr": POSITIVE, "q_width": COUNT,
+        "q_depth": Range(2, None, integer=True), "q_lr": POSITIVE, "q_omega0": POSITIVE, "epochs": COUNT, "steps_per_epoch": COUNT,
+        "batch_waypoints": COUNT, "batch_smooth": COUNT, "batch_pairs": COUNT,
+        "max_lpd_tilt_deg": Range(0.0, 180.0, lo_open=True, unit="degrees"),
+        "sf_angle_deg": Range(0.0, 90.0, lo_open=True, unit="degrees"), "k_sf": POSITIVE,
+        "repair_rounds": NON_NEGATIVE_COUNT, "repair_azimuths": COUNT, "repair_wide_azimuths": COUNT,
+        "repair_dense_azimuths": COUNT, "repair_dense_max_rows": COUNT, "repair_budget": COUNT,
+        "smooth_radius_mm": mm, "smooth_neighbours": COUNT, "smooth_step": Range(0.0, 1.0, lo_open=True),
+        "smooth_anchor": FRACTION, "path_smooth_mm": mm0, "bead_smooth_radius_mm": mm0,
+        "path_smooth_rounds": NON_NEGATIVE_COUNT, "path_smooth_gap_mm": mm, "path_smooth_turn_deg": POSITIVE,
+        "max_refinements": NON_NEGATIVE_COUNT, "time_limit_s": Range(0.0, None, lo_open=True, unit="s"),
+        "check_chunk": COUNT, "seed": Range(0, 2**32 - 1, integer=True), "min_epochs": NON_NEGATIVE_COUNT,
+        "patience": NON_NEGATIVE_COUNT, "warmup_steps": NON_NEGATIVE_COUNT, "smooth_iterations": NON_NEGATIVE_COUNT,
+        "w_coll": NON_NEGATIVE,
+    }
+
+
+MOTION_RANGES = _ranges()
+"""Valid ranges of the motion stage's settings (the others: finite, non-negative where the default is)."""

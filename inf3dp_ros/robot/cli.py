@@ -23,27 +23,40 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "toppra = time-optimal varying speed (jerk not bounded)")
     p.add_argument("--place", type=float, nargs=3, metavar=("X_M", "Y_M", "YAW_DEG"), default=None,
                    help="part placement in the robot base frame (default 0.45 0 0)")
+    p.add_argument("--max-flow", type=float, default=None, metavar="MM3_S",
+                   help="largest volumetric flow of the extruder, mm^3/s: a --speed that needs more for the plan's "
+                        "largest bead is lowered to what it allows, with a warning (default: not checked)")
     p.add_argument("--no-search", action="store_true", help="keep the given placement even if it fails")
     p.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def run(args) -> int:
-    from ..cli import install_sigint_cancel
-    from ..errors import InputError
-    from ..plan import Plan
-    from ..progress import TqdmProgress
+def build_config(args):
+    """The :class:`TrajectoryConfig` the options give, checked (InputError naming the option and its range)."""
     from .ik import Placement
-    from .pipeline import TrajectoryConfig, run_trajectory
+    from .pipeline import TrajectoryConfig
 
-    if not (args.speed > 0) or not (args.travel_speed > 0):
-        raise InputError("--speed and --travel-speed must be positive")
-    plan = Plan.load(args.plan)
     cfg = TrajectoryConfig(robot=args.robot, speed_mm_s=args.speed, travel_speed_mm_s=args.travel_speed,
                            limit_mode=args.limit_mode, search_placement=not args.no_search,
                            pictures=not args.no_pictures)
     if args.place is not None:
         cfg.placement = Placement(x_m=args.place[0], y_m=args.place[1], yaw_deg=args.place[2])
+    if args.max_flow is not None:
+        cfg.max_flow_mm3_s = args.max_flow
+    cfg.validate()
+    return cfg
+
+
+def run(args) -> int:
+    import sys
+
+    from ..cli import install_sigint_cancel
+    from ..plan import Plan
+    from ..progress import TqdmProgress
+    from .pipeline import run_trajectory
+
+    cfg = build_config(args)
+    plan = Plan.load(args.plan)
     progress = TqdmProgress(disable=args.quiet)
     install_sigint_cancel(progress)
     m = run_trajectory(plan, cfg, progress)
@@ -51,4 +64,6 @@ def run(args) -> int:
             "max_joint_step_rad", "min_clearance_mm", "colliding_waypoints", "colliding_bodies", "head_extra_links",
             "limits_ok", "nozzle_speed_dev_max", "ramp_time_fraction", "volume_rel_err", "print_duration_s")
     print(json.dumps({k: m.get(k) for k in keys}, indent=2))
+    for w in m.get("warnings", ()):
+        print(f"inf3dp trajectory: warning: {w}", file=sys.stderr)
     return 0 if m["ok"] else 3

@@ -20,9 +20,10 @@ from typing import Literal
 import numpy as np
 from scipy.interpolate import CubicSpline, make_interp_spline
 
-from ..errors import InputError, PlanError
+from ..errors import PlanError
 from ..plan import Plan, atomic_savez
 from ..progress import Progress
+from ..validation import Range
 from .clearance import BODY_NAMES, PLACEMENT_BODIES, TOOL_RIGID_BODIES, ClearanceConfig, check_clearance
 from .description import JOINT_NAMES, get_robot
 from .ik import (
@@ -145,6 +146,51 @@ class TrajectoryConfig:
     (the default placement's included)."""
     pictures: bool = True
     """Write PNG pictures."""
+    max_flow_mm3_s: float = 0.0
+    """Largest volumetric flow the extruder delivers (mm^3/s; 0 = not checked). When the commanded
+    ``speed_mm_s`` would need more for the plan's largest bead cross-section (width x height), the speed is
+    lowered to what the flow allows and a warning says so."""
+
+    def validate(self) -> None:
+        """Refuse (InputError, naming the option and its valid range) what the stage cannot run with, among
+        them a nozzle speed no joint motion of the robot reaches (see
+        :func:`inf3dp_ros.validation.max_nozzle_speed_mm_s`)."""
+        from ..validation import check_choice, check_dataclass, check_number, max_nozzle_speed_mm_s
+        from .description import ROBOTS
+
+        check_choice("robot", self.robot, sorted(ROBOTS))
+        check_choice("limit_mode", self.limit_mode, ("zones", "slow", "toppra"))
+        check_dataclass(self, TRAJECTORY_RANGES)
+        vmax = round(max_nozzle_speed_mm_s(self.robot, self.joint_velocity_scale), 1)
+        for name in ("speed_mm_s", "travel_speed_mm_s"):
+            check_number(name, getattr(self, name), Range(0.0, vmax, lo_open=True, unit=(
+                f"mm/s (the {self.robot}'s nozzle speed with every joint at its velocity limit)")))
+
+
+def _trajectory_ranges():
+    from ..validation import COUNT, NON_NEGATIVE, NON_NEGATIVE_COUNT, POSITIVE
+
+    mm = Range(0.0, None, lo_open=True, unit="mm")
+    mm0 = Range(0.0, None, unit="mm")
+    deg = Range(0.0, 180.0, lo_open=True, unit="degrees")
+    return {
+        "path_accel_mm_s2": Range(0.0, None, lo_open=True, unit="mm/s^2"),
+        "path_jerk_mm_s3": Range(0.0, None, lo_open=True, unit="mm/s^3"),
+        "joint_velocity_scale": Range(0.0, 1.0, lo_open=True), "joint_accel_rad_s2": POSITIVE,
+        "joint_jerk_rad_s3": POSITIVE, "hop_mm": mm0, "travel_clear_mm": mm0, "travel_step_mm": mm,
+        "travel_retreats_mm": mm, "max_knot_rotation_deg": deg, "max_knot_step_mm": mm0, "corner_angle_deg": deg,
+        "corner_knot_step_mm": mm0, "curve_knot_step_mm": mm0, "curve_angle_deg": deg,
+        "knot_speed_tol": NON_NEGATIVE, "knot_speed_rounds": NON_NEGATIVE_COUNT, "max_gap_mm": mm,
+        "max_run_rotation_deg": Range(0.0, 180.0, unit="degrees"), "retract_mm3": NON_NEGATIVE,
+        "max_placements": NON_NEGATIVE_COUNT, "search_samples": COUNT, "reconfigure_step_rad": POSITIVE,
+        "max_full_arm_checks": COUNT, "max_flow_mm3_s": NON_NEGATIVE,
+        "placement.x_m": Range(-10.0, 10.0, unit="m"), "placement.y_m": Range(-10.0, 10.0, unit="m"),
+        "placement.z_m": Range(-10.0, 10.0, unit="m"), "placement.yaw_deg": Range(-360.0, 360.0, unit="degrees"),
+    }
+
+
+TRAJECTORY_RANGES = _trajectory_ranges()
+"""Valid ranges of the trajectory stage's settings (the others: finite, non-negative where the default is)."""
 
 
 # ------------------------------------------------------------------------------------------------
@@ -219,6 +265,30 @@ def load_print_path(plan: Plan, max_gap_mm: float = 3.0, max_rotation_deg: float
     ln = ln / np.maximum(np.linalg.norm(ln, axis=1, keepdims=True), 1e-12)
     return PrintPath(order, p, quat / qn[:, None], direction, width, height, breaks, ln,
                      int((turn & ~(tb | jump))[1:].sum()))
+
+
+def check_plan_height(plan: Plan, robot: str) -> None:
+    """InputError when the plan's part is taller than ``robot`` reaches (see
+    :func:`inf3dp_ros.validation.max_part_height_mm`)."""
+    from ..validation import check_number, height_range
+
+    h = plan.meta.get("height_mm")
+    if h is not None:
+        check_number(f"the part height in {plan.path('plan.json')}", h, replace(height_range(robot), lo=None))
+
+
+def limit_speed_by_flow(cfg: TrajectoryConfig, path: PrintPath) -> tuple[TrajectoryConfig, list[str]]:
+    """``cfg`` with ``speed_mm_s`` lowered to what ``max_flow_mm3_s`` gives for the largest bead cross-section
+    of ``path`` (unchanged when the flow is not limited or suffices), and the warnings to show."""
+    if cfg.max_flow_mm3_s <= 0 or len(path.width) == 0:
+        return cfg, []
+    area = float(np.max(path.width * path.height))
+    v = cfg.max_flow_mm3_s / area
+    if cfg.speed_mm_s <= v:
+        return cfg, []
+    return replace(cfg, speed_mm_s=v), [
+        f"speed_mm_s lowered from {cfg.speed_mm_s:g} to {v:.3g} mm/s: the largest bead ({area:.3g} mm^2) at the "
+        f"commanded speed needs {cfg.speed_mm_s * area:.3g} mm^3/s, the extruder gives {cfg.max_flow_mm3_s:g}"]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -408,13 +478,14 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     """Compute ``trajectory.npz`` for ``plan`` (see the module docstring); returns the metrics."""
     cfg = cfg or TrajectoryConfig()
     progress = progress or Progress()
-    if cfg.speed_mm_s <= 0 or cfg.travel_speed_mm_s <= 0 or not np.isfinite(cfg.speed_mm_s):
-        raise InputError("speeds must be positive")
+    cfg.validate()
+    check_plan_height(plan, cfg.robot)
     spec = get_robot(cfg.robot)
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     path = load_print_path(plan, cfg.max_gap_mm, cfg.max_run_rotation_deg)
     n = len(path.position)
+    cfg, warnings = limit_speed_by_flow(cfg, path)
     progress.stage("ik", 1)
 
     # ---- placement + IK ----------------------------------------------------------------------
@@ -700,6 +771,12 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     }
     metrics["ok"] = bool(metrics["unreachable_waypoints"] == 0 and metrics["colliding_waypoints"] == 0
                          and metrics["limits_ok"])
+    if print_len > 0 and below_len >= 0.999 * print_len:
+        top = max((float(np.max(d[d[:, 3] > 0, 2])) for d in dense_speed if (d[:, 3] > 0).any()), default=0.0)
+        warnings.append(f"the commanded nozzle speed {cfg.speed_mm_s:g} mm/s is reached on less than 0.1 % of the "
+                        f"printed length: the joint and path limits keep the nozzle at {top:.3g} mm/s at most")
+    if warnings:
+        metrics["warnings"] = warnings
 
     # ---- outputs -----------------------------------------------------------------------------
     T_bp_m = T_bp.copy()

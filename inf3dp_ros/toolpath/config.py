@@ -87,25 +87,16 @@ class ToolpathConfig:
     """Also write ``waypoints.csv`` (header row, one row per waypoint)."""
 
     def validate(self) -> None:
-        from ..errors import InputError
+        """Refuse (InputError, naming the option and its valid range) what the stage cannot run with."""
+        from ..validation import check_choice, check_dataclass, check_device
 
-        for name in ("spacing_mm", "layer_height_mm", "bead_width_mm", "min_curve_mm", "tolerance", "penalty"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):
-                raise InputError(f"toolpath option {name} must be a positive number, got {v!r}")
-        for name in ("infill_inset_mm",):
-            v = getattr(self, name)
-            if v is not None and not (v >= 0 and v == v and v != float("inf")):
-                raise InputError(f"toolpath option {name} must be >= 0, got {v!r}")
-        v = self.infill_spacing_mm
-        if not (isinstance(v, (int, float)) and v > 0 and v == v and v != float("inf")):
-            raise InputError(f"toolpath option infill_spacing_mm must be a positive number, got {v!r}")
-        if int(self.grid_resolution) < 8:
-            raise InputError(f"grid_resolution must be >= 8, got {self.grid_resolution}")
-        if int(self.max_waypoints) < 1:
-            raise InputError(f"max_waypoints must be >= 1, got {self.max_waypoints}")
-        if self.precision not in ("auto", "float32", "float64"):
-            raise InputError(f"precision must be auto, float32 or float64, got {self.precision!r}")
+        check_choice("precision", self.precision, ("auto", "float32", "float64"))
+        check_dataclass(self, TOOLPATH_RANGES)
+        if self.infill_grid_resolution is not None:
+            from ..validation import check_number
+
+            check_number("infill_grid_resolution", self.infill_grid_resolution, TOOLPATH_RANGES["grid_resolution"])
+        self.device = check_device(self.device)
 
     @property
     def infill_spacing(self) -> float:
@@ -114,3 +105,21 @@ class ToolpathConfig:
     @property
     def infill_inset(self) -> float:
         return float(self.bead_width_mm if self.infill_inset_mm is None else self.infill_inset_mm)
+
+
+def _ranges():
+    from ..validation import COUNT, NON_NEGATIVE, NON_NEGATIVE_COUNT, POSITIVE, Range
+
+    mm = lambda lo_open=True: Range(0.0, None, lo_open=lo_open, unit="mm")  # noqa: E731
+    return {
+        "spacing_mm": mm(), "layer_height_mm": mm(), "bead_width_mm": mm(), "infill_spacing_mm": mm(),
+        "infill_inset_mm": mm(False), "min_curve_mm": mm(False), "snap_max_move_mm": mm(False),
+        "grid_resolution": Range(8, None, integer=True), "tolerance": POSITIVE, "penalty": POSITIVE,
+        "max_projection_iters": COUNT, "spacing_tolerance": POSITIVE, "preproject_ratio": NON_NEGATIVE,
+        "max_resample_rounds": NON_NEGATIVE_COUNT, "max_waypoints": COUNT, "batch_size": COUNT,
+        "singular_threshold": Range(0.0, 1.0),
+    }
+
+
+TOOLPATH_RANGES = _ranges()
+"""Valid ranges of the toolpath stage's settings (the others: finite, non-negative where the default is)."""
