@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 HELP = "run all planning stages offline: fields -> toolpath -> motion -> robot trajectory"
 

@@ -145,12 +145,30 @@ class Plan:
         f = root / PLAN_FILE
         if not f.is_file():
             raise PlanError(f"{root} is not a plan directory (no {PLAN_FILE}); run `inf3dp fields` first")
+        from .planfiles import damaged
+
         try:
-            meta = json.loads(f.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise PlanError(f"cannot read {f}: {e}") from e
+            meta = json.loads(f.read_bytes().decode("utf-8"))
+        except OSError as e:
+            raise PlanError(f"cannot read {f} ({e.strerror or e})") from None
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise damaged(f, f"it is not valid JSON ({e})") from None
+        if not isinstance(meta, dict):
+            raise damaged(f, "it does not hold a JSON object")
         if "transform" not in meta:
-            raise PlanError(f"{f} has no part transform")
+            raise damaged(f, "it has no part transform")
+        try:
+            tf = PartTransform.from_dict(meta["transform"])
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise damaged(f, f"its part transform is unusable ({type(e).__name__}: {e})") from None
+        vals = [tf.scale_mm, *tf.center_mm, tf.source_to_part_scale, *tf.source_to_part_offset]
+        if len(tf.center_mm) != 3 or not np.all(np.isfinite(vals)) or not tf.scale_mm > 0:
+            raise damaged(f, "its part transform must hold a positive scale and finite 3-vectors")
+        if not isinstance(meta.get("stages", {}), dict):
+            raise damaged(f, "its 'stages' entry is not an object")
+        h = meta.get("height_mm")
+        if h is not None and not (isinstance(h, (int, float)) and not isinstance(h, bool) and np.isfinite(h)):
+            raise damaged(f, f"its height_mm = {h!r} is not a finite number")
         return cls(root, meta)
 
     def save(self) -> None:

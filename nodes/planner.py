@@ -45,20 +45,22 @@ def _quat_z_to(d: np.ndarray) -> np.ndarray:
 def toolpath_arrays(plan_dir: Path) -> dict:
     """Positions (m), orientations (x, y, z, w) and kinds of a plan's waypoints, in print order when the
     motion stage ran."""
-    wp = np.load(plan_dir / "waypoints.npz")
+    from inf3dp_ros.planfiles import load_motion_file, load_waypoints_file
+
+    wp = load_waypoints_file(plan_dir / "waypoints.npz")
     pos = np.asarray(wp["position"], float)
-    kind = np.asarray(wp["kind"]) if "kind" in wp.files else np.zeros(len(pos), int)
-    curve = np.asarray(wp["curve"]) if "curve" in wp.files else np.zeros(len(pos), int)
-    travel = np.asarray(wp["travel_before"], bool) if "travel_before" in wp.files else np.zeros(len(pos), bool)
+    kind = np.asarray(wp["kind"]) if "kind" in wp else np.zeros(len(pos), int)
+    curve = np.asarray(wp["curve"]) if "curve" in wp else np.zeros(len(pos), int)
+    travel = np.asarray(wp["travel_before"], bool) if "travel_before" in wp else np.zeros(len(pos), bool)
     mot = plan_dir / "motion.npz"
     if mot.is_file():
-        m = np.load(mot)
+        m = load_motion_file(mot, len(pos))
         order = np.asarray(m["order"], int)
         qwxyz = np.asarray(m["quaternion"], float)
         quat = qwxyz[:, [1, 2, 3, 0]]
         pos, kind, curve, travel = pos[order], kind[order], curve[order], travel[order]
     else:
-        d = np.asarray(wp["direction"], float) if "direction" in wp.files else np.tile([0, 0, 1.0], (len(pos), 1))
+        d = np.asarray(wp["direction"], float) if "direction" in wp else np.tile([0, 0, 1.0], (len(pos), 1))
         quat = _quat_z_to(d)
     return dict(position_m=pos * 1e-3, quat=quat, kind=kind, curve=curve, travel=travel)
 

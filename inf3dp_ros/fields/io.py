@@ -22,10 +22,38 @@ def save_field(path: str | Path, field: ScalarField, kind: str = "scalar", extra
 
 
 def load_field(path: str | Path, device: str | torch.device = "cpu") -> ScalarField:
-    blob = torch.load(Path(path), map_location=device, weights_only=True)
-    net = Siren(SirenConfig(**blob["siren"]))
-    net.load_state_dict(blob["state"])
+    """The field saved in ``path``; a PlanError naming the file (and the command that rewrites it) when it is
+    truncated, corrupt, not a field or holds non-finite weights."""
+    import math
+
+    from ..errors import PlanError
+    from ..planfiles import damaged
+
+    path = Path(path)
+    try:
+        if path.stat().st_size == 0:
+            raise damaged(path, "it is empty (0 bytes)")
+    except OSError as e:
+        raise PlanError(f"cannot read {path} ({e.strerror or e})") from None
+    try:
+        blob = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises many types (OSError, RuntimeError, pickle errors)
+        raise damaged(path, f"it cannot be read (truncated or corrupt: {type(e).__name__}: {e})") from None
+    if not isinstance(blob, dict) or not isinstance(blob.get("siren"), dict) or not isinstance(blob.get("state"), dict):
+        raise damaged(path, "it is not a saved field (no 'siren' configuration and 'state' weights)")
+    try:
+        net = Siren(SirenConfig(**blob["siren"]))
+        net.load_state_dict(blob["state"])
+    except (TypeError, ValueError, RuntimeError, KeyError) as e:
+        raise damaged(path, f"its network does not match its configuration ({type(e).__name__}: {e})") from None
+    for name, t in net.state_dict().items():
+        if not bool(torch.isfinite(t).all()):
+            raise damaged(path, f"its weights '{name}' contain NaN or infinite values")
     field = ScalarField(net).to(device)
     field.eval()
-    field.extra = blob.get("extra", {})
+    extra = blob.get("extra", {})
+    field.extra = extra if isinstance(extra, dict) else {}
+    for k, v in field.extra.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            raise damaged(path, f"its '{k}' = {v} is not finite")
     return field

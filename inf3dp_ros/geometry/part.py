@@ -89,11 +89,58 @@ def _fail(path: Path, why: str) -> InputError:
     return InputError(f"{path}: {why}")
 
 
+TEXT_MESH_SUFFIXES = {".obj", ".off"}
+
+
+def _is_binary_garbage(data: bytes) -> bool:
+    """More than 1 % control bytes (other than tab, newline, carriage return, form feed): not a text file."""
+    sample = data[:65536]
+    ctrl = sum(1 for b in sample if b < 32 and b not in (9, 10, 12, 13)) + sample.count(127)
+    return ctrl > 0.01 * max(len(sample), 1)
+
+
+def _sniff_mesh(path: Path, data: bytes) -> bytes | None:
+    """Refuse a file that cannot be the mesh format its suffix names (before trimesh guesses at it); returns
+    the text re-encoded as UTF-8 where a text format was written in another 8-bit encoding, else ``None``."""
+    suffix = path.suffix.lower()
+    text_like = suffix in TEXT_MESH_SUFFIXES
+    if suffix == ".stl":
+        n = int.from_bytes(data[80:84], "little") if len(data) >= 84 else -1
+        if n >= 1 and len(data) == 84 + 50 * n:
+            return None  # binary STL
+        if not data.lstrip()[:5].lower() == b"solid" or _is_binary_garbage(data):
+            expect = f"{84 + 50 * n} bytes for the {n} triangles its header announces" if n >= 0 else "at least 84"
+            raise _fail(path, f"not an STL file: neither a binary STL (84-byte header + 50 bytes per triangle: "
+                              f"{expect}, the file has {len(data)}) nor an ASCII STL (text starting with 'solid')")
+        text_like = True
+    if text_like:
+        if _is_binary_garbage(data):
+            raise _fail(path, f"not a valid {suffix[1:].upper()} mesh: it holds binary data, the format is text")
+        try:
+            data.decode("utf-8")
+        except UnicodeDecodeError:
+            return data.decode("latin-1").encode("utf-8")
+    return None
+
+
 def _load_mesh(path: Path):
+    import io
+
     import trimesh
 
     try:
-        loaded = trimesh.load(str(path), force="mesh", process=False)
+        data = path.read_bytes()
+    except OSError as e:
+        raise _fail(path, f"cannot open ({e.strerror})") from e
+    recoded = _sniff_mesh(path, data)
+    try:
+        if recoded is None:
+            loaded = trimesh.load(str(path), force="mesh", process=False)
+        else:
+            loaded = trimesh.load(io.BytesIO(recoded), file_type=path.suffix.lower()[1:], force="mesh",
+                                  process=False)
+    except ModuleNotFoundError as e:
+        raise _fail(path, f"cannot read the mesh: trimesh needs the package {e.name!r} for this file") from e
     except Exception as e:  # trimesh raises many exception types for broken files
         raise _fail(path, f"cannot read the mesh ({type(e).__name__}: {e})") from e
     if not hasattr(loaded, "faces") or loaded.faces is None or len(loaded.faces) == 0:

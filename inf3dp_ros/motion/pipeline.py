@@ -616,11 +616,9 @@ def load_inputs(plan: Plan) -> MotionInputs:
     f = plan.path("waypoints.npz")
     if not f.is_file():
         raise PlanError(f"the plan in {plan.root} has no waypoints.npz; run `inf3dp toolpath` first")
-    try:
-        with np.load(f) as z:
-            wp = {k: z[k] for k in z.files}
-    except Exception as e:  # noqa: BLE001 - any unreadable archive
-        raise PlanError(f"cannot read {f}: {e}") from e
+    from ..planfiles import load_waypoints_file
+
+    wp = load_waypoints_file(f)
     return MotionInputs(sdf=plan.field("sdf"), guidance=plan.field("guidance"), transform=plan.transform,
                         waypoints=wp)
 

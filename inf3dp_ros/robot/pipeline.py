@@ -218,32 +218,18 @@ def load_print_path(plan: Plan, max_gap_mm: float = 3.0, max_rotation_deg: float
         raise PlanError(f"{wf} missing: run `inf3dp toolpath {plan.root}` first")
     if not mf.is_file():
         raise PlanError(f"{mf} missing: run `inf3dp motion {plan.root}` first")
-    try:
-        W = dict(np.load(wf))
-        Mo = dict(np.load(mf))
-    except Exception as e:  # noqa: BLE001
-        raise PlanError(f"cannot read {wf} / {mf}: {e}") from e
-    for k in ("position", "width", "height", "travel_before"):
+    from ..planfiles import check_array, damaged, load_motion_file, load_waypoints_file
+
+    W = load_waypoints_file(wf)
+    for k in ("width", "height", "travel_before"):
         if k not in W:
-            raise PlanError(f"{wf} has no '{k}' array")
-    for k in ("order", "quaternion"):
-        if k not in Mo:
-            raise PlanError(f"{mf} has no '{k}' array")
+            raise damaged(wf, f"it has no '{k}' array")
     pos = np.asarray(W["position"], dtype=np.float64)
     n = len(pos)
+    Mo = load_motion_file(mf, n)
     order = np.asarray(Mo["order"], dtype=np.int64)
-    quat = np.asarray(Mo["quaternion"], dtype=np.float64)
-    if pos.ndim != 2 or pos.shape[1] != 3 or n == 0:
-        raise PlanError(f"{wf}: position must be a non-empty (N, 3) array, got {pos.shape}")
-    if len(order) == 0 or order.min() < 0 or order.max() >= n:
-        raise PlanError(f"{mf}: order must index the {n} waypoints")
-    if quat.shape != (len(order), 4):
-        raise PlanError(f"{mf}: quaternion must be ({len(order)}, 4), got {quat.shape}")
+    quat = np.asarray(check_array(mf, Mo, "quaternion", (n, 4)), dtype=np.float64)
     qn = np.linalg.norm(quat, axis=1)
-    if not np.all(np.isfinite(quat)) or np.any(qn < 1e-6):
-        raise PlanError(f"{mf}: quaternions must be finite and non-zero")
-    if not np.all(np.isfinite(pos)):
-        raise PlanError(f"{wf}: positions contain NaN/inf")
     width = np.asarray(W["width"], dtype=np.float64)[order]
     height = np.asarray(W["height"], dtype=np.float64)[order]
     if np.any(~np.isfinite(width)) or np.any(width <= 0) or np.any(~np.isfinite(height)) or np.any(height <= 0):

@@ -66,21 +66,16 @@ def load_trajectory(path: str | Path) -> dict[str, np.ndarray]:
         p = p / "trajectory.npz"
     if not p.is_file():
         raise PlanError(f"{p} missing: run `inf3dp trajectory` (or ~/compute_trajectory) first")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except Exception as e:
-        raise PlanError(f"cannot read {p}: {e}") from e
-    for k in ("t", "q"):
-        if k not in d:
-            raise PlanError(f"{p} has no '{k}' array")
-    t, q = np.asarray(d["t"], float), np.asarray(d["q"], float)
-    if t.ndim != 1 or q.shape != (len(t), 6) or len(t) < 2:
-        raise PlanError(f"{p}: expected t (M,) and q (M, 6) with M >= 2, got {t.shape} and {q.shape}")
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
-        raise PlanError(f"{p}: t or q contains NaN/inf")
+    from ..planfiles import check_array, damaged, read_npz
+
+    d = read_npz(p)
+    t = check_array(p, d, "t", (None,)).astype(float)
+    q = check_array(p, d, "q", (len(t), 6)).astype(float)
+    if len(t) < 2:
+        raise damaged(p, f"expected at least 2 trajectory points, got {len(t)}")
     if np.any(np.diff(t) < 0):
-        raise PlanError(f"{p}: t is not non-decreasing")
+        raise damaged(p, "t is not non-decreasing")
+    check_array(p, d, "flow", (len(t),), required=False)
     d["t"], d["q"] = t, q
     if "flow" not in d:
         d["flow"] = np.zeros(len(t))

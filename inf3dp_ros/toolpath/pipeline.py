@@ -119,5 +119,6 @@ def load_waypoints(plan: Plan) -> dict[str, np.ndarray]:
     f = plan.path(WAYPOINTS_FILE)
     if not f.is_file():
         raise PlanError(f"the plan in {plan.root} has no {WAYPOINTS_FILE}; run `inf3dp toolpath` first")
-    with np.load(f) as z:
-        return {k: z[k] for k in z.files}
+    from ..planfiles import load_waypoints_file
+
+    return load_waypoints_file(f)
