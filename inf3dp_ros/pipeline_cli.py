@@ -33,7 +33,8 @@ def prepare(args):
     from .fields.cli import prepare as prepare_fields
     from .motion.config import MotionConfig
     from .robot.pipeline import TrajectoryConfig
-    from .toolpath.config import ToolpathConfig
+    from .toolpath.config import TOOLPATH_RANGES, ToolpathConfig
+    from .validation import check_number, check_options
 
     pictures = not args.no_pictures
     tcfg = ToolpathConfig(infill=args.infill != "none", pictures=pictures, device=args.device)
@@ -44,7 +45,10 @@ def prepare(args):
     mcfg = MotionConfig(pictures=pictures, device=args.device)
     rcfg = TrajectoryConfig(robot=args.robot, pictures=pictures)
     if args.speed is not None:
+        check_number("--speed (speed_mm_s)", args.speed, rcfg.speed_range())
         rcfg = replace(rcfg, speed_mm_s=args.speed)
+    check_options({"--spacing": ("spacing_mm", args.spacing), "--layer-height": ("layer_height_mm", args.layer_height)},
+                  TOOLPATH_RANGES)
     last = STAGES.index(args.stop_after) if args.stop_after in STAGES else -1
     for i, c in enumerate((tcfg, mcfg, rcfg)):
         if i <= last:

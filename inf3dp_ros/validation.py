@@ -138,6 +138,14 @@ def _nonneg_seq(d: Any) -> bool:
         isinstance(x, (int, float)) and not isinstance(x, bool) and x >= 0 for x in d)
 
 
+def check_options(options: Mapping[str, tuple[str, Any]], ranges: Mapping[str, Range]) -> None:
+    """Command-line options checked under their own names: ``{"--spacing": ("spacing_mm", value)}`` with the
+    config's ``ranges`` (``None`` values are options not given)."""
+    for opt, (field_name, value) in options.items():
+        if value is not None and field_name in ranges:
+            check_number(f"{opt} ({field_name})", value, ranges[field_name])
+
+
 def check_choice(name: str, value: Any, choices) -> str:
     if value not in tuple(choices):
         raise InputError(f"{name} = {value!r} is not one of {', '.join(map(str, choices))}")

@@ -5,32 +5,17 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import threading
 import time
 import traceback
 from pathlib import Path
 from typing import Any, Callable
 
-from inf3dp_ros.errors import Cancelled, Inf3dpError, InputError
+from inf3dp_ros.errors import Cancelled, Inf3dpError
 from inf3dp_ros.progress import Progress
+from inf3dp_ros.ros_io.requests import resolve_under
 
-
-def resolve_under(path: str, root: str, what: str, must_exist: bool = False) -> Path:
-    """``path`` (absolute, or relative to ``root``) as an absolute path that lies under ``root``
-    (symlinks resolved); InputError otherwise."""
-    if not path or not path.strip():
-        raise InputError(f"{what} is empty")
-    r = Path(os.path.realpath(root))
-    p = Path(path)
-    if not p.is_absolute():
-        p = r / p
-    p = Path(os.path.realpath(p))
-    if p != r and r not in p.parents:
-        raise InputError(f"{what} {path!r} is outside the allowed root {str(r)!r} (parameter); refused")
-    if must_exist and not p.exists():
-        raise InputError(f"{what} {str(p)!r} does not exist")
-    return p
+__all__ = ["JobRunner", "RosProgress", "completed_stages", "metrics_json", "progress_msg", "resolve_under"]
 
 
 class RosProgress(Progress):

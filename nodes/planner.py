@@ -88,7 +88,7 @@ def run_node(args, ros) -> int:
     from std_srvs.srv import Trigger
     from visualization_msgs.msg import Marker, MarkerArray
 
-    from inf3dp_ros.ros_io.options import build_config, parse_options
+    from inf3dp_ros.ros_io.requests import stage_request, train_fields_request
     from inf3dp_ros.ros_io.topics import SUITE_TOPICS
     from nodes.common import check_ros_env, install_shutdown_signals, qos_profile
     from nodes.jobs import JobRunner, completed_stages, metrics_json, progress_msg, resolve_under
@@ -174,38 +174,9 @@ def run_node(args, ros) -> int:
 
     def handle_train(req, resp):
         try:
-            model = resolve_under(req.model_path, node.get_parameter("model_root").value, "model_path",
-                                  must_exist=True)
-            if not model.is_file():
-                raise InputError(f"model_path {str(model)!r} is not a file")
-            options = parse_options(req.options_json)
-            if not np.isfinite(req.height) or req.height < 0:
-                raise InputError(f"height = {req.height} m must be a positive number of metres (0 = default)")
-            up = req.up or "z"
-            if up not in ("x", "y", "z", "-x", "-y", "-z"):
-                raise InputError(f"up = {req.up!r} must be one of x, y, z, -x, -y, -z")
-            from inf3dp_ros.fields import pipeline as fp
-
-            cfg_cls = getattr(fp, "FieldsConfig", None)
-            if cfg_cls is None:
-                from inf3dp_ros.fields.config import FieldsConfig as cfg_cls
-            preset = options.pop("preset", None)
-            base = None
-            if preset is not None:
-                from inf3dp_ros.fields.config import preset as make_preset
-
-                try:
-                    base = make_preset(preset)
-                except ValueError as e:
-                    raise InputError(str(e)) from None
-            cfg = build_config(cfg_cls, options, base=base)
-            import dataclasses
-
-            extra = {"up": up}
-            if req.height > 0:
-                extra["height_mm"] = float(req.height) * 1e3
-            cfg = dataclasses.replace(cfg, **extra)
-        except InputError as e:
+            job = train_fields_request(req.model_path, req.plan_dir, req.height, req.up, req.options_json,
+                                       node.get_parameter("model_root").value, node.get_parameter("plan_root").value)
+        except (InputError, PlanError) as e:
             resp.success, resp.message = False, str(e)
             return resp
         except ImportError as e:
@@ -214,34 +185,24 @@ def run_node(args, ros) -> int:
         resp.plan_dir = ""
 
         def work(plan_dir, progress):
-            fp.run_fields(model, plan_dir, cfg, progress)
+            from inf3dp_ros.fields.pipeline import run_fields
             from inf3dp_ros.plan import Plan
 
+            run_fields(job.model, plan_dir, job.config, progress)
             return dict(Plan.load(plan_dir).stage("fields").get("metrics", {}))
 
         res = guarded("train_fields", req.plan_dir, resp, work, must_exist=False)
         if res is not None:
-            resp.plan_dir = str(resolve_under(req.plan_dir, node.get_parameter("plan_root").value, "plan_dir"))
+            resp.plan_dir = str(job.plan_dir)
         return resp
 
-    def stage_handler(request: str, modname: str, fn: str, cfgname: str, after, needs: tuple[str, str, str]):
+    def stage_handler(request: str, modname: str, fn: str, after):
         def handler(req, resp):
             try:
-                options = parse_options(req.options_json)
-                # calls out of order are refused before anything runs
-                from inf3dp_ros.plan import Plan
-
-                pd = resolve_under(req.plan_dir, node.get_parameter("plan_root").value, "plan_dir",
-                                   must_exist=True)
-                plan = Plan.load(pd)
-                stage_name, fname, cmd = needs
-                if not plan.has_stage(stage_name) and not (pd / fname).exists():
-                    raise PlanError(f"the plan in {pd} has no {stage_name} stage yet ({fname} missing): "
-                                    f"call {cmd} first")
+                stage_request(request, req.plan_dir, req.options_json, node.get_parameter("plan_root").value)
                 import importlib
 
                 mod = importlib.import_module(modname)
-                cfg = build_config(getattr(mod, cfgname), options)
             except (InputError, PlanError) as e:
                 resp.success, resp.message = False, str(e)
                 return resp
@@ -252,6 +213,9 @@ def run_node(args, ros) -> int:
             def work(plan_dir, progress):
                 from inf3dp_ros.plan import Plan
 
+                # checked again under the job: the plan may have changed since the request was checked
+                _, cfg = stage_request(request, str(plan_dir), req.options_json,
+                                       node.get_parameter("plan_root").value)
                 plan = Plan.load(plan_dir)
                 metrics = getattr(mod, fn)(plan, cfg, progress) or {}
                 after(plan_dir)
@@ -260,10 +224,9 @@ def run_node(args, ros) -> int:
             res = guarded(request, req.plan_dir, resp, work)
             if res is not None:
                 try:
-                    resp.waypoint_count = int(len(np.load(Path(jobs.plan_dir) / (
-                        "motion.npz" if request == "plan_motion" else "waypoints.npz"))[
-                        "order" if request == "plan_motion" else "position"]))
-                except Exception:
+                    resp.waypoint_count = int(res.get("waypoints") or len(
+                        toolpath_arrays(Path(jobs.plan_dir))["position_m"]))
+                except Exception:  # noqa: BLE001 - the count is informative only
                     pass
             return resp
         return handler
@@ -277,11 +240,9 @@ def run_node(args, ros) -> int:
     node.create_service(TrainFields, "~/train_fields", handle_train, callback_group=grp)
     node.create_service(GenerateWaypoints, "~/generate_waypoints",
                         stage_handler("generate_waypoints", "inf3dp_ros.toolpath.pipeline", "run_toolpath",
-                                      "ToolpathConfig", after_toolpath,
-                                      ("fields", "fields/sdf.pt", "~/train_fields")), callback_group=grp)
+                                      after_toolpath), callback_group=grp)
     node.create_service(PlanMotion, "~/plan_motion",
-                        stage_handler("plan_motion", "inf3dp_ros.motion.pipeline", "run_motion", "MotionConfig",
-                                      after_toolpath, ("toolpath", "waypoints.npz", "~/generate_waypoints")),
+                        stage_handler("plan_motion", "inf3dp_ros.motion.pipeline", "run_motion", after_toolpath),
                         callback_group=grp)
 
     def handle_status(req, resp):

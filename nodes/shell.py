@@ -17,24 +17,11 @@ HELP_TOPICS = "list ROS 2 topics (like `ros2 topic list`)"
 
 
 def set_fields(msg, values: dict, path: str = ""):
-    """Fill ROS message ``msg`` from a nested dict (YAML), refusing unknown fields."""
-    from inf3dp_ros.errors import InputError
+    """Fill ROS message ``msg`` from a nested dict (YAML) as ``ros2 service call`` does, refusing unknown fields
+    and values that do not fit (see :mod:`inf3dp_ros.ros_io.message_values`)."""
+    from inf3dp_ros.ros_io.message_values import set_message_fields
 
-    if not isinstance(values, dict):
-        raise InputError(f"{path or 'request'}: expected a mapping, got {values!r}")
-    fields = msg.get_fields_and_field_types()
-    for k, v in values.items():
-        if k not in fields:
-            raise InputError(f"{type(msg).__name__} has no field {path + k!r}; fields: {', '.join(fields)}")
-        cur = getattr(msg, k)
-        if hasattr(cur, "get_fields_and_field_types"):
-            set_fields(cur, v, f"{path}{k}.")
-            continue
-        try:
-            setattr(msg, k, v)
-        except (TypeError, ValueError, AssertionError) as e:
-            raise InputError(f"field {path + k}: cannot set {v!r} ({fields[k]}): {e}") from None
-    return msg
+    return set_message_fields(msg, values, path)
 
 
 def to_dict(msg):

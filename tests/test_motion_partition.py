@@ -122,7 +122,7 @@ def test_cli_reports_missing_stage(tmp_path, capsys):
     assert "run `inf3dp toolpath` first" in capsys.readouterr().err
     assert main(["motion", str(tmp_path / "nothing"), "--quiet"]) == 2
     assert main(["motion", str(tmp_path / "p"), "--quiet", "--path-smooth-mm", "-1"]) == 2
-    assert "--path-smooth-mm must be >= 0" in capsys.readouterr().err
+    assert "--path-smooth-mm (path_smooth_mm) = -1 is out of range; valid: [0, inf)" in capsys.readouterr().err
 
 
 def test_links_reported_by_the_trajectory_stage_join_the_head_model(tmp_path):

@@ -41,11 +41,18 @@ def build_config(args):
 
     from .config import MotionConfig
 
+    from ..validation import check_options
+    from .config import MOTION_RANGES
+
+    opts = {"--epochs": ("epochs", args.epochs), "--max-refinements": ("max_refinements", args.max_refinements),
+            "--grid-mm": ("grid_mm", args.grid_mm), "--head-spacing-mm": ("head_spacing_mm", args.head_spacing_mm),
+            "--seed": ("seed", args.seed), "--time-limit": ("time_limit_s", args.time_limit),
+            "--tip-spacing-mm": ("head_tip_spacing_mm", args.tip_spacing_mm),
+            "--path-smooth-mm": ("path_smooth_mm", args.path_smooth_mm)}
+    check_options(opts, MOTION_RANGES)
     cfg = MotionConfig()
-    over = {"epochs": args.epochs, "max_refinements": args.max_refinements, "grid_mm": args.grid_mm,
-            "head_spacing_mm": args.head_spacing_mm, "seed": args.seed, "device": args.device,
-            "time_limit_s": args.time_limit, "head_tip_spacing_mm": args.tip_spacing_mm,
-            "path_smooth_mm": args.path_smooth_mm}
+    over = {f: v for f, v in opts.values()}
+    over["device"] = args.device
     cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None})
     if args.no_links:
         cfg = replace(cfg, head_include_links=False)

@@ -627,6 +627,7 @@ def run_motion(plan: Plan, cfg: MotionConfig | None = None, progress: Progress |
     """Stage entry point: ``DIR/waypoints.npz`` + fields -> ``DIR/motion.npz``, pictures, plan.json metrics."""
     cfg = cfg or MotionConfig()
     progress = progress or Progress()
+    cfg.validate()
     if cfg.head_extra_links is None:
         # links the whole-arm check of an earlier trajectory stage found colliding go into the head model
         fb = plan.meta.get("robot_feedback") or {}

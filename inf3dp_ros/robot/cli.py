@@ -33,9 +33,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def build_config(args):
     """The :class:`TrajectoryConfig` the options give, checked (InputError naming the option and its range)."""
+    from ..validation import check_number, check_options
     from .ik import Placement
-    from .pipeline import TrajectoryConfig
+    from .pipeline import TRAJECTORY_RANGES, TrajectoryConfig
 
+    check_options({"--max-flow": ("max_flow_mm3_s", args.max_flow)}, TRAJECTORY_RANGES)
     cfg = TrajectoryConfig(robot=args.robot, speed_mm_s=args.speed, travel_speed_mm_s=args.travel_speed,
                            limit_mode=args.limit_mode, search_placement=not args.no_search,
                            pictures=not args.no_pictures)
@@ -43,6 +45,8 @@ def build_config(args):
         cfg.placement = Placement(x_m=args.place[0], y_m=args.place[1], yaw_deg=args.place[2])
     if args.max_flow is not None:
         cfg.max_flow_mm3_s = args.max_flow
+    check_number("--speed (speed_mm_s)", args.speed, cfg.speed_range())
+    check_number("--travel-speed (travel_speed_mm_s)", args.travel_speed, cfg.speed_range())
     cfg.validate()
     return cfg
 

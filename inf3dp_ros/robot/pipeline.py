@@ -155,16 +155,24 @@ class TrajectoryConfig:
         """Refuse (InputError, naming the option and its valid range) what the stage cannot run with, among
         them a nozzle speed no joint motion of the robot reaches (see
         :func:`inf3dp_ros.validation.max_nozzle_speed_mm_s`)."""
-        from ..validation import check_choice, check_dataclass, check_number, max_nozzle_speed_mm_s
+        from ..validation import check_choice, check_dataclass, check_number
         from .description import ROBOTS
 
         check_choice("robot", self.robot, sorted(ROBOTS))
         check_choice("limit_mode", self.limit_mode, ("zones", "slow", "toppra"))
         check_dataclass(self, TRAJECTORY_RANGES)
-        vmax = round(max_nozzle_speed_mm_s(self.robot, self.joint_velocity_scale), 1)
         for name in ("speed_mm_s", "travel_speed_mm_s"):
-            check_number(name, getattr(self, name), Range(0.0, vmax, lo_open=True, unit=(
-                f"mm/s (the {self.robot}'s nozzle speed with every joint at its velocity limit)")))
+            check_number(name, getattr(self, name), self.speed_range())
+
+    def speed_range(self) -> Range:
+        """Valid nozzle speeds (mm/s): up to the robot's bound, see
+        :func:`inf3dp_ros.validation.max_nozzle_speed_mm_s`."""
+        from ..validation import max_nozzle_speed_mm_s
+
+        scale = self.joint_velocity_scale if 0 < self.joint_velocity_scale <= 1 else 1.0
+        vmax = round(max_nozzle_speed_mm_s(self.robot, scale), 1)
+        return Range(0.0, vmax, lo_open=True, unit=(
+            f"mm/s (the {self.robot}'s nozzle speed with every joint at its velocity limit)"))
 
 
 def _trajectory_ranges():
@@ -172,14 +180,14 @@ def _trajectory_ranges():
 
     mm = Range(0.0, None, lo_open=True, unit="mm")
     mm0 = Range(0.0, None, unit="mm")
-    deg = Range(0.0, 180.0, lo_open=True, unit="degrees")
+    deg0 = Range(0.0, 180.0, unit="degrees")
     return {
         "path_accel_mm_s2": Range(0.0, None, lo_open=True, unit="mm/s^2"),
         "path_jerk_mm_s3": Range(0.0, None, lo_open=True, unit="mm/s^3"),
         "joint_velocity_scale": Range(0.0, 1.0, lo_open=True), "joint_accel_rad_s2": POSITIVE,
         "joint_jerk_rad_s3": POSITIVE, "hop_mm": mm0, "travel_clear_mm": mm0, "travel_step_mm": mm,
-        "travel_retreats_mm": mm, "max_knot_rotation_deg": deg, "max_knot_step_mm": mm0, "corner_angle_deg": deg,
-        "corner_knot_step_mm": mm0, "curve_knot_step_mm": mm0, "curve_angle_deg": deg,
+        "travel_retreats_mm": mm, "max_knot_rotation_deg": deg0, "max_knot_step_mm": mm0, "corner_angle_deg": deg0,
+        "corner_knot_step_mm": mm0, "curve_knot_step_mm": mm0, "curve_angle_deg": deg0,
         "knot_speed_tol": NON_NEGATIVE, "knot_speed_rounds": NON_NEGATIVE_COUNT, "max_gap_mm": mm,
         "max_run_rotation_deg": Range(0.0, 180.0, unit="degrees"), "retract_mm3": NON_NEGATIVE,
         "max_placements": NON_NEGATIVE_COUNT, "search_samples": COUNT, "reconfigure_step_rad": POSITIVE,

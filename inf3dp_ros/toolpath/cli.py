@@ -40,6 +40,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def build_config(args):
     from .config import ToolpathConfig
 
+    from ..validation import check_options
+    from .config import TOOLPATH_RANGES
+
+    check_options({f"--{o.replace('_', '-')}": (f, getattr(args, o)) for o, f in (
+        ("spacing", "spacing_mm"), ("layer_height", "layer_height_mm"), ("bead_width", "bead_width_mm"),
+        ("infill_spacing", "infill_spacing_mm"), ("max_waypoints", "max_waypoints"), ("grid", "grid_resolution"))},
+        TOOLPATH_RANGES)
     cfg = ToolpathConfig(infill=args.infill, csv=args.csv, pictures=not args.no_pictures, device=args.device,
                          snap_to_mesh=args.snap)
     for opt, name in (("spacing", "spacing_mm"), ("layer_height", "layer_height_mm"),
