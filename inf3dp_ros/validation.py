@@ -14,6 +14,7 @@ range, before any heavy work starts:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import tempfile
@@ -97,29 +98,37 @@ def check_dataclass(obj: Any, ranges: Mapping[str, Range] | None = None, prefix:
     integer where the field is an ``int``, non-negative where the default is, and in ``ranges[name]``
     (dotted names for nested fields) where given."""
     ranges = ranges or {}
-    defaults = {f.name: _default(f) for f in dataclasses.fields(obj)}
-    for f in dataclasses.fields(obj):
-        name = f"{prefix}{f.name}"
-        v = getattr(obj, f.name)
+    for fname, (integer, nonneg, seq_nonneg) in _field_kinds(type(obj)).items():
+        name = f"{prefix}{fname}"
+        v = getattr(obj, fname)
         if dataclasses.is_dataclass(v):
             check_dataclass(v, ranges, prefix=name + ".")
             continue
-        d = defaults[f.name]
         if isinstance(v, (list, tuple)):
+            rng = ranges.get(name, NON_NEGATIVE if seq_nonneg else Range())
+            if all(type(x) in (int, float) and math.isfinite(x) and rng.contains(x) for x in v):
+                continue  # the common case, without a call per element
             for i, x in enumerate(v):
                 if isinstance(x, (int, float)) and not isinstance(x, bool):
-                    rng = ranges.get(name, NON_NEGATIVE if _nonneg_seq(d) else Range())
                     check_number(f"{name}[{i}]", x, rng)
             continue
         if v is None or isinstance(v, (bool, str)):
             continue
         if name in ranges:
             check_number(name, v, ranges[name])
-            continue
-        if isinstance(v, (int, float)):
-            integer = isinstance(d, int) and not isinstance(d, bool)
-            nonneg = isinstance(d, (int, float)) and not isinstance(d, bool) and d >= 0
+        elif isinstance(v, (int, float)):
             check_number(name, v, Range(0 if nonneg else None, None, integer=integer))
+
+
+@functools.lru_cache(maxsize=None)
+def _field_kinds(cls: type) -> dict[str, tuple[bool, bool, bool]]:
+    """Per field of dataclass ``cls``: (int default, non-negative number default, non-negative number tuple)."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        d = _default(f)
+        number = isinstance(d, (int, float)) and not isinstance(d, bool)
+        out[f.name] = (number and isinstance(d, int), number and d >= 0, _nonneg_seq(d))
+    return out
 
 
 def _default(f: dataclasses.Field) -> Any:
