@@ -218,6 +218,16 @@ def test_bad_requests_are_refused(suite):
     r = c.call(TrainFields, P + "train_fields", model_path=str(models / "broken.obj"), plan_dir="p1",
                options_json='not json')
     assert not r.success and "JSON" in r.message
+    # numbers a client may send that no YAML front end would: refused by the service itself
+    for kw, word in ((dict(height=1e9), "height"), (dict(height=float("inf")), "height"),
+                     (dict(options_json='{"sdf": {"steps": 0}}'), "sdf.steps = 0"),
+                     (dict(options_json='{"guidance": {"lr": NaN}}'), "not a finite number"),
+                     (dict(options_json='{"device": "banana"}'), "not a device"),
+                     (dict(up="sideways"), "up = 'sideways'")):
+        r = c.call(TrainFields, P + "train_fields", model_path=str(models / "broken.obj"), plan_dir="p1", **kw)
+        assert not r.success and word in r.message, (kw, r.message)
+    r = c.call(PlanMotion, P + "plan_motion", plan_dir=str(suite["plan"]), options_json='{"epochs": 0}')
+    assert not r.success and "epochs = 0" in r.message, r.message
     # out of order: waypoints before fields
     empty = root / "empty_plan"
     empty.mkdir(exist_ok=True)
@@ -350,6 +360,8 @@ def test_shell_commands(suite):
     assert "busy: false" in r.stdout and "trajectory" in r.stdout
     r = _inf3dp(env, "call", "/inf3dp/trajectory/get_status", "inf3dp_msgs/srv/GetStatus", "{no_field: 1}")
     assert r.returncode != 0 and "no field" in r.stderr
+    r = _inf3dp(env, "call", "/inf3dp/planner/train_fields", "inf3dp_msgs/srv/TrainFields", '{height: "abc"}')
+    assert r.returncode != 0 and "field 'height' (double) must be a number" in r.stderr and "Traceback" not in r.stderr
     r = _inf3dp(env, "call", "/nope/service", "std_srvs/srv/Trigger", "{}", "--wait", "2")
     assert r.returncode != 0 and "not available" in r.stderr
     r = _inf3dp(env, "echo", "/inf3dp/mock_hardware/execution", "--once", "--timeout", "20")
