@@ -124,8 +124,12 @@ def run(args) -> int:
             raise InputError(f"--speed must be a number or auto, not {args.speed!r}") from None
     if args.speed != "auto" and not (0 < args.speed <= 10):
         raise InputError("--speed must be in (0, 10]: beyond that the recorder was measured to lose /joint_states messages")
-    if not args.height > 0:
-        raise InputError("--height must be positive (mm)")
+    from inf3dp_ros.validation import Range, check_number, height_range
+
+    check_number("--height", args.height, height_range(None))
+    check_number("--timeout", args.timeout, Range(0.0, None, lo_open=True, unit="s"))
+    if args.domain_id is not None:
+        check_number("--domain-id", args.domain_id, Range(0, 232, integer=True))
     demo = Demo(args)
     out = demo.out
     out.mkdir(parents=True, exist_ok=True)

@@ -71,6 +71,10 @@ def run_call(args) -> int:
     from inf3dp_ros.errors import InputError
     from nodes.common import call_service, import_type
 
+    from inf3dp_ros.validation import Range, check_number
+
+    for opt, v in (("--timeout", args.timeout), ("--wait", args.wait)):
+        check_number(opt, v, Range(0.0, 1e6, lo_open=True, unit="s"))
     srv = import_type(args.type)
     if not hasattr(srv, "Request"):
         raise InputError(f"{args.type} is not a service type")
@@ -110,6 +114,10 @@ def run_echo(args) -> int:
 
     from nodes.common import import_type, spin_until
 
+    from inf3dp_ros.validation import Range, check_number
+
+    check_number("--count", args.count, Range(0, None, integer=True))
+    check_number("--timeout", args.timeout, Range(0.0, 1e6, unit="s"))
     rclpy, node, ex = _start("inf3dp_echo")
     try:
         type_name = args.type
@@ -157,6 +165,9 @@ def add_topics_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_topics(args) -> int:
+    from inf3dp_ros.validation import Range, check_number
+
+    check_number("--wait", args.wait, Range(0.0, 1e6, unit="s"))
     rclpy, node, ex = _start("inf3dp_topics")
     try:
         t0 = time.monotonic()

@@ -417,3 +417,13 @@ def test_planner_requests_refuse_bad_values(tmp_path):
             stage_request("generate_waypoints", "fp", opts, str(plans))
     with pytest.raises(PlanError, match="call ~/generate_waypoints first"):
         stage_request("plan_motion", str(d), "", str(plans))
+
+
+def test_shell_and_demo_options_checked_before_ros(tmp_path, capsys):
+    _ros()
+    assert main(["call", "/x", "std_srvs/srv/Trigger", "{}", "--timeout", "nan"]) == 2
+    assert "--timeout = nan is not a finite number" in _err(capsys)
+    assert main(["echo", "/x", "-n", "-3"]) == 2
+    assert "--count = -3 is out of range" in _err(capsys)
+    assert main(["demo", "--out", str(tmp_path / "d"), "--height", "5000"]) == 2
+    assert "--height = 5000 is out of range" in _err(capsys) and not (tmp_path / "d").exists()
