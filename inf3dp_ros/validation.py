@@ -18,9 +18,10 @@ import functools
 import math
 import os
 import tempfile
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from .errors import InputError
 
@@ -50,11 +51,9 @@ class Range:
         return f"{what}{left}{lo}, {hi}{right}{(' ' + self.unit) if self.unit else ''}"
 
     def contains(self, v: float) -> bool:
-        if self.lo is not None and (v < self.lo or (self.lo_open and v == self.lo)):
-            return False
-        if self.hi is not None and (v > self.hi or (self.hi_open and v == self.hi)):
-            return False
-        return True
+        below = self.lo is not None and (v < self.lo or (self.lo_open and v == self.lo))
+        above = self.hi is not None and (v > self.hi or (self.hi_open and v == self.hi))
+        return not (below or above)
 
 
 def _fmt(v: float) -> str:
@@ -83,11 +82,10 @@ def check_number(name: str, value: Any, rng: Range = Range()) -> float | int:
             raise InputError(f"{name} = {value!r} must be a number, {rng.text()}") from None
     if isinstance(value, float) and not math.isfinite(value):
         raise InputError(f"{name} = {value} is not a finite number; valid: {rng.text()}")
-    if rng.integer:
-        if isinstance(value, float):
-            if value != int(value):
-                raise InputError(f"{name} = {value} must be an integer, {rng.text()}")
-            value = int(value)
+    if rng.integer and isinstance(value, float):
+        if value != int(value):
+            raise InputError(f"{name} = {value} must be an integer, {rng.text()}")
+        value = int(value)
     if not rng.contains(value):
         raise InputError(f"{name} = {_fmt(value)} is out of range; valid: {rng.text()}")
     return value
@@ -120,7 +118,7 @@ def check_dataclass(obj: Any, ranges: Mapping[str, Range] | None = None, prefix:
             check_number(name, v, Range(0 if nonneg else None, None, integer=integer))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _field_kinds(cls: type) -> dict[str, tuple[bool, bool, bool]]:
     """Per field of dataclass ``cls``: (int default, non-negative number default, non-negative number tuple)."""
     out = {}

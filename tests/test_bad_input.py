@@ -110,7 +110,7 @@ def test_out_directory_with_user_files_refused_unless_overwrite(tmp_path, capsys
 
     p = argparse.ArgumentParser()
     add_arguments(p)
-    cfg, out = prepare(p.parse_args([COW, "--out", str(d), "--overwrite"]))
+    _, out = prepare(p.parse_args([COW, "--out", str(d), "--overwrite"]))
     assert out == d and sorted(os.listdir(d)) == ["thesis.tex"]
     plan_dir = _field_plan(tmp_path / "plan")
     prepare(p.parse_args([COW, "--out", str(plan_dir), "--overwrite"]))
@@ -396,13 +396,13 @@ def test_planner_requests_refuse_bad_values(tmp_path):
         return train_fields_request("cow.obj", plan, height, up, options, str(models), str(plans))
 
     assert train().config.height_mm == pytest.approx(50.0)
-    for kw, msg in ((dict(height=float("nan")), "not a finite number"), (dict(height=1e9), "out of range"),
-                    (dict(height=float("inf")), "not a finite number"), (dict(height=-1.0), "out of range"),
-                    (dict(up="w"), "up = 'w'"), (dict(options='{"sdf": {"steps": 0}}'), "sdf.steps = 0"),
-                    (dict(options='{"device": "banana"}'), "not a device"),
-                    (dict(options='{"guidance": {"lr": NaN}}'), "not a finite number"),
-                    (dict(options='{"height_mm": 1e9}'), "height_mm"),
-                    (dict(options='{"seed": 1.5}'), "integer")):
+    for kw, msg in (({"height": float("nan")}, "not a finite number"), ({"height": 1e9}, "out of range"),
+                    ({"height": float("inf")}, "not a finite number"), ({"height": -1.0}, "out of range"),
+                    ({"up": "w"}, "up = 'w'"), ({"options": '{"sdf": {"steps": 0}}'}, "sdf.steps = 0"),
+                    ({"options": '{"device": "banana"}'}, "not a device"),
+                    ({"options": '{"guidance": {"lr": NaN}}'}, "not a finite number"),
+                    ({"options": '{"height_mm": 1e9}'}, "height_mm"),
+                    ({"options": '{"seed": 1.5}'}, "integer")):
         with pytest.raises(InputError, match=msg):
             train(**kw)
     (plans / "user").mkdir()

@@ -25,9 +25,9 @@ from inf3dp_ros.errors import Inf3dpError
 
 REPO = Path(__file__).resolve().parents[1]
 COW = REPO / "examples" / "models" / "cow.obj"
-SETTINGS = dict(derandomize=True, deadline=None, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
-                                       HealthCheck.filter_too_much, HealthCheck.data_too_large])
+SETTINGS = {"derandomize": True, "deadline": None, "database": None,
+            "suppress_health_check": [HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
+                                      HealthCheck.filter_too_much, HealthCheck.data_too_large]}
 
 CASES = {"n": 0, "tests": set()}
 
@@ -76,7 +76,7 @@ def _parser(name):
     return _parsers()[name]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _option_values(name, with_out):
     """A strategy of argv lists for subcommand ``name``: each option maybe given, with random or boundary values
     (with ``with_out``: ``(argv, index into _outs)`` for ``--out``)."""
@@ -173,7 +173,7 @@ JSON_SCALARS = st.one_of(st.none(), st.booleans(), st.integers(min_value=-2**70,
                          st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=6))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _options(cls, depth=1):
     import dataclasses
 
