@@ -69,9 +69,8 @@ def run_call(args) -> int:
     import yaml
 
     from inf3dp_ros.errors import InputError
-    from nodes.common import call_service, import_type
-
     from inf3dp_ros.validation import Range, check_number
+    from nodes.common import call_service, import_type
 
     for opt, v in (("--timeout", args.timeout), ("--wait", args.wait)):
         check_number(opt, v, Range(0.0, 1e6, lo_open=True, unit="s"))
@@ -112,9 +111,8 @@ def add_echo_arguments(p: argparse.ArgumentParser) -> None:
 def run_echo(args) -> int:
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-    from nodes.common import import_type, spin_until
-
     from inf3dp_ros.validation import Range, check_number
+    from nodes.common import import_type, spin_until
 
     check_number("--count", args.count, Range(0, None, integer=True))
     check_number("--timeout", args.timeout, Range(0.0, 1e6, unit="s"))

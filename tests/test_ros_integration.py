@@ -219,11 +219,11 @@ def test_bad_requests_are_refused(suite):
                options_json='not json')
     assert not r.success and "JSON" in r.message
     # numbers a client may send that no YAML front end would: refused by the service itself
-    for kw, word in ((dict(height=1e9), "height"), (dict(height=float("inf")), "height"),
-                     (dict(options_json='{"sdf": {"steps": 0}}'), "sdf.steps = 0"),
-                     (dict(options_json='{"guidance": {"lr": NaN}}'), "not a finite number"),
-                     (dict(options_json='{"device": "banana"}'), "not a device"),
-                     (dict(up="sideways"), "up = 'sideways'")):
+    for kw, word in (({"height": 1e9}, "height"), ({"height": float("inf")}, "height"),
+                     ({"options_json": '{"sdf": {"steps": 0}}'}, "sdf.steps = 0"),
+                     ({"options_json": '{"guidance": {"lr": NaN}}'}, "not a finite number"),
+                     ({"options_json": '{"device": "banana"}'}, "not a device"),
+                     ({"up": "sideways"}, "up = 'sideways'")):
         r = c.call(TrainFields, P + "train_fields", model_path=str(models / "broken.obj"), plan_dir="p1", **kw)
         assert not r.success and word in r.message, (kw, r.message)
     r = c.call(PlanMotion, P + "plan_motion", plan_dir=str(suite["plan"]), options_json='{"epochs": 0}')

@@ -108,7 +108,7 @@ def _sniff_mesh(path: Path, data: bytes) -> bytes | None:
         n = int.from_bytes(data[80:84], "little") if len(data) >= 84 else -1
         if n >= 1 and len(data) == 84 + 50 * n:
             return None  # binary STL
-        if not data.lstrip()[:5].lower() == b"solid" or _is_binary_garbage(data):
+        if data.lstrip()[:5].lower() != b"solid" or _is_binary_garbage(data):
             expect = f"{84 + 50 * n} bytes for the {n} triangles its header announces" if n >= 0 else "at least 84"
             raise _fail(path, f"not an STL file: neither a binary STL (84-byte header + 50 bytes per triangle: "
                               f"{expect}, the file has {len(data)}) nor an ASCII STL (text starting with 'solid')")

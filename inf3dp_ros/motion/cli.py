@@ -39,10 +39,8 @@ def build_config(args):
     """The :class:`MotionConfig` the options give, checked (InputError naming the option and its range)."""
     from dataclasses import replace
 
-    from .config import MotionConfig
-
     from ..validation import check_options
-    from .config import MOTION_RANGES
+    from .config import MOTION_RANGES, MotionConfig
 
     opts = {"--epochs": ("epochs", args.epochs), "--max-refinements": ("max_refinements", args.max_refinements),
             "--grid-mm": ("grid_mm", args.grid_mm), "--head-spacing-mm": ("head_spacing_mm", args.head_spacing_mm),

@@ -280,9 +280,9 @@ def limit_speed_by_flow(cfg: TrajectoryConfig, path: PrintPath) -> tuple[Traject
     v = cfg.max_flow_mm3_s / area
     if cfg.speed_mm_s <= v:
         return cfg, []
-    return replace(cfg, speed_mm_s=v), [
-        f"speed_mm_s lowered from {cfg.speed_mm_s:g} to {v:.3g} mm/s: the largest bead ({area:.3g} mm^2) at the "
-        f"commanded speed needs {cfg.speed_mm_s * area:.3g} mm^3/s, the extruder gives {cfg.max_flow_mm3_s:g}"]
+    why = (f"speed_mm_s lowered from {cfg.speed_mm_s:g} to {v:.3g} mm/s: the largest bead ({area:.3g} mm^2) at the "
+           f"commanded speed needs {cfg.speed_mm_s * area:.3g} mm^3/s, the extruder gives {cfg.max_flow_mm3_s:g}")
+    return replace(cfg, speed_mm_s=v), [why]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -38,10 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_config(args):
-    from .config import ToolpathConfig
-
     from ..validation import check_options
-    from .config import TOOLPATH_RANGES
+    from .config import TOOLPATH_RANGES, ToolpathConfig
 
     check_options({f"--{o.replace('_', '-')}": (f, getattr(args, o)) for o, f in (
         ("spacing", "spacing_mm"), ("layer_height", "layer_height_mm"), ("bead_width", "bead_width_mm"),

@@ -110,7 +110,9 @@ class ToolpathConfig:
 def _ranges():
     from ..validation import COUNT, NON_NEGATIVE, NON_NEGATIVE_COUNT, POSITIVE, Range
 
-    mm = lambda lo_open=True: Range(0.0, None, lo_open=lo_open, unit="mm")  # noqa: E731
+    def mm(lo_open: bool = True) -> Range:
+        return Range(0.0, None, lo_open=lo_open, unit="mm")
+
     return {
         "spacing_mm": mm(), "layer_height_mm": mm(), "bead_width_mm": mm(), "infill_spacing_mm": mm(),
         "infill_inset_mm": mm(False), "min_curve_mm": mm(False), "snap_max_move_mm": mm(False),
