@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 HELP = "run all planning stages offline: fields -> toolpath -> motion -> robot trajectory"
 
@@ -17,58 +16,79 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_fields(p)
     p.add_argument("--spacing", type=float, default=None, help="waypoint spacing in mm (toolpath default)")
     p.add_argument("--layer-height", type=float, default=None, help="layer height in mm (toolpath default)")
+    p.add_argument("--bead-width", type=float, default=None,
+                   help="bead width in mm: shell bead width and infill inset (toolpath default)")
     p.add_argument("--robot", default="ur5e", choices=["ur5e", "ur5", "ur10"], help="robot model")
     p.add_argument("--speed", type=float, default=None, help="nozzle speed while printing, mm/s")
     p.add_argument("--stop-after", default="trajectory", choices=["fields", "toolpath", "motion", "trajectory"],
                    help="last stage to run")
 
 
-def run(args) -> int:
+STAGES = ["toolpath", "motion", "trajectory"]
+
+
+def prepare(args):
+    """Check every option of every stage to run, and ``--out``, before any work (InputError naming the option
+    and its valid range): ``(fields config, out, toolpath config, motion config, trajectory config)``."""
     from dataclasses import replace
 
+    from .fields.cli import prepare as prepare_fields
+    from .motion.config import MotionConfig
+    from .robot.pipeline import TrajectoryConfig
+    from .toolpath.config import TOOLPATH_RANGES, ToolpathConfig
+    from .validation import check_number, check_options
+
+    pictures = not args.no_pictures
+    tcfg = ToolpathConfig(infill=args.infill != "none", pictures=pictures, device=args.device)
+    if args.spacing is not None:
+        tcfg = replace(tcfg, spacing_mm=args.spacing)
+    if args.layer_height is not None:
+        tcfg = replace(tcfg, layer_height_mm=args.layer_height)
+    if args.bead_width is not None:
+        tcfg = replace(tcfg, bead_width_mm=args.bead_width)
+    mcfg = MotionConfig(pictures=pictures, device=args.device)
+    rcfg = TrajectoryConfig(robot=args.robot, pictures=pictures)
+    if args.speed is not None:
+        check_number("--speed (speed_mm_s)", args.speed, rcfg.speed_range())
+        rcfg = replace(rcfg, speed_mm_s=args.speed)
+    check_options({"--spacing": ("spacing_mm", args.spacing), "--layer-height": ("layer_height_mm", args.layer_height),
+                   "--bead-width": ("bead_width_mm", args.bead_width)}, TOOLPATH_RANGES)
+    last = STAGES.index(args.stop_after) if args.stop_after in STAGES else -1
+    for i, c in enumerate((tcfg, mcfg, rcfg)):
+        if i <= last:
+            c.validate()
+    fcfg, out = prepare_fields(args, robot=args.robot if last >= 2 else None)
+    return fcfg, out, tcfg, mcfg, rcfg
+
+
+def run(args) -> int:
     from .cli import install_sigint_cancel
-    from .errors import InputError
-    from .fields.cli import build_config
     from .fields.pipeline import run_fields
     from .progress import TqdmProgress
 
-    out = Path(args.out)
-    if (out / "plan.json").exists() and not args.overwrite:
-        raise InputError(f"{out} already holds a plan; pass --overwrite or choose another --out")
+    fcfg, out, tcfg, mcfg, rcfg = prepare(args)
     progress = TqdmProgress(disable=args.quiet)
     install_sigint_cancel(progress)
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    plan = run_fields(args.model, out, build_config(args), progress)
+    plan = run_fields(args.model, out, fcfg, progress, overwrite=args.overwrite)
     timings["fields"] = time.perf_counter() - t
-    stages = ["toolpath", "motion", "trajectory"]
-    last = stages.index(args.stop_after) if args.stop_after in stages else -1
+    last = STAGES.index(args.stop_after) if args.stop_after in STAGES else -1
     if last >= 0:
-        from .toolpath.config import ToolpathConfig
         from .toolpath.pipeline import run_toolpath
 
-        tcfg = ToolpathConfig()
-        if args.spacing is not None:
-            tcfg = replace(tcfg, spacing_mm=args.spacing)
-        if args.layer_height is not None:
-            tcfg = replace(tcfg, layer_height_mm=args.layer_height)
-        tcfg = replace(tcfg, infill=args.infill != "none")
         t = time.perf_counter()
         run_toolpath(plan, tcfg, progress)
         timings["toolpath"] = time.perf_counter() - t
     if last >= 1:
-        from .motion.config import MotionConfig
         from .motion.pipeline import run_motion
 
         t = time.perf_counter()
-        run_motion(plan, MotionConfig(), progress)
+        run_motion(plan, mcfg, progress)
         timings["motion"] = time.perf_counter() - t
     if last >= 2:
-        from .robot.pipeline import TrajectoryConfig, run_trajectory
+        from .robot.pipeline import run_trajectory
 
-        rcfg = TrajectoryConfig(robot=args.robot)
-        if args.speed is not None:
-            rcfg = replace(rcfg, speed_mm_s=args.speed)
         t = time.perf_counter()
         run_trajectory(plan, rcfg, progress)
         timings["trajectory"] = time.perf_counter() - t
@@ -81,11 +101,39 @@ def run(args) -> int:
             print(f"inf3dp plan: the arm's {', '.join(sorted(new - have))} collided; planning the motion again "
                   "with it in the head model")
             t = time.perf_counter()
-            run_motion(plan, MotionConfig(), progress)
+            run_motion(plan, mcfg, progress)
             timings["motion_again"] = time.perf_counter() - t
             t = time.perf_counter()
             run_trajectory(plan, rcfg, progress)
             timings["trajectory_again"] = time.perf_counter() - t
+    if last >= 2:
+        import sys
+
+        for w in plan.stage("trajectory")["metrics"].get("warnings", ()):
+            print(f"inf3dp plan: warning: {w}", file=sys.stderr)
     print(json.dumps({"plan": str(out), "timings_s": {k: round(v, 1) for k, v in timings.items()},
                       "stages": list(plan.meta.get("stages", {}))}, indent=2))
-    return 0
+    return _verdict(plan, last)
+
+
+def _verdict(plan, last: int) -> int:
+    """0 when every stage run left a clean plan; 3 (with what is wrong) when the motion stage left colliding
+    waypoints or the robot program is not ``ok``, as the stages' own commands exit."""
+    import sys
+
+    problems = []
+    if last >= 1:
+        n = plan.stage("motion")["metrics"].get("colliding_after", 0)
+        if n:
+            problems.append(f"{n} waypoints still collide after the motion stage (marked in motion.npz 'collides')")
+    if last >= 2:
+        m = plan.stage("trajectory")["metrics"]
+        if not m.get("ok", False):
+            parts = [f"{m.get('unreachable_waypoints', 0)} unreachable waypoints",
+                     f"{m.get('colliding_waypoints', 0)} colliding waypoints",
+                     f"{m.get('travel_colliding_moves', 0)} colliding travel moves",
+                     "joint limits " + ("met" if m.get("limits_ok") else "broken")]
+            problems.append("the robot program is not ok: " + ", ".join(parts))
+    for p in problems:
+        print(f"inf3dp plan: {p}", file=sys.stderr)
+    return 3 if problems else 0

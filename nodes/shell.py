@@ -17,24 +17,11 @@ HELP_TOPICS = "list ROS 2 topics (like `ros2 topic list`)"
 
 
 def set_fields(msg, values: dict, path: str = ""):
-    """Fill ROS message ``msg`` from a nested dict (YAML), refusing unknown fields."""
-    from inf3dp_ros.errors import InputError
+    """Fill ROS message ``msg`` from a nested dict (YAML) as ``ros2 service call`` does, refusing unknown fields
+    and values that do not fit (see :mod:`inf3dp_ros.ros_io.message_values`)."""
+    from inf3dp_ros.ros_io.message_values import set_message_fields
 
-    if not isinstance(values, dict):
-        raise InputError(f"{path or 'request'}: expected a mapping, got {values!r}")
-    fields = msg.get_fields_and_field_types()
-    for k, v in values.items():
-        if k not in fields:
-            raise InputError(f"{type(msg).__name__} has no field {path + k!r}; fields: {', '.join(fields)}")
-        cur = getattr(msg, k)
-        if hasattr(cur, "get_fields_and_field_types"):
-            set_fields(cur, v, f"{path}{k}.")
-            continue
-        try:
-            setattr(msg, k, v)
-        except (TypeError, ValueError, AssertionError) as e:
-            raise InputError(f"field {path + k}: cannot set {v!r} ({fields[k]}): {e}") from None
-    return msg
+    return set_message_fields(msg, values, path)
 
 
 def to_dict(msg):
@@ -82,8 +69,11 @@ def run_call(args) -> int:
     import yaml
 
     from inf3dp_ros.errors import InputError
+    from inf3dp_ros.validation import Range, check_number
     from nodes.common import call_service, import_type
 
+    for opt, v in (("--timeout", args.timeout), ("--wait", args.wait)):
+        check_number(opt, v, Range(0.0, 1e6, lo_open=True, unit="s"))
     srv = import_type(args.type)
     if not hasattr(srv, "Request"):
         raise InputError(f"{args.type} is not a service type")
@@ -121,8 +111,11 @@ def add_echo_arguments(p: argparse.ArgumentParser) -> None:
 def run_echo(args) -> int:
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
+    from inf3dp_ros.validation import Range, check_number
     from nodes.common import import_type, spin_until
 
+    check_number("--count", args.count, Range(0, None, integer=True))
+    check_number("--timeout", args.timeout, Range(0.0, 1e6, unit="s"))
     rclpy, node, ex = _start("inf3dp_echo")
     try:
         type_name = args.type
@@ -170,6 +163,9 @@ def add_topics_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_topics(args) -> int:
+    from inf3dp_ros.validation import Range, check_number
+
+    check_number("--wait", args.wait, Range(0.0, 1e6, unit="s"))
     rclpy, node, ex = _start("inf3dp_topics")
     try:
         t0 = time.monotonic()

@@ -35,21 +35,22 @@ def add_arguments(p) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def run(args) -> int:
-    import json
+def build_config(args):
+    """The :class:`MotionConfig` the options give, checked (InputError naming the option and its range)."""
     from dataclasses import replace
 
-    from ..cli import install_sigint_cancel
-    from ..plan import Plan
-    from ..progress import TqdmProgress
-    from .config import MotionConfig
-    from .pipeline import run_motion
+    from ..validation import check_options
+    from .config import MOTION_RANGES, MotionConfig
 
+    opts = {"--epochs": ("epochs", args.epochs), "--max-refinements": ("max_refinements", args.max_refinements),
+            "--grid-mm": ("grid_mm", args.grid_mm), "--head-spacing-mm": ("head_spacing_mm", args.head_spacing_mm),
+            "--seed": ("seed", args.seed), "--time-limit": ("time_limit_s", args.time_limit),
+            "--tip-spacing-mm": ("head_tip_spacing_mm", args.tip_spacing_mm),
+            "--path-smooth-mm": ("path_smooth_mm", args.path_smooth_mm)}
+    check_options(opts, MOTION_RANGES)
     cfg = MotionConfig()
-    over = {"epochs": args.epochs, "max_refinements": args.max_refinements, "grid_mm": args.grid_mm,
-            "head_spacing_mm": args.head_spacing_mm, "seed": args.seed, "device": args.device,
-            "time_limit_s": args.time_limit, "head_tip_spacing_mm": args.tip_spacing_mm,
-            "path_smooth_mm": args.path_smooth_mm}
+    over = {f: v for f, v in opts.values()}
+    over["device"] = args.device
     cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None})
     if args.no_links:
         cfg = replace(cfg, head_include_links=False)
@@ -59,12 +60,19 @@ def run(args) -> int:
         cfg = replace(cfg, pictures=False)
     if args.verify_beads is not None:
         cfg = replace(cfg, verify_beads=bool(args.verify_beads))
-    from ..errors import InputError
+    cfg.validate()
+    return cfg
 
-    if cfg.epochs < 1 or cfg.grid_mm <= 0 or cfg.head_spacing_mm <= 0 or cfg.max_refinements < 0:
-        raise InputError("--epochs must be >= 1, --grid-mm and --head-spacing-mm > 0, --max-refinements >= 0")
-    if cfg.head_tip_spacing_mm < 0 or cfg.path_smooth_mm < 0:
-        raise InputError("--tip-spacing-mm and --path-smooth-mm must be >= 0")
+
+def run(args) -> int:
+    import json
+
+    from ..cli import install_sigint_cancel
+    from ..plan import Plan
+    from ..progress import TqdmProgress
+    from .pipeline import run_motion
+
+    cfg = build_config(args)
     plan = Plan.load(args.plan_dir)
     progress = TqdmProgress(disable=args.quiet)
     install_sigint_cancel(progress)

@@ -613,11 +613,9 @@ def load_inputs(plan: Plan) -> MotionInputs:
     f = plan.path("waypoints.npz")
     if not f.is_file():
         raise PlanError(f"the plan in {plan.root} has no waypoints.npz; run `inf3dp toolpath` first")
-    try:
-        with np.load(f) as z:
-            wp = {k: z[k] for k in z.files}
-    except Exception as e:  # noqa: BLE001 - any unreadable archive
-        raise PlanError(f"cannot read {f}: {e}") from e
+    from ..planfiles import load_waypoints_file
+
+    wp = load_waypoints_file(f)
     return MotionInputs(sdf=plan.field("sdf"), guidance=plan.field("guidance"), transform=plan.transform,
                         waypoints=wp)
 
@@ -626,6 +624,7 @@ def run_motion(plan: Plan, cfg: MotionConfig | None = None, progress: Progress |
     """Stage entry point: ``DIR/waypoints.npz`` + fields -> ``DIR/motion.npz``, pictures, plan.json metrics."""
     cfg = cfg or MotionConfig()
     progress = progress or Progress()
+    cfg.validate()
     if cfg.head_extra_links is None:
         # links the whole-arm check of an earlier trajectory stage found colliding go into the head model
         fb = plan.meta.get("robot_feedback") or {}
