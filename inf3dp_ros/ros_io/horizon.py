@@ -1,0 +1,162 @@
+"""Receding-horizon streaming of a sampled trajectory to a JointTrajectoryController, ROS-free.
+
+A JointTrajectoryController replaces its trajectory by each message on arrival and refuses one that ends
+moving (``allow_nonzero_velocity_at_trajectory_end`` false). So each message k holds:
+
+- the plan's samples from ``s_k - back_s`` to ``s_k + horizon_s`` of *plan time* ``s`` (``s_k = k * period_s``),
+  positions and velocities (the controller interpolates cubically between them, through every sample);
+- unless it reaches the plan's end, a braking tail of ``stop_s`` seconds that slows down *along the path*
+  to rest (plan-time rate falling linearly from 1 to 0), so the last point has zero velocity and a stream
+  that stops arriving ends in a smooth stop on the path;
+- ``time_from_start`` = plan time, and a ``header.stamp`` S on the controller's clock such that plan time s
+  is reached at S + s. Message k is sent once the controller is past ``s_k - back_s / 2``: its first point
+  lies in the past on arrival, so the controller samples inside the message at once (no interpolation from
+  the current state), and consecutive messages agree on every shared sample: the path is executed exactly.
+
+Under speed scaling the controller's trajectory time runs slower than its clock and restarts at its clock on
+each new message; :func:`anchor` stamps each message so that its plan time at arrival is the one the
+controller has reached. The extrusion follows the same plan time (``inf3dp_msgs/ExtrusionTrajectory`` with
+the same stamp and times), scaled by the tail's rate in the braking tail.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from .stream import Sampled
+
+
+@dataclass
+class HorizonConfig:
+    """Timing of the receding-horizon stream (seconds of plan time)."""
+
+    period_s: float = 0.25
+    """Plan time between the send points of consecutive messages."""
+    horizon_s: float = 1.0
+    """Plan time each message holds beyond its send point (the stream may be late by up to
+    ``horizon_s - period_s`` before the robot starts braking)."""
+    back_s: float = 0.1
+    """Plan time each message holds before its send point."""
+    stop_s: float = 0.2
+    """Duration of the braking tail (s)."""
+    start_delay_s: float = 0.2
+    """The first message starts this long after it is sent (the controller moves from where the robot
+    stands to the first point meanwhile)."""
+
+    def __post_init__(self) -> None:
+        for k in ("period_s", "horizon_s", "back_s", "stop_s", "start_delay_s"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"{k} must be a positive number of seconds, got {v!r}")
+        if self.horizon_s <= self.period_s:
+            raise InputError(f"horizon_s ({self.horizon_s:g}) must exceed period_s ({self.period_s:g})")
+
+
+@dataclass
+class HorizonMessage:
+    """Message ``index`` of ``count``: trajectory times (plan time on the path, beyond it in the tail),
+    positions, velocities and extrusion per point."""
+
+    index: int
+    count: int
+    send_s: float  # plan time once past which the message is due
+    tfs: np.ndarray  # (n,) s
+    q: np.ndarray  # (n, 6)
+    qd: np.ndarray  # (n, 6)
+    flow: np.ndarray  # (n,) m^3/s
+    feed_rate: np.ndarray
+    extruding: np.ndarray
+    path_end_s: float  # plan time where the path part ends (the tail follows)
+
+
+class HorizonStream:
+    """Cuts a :class:`~inf3dp_ros.ros_io.stream.Sampled` trajectory (which must end at rest) into messages."""
+
+    def __init__(self, s: Sampled, cfg: HorizonConfig | None = None):
+        self.s = s
+        self.cfg = cfg or HorizonConfig()
+        self.dt = s.dt
+        self.duration = s.duration
+        c = self.cfg
+        n = 1
+        while (n - 1) * c.period_s + c.horizon_s < self.duration - 1e-9:
+            n += 1
+        self.count = n
+        self.qd = s.qd.copy()
+        self.qd[0] = 0.0  # the plan starts and ends at rest
+        self.qd[-1] = 0.0
+
+    def send_point(self, k: int) -> float:
+        """Plan time once past which message ``k`` is sent (0 for the first)."""
+        return 0.0 if k == 0 else max(0.0, k * self.cfg.period_s - self.cfg.back_s / 2)
+
+    def message(self, k: int) -> HorizonMessage:
+        if not 0 <= k < self.count:
+            raise IndexError(k)
+        c, dt, s = self.cfg, self.dt, self.s
+        m = len(s.t)
+        sk = k * c.period_s
+        j0 = max(0, int(math.floor((sk - c.back_s) / dt + 1e-9)))
+        j1 = min(m - 1, int(math.ceil((sk + c.horizon_s) / dt - 1e-9)))
+        idx = np.arange(j0, j1 + 1)
+        tfs, q, qd = s.t[idx], s.q[idx], self.qd[idx]
+        flow, ext = s.flow[idx], s.extruding[idx]
+        feed = s.feed_rate[idx]
+        path_end = float(s.t[j1])
+        if j1 < m - 1:
+            nt = max(1, int(round(c.stop_s / dt)))
+            tau = np.arange(1, nt + 1) * dt
+            T = nt * dt
+            rate = 1.0 - tau / T
+            sp = path_end + tau - tau**2 / (2 * T)
+            qt = np.stack([np.interp(sp, s.t, s.q[:, j]) for j in range(s.q.shape[1])], axis=1)
+            vt = np.stack([np.interp(sp, s.t, self.qd[:, j]) for j in range(s.q.shape[1])], axis=1) * rate[:, None]
+            vt[-1] = 0.0
+            ii = np.clip(np.searchsorted(s.t, sp, side="left"), 0, m - 1)
+            tfs = np.r_[tfs, path_end + tau]
+            q, qd = np.vstack([q, qt]), np.vstack([qd, vt])
+            flow = np.r_[flow, s.flow[ii] * rate]
+            feed = np.r_[feed, s.feed_rate[ii] * rate]
+            ext = np.r_[ext, s.extruding[ii] & (rate > 0)]
+        return HorizonMessage(k, self.count, self.send_point(k), tfs, q, qd, flow, feed, ext.astype(bool), path_end)
+
+
+def anchor(t_arrival_ns: int, s_at_arrival: float) -> int:
+    """Header stamp (ns) that makes a message with ``time_from_start`` = plan time sample plan time
+    ``s_at_arrival`` when the controller first samples it at ``t_arrival_ns``."""
+    return int(t_arrival_ns - round(s_at_arrival * 1e9))
+
+
+class StreamSchedule:
+    """Which message is due and how to stamp it, from the controller's progress (plan time ``s_now`` it has
+    reached at controller time ``t_now_ns``, and its speed scaling)."""
+
+    def __init__(self, stream: HorizonStream):
+        self.stream = stream
+        self.next = 0
+        self.stamp_ns: int | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.next >= self.stream.count
+
+    def due(self, s_now: float) -> bool:
+        return not self.done and (self.next == 0 or s_now >= self.stream.send_point(self.next))
+
+    def take(self, t_arrival_ns: int, s_at_arrival: float) -> tuple[int, HorizonMessage]:
+        """(header stamp, message) of the next message, for an arrival at controller time ``t_arrival_ns``
+        when the controller will have reached plan time ``s_at_arrival``. The first message starts
+        ``start_delay_s`` after its arrival; every later one is anchored so that it continues from the plan
+        time reached (at speed scaling 1 the stamp then stays the same whatever the arrival estimate: the
+        controller's clock and its plan time advance together)."""
+        k = self.next
+        if k == 0:
+            self.stamp_ns = int(t_arrival_ns + round(self.stream.cfg.start_delay_s * 1e9))
+        else:
+            self.stamp_ns = anchor(t_arrival_ns, s_at_arrival)
+        self.next += 1
+        return self.stamp_ns, self.stream.message(k)

@@ -1,0 +1,256 @@
+"""The JointTrajectoryController model (Jazzy semantics, UR speed scaling), the extruder that follows its
+trajectory time, and the receding-horizon stream: all ROS-free."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from inf3dp_ros.ros_io.horizon import HorizonConfig, HorizonStream, StreamSchedule
+from inf3dp_ros.ros_io.jtc import (ExtruderModel, ExtrusionPlan, ScaledJointTrajectoryController,
+                                   TrajectoryCommand, safety_check, validate)
+from inf3dp_ros.ros_io.stream import approach, concat, sample
+from inf3dp_ros.ros_io.topics import JOINT_NAMES
+
+HOME = np.array([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
+MS = 1_000_000
+
+
+def cmd(q, tfs, qd=None, stamp=0, names=JOINT_NAMES):
+    return TrajectoryCommand.from_arrays(stamp, tfs, q, qd, joint_names=names)
+
+
+def test_validation_refuses_as_the_controller_does():
+    now = 10_000 * MS
+    q = np.tile(HOME, (3, 1))
+    t = [0.1, 0.2, 0.3]
+    assert validate(cmd(q, t), now) == ""
+    assert "don't match the controller joints" in validate(cmd(q[:, :5], t, names=JOINT_NAMES[:5]), now)
+    bad = list(JOINT_NAMES[:5]) + ["gripper_joint"]
+    assert "Incoming joint gripper_joint doesn't match" in validate(cmd(q, t, names=bad), now)
+    assert validate(TrajectoryCommand(list(JOINT_NAMES), 0, np.zeros(0, np.int64), []), now) == \
+        "Empty trajectory received."
+    assert "not strictly increasing" in validate(cmd(q, [0.1, 0.1, 0.3]), now)
+    qd = np.zeros((3, 6))
+    qd[-1, 2] = 1e-3
+    assert "Velocity of last trajectory point of joint elbow_joint is not zero" in validate(cmd(q, t, qd), now)
+    qd[-1, 2] = 1e-9  # below float epsilon: accepted
+    assert validate(cmd(q, t, qd), now) == ""
+    assert "ends in the past" in validate(cmd(q, t, stamp=now - 400 * MS), now)
+    assert validate(cmd(q, t, stamp=now - 250 * MS), now) == ""  # started in the past, ends in the future
+    c = cmd(q, t)
+    c.positions[1] = c.positions[1][:4]
+    assert "Mismatch between joint_names size (6) and positions (4) at point #1." == validate(c, now)
+    # the controller itself does not look for NaN: the mock's safety check does
+    qn = q.copy()
+    qn[1, 1] = np.nan
+    assert validate(cmd(qn, t), now) == ""
+    assert "NaN" in safety_check(HOME, cmd(qn, t), now)
+    jump = q.copy()
+    jump[1:, 0] += 0.5
+    assert "discontinuous" in safety_check(HOME, cmd(jump, t), now)
+    far = np.tile(HOME, (3, 1))
+    far[:, 2] = 3.3
+    assert "beyond its limit" in safety_check(HOME, cmd(far, t), now)
+    assert "beyond its limit" in safety_check(far[0], cmd(far, t), now)
+
+
+def test_start_stamp_replacement_interpolation_and_hold():
+    ctl = ScaledJointTrajectoryController(HOME, dt_ns=2 * MS)
+    t = 1_000 * MS
+    goal = HOME + np.r_[0.1, 0, 0, 0, 0, 0]
+    # positions only, start now (stamp 0): linear from the current state to the first point at 0.1 s
+    assert ctl.receive(cmd([goal], [0.1]), t) == ""
+    qs = []
+    for k in range(60):
+        ctl.update(t + k * 2 * MS)
+        qs.append(ctl.q[0])
+    qs = np.array(qs)
+    assert qs[0] == pytest.approx(0.0)  # the first sample is the state before the trajectory
+    assert qs[25] == pytest.approx(0.05, abs=1e-12)  # halfway at 50 ms
+    assert qs[50:] == pytest.approx(0.1) and ctl.finished  # then it holds the last point
+    # a stamp in the future: nothing moves before it (interpolation starts from the state at arrival)
+    t2 = t + 60 * 2 * MS
+    assert ctl.receive(cmd([HOME], [0.1], stamp=t2 + 100 * MS), t2) == ""
+    ctl.update(t2)
+    assert ctl.q[0] == pytest.approx(0.1)
+    # replacement on arrival: a new message takes over at the next cycle, from the current state
+    for k in range(1, 51):
+        ctl.update(t2 + k * 2 * MS)
+    mid = ctl.q[0]
+    assert 0.0 < mid < 0.1
+    t3 = t2 + 51 * 2 * MS
+    assert ctl.receive(cmd([goal], [0.05]), t3) == ""
+    ctl.update(t3)
+    assert ctl.q[0] == pytest.approx(mid, abs=0.005)
+    for k in range(1, 30):
+        ctl.update(t3 + k * 2 * MS)
+    assert ctl.q[0] == pytest.approx(0.1)
+    # a refused message changes nothing
+    assert ctl.receive(cmd([HOME], [0.1], qd=[np.ones(6)]), t3) != ""
+    ctl.update(t3 + 31 * 2 * MS)
+    assert ctl.q[0] == pytest.approx(0.1)
+
+
+def test_spline_by_the_fields_given():
+    ctl = ScaledJointTrajectoryController(HOME)
+    # cubic: positions and velocities at both ends reproduce a cubic exactly
+    tt = np.array([0.0, 0.4])
+    p = lambda x: 0.3 * x**3 - 0.2 * x**2 + 0.05 * x  # noqa: E731
+    dp = lambda x: 0.9 * x**2 - 0.4 * x + 0.05  # noqa: E731
+    q = np.tile(HOME, (2, 1))
+    q[:, 1] += p(tt)
+    qd = np.zeros((2, 6))
+    qd[:, 1] = dp(tt)
+    qd[-1, 1] = 0.0
+    q[-1, 1] = HOME[1] + p(0.4)
+    t0 = 5_000 * MS
+    assert ctl.receive(cmd(q, tt, qd, stamp=t0), t0) == ""
+    ctl.update(t0)
+    for k in range(1, 100):
+        ctl.update(t0 + k * 2 * MS)
+    # end velocity 0 instead of dp(0.4): the cubic is the Hermite one; check it against its definition
+    from inf3dp_ros.ros_io.jtc import interpolate
+
+    x, v = interpolate(0.0, q[0], qd[0], None, 0.4, q[1], qd[1], None, 0.198)
+    ctl2 = ScaledJointTrajectoryController(HOME)
+    ctl2.receive(cmd(q, tt, qd, stamp=t0), t0)
+    for k in range(100):
+        ctl2.update(t0 + k * 2 * MS)
+        if k == 99:
+            assert ctl2.q == pytest.approx(x, abs=1e-12) and ctl2.qd == pytest.approx(v, abs=1e-12)
+    # with velocities the motion is C1 at the points; without, linear
+    xl, _ = interpolate(0.0, q[0], None, None, 0.4, q[1], None, None, 0.2)
+    assert xl[1] == pytest.approx(HOME[1] + 0.5 * p(0.4))
+
+
+def test_speed_scaling_slows_the_trajectory_time():
+    ctl = ScaledJointTrajectoryController(HOME)
+    q = np.tile(HOME, (2, 1))
+    q[1, 0] += 1.0
+    t0 = 100 * MS
+    ctl.receive(cmd(q, [0.0, 1.0], stamp=t0), t0)
+    for k in range(101):
+        ctl.update(t0 + k * 2 * MS)
+    assert ctl.q[0] == pytest.approx(0.2, abs=1e-9)  # 0.2 s at full speed
+    ctl.set_scaling(0.3)
+    for k in range(101, 201):
+        ctl.update(t0 + k * 2 * MS)
+    assert ctl.q[0] == pytest.approx(0.26, abs=1e-9)  # 0.2 s of clock at 30 %: 0.06 s of trajectory
+    ctl.set_scaling(0.0)
+    for k in range(201, 260):
+        ctl.update(t0 + k * 2 * MS)
+    assert ctl.q[0] == pytest.approx(0.26, abs=1e-9) and np.all(ctl.qd == 0)
+    with pytest.raises(ValueError):
+        ctl.set_scaling(1.5)
+
+
+def _plan(duration=3.0):
+    t = np.linspace(0, duration, 301)
+    q = HOME + np.outer(np.sin(np.pi * t / duration) ** 2, [0.3, 0.1, -0.2, 0.05, 0.1, 0.4])
+    flow = np.where((t > 0.4 * duration) & (t < 0.5 * duration), 0.0, 2.0)  # mm^3/s, a travel gap
+    s = sample(t, q, flow)
+    return concat(approach(HOME, s.q[0], max_vel=0.5), s) if np.max(np.abs(s.q[0] - HOME)) > 1e-9 else s
+
+
+def _run_stream(s, scaling_at, cfg=None, latency_cycles=1):
+    """The controller fed by the stream as the trajectory node feeds it (messages due by the controller's
+    reference time, stamped on its clock, arriving ``latency_cycles`` later)."""
+    hs = HorizonStream(s, cfg or HorizonConfig())
+    sched = StreamSchedule(hs)
+    ctl = ScaledJointTrajectoryController(s.q[0])
+    ext = ExtruderModel()
+    t = 1_700_000_000 * 10**9
+    dt = 2 * MS
+    inflight = []
+    log = []
+    stamps = {}
+    for k in range(200_000):
+        now = t + k * dt
+        ctl.set_scaling(scaling_at(now - t))
+        s_now = ctl.reference_time_ns * 1e-9
+        if sched.due(s_now):
+            arrive = now + latency_cycles * dt
+            # s_now was reached in the previous cycle: the arrival is latency_cycles + 1 cycles later
+            stamp, m = sched.take(arrive, s_now + ctl.scaling * (latency_cycles + 1) * dt * 1e-9)
+            inflight.append((arrive, stamp, m))
+        while inflight and inflight[0][0] <= now:
+            _, stamp, m = inflight.pop(0)
+            c = TrajectoryCommand.from_arrays(stamp, m.tfs, m.q, m.qd)
+            assert ctl.receive(c, now, tag=stamp) == "", validate(c, now)
+            ext.add(ExtrusionPlan(stamp, c.tfs_ns, m.flow, m.feed_rate, m.extruding, "x", m.index, m.count))
+            stamps[stamp] = m
+        ctl.update(now)
+        tag = ctl.active.tag if ctl.active is not None else None
+        ext.step(tag, ctl.reference_time_ns, ctl.scaling, not ctl.finished)
+        log.append((ctl.reference_time_ns * 1e-9, ctl.q.copy(), ext.flow, ctl.scaling, ext.volume))
+        if sched.done and ctl.finished:
+            break
+    return log, hs
+
+
+def test_receding_horizon_executes_the_plan_exactly():
+    s = _plan()
+    log, hs = _run_stream(s, lambda t: 1.0)
+    assert hs.count > 5
+    ref = np.array([r[0] for r in log])
+    q = np.array([r[1] for r in log])
+    # at every cycle the robot is on the plan at the controller's plan time (cubic through the 2 ms samples)
+    j = np.clip(np.round(ref / s.dt).astype(int), 0, len(s.t) - 1)
+    on_grid = np.abs(ref - j * s.dt) < 1e-9
+    started = ref >= 0  # before: waiting for the first message's start, holding the first point
+    assert np.max(np.abs(q[~started] - s.q[0])) < 1e-12
+    assert on_grid[started].mean() > 0.99
+    assert np.max(np.abs(q[on_grid] - s.q[j[on_grid]])) < 1e-9
+    assert q[-1] == pytest.approx(s.q[-1], abs=1e-12)
+    vol = log[-1][4]
+    assert vol == pytest.approx(np.sum(s.flow[:-1]) * s.dt, rel=1e-9)
+
+
+def test_speed_scaling_keeps_the_path_and_the_volume_per_length():
+    s = _plan()
+    sc = lambda t: 1.0 if t < 1.2e9 else (0.3 if t < 3.0e9 else 1.0)  # noqa: E731
+    log, hs = _run_stream(s, sc)
+    ref = np.array([r[0] for r in log])
+    q = np.array([r[1] for r in log])
+    flow = np.array([r[2] for r in log])
+    # on the path: positions are the plan's at the reached plan time (cubic between samples: within 1e-6 rad)
+    qp = np.stack([np.interp(ref, s.t, s.q[:, i]) for i in range(6)], axis=1)
+    assert np.max(np.abs(q - qp)) < 1e-5
+    # flow follows the trajectory time: volume per plan second (hence per length of path) as planned
+    dref = np.diff(np.r_[0.0, ref])
+    moving = dref > 0
+    planned = np.interp(ref, s.t, s.flow)
+    ratio = flow[moving] / np.maximum(dref[moving] / s.dt, 1e-12)
+    steady = (planned[moving] > 0) & (np.abs(np.gradient(planned))[moving] == 0)
+    assert np.allclose(ratio[steady], planned[moving][steady], rtol=1e-6)
+    assert log[-1][4] == pytest.approx(np.sum(s.flow[:-1]) * s.dt, rel=1e-9)
+    # the print took longer on the clock than its plan
+    assert len(log) * s.dt > s.duration + 1.0
+
+
+def test_extruder_stops_in_the_same_cycle_and_retracts():
+    ext = ExtruderModel(retract_m=1e-3, retract_speed=0.04)
+    p = ExtrusionPlan(7, np.arange(1, 101) * 2 * MS, np.full(100, 2e-9), np.full(100, 1e-3), np.ones(100, bool))
+    ext.add(p)
+    for k in range(10):
+        ext.step(7, k * 2 * MS + 2 * MS, 1.0, True)
+    assert ext.flow == pytest.approx(2e-9) and ext.extruding
+    ext.step(7, 22 * MS, 0.3, True)  # speed scaling 30 %: the flow follows in the same cycle
+    assert ext.flow == pytest.approx(0.6e-9)
+    fed = ext.filament_fed
+    ext.step(7, 22 * MS, 0.3, True, halted=True)  # paused: flow 0 in this very cycle, retracting
+    assert ext.flow == 0.0 and not ext.extruding and ext.feed < 0
+    for _ in range(50):
+        ext.step(7, 22 * MS, 0.0, True, halted=True)
+    assert ext.filament_fed == pytest.approx(fed - 1e-3) and ext.priming
+    ext.step(7, 22 * MS, 1.0, True)  # resume: primes before flowing
+    assert ext.flow == 0.0 and ext.feed > 0
+    n = 1
+    while ext.priming:
+        assert ext.flow == 0.0
+        ext.step(7, 22 * MS, 1.0, True)
+        n += 1
+    assert n == 13 and ext.filament_fed == pytest.approx(fed, abs=1e-12)  # 1 mm at 40 mm/s: 25 ms
+    ext.step(7, 24 * MS, 1.0, True)
+    assert ext.extruding
