@@ -103,3 +103,38 @@ def ros_args(argv: list[str] | None) -> tuple[list[str], list[str]]:
         i = argv.index("--ros-args")
         return argv[:i], argv[i:]
     return argv, []
+
+
+def run_node(make_node, ros: list[str], prog: str, threads: int = 1) -> int:
+    """The ros2/examples ``main``: init rclpy (its SIGINT/SIGTERM handlers shut the context down), build the node
+    with ``make_node()``, spin until shutdown, then ``node.close()`` (if it has one) and destroy it. A node that
+    refuses its parameters raises InputError: the message and exit status 2, no traceback."""
+    import sys
+
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+
+    from inf3dp_ros.errors import InputError
+
+    check_ros_env()
+    rclpy.init(args=["--ros-args", *ros[1:]] if ros else None)
+    node = None
+    try:
+        try:
+            node = make_node()
+        except InputError as e:
+            print(f"{prog}: error: {e}", file=sys.stderr)
+            return 2
+        ex = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
+        ex.add_node(node)
+        try:
+            ex.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        return 0
+    finally:
+        if node is not None:
+            if hasattr(node, "close"):
+                node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()

@@ -1,21 +1,40 @@
-"""Mock hardware node ``/inf3dp/mock_hardware``: plays the UR5e controller and the extruder.
+"""Mock hardware node ``/inf3dp/mock_hardware``: a UR5e under the UR driver's
+``scaled_joint_trajectory_controller`` (ros2_control JointTrajectoryController, Jazzy semantics) with an extruder.
 
-- Executes ``trajectory_msgs/JointTrajectory`` chunks streamed to
-  ``/scaled_joint_trajectory_controller/joint_trajectory`` on a 500 Hz control cycle. Chunks are appended to
-  the running trajectory (``time_from_start`` relative to the chunk start, continuing from the previous
-  chunk's last point); ``header.stamp`` identifies a chunk and pairs it with the
-  ``inf3dp_msgs/ExtrusionTrajectory`` of the same stamp on ``/inf3dp/extruder/trajectory``.
-  A JointTrajectory with no points stops the motion.
-- Publishes ``/joint_states`` at 500 Hz of *simulated* time (one message per control cycle, stamped on the
-  simulated clock, never skipped), ``/clock`` (100 Hz), ``/inf3dp/extruder/command`` and
-  ``/inf3dp/extruder/state`` (50 Hz), ``/inf3dp/tool_pose`` (tool0 in base_link, 50 Hz) and
-  ``~/execution`` (50 Hz).
-- ``--speed S`` (parameter ``speed``, settable at run time) runs the simulated clock S times faster than the
-  wall clock (at most 10: the fastest the recorder was measured to record without loss).
-- Refuses invalid chunks (NaN, beyond joint limits, jumps faster than the joint velocity limits, unknown
-  joint names): it stops at once (holds position, extruder off), enters ``fault`` and says why on
-  ``~/execution`` and in the log. A new trajectory that starts where the robot stands clears the fault.
-- Services ``~/pause``, ``~/resume``, ``~/stop`` (``std_srvs/Trigger``).
+Controller interface (as the real one; see ``inf3dp_ros.ros_io.jtc``):
+
+- ``/scaled_joint_trajectory_controller/joint_trajectory`` (``trajectory_msgs/JointTrajectory``): each message
+  replaces the running trajectory on arrival; ``header.stamp`` is its start on the controller's clock
+  (zero: now); refused messages (wrong joints, non-increasing times, non-zero end velocity, ending in the
+  past, wrong sizes, empty) are ignored as the controller ignores them, with the reason on ``~/execution``
+  and in the log.
+- ``/scaled_joint_trajectory_controller/follow_joint_trajectory`` (``control_msgs/action/FollowJointTrajectory``):
+  goals validated the same way (refused goals are rejected), feedback, cancel (hold position), result.
+- ``/scaled_joint_trajectory_controller/controller_state`` (``control_msgs/msg/JointTrajectoryControllerState``,
+  50 Hz): ``reference.time_from_start`` is the trajectory time reached.
+- Speed scaling as the UR driver's: parameter ``speed_scaling`` (percent, 0-100, settable at any time) slows
+  the trajectory's time; published on ``/speed_scaling_state_broadcaster/speed_scaling`` (``std_msgs/Float64``,
+  percent; 0 while paused).
+
+Beyond the controller (the robot's own protection): trajectories with NaN, positions beyond the joint limits or
+jumps faster than the velocity limits stop the robot (hold, extruder off and retracted) in state ``fault``,
+reason on ``~/execution`` and in the log; a safe trajectory clears the fault.
+
+The extruder follows the controller's trajectory time: ``inf3dp_msgs/ExtrusionTrajectory`` on
+``/inf3dp/extruder/trajectory`` with the same header stamp and times as a JointTrajectory gives the planned flow;
+the commanded flow is that flow at the trajectory time reached, times the speed scaling. A pause, stop or fault
+sets the flow to 0 in the same control cycle and retracts the filament; it is primed back before motion resumes.
+
+Publishes ``/joint_states`` at 500 Hz of simulated time (one message per control cycle, stamped on the
+simulated clock, never skipped), ``/clock`` (100 Hz), ``/tf`` (the UR5e joints, 25 Hz) and ``/tf_static`` (the
+description's fixed joints: ``wrist_3_link`` -> ``tool0`` -> ``nozzle_tip``), ``/inf3dp/extruder/command`` and
+``/inf3dp/extruder/state``, ``/inf3dp/tool_pose`` (tool0 in base_link) and ``~/execution`` (50 Hz). Services
+``~/pause``, ``~/resume``, ``~/stop`` (``std_srvs/Trigger``).
+
+Parameters: ``speed`` (simulated seconds per wall-clock second, 0 < S <= 10, settable at run time),
+``speed_scaling`` (percent), ``rate`` (control rate, Hz), ``publish_clock``,
+``allow_nonzero_velocity_at_trajectory_end`` (false, as in Jazzy). Command-line options give their defaults;
+``--ros-args -p NAME:=VALUE`` overrides them.
 """
 
 from __future__ import annotations
@@ -23,418 +42,384 @@ from __future__ import annotations
 import argparse
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
+from rclpy.node import Node
 
-from inf3dp_ros.ros_io.stream import Limits, check_points, rot_to_quat, ur5e_fk
-from inf3dp_ros.ros_io.topics import (CONTROL_RATE_HZ, EXECUTION_TOPIC, EXTRUSION_TRAJECTORY_TOPIC,
-                                      JOINT_NAMES, JOINT_TRAJECTORY_TOPIC, SUITE_TOPICS)
+from inf3dp_ros.errors import InputError
+from inf3dp_ros.ros_io.jtc import ExtrusionPlan, JtcConfig, TrajectoryCommand
+from inf3dp_ros.ros_io.mock import HOME_Q, MockController
+from inf3dp_ros.ros_io.stream import rot_to_quat, ur5e_fk
+from inf3dp_ros.ros_io.topics import (CONTROL_RATE_HZ, CONTROLLER_STATE_TOPIC, EXECUTION_TOPIC,
+                                      EXTRUSION_TRAJECTORY_TOPIC, FOLLOW_JOINT_TRAJECTORY_ACTION, JOINT_NAMES,
+                                      JOINT_TRAJECTORY_TOPIC, SPEED_SCALING_TOPIC, SUITE_TOPICS)
 
-HOME_Q = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 MAX_SPEED = 10.0
-
-
-@dataclass
-class _Chunk:
-    key: int  # header.stamp in ns
-    t: np.ndarray  # execution-clock times of the points (s)
-    q: np.ndarray  # (n, 6)
-    i: int = 0  # next point
-    ext: object = None  # ExtrusionTrajectory (attached lazily)
-    t0: float = 0.0  # execution-clock time the chunk starts at
-
-
-class MockController:
-    """The controller's state machine, ROS-free apart from the message objects it is fed (testable)."""
-
-    def __init__(self, q0=HOME_Q, limits: Limits | None = None, dt: float = 1.0 / CONTROL_RATE_HZ):
-        self.dt = dt
-        self.q = np.array(q0, float)
-        self.qd = np.zeros(6)
-        self.limits = limits or Limits()
-        self.queue: deque[_Chunk] = deque()
-        self.tau = 0.0  # execution clock (advances only while executing)
-        self.state = "idle"
-        self.message = ""
-        self.extrusions: dict[int, object] = {}
-        self.traj_id = ""
-        self.chunk_count = 0
-        self.chunks_received = 0
-        self.chunks_done = 0
-        self.total_time = 0.0
-        self.done_time = 0.0
-        self.underruns = 0
-        self.refused = 0
-        self.flow = 0.0
-        self.feed = 0.0
-        self.extruding = False
-        self.filament_fed = 0.0
-        self.volume = 0.0
-        self.lock = threading.Lock()
-        from collections import OrderedDict
-
-        self.accepted: OrderedDict[int, bool] = OrderedDict()
-        self.last_key = 0
-        self.exec_key = 0
-        self.duplicates = 0
-        self.more_expected = False  # the last executed chunk says more chunks follow
-
-    # -- commands ---------------------------------------------------------------------------------
-    def add_extrusion(self, msg) -> None:
-        from nodes.common import ns_from_stamp
-
-        with self.lock:
-            self.extrusions[ns_from_stamp(msg.header.stamp)] = msg
-            if len(self.extrusions) > 10000:
-                for k in list(self.extrusions)[:5000]:
-                    del self.extrusions[k]
-
-    def add_chunk(self, msg) -> str:
-        """Accept or refuse a JointTrajectory chunk; returns "" or the reason it was refused."""
-        from nodes.common import ns_from_stamp
-
-        with self.lock:
-            if len(msg.points) == 0:
-                self._stop("stopped by an empty JointTrajectory")
-                return ""
-            if self.is_duplicate(msg):
-                self.duplicates += 1
-                return ""
-            names = list(msg.joint_names)
-            if sorted(names) != sorted(JOINT_NAMES):
-                return self._refuse(f"joint_names {names} are not the UR5e joints {list(JOINT_NAMES)}")
-            perm = [names.index(n) for n in JOINT_NAMES]
-            try:
-                q = np.array([[p.positions[k] for k in perm] for p in msg.points], float)
-            except IndexError:
-                return self._refuse("a point has fewer positions than joint_names")
-            tfs = np.array([p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in msg.points])
-            dts = np.diff(np.r_[0.0, tfs])
-            appending = self.state in ("executing", "paused") and (bool(self.queue) or self.more_expected)
-            prev = self.queue[-1].q[-1] if self.queue else self.q
-            why = check_points(prev, q, dts, self.limits)
-            if why:
-                return self._refuse(why)
-            key = ns_from_stamp(msg.header.stamp)
-            ext = self.extrusions.get(key)
-            start = self.queue[-1].t[-1] if self.queue else self.tau
-            if not appending:
-                if self.state == "fault":
-                    self.message = ""
-                self.state = "executing"
-                self.chunks_received = self.chunks_done = 0
-                self.total_time = self.done_time = 0.0
-                self.traj_id, self.chunk_count = "", 0
-            if ext is not None:
-                self._adopt(ext)
-            self.queue.append(_Chunk(key, start + tfs, q, 0, ext, start))
-            self._remember(key)
-            self.chunks_received += 1
-            self.total_time += float(tfs[-1])
-            return ""
-
-    def is_duplicate(self, msg) -> bool:
-        """A chunk already accepted (same header stamp): streams may resend chunks until acknowledged."""
-        from nodes.common import ns_from_stamp
-
-        k = ns_from_stamp(msg.header.stamp)
-        return k != 0 and k in self.accepted
-
-    def _remember(self, key: int) -> None:
-        self.accepted[key] = True
-        self.last_key = key
-        while len(self.accepted) > 20000:
-            self.accepted.popitem(last=False)
-
-    def _adopt(self, ext) -> None:
-        if ext.trajectory_id != self.traj_id:
-            self.traj_id = ext.trajectory_id
-        self.chunk_count = int(ext.chunk_count)
-
-    def _refuse(self, why: str) -> str:
-        self.refused += 1
-        self._stop(f"refused trajectory chunk: {why}", fault=True)
-        return why
-
-    def _stop(self, why: str, fault: bool = False) -> None:
-        self.queue.clear()
-        self.more_expected = False
-        self.qd[:] = 0.0
-        self.flow = self.feed = 0.0
-        self.extruding = False
-        self.state = "fault" if fault else "stopped"
-        self.message = why
-
-    def pause(self) -> str:
-        with self.lock:
-            if self.state != "executing":
-                return f"cannot pause: controller is {self.state}"
-            self.state = "paused"
-            self.qd[:] = 0.0
-            self.flow = self.feed = 0.0
-            self.extruding = False
-            return ""
-
-    def resume(self) -> str:
-        with self.lock:
-            if self.state != "paused":
-                return f"cannot resume: controller is {self.state}"
-            self.state = "executing"
-            return ""
-
-    def stop(self) -> str:
-        with self.lock:
-            self._stop("stopped by ~/stop")
-            return ""
-
-    # -- one control cycle -----------------------------------------------------------------------
-    def step(self) -> None:
-        with self.lock:
-            if self.state != "executing":
-                return
-            if not self.queue:
-                if self.more_expected:
-                    self.underruns += 1
-                else:
-                    self.state = "idle"
-                    self.message = ""
-                self.qd[:] = 0.0
-                self.flow = self.feed = 0.0
-                self.extruding = False
-                return
-            self.tau += self.dt
-            c = self.queue[0]
-            q_prev = self.q.copy()
-            while c is not None and c.i < len(c.t) and c.t[c.i] <= self.tau + 1e-9:
-                self.q = c.q[c.i]
-                self.exec_key = c.key
-                if c.ext is None:
-                    c.ext = self.extrusions.get(c.key)
-                    if c.ext is not None:
-                        self._adopt(c.ext)
-                ext = c.ext
-                if ext is not None and c.i < len(ext.flow):
-                    self.flow = float(ext.flow[c.i])
-                    self.feed = float(ext.feed_rate[c.i]) if c.i < len(ext.feed_rate) else 0.0
-                    self.extruding = bool(ext.extruding[c.i]) if c.i < len(ext.extruding) else self.flow > 0
-                else:
-                    self.flow = self.feed = 0.0
-                    self.extruding = False
-                c.i += 1
-                if c.i >= len(c.t):
-                    self.queue.popleft()
-                    self.chunks_done += 1
-                    self.done_time += float(c.t[-1] - c.t0)
-                    self.more_expected = c.ext is not None and c.ext.chunk_index + 1 < c.ext.chunk_count
-                    c = self.queue[0] if self.queue else None
-            self.qd = (self.q - q_prev) / self.dt
-            self.filament_fed += self.feed * self.dt
-            self.volume += self.flow * self.dt
-            if not self.queue and not self.more_expected:
-                self.state = "idle"
-                self.flow = self.feed = 0.0
-                self.extruding = False
-
-    @property
-    def progress(self) -> float:
-        if self.total_time <= 0:
-            return 0.0
-        done = self.done_time
-        if self.queue:
-            c = self.queue[0]
-            done += max(0.0, min(self.tau, c.t[-1]) - c.t0)
-        return float(min(1.0, done / self.total_time))
+MAX_CATCH_UP_S = 0.05
+"""Behind its schedule by more than this (wall s), the control loop re-anchors instead of catching up."""
+__all__ = ["HOME_Q", "MAX_SPEED", "MockHardwareNode", "main"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=1.0,
-                   help=f"simulated seconds per wall-clock second (0 < S <= {MAX_SPEED:g}; default 1)")
+                   help=f"simulated seconds per wall-clock second (0 < S <= {MAX_SPEED:g}; default 1; parameter speed)")
+    p.add_argument("--speed-scaling", type=float, default=100.0,
+                   help="the UR speed scaling in percent, 0-100 (default 100; parameter speed_scaling)")
     p.add_argument("--rate", type=float, default=CONTROL_RATE_HZ, help="control rate in Hz of simulated time")
     p.add_argument("--initial-q", type=float, nargs=6, default=HOME_Q, metavar="Q",
                    help="initial joint positions (rad), UR joint order")
-    p.add_argument("--no-clock", action="store_true", help="do not publish /clock")
+    p.add_argument("--no-clock", action="store_true", help="do not publish /clock (parameter publish_clock)")
 
 
-def main(argv: list[str] | None = None) -> int:
-    from nodes.common import ros_args
-
-    ours, ros = ros_args(argv)
-    ap = argparse.ArgumentParser(prog="inf3dp-mock-hardware", description=__doc__.split("\n")[0])
-    add_arguments(ap)
-    args = ap.parse_args(ours)
-    if not (0 < args.speed <= MAX_SPEED):
-        ap.error(f"--speed must be in (0, {MAX_SPEED:g}]: at {args.speed:g}x the 500 Hz /joint_states stream "
-                 f"would exceed what the recorder is verified to keep up with")
-    return run_node(args, ros)
+def _check_speed(v) -> str:
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return "speed must be a number"
+    if not (0 < v <= MAX_SPEED):
+        return (f"speed must be in (0, {MAX_SPEED:g}]: beyond that the recorder was measured to lose "
+                f"/joint_states messages")
+    return ""
 
 
-def run_node(args, ros: list[str]) -> int:
-    import rclpy
-    from geometry_msgs.msg import PoseStamped
-    from inf3dp_msgs.msg import ExecutionState, ExtruderCommand, ExtruderState, ExtrusionTrajectory
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
-    from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import JointState
-    from std_srvs.srv import Trigger
-    from trajectory_msgs.msg import JointTrajectory
+def _check_scaling(v) -> str:
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return "speed_scaling must be a number (percent)"
+    if not (np.isfinite(v) and 0.0 <= v <= 100.0):
+        return f"speed_scaling must be in [0, 100] percent, got {v:g}"
+    return ""
 
-    from nodes.common import check_ros_env, install_shutdown_signals, qos_profile, stamp_from_ns
 
-    check_ros_env()
-    rclpy.init(args=["--ros-args", *ros[1:]] if ros else None, signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("mock_hardware", namespace="/inf3dp")
-    log = node.get_logger()
-    ctl = MockController(args.initial_q, dt=1.0 / args.rate)
-    q = lambda topic: qos_profile(SUITE_TOPICS[topic][1])  # noqa: E731
-    pub_js = node.create_publisher(JointState, "/joint_states", q("/joint_states"))
-    pub_clock = None if args.no_clock else node.create_publisher(Clock, "/clock", q("/clock"))
-    pub_cmd = node.create_publisher(ExtruderCommand, "/inf3dp/extruder/command", q("/inf3dp/extruder/command"))
-    pub_ext = node.create_publisher(ExtruderState, "/inf3dp/extruder/state", q("/inf3dp/extruder/state"))
-    pub_pose = node.create_publisher(PoseStamped, "/inf3dp/tool_pose", q("/inf3dp/tool_pose"))
-    pub_exec = node.create_publisher(ExecutionState, EXECUTION_TOPIC, q(EXECUTION_TOPIC))
+class MockHardwareNode(Node):
+    """The mock UR5e + controller + extruder (see the module docstring)."""
 
-    def on_chunk(msg):
-        why = ctl.add_chunk(msg)
-        if why:
-            log.error(f"stopped: refused trajectory chunk: {why}")
+    def __init__(self, args):
+        super().__init__("mock_hardware", namespace="/inf3dp")
+        from geometry_msgs.msg import PoseStamped
+        from inf3dp_msgs.msg import ExecutionState, ExtruderCommand, ExtruderState, ExtrusionTrajectory
+        from rcl_interfaces.msg import SetParametersResult
+        from rclpy.action import ActionServer, CancelResponse, GoalResponse
+        from rclpy.callback_groups import ReentrantCallbackGroup
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64
+        from std_srvs.srv import Trigger
+        from trajectory_msgs.msg import JointTrajectory
 
-    node.create_subscription(JointTrajectory, JOINT_TRAJECTORY_TOPIC, on_chunk, q(JOINT_TRAJECTORY_TOPIC))
-    node.create_subscription(ExtrusionTrajectory, EXTRUSION_TRAJECTORY_TOPIC, ctl.add_extrusion,
-                             q(EXTRUSION_TRAJECTORY_TOPIC))
+        from control_msgs.action import FollowJointTrajectory
+        from control_msgs.msg import JointTrajectoryControllerState
+        from nodes.common import qos_profile
+        from tf2_msgs.msg import TFMessage
 
-    def trigger(fn, verb):
+        self._SetParametersResult = SetParametersResult
+        self._msgs = dict(JointState=JointState, Clock=Clock, ExtruderCommand=ExtruderCommand,
+                          ExtruderState=ExtruderState, PoseStamped=PoseStamped, ExecutionState=ExecutionState,
+                          Float64=Float64, TFMessage=TFMessage, State=JointTrajectoryControllerState,
+                          FJT=FollowJointTrajectory)
+        self.speed = float(self.declare_parameter("speed", float(args.speed)).value)
+        scaling = float(self.declare_parameter("speed_scaling", float(args.speed_scaling)).value)
+        self.rate = float(self.declare_parameter("rate", float(args.rate)).value)
+        self.publish_clock = bool(self.declare_parameter("publish_clock", not args.no_clock).value)
+        nonzero_end = bool(self.declare_parameter("allow_nonzero_velocity_at_trajectory_end", False).value)
+        for why in (_check_speed(self.speed), _check_scaling(scaling)):
+            if why:
+                raise InputError(why)
+        if not (np.isfinite(self.rate) and 10.0 <= self.rate <= 2000.0):
+            raise InputError(f"rate must be in [10, 2000] Hz, got {self.rate:g}")
+        self.dt_ns = int(round(1e9 / self.rate))
+        self.sim0_ns = time.time_ns()  # the simulated clock starts at the wall time of start-up
+        self.ctl = MockController(args.initial_q, self.dt_ns, self.sim0_ns,
+                                  cfg=JtcConfig(allow_nonzero_velocity_at_trajectory_end=nonzero_end))
+        self.ctl.set_scaling(scaling / 100.0)
+        q = lambda topic: qos_profile(SUITE_TOPICS[topic][1])  # noqa: E731
+        self.pub_js = self.create_publisher(JointState, "/joint_states", q("/joint_states"))
+        self.pub_clock = self.create_publisher(Clock, "/clock", q("/clock")) if self.publish_clock else None
+        self.pub_cmd = self.create_publisher(ExtruderCommand, "/inf3dp/extruder/command", q("/inf3dp/extruder/command"))
+        self.pub_ext = self.create_publisher(ExtruderState, "/inf3dp/extruder/state", q("/inf3dp/extruder/state"))
+        self.pub_pose = self.create_publisher(PoseStamped, "/inf3dp/tool_pose", q("/inf3dp/tool_pose"))
+        self.pub_exec = self.create_publisher(ExecutionState, EXECUTION_TOPIC, q(EXECUTION_TOPIC))
+        self.pub_state = self.create_publisher(JointTrajectoryControllerState, CONTROLLER_STATE_TOPIC,
+                                               q(CONTROLLER_STATE_TOPIC))
+        self.pub_scaling = self.create_publisher(Float64, SPEED_SCALING_TOPIC, q(SPEED_SCALING_TOPIC))
+        self.pub_tf = self.create_publisher(TFMessage, "/tf", q("/tf"))
+        self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", q("/tf_static"))
+        from inf3dp_ros.ros_io.tf import RobotFrames
+
+        self.frames = RobotFrames()
+        self.pub_tf_static.publish(TFMessage(transforms=[
+            _transform(p, c, T, self._stamp(self.sim0_ns)) for p, c, T in self.frames.fixed()]))
+        grp = ReentrantCallbackGroup()
+        self.create_subscription(JointTrajectory, JOINT_TRAJECTORY_TOPIC, self.on_trajectory,
+                                 q(JOINT_TRAJECTORY_TOPIC))
+        self.create_subscription(ExtrusionTrajectory, EXTRUSION_TRAJECTORY_TOPIC, self.on_extrusion,
+                                 q(EXTRUSION_TRAJECTORY_TOPIC))
+        self.create_service(Trigger, "~/pause", self._trigger(self.ctl.pause, "paused"))
+        self.create_service(Trigger, "~/resume", self._trigger(self.ctl.resume, "resumed"))
+        self.create_service(Trigger, "~/stop", self._trigger(self.ctl.stop, "stopped"))
+        self._goal_seq = 0
+        self._goal_lock = threading.Lock()
+        self._action = ActionServer(
+            self, FollowJointTrajectory, FOLLOW_JOINT_TRAJECTORY_ACTION, execute_callback=self.execute_goal,
+            goal_callback=self.on_goal, cancel_callback=lambda _g: CancelResponse.ACCEPT, callback_group=grp)
+        self._GoalResponse = GoalResponse
+        self.add_on_set_parameters_callback(self.on_params)
+        self.stats = {"published": 0, "max_lag": 0.0, "slips": 0}
+        self.stop_event = threading.Event()
+        self.sched_lock = threading.Lock()
+        self.sched = {"wall0": time.monotonic(), "k0": 0, "k": 0}
+        self.js = JointState()
+        self.js.name = list(JOINT_NAMES)
+        self.thread = threading.Thread(target=self.control_loop, name="control", daemon=True)
+        self.thread.start()
+        self.get_logger().info(f"mock UR5e + extruder ready: {self.rate:g} Hz control, speed {self.speed:g}x, "
+                               f"speed scaling {scaling:g} %")
+
+    # -- ROS callbacks ---------------------------------------------------------------------------
+    @staticmethod
+    def _stamp(ns: int):
+        from nodes.common import stamp_from_ns
+
+        return stamp_from_ns(ns)
+
+    def _trigger(self, fn, verb):
         def cb(req, resp):
             why = fn()
-            resp.success, resp.message = (not why), (why or f"{verb} (state: {ctl.state})")
-            log.info(resp.message)
+            resp.success, resp.message = (not why), (why or f"{verb} (state: {self.ctl.state})")
+            self.get_logger().info(resp.message)
             return resp
         return cb
 
-    node.create_service(Trigger, "~/pause", trigger(ctl.pause, "paused"))
-    node.create_service(Trigger, "~/resume", trigger(ctl.resume, "resumed"))
-    node.create_service(Trigger, "~/stop", trigger(ctl.stop, "stopped"))
+    def on_extrusion(self, msg) -> None:
+        from nodes.common import ns_from_stamp
 
-    stop = threading.Event()
-    install_shutdown_signals(stop.set)
-    stats = {"published": 0, "max_lag": 0.0, "sim0_ns": 0}
-    dt = 1.0 / args.rate
-    sub_ext = max(1, int(round(args.rate / 50)))
-    sub_clock = max(1, int(round(args.rate / 100)))
-    js = JointState()
-    js.name = list(JOINT_NAMES)
-    js.header.frame_id = ""
+        tfs = np.array([int(d.sec) * 1_000_000_000 + int(d.nanosec) for d in msg.time_from_start], np.int64)
+        n = len(tfs)
+        if not (len(msg.flow) == n and len(msg.feed_rate) == n and len(msg.extruding) == n):
+            self.get_logger().error("extrusion trajectory ignored: time_from_start, flow, feed_rate and extruding "
+                                    "differ in length")
+            return
+        self.ctl.add_extrusion(ExtrusionPlan(ns_from_stamp(msg.header.stamp), tfs, np.asarray(msg.flow, float),
+                                             np.asarray(msg.feed_rate, float), np.asarray(msg.extruding, bool),
+                                             msg.trajectory_id, int(msg.chunk_index), int(msg.chunk_count)))
 
-    def publish_cycle(k: int, sim_ns: int) -> None:
-        stamp = stamp_from_ns(sim_ns)
-        js.header.stamp = stamp
-        js.position = ctl.q.tolist()
-        js.velocity = ctl.qd.tolist()
-        pub_js.publish(js)
-        stats["published"] += 1
-        if pub_clock is not None and k % sub_clock == 0:
-            pub_clock.publish(Clock(clock=stamp))
-        if k % sub_ext == 0:
-            c = ExtruderCommand()
-            c.header.stamp = stamp
-            c.extruding, c.flow, c.feed_rate = ctl.extruding, ctl.flow, ctl.feed
-            pub_cmd.publish(c)
-            s = ExtruderState()
-            s.header.stamp = stamp
-            s.extruding, s.flow, s.feed_rate = ctl.extruding, ctl.flow, ctl.feed
-            s.filament_fed, s.volume_extruded = ctl.filament_fed, ctl.volume
-            pub_ext.publish(s)
-            T = ur5e_fk(ctl.q)
-            ps = PoseStamped()
-            ps.header.stamp, ps.header.frame_id = stamp, "base_link"
-            ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = (float(v) for v in T[:3, 3])
-            qx, qy, qz, qw = rot_to_quat(T[:3, :3])
-            ps.pose.orientation.x, ps.pose.orientation.y, ps.pose.orientation.z, ps.pose.orientation.w = (
-                float(qx), float(qy), float(qz), float(qw))
-            pub_pose.publish(ps)
-            e = ExecutionState()
-            e.header.stamp = stamp
+    def on_trajectory(self, msg) -> None:
+        why = self.ctl.receive(TrajectoryCommand.from_msg(msg))
+        if why:
+            self.get_logger().error(self.ctl.message)
+
+    def on_goal(self, goal):
+        why, unsafe = self.ctl.check(TrajectoryCommand.from_msg(goal.trajectory))
+        if why or unsafe:
+            self.get_logger().error(f"goal rejected: {why or unsafe}")
+            return self._GoalResponse.REJECT
+        return self._GoalResponse.ACCEPT
+
+    def execute_goal(self, goal_handle):
+        FJT = self._msgs["FJT"]
+        result = FJT.Result()
+        cmd = TrajectoryCommand.from_msg(goal_handle.request.trajectory)
+        with self._goal_lock:
+            self._goal_seq += 1
+            seq = self._goal_seq
+            why = self.ctl.receive(cmd)
+            mine = self.ctl.jtc.pending
+        if why:  # the state changed since the goal was accepted
+            result.error_code, result.error_string = FJT.Result.INVALID_GOAL, why
+            goal_handle.abort()
+            return result
+        period = 0.05 / self.speed  # the controller's action_monitor_rate (20 Hz of controller time)
+        while rclpy_ok():
+            time.sleep(period)
+            ctl = self.ctl
             with ctl.lock:
-                e.state, e.trajectory_id = ctl.state, ctl.traj_id
-                e.chunks_received, e.chunks_done, e.chunk_count = ctl.chunks_received, ctl.chunks_done, ctl.chunk_count
-                e.underruns, e.refused_chunks, e.message = ctl.underruns, ctl.refused, ctl.message
-                e.last_chunk_stamp = stamp_from_ns(ctl.last_key)
-                e.executing_chunk_stamp = stamp_from_ns(ctl.exec_key)
-            e.progress = ctl.progress
-            e.sim_time = (sim_ns - stats["sim0_ns"]) * 1e-9
-            e.speed = float(args.speed)
-            e.joint_states_published = stats["published"]
-            e.max_lag = stats["max_lag"]
-            pub_exec.publish(e)
+                active = ctl.jtc.active is mine
+                finished, state, q, qd = ctl.jtc.finished, ctl.state, ctl.q.copy(), ctl.qd.copy()
+            if self._goal_seq != seq or (not active and ctl.jtc.pending is not mine):
+                result.error_code = FJT.Result.INVALID_GOAL
+                result.error_string = "Current goal cancelled due to new incoming action."
+                goal_handle.abort()
+                return result
+            if goal_handle.is_cancel_requested:
+                ctl.cancel()
+                result.error_code, result.error_string = FJT.Result.SUCCESSFUL, "Goal cancelled"
+                goal_handle.canceled()
+                return result
+            if state in ("fault", "stopped"):
+                result.error_code = FJT.Result.PATH_TOLERANCE_VIOLATED
+                result.error_string = ctl.message
+                goal_handle.abort()
+                return result
+            fb = FJT.Feedback()
+            fb.header.stamp = self._stamp(ctl.time_ns)
+            fb.joint_names = list(JOINT_NAMES)
+            fb.desired.positions, fb.desired.velocities = q.tolist(), qd.tolist()
+            fb.actual.positions, fb.actual.velocities = q.tolist(), qd.tolist()
+            fb.error.positions, fb.error.velocities = [0.0] * 6, [0.0] * 6
+            goal_handle.publish_feedback(fb)
+            if active and finished:
+                result.error_code, result.error_string = FJT.Result.SUCCESSFUL, "Goal successfully reached!"
+                goal_handle.succeed()
+                return result
+        goal_handle.abort()
+        return result
 
-    # schedule: cycle k is due at wall0 + (k - k0) * dt / speed; a new speed re-anchors it at the current cycle
-    sched = {"wall0": time.monotonic(), "k0": 0, "speed": float(args.speed), "k": 0}
-    sched_lock = threading.Lock()
+    def on_params(self, params):
+        R = self._SetParametersResult
+        for prm in params:
+            if prm.name == "speed":
+                why = _check_speed(prm.value)
+                if why:
+                    return R(successful=False, reason=why)
+            elif prm.name == "speed_scaling":
+                why = _check_scaling(prm.value)
+                if why:
+                    return R(successful=False, reason=why)
+            elif prm.name in ("rate", "publish_clock", "allow_nonzero_velocity_at_trajectory_end"):
+                return R(successful=False, reason=f"{prm.name} is read at start-up only")
+        for prm in params:
+            if prm.name == "speed":
+                with self.sched_lock:
+                    self.sched["wall0"], self.sched["k0"] = time.monotonic(), self.sched["k"]
+                    self.speed = float(prm.value)
+                self.get_logger().info(f"speed set to {self.speed:g}x")
+            elif prm.name == "speed_scaling":
+                self.ctl.set_scaling(float(prm.value) / 100.0)
+                self.get_logger().info(f"speed scaling set to {float(prm.value):g} %")
+        return R(successful=True)
 
-    def set_speed(v: float) -> None:
-        with sched_lock:
-            sched["wall0"], sched["k0"], sched["speed"] = time.monotonic(), sched["k"], float(v)
-            args.speed = float(v)
-
-    def control_loop() -> None:
+    # -- the control loop ----------------------------------------------------------------------
+    def control_loop(self) -> None:
         k = 0
-        sim0_ns = time.time_ns()  # the simulated clock starts at the wall time of start-up
-        stats["sim0_ns"] = sim0_ns
-        with sched_lock:
-            sched["wall0"] = time.monotonic()
-        while not stop.is_set():
-            with sched_lock:
-                due = sched["wall0"] + ((k - sched["k0"]) * dt) / sched["speed"]
+        with self.sched_lock:
+            self.sched["wall0"] = time.monotonic()
+        while not self.stop_event.is_set():
+            with self.sched_lock:
+                due = self.sched["wall0"] + ((k - self.sched["k0"]) * self.dt_ns * 1e-9) / self.speed
             now = time.monotonic()
             if now < due:
                 time.sleep(min(due - now, 0.05))
                 continue
             lag = now - due
-            if lag > stats["max_lag"]:
-                stats["max_lag"] = lag
-            ctl.step()
-            publish_cycle(k, sim0_ns + int(round(k * dt * 1e9)))
+            self.stats["max_lag"] = max(self.stats["max_lag"], lag)
+            if lag > MAX_CATCH_UP_S:
+                # starved of CPU: do not run the missed cycles in a burst (the simulated clock would race ahead
+                # of speed x wall time); the simulated clock resumes from here, no cycle skipped
+                with self.sched_lock:
+                    self.sched["wall0"], self.sched["k0"] = now, k
+                self.stats["slips"] += 1
+            self.ctl.step()
+            try:
+                self.publish_cycle(k)
+            except Exception as e:  # the context is shutting down
+                if not self.stop_event.is_set():
+                    self.get_logger().error(f"publishing failed: {e}")
+                return
             k += 1
-            sched["k"] = k
+            self.sched["k"] = k
 
-    from rcl_interfaces.msg import SetParametersResult
+    def publish_cycle(self, k: int) -> None:
+        M = self._msgs
+        ctl = self.ctl
+        with ctl.lock:
+            t_ns, q, qd = ctl.time_ns, ctl.q.tolist(), ctl.qd.tolist()
+        stamp = self._stamp(t_ns)
+        js = self.js
+        js.header.stamp, js.position, js.velocity = stamp, q, qd
+        self.pub_js.publish(js)
+        self.stats["published"] += 1
+        sub_clock = max(1, int(round(self.rate / 100)))
+        if self.pub_clock is not None and k % sub_clock == 0:
+            self.pub_clock.publish(M["Clock"](clock=stamp))
+        if k % max(1, int(round(self.rate / 50))) != 0:
+            return
+        with ctl.lock:
+            ext = ctl.ext
+            extruding, flow, feed, fed, vol = ext.extruding, ext.flow, ext.feed, ext.filament_fed, ext.volume
+            scaling = ctl.jtc.scaling
+            rel = ctl.jtc.reference_time_ns
+            e = M["ExecutionState"]()
+            e.state, e.trajectory_id = ctl.state, ctl.traj_id
+            e.chunks_received, e.chunks_done, e.chunk_count = ctl.received, ctl.done, ctl.count
+            e.underruns, e.refused_chunks, e.message = ctl.underruns, ctl.refused, ctl.message
+            e.last_chunk_stamp = self._stamp(ctl.last_stamp)
+            tr = ctl.jtc.active
+            e.executing_chunk_stamp = self._stamp(tr.tag if tr is not None and isinstance(tr.tag, int) else 0)
+            e.progress = ctl.progress
+        c = M["ExtruderCommand"]()
+        c.header.stamp = stamp
+        c.extruding, c.flow, c.feed_rate = extruding, flow, feed
+        self.pub_cmd.publish(c)
+        s = M["ExtruderState"]()
+        s.header.stamp = stamp
+        s.extruding, s.flow, s.feed_rate, s.filament_fed, s.volume_extruded = extruding, flow, feed, fed, vol
+        self.pub_ext.publish(s)
+        T = ur5e_fk(np.array(q))
+        ps = M["PoseStamped"]()
+        ps.header.stamp, ps.header.frame_id = stamp, "base_link"
+        ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = (float(v) for v in T[:3, 3])
+        qx, qy, qz, qw = rot_to_quat(T[:3, :3])
+        ps.pose.orientation.x, ps.pose.orientation.y, ps.pose.orientation.z, ps.pose.orientation.w = (
+            float(qx), float(qy), float(qz), float(qw))
+        self.pub_pose.publish(ps)
+        st = M["State"]()
+        st.header.stamp = stamp
+        st.joint_names = list(JOINT_NAMES)
+        st.reference.positions, st.reference.velocities = q, qd
+        st.reference.time_from_start.sec, st.reference.time_from_start.nanosec = divmod(int(max(rel, 0)), 10**9)
+        st.feedback.positions, st.feedback.velocities = q, qd
+        st.error.positions, st.error.velocities = [0.0] * 6, [0.0] * 6
+        st.output.positions = q
+        self.pub_state.publish(st)
+        self.pub_scaling.publish(M["Float64"](data=100.0 * scaling))
+        if k % max(1, int(round(self.rate / 25))) == 0:  # robot_state_publisher's rate order
+            self.pub_tf.publish(M["TFMessage"](transforms=[
+                _transform(p, ch, Tj, stamp) for p, ch, Tj in self.frames.moving(dict(zip(JOINT_NAMES, q)))]))
+        e.header.stamp = stamp
+        e.sim_time = (t_ns - self.sim0_ns) * 1e-9
+        e.speed = float(self.speed)
+        e.joint_states_published = self.stats["published"]
+        e.max_lag = self.stats["max_lag"]
+        self.pub_exec.publish(e)
 
-    node.declare_parameter("speed", float(args.speed))
+    def close(self) -> None:
+        self.stop_event.set()
+        self.thread.join(timeout=2.0)
+        self.get_logger().info(f"shutting down: {self.stats['published']} joint states published, "
+                               f"max lag {self.stats['max_lag'] * 1e3:.1f} ms, {self.stats['slips']} re-anchorings")
 
-    def on_params(params):
-        for prm in params:
-            if prm.name == "speed":
-                try:
-                    v = float(prm.value)
-                except (TypeError, ValueError):
-                    return SetParametersResult(successful=False, reason="speed must be a number")
-                if not (0 < v <= MAX_SPEED):
-                    return SetParametersResult(
-                        successful=False, reason=f"speed must be in (0, {MAX_SPEED:g}]: beyond that the recorder "
-                                                 f"was measured to lose /joint_states messages")
-                set_speed(v)
-                log.info(f"speed set to {v:g}x")
-        return SetParametersResult(successful=True)
 
-    node.add_on_set_parameters_callback(on_params)
+def _transform(parent: str, child: str, T: np.ndarray, stamp):
+    from geometry_msgs.msg import TransformStamped
 
-    th = threading.Thread(target=control_loop, name="control", daemon=True)
-    th.start()
-    log.info(f"mock UR5e + extruder ready: {args.rate:g} Hz control, speed {args.speed:g}x")
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    try:
-        while not stop.is_set() and rclpy.ok():
-            ex.spin_once(timeout_sec=0.1)
-    finally:
-        stop.set()
-        th.join(timeout=2.0)
-        log.info(f"shutting down: {stats['published']} joint states published, max lag {stats['max_lag']*1e3:.1f} ms")
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    t = TransformStamped()
+    t.header.stamp, t.header.frame_id, t.child_frame_id = stamp, parent, child
+    t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = (float(v) for v in T[:3, 3])
+    x, y, z, w = rot_to_quat(T[:3, :3])
+    t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z, t.transform.rotation.w = (
+        float(x), float(y), float(z), float(w))
+    return t
+
+
+def rclpy_ok() -> bool:
+    import rclpy
+
+    return rclpy.ok()
+
+
+def main(argv: list[str] | None = None) -> int:
+    from nodes.common import ros_args, run_node
+
+    ours, ros = ros_args(argv)
+    ap = argparse.ArgumentParser(prog="inf3dp-mock-hardware", description=__doc__.split("\n")[0])
+    add_arguments(ap)
+    args = ap.parse_args(ours)
+    if _check_speed(args.speed):
+        ap.error(f"--{_check_speed(args.speed)}")
+    if _check_scaling(args.speed_scaling):
+        ap.error(f"--{_check_scaling(args.speed_scaling).replace('speed_scaling', 'speed-scaling')}")
+    return run_node(lambda: MockHardwareNode(args), ros, "inf3dp-mock-hardware", threads=3)
 
 
 if __name__ == "__main__":

@@ -137,6 +137,9 @@ def run_echo(args) -> int:
                 print(f"inf3dp: error: topic {args.topic} not found (give its type)", file=sys.stderr)
                 return 1
             type_name = found[args.topic][0]
+        # the topic may have been seen through a subscriber first: give its publishers time to be discovered,
+        # so that a latched topic is subscribed transient-local
+        spin_until(ex, lambda: bool(node.get_publishers_info_by_topic(args.topic)), 3.0, 0.1)
         durable = args.transient_local or any(
             i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
             for i in node.get_publishers_info_by_topic(args.topic))

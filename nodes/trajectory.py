@@ -1,48 +1,62 @@
 """Trajectory node ``/inf3dp/trajectory``: a plan's tool frames -> UR5e joint trajectory -> the controller.
 
 - ``~/compute_trajectory`` (``inf3dp_msgs/ComputeTrajectory``): runs the robot stage
-  (``inf3dp_ros.robot.pipeline.run_trajectory``) on the plan; with ``execute`` it then streams the trajectory,
-  resampled at 500 Hz, in chunks (``chunk_duration`` parameter, default 0.5 s) to
-  ``/scaled_joint_trajectory_controller/joint_trajectory`` (``trajectory_msgs/JointTrajectory``), each chunk
-  preceded by its extrusion commands (``inf3dp_msgs/ExtrusionTrajectory`` with the same header stamp on
-  ``/inf3dp/extruder/trajectory``). If the robot is not at the first point, a smooth approach move (extruder
-  off) is prepended. Streaming keeps ``lookahead_chunks`` ahead of what the controller reports done on
-  ``/inf3dp/mock_hardware/execution`` (without that feedback: paced on the wall clock).
-  Option ``{"reuse_existing": true}`` streams an existing ``trajectory.npz`` without recomputing it.
-- ``~/get_status``, ``~/cancel`` (also stops a running stream), progress on ``~/progress``.
-- ``/robot_description`` (``std_msgs/String``, transient local): the UR5e URDF.
-Parameters: ``plan_root`` (plans must lie under it; default: the working directory), ``chunk_duration``,
-``lookahead_chunks`` (at least 1 s of wall time at the controller's speed), ``approach_speed`` (rad/s).
+  (``inf3dp_ros.robot.pipeline.run_trajectory``) on the plan; with ``execute`` it then executes the trajectory,
+  resampled at 500 Hz (with a smooth approach move, extruder off, from wherever the robot stands), on the UR
+  driver's ``/scaled_joint_trajectory_controller``:
+
+  * ``execute_mode`` ``stream`` (default): a receding horizon on ``~/joint_trajectory``
+    (``trajectory_msgs/JointTrajectory``, see ``inf3dp_ros.ros_io.horizon``): each message holds the path from
+    just behind the controller's progress to ``horizon`` ahead, then brakes to rest, and is stamped with its
+    start on the controller's clock; the next one goes out every ``period`` of plan time, long before the
+    horizon runs out. The progress comes from the controller's ``~/controller_state``
+    (``reference.time_from_start``) and its speed scaling (``/speed_scaling_state_broadcaster/speed_scaling``),
+    so a slowed-down robot gets its messages stamped for where it is.
+  * ``execute_mode`` ``action``: the whole print as one ``control_msgs/FollowJointTrajectory`` goal on
+    ``~/follow_joint_trajectory`` (points every ``goal_point_spacing`` s, cubic), with its feedback as progress
+    and ``~/cancel`` cancelling the goal.
+
+  The extrusion goes with every message as ``inf3dp_msgs/ExtrusionTrajectory`` on ``/inf3dp/extruder/trajectory``
+  (same header stamp, same ``time_from_start``): the extruder follows the controller's trajectory time.
+  Option ``{"reuse_existing": true}`` executes an existing ``trajectory.npz`` without recomputing it;
+  ``{"execute_mode": "action"}`` overrides the parameter for one request.
+- ``~/get_status``, ``~/cancel`` (brakes a stream to rest along the path, or cancels the goal), progress on
+  ``~/progress``.
+- ``/robot_description`` (``std_msgs/String``, transient local): ``robot/ur5e_extruder.urdf`` (UR5e, extruder,
+  ``nozzle_tip``), unless ``publish_robot_description`` is false (a real robot's driver publishes its own).
+- ``/tf_static``: ``base_frame`` -> ``part`` (the plan's part placement) when a trajectory is executed, and,
+  with ``publish_nozzle_tf``, ``tool0`` -> ``nozzle_tip`` (for a driver whose description lacks the extruder).
+
+Parameters: ``plan_root`` (plans must lie under it; default: the working directory), ``execute_mode``,
+``horizon``, ``period``, ``stop_time`` (s), ``goal_point_spacing`` (s), ``approach_speed`` (rad/s),
+``wait_subscribers``, ``publish_robot_description``, ``publish_nozzle_tf``, ``base_frame``.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import threading
+from collections import deque
 import time
 import uuid
 from pathlib import Path
 
 import numpy as np
+from rclpy.node import Node
 
 from inf3dp_ros.errors import InputError, PlanError
-from inf3dp_ros.ros_io.topics import (EXECUTION_TOPIC, EXTRUSION_TRAJECTORY_TOPIC, JOINT_NAMES,
-                                      JOINT_TRAJECTORY_TOPIC, SUITE_TOPICS)
+from inf3dp_ros.ros_io.topics import (CONTROLLER_STATE_TOPIC, EXECUTION_TOPIC, EXTRUSION_TRAJECTORY_TOPIC,
+                                      FOLLOW_JOINT_TRAJECTORY_ACTION, JOINT_NAMES, JOINT_TRAJECTORY_TOPIC,
+                                      SPEED_SCALING_TOPIC, SUITE_TOPICS)
+
+EXECUTE_MODES = ("stream", "action")
 
 
 def robot_description() -> str:
-    try:
-        from inf3dp_ros.robot.description import get_robot
+    """The project's URDF (UR5e in the DH frames of ``inf3dp_ros.robot``, extruder, ``nozzle_tip``)."""
+    from inf3dp_ros.ros_io.tf import URDF_PATH
 
-        u = get_robot("ur5e").urdf
-        if u:
-            return u
-    except Exception:
-        pass
-    from inf3dp_ros.ros_io.stream import ur5e_urdf
-
-    return ur5e_urdf()
+    return URDF_PATH.read_text()
 
 
 def compute(plan_dir: Path, options: dict, progress) -> dict:
@@ -65,307 +79,494 @@ def compute(plan_dir: Path, options: dict, progress) -> dict:
     return rp.run_trajectory(plan, cfg, progress) or {}
 
 
-def main(argv: list[str] | None = None) -> int:
-    from nodes.common import ros_args
+class ControllerClock:
+    """The controller's clock and progress as seen from this node. Each ``controller_state`` gives the
+    controller's time and ``reference.time_from_start``; its source timestamp (the sender's system clock when
+    it was published, from the middleware) ties the two clocks together whatever the delivery delay, and
+    successive pairs give the controller clock's rate (1 on a real robot; the simulator's speed, or less when
+    it is starved of CPU)."""
 
-    ours, ros = ros_args(argv)
-    ap = argparse.ArgumentParser(prog="inf3dp-trajectory", description=__doc__.split("\n")[0])
-    ap.add_argument("--plan-root", default=None, help="plan directories must lie under this (parameter plan_root)")
-    ap.add_argument("--wait-subscribers", type=int, default=1,
-                    help="before streaming, wait (up to 15 s) until this many subscribers (controller, recorder...) "
-                         "are matched on the trajectory topics (parameter wait_subscribers; default 1)")
-    args = ap.parse_args(ours)
-    return run_node(args, ros)
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.t_ns = None  # controller time of the latest state
+        self.rel = 0.0  # its reference.time_from_start (s)
+        self.sent_ns = 0  # system time it was sent at
+        self.nominal = 1.0  # controller seconds per system second: 1, or the simulator's speed
+        self.measured: float | None = None
+        self.hist: deque = deque(maxlen=50)
+        self.scaling = 1.0
+        self.scaling_changes = 0  # counts changes of the speed scaling seen
+
+    def on_state(self, t_ns: int, rel: float, sent_ns: int) -> None:
+        with self.lock:
+            self.t_ns, self.rel, self.sent_ns = t_ns, rel, sent_ns or time.time_ns()
+            self.hist.append((self.sent_ns, t_ns))
+            s0, t0 = self.hist[0]
+            if self.sent_ns - s0 > 200_000_000:
+                self.measured = (t_ns - t0) / (self.sent_ns - s0)
+
+    @property
+    def rate(self) -> float:
+        return self.measured if self.measured is not None else self.nominal
+
+    def now_ns(self) -> int | None:
+        with self.lock:
+            if self.t_ns is None:
+                return None
+            # extrapolated at the faster of the measured and nominal rates: errs towards sending early
+            return int(self.t_ns + (time.time_ns() - self.sent_ns) * max(self.rate, self.nominal))
+
+    def age(self) -> float:
+        with self.lock:
+            return float("inf") if self.t_ns is None else (time.time_ns() - self.sent_ns) * 1e-9
 
 
-def run_node(args, ros) -> int:
-    import rclpy
-    from inf3dp_msgs.msg import ExecutionState, ExtrusionTrajectory, Progress as ProgressMsg
-    from inf3dp_msgs.srv import ComputeTrajectory, GetStatus
-    from rclpy.callback_groups import ReentrantCallbackGroup
-    from rclpy.executors import MultiThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import String
-    from std_srvs.srv import Trigger
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-    from builtin_interfaces.msg import Duration
+class TrajectoryNode(Node):
+    """See the module docstring."""
 
-    from nodes.common import check_ros_env, install_shutdown_signals, qos_profile, stamp_from_ns
-    from nodes.jobs import JobRunner, completed_stages, metrics_json, progress_msg, resolve_under
-    from inf3dp_ros.ros_io.options import parse_options
-    from inf3dp_ros.ros_io.stream import approach, concat, load_trajectory, make_chunks, sample
+    def __init__(self, args):
+        super().__init__("trajectory", namespace="/inf3dp")
+        from inf3dp_msgs.msg import ExecutionState, ExtrusionTrajectory, Progress as ProgressMsg
+        from inf3dp_msgs.srv import ComputeTrajectory, GetStatus
+        from rclpy.action import ActionClient
+        from rclpy.callback_groups import ReentrantCallbackGroup
+        from std_msgs.msg import Float64, String
+        from std_srvs.srv import Trigger
+        from trajectory_msgs.msg import JointTrajectory
 
-    check_ros_env()
-    rclpy.init(args=["--ros-args", *ros[1:]] if ros else None, signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("trajectory", namespace="/inf3dp")
-    log = node.get_logger()
-    node.declare_parameter("plan_root", args.plan_root or str(Path.cwd()))
-    node.declare_parameter("chunk_duration", 0.5)
-    node.declare_parameter("lookahead_chunks", 4)
-    node.declare_parameter("approach_speed", 0.5)
-    node.declare_parameter("wait_subscribers", int(args.wait_subscribers))
-    grp = ReentrantCallbackGroup()
-    q = lambda t: qos_profile(SUITE_TOPICS[t][1])  # noqa: E731
-    pub_prog = node.create_publisher(ProgressMsg, "~/progress", q("/inf3dp/trajectory/progress"))
-    pub_desc = node.create_publisher(String, "/robot_description", q("/robot_description"))
-    pub_jt = node.create_publisher(JointTrajectory, JOINT_TRAJECTORY_TOPIC, q(JOINT_TRAJECTORY_TOPIC))
-    pub_ext = node.create_publisher(ExtrusionTrajectory, EXTRUSION_TRAJECTORY_TOPIC, q(EXTRUSION_TRAJECTORY_TOPIC))
-    pub_desc.publish(String(data=robot_description()))
+        from control_msgs.action import FollowJointTrajectory
+        from control_msgs.msg import JointTrajectoryControllerState
+        from nodes.common import qos_profile
+        from nodes.jobs import JobRunner
+        from tf2_msgs.msg import TFMessage
 
-    feedback = {"exec": None, "exec_t": 0.0}
+        self.declare_parameter("plan_root", args.plan_root or str(Path.cwd()))
+        self.declare_parameter("execute_mode", args.execute_mode)
+        self.declare_parameter("horizon", 1.5)
+        self.declare_parameter("period", 0.5)
+        self.declare_parameter("stop_time", 0.2)
+        self.declare_parameter("goal_point_spacing", 0.01)
+        self.declare_parameter("approach_speed", 0.5)
+        self.declare_parameter("wait_subscribers", int(args.wait_subscribers))
+        self.declare_parameter("publish_robot_description", True)
+        self.declare_parameter("publish_nozzle_tf", False)
+        self.declare_parameter("base_frame", "base_link")
+        mode = self.get_parameter("execute_mode").value
+        if mode not in EXECUTE_MODES:
+            raise InputError(f"execute_mode must be one of {', '.join(EXECUTE_MODES)}, got {mode!r}")
+        self.grp = ReentrantCallbackGroup()
+        q = lambda t: qos_profile(SUITE_TOPICS[t][1])  # noqa: E731
+        self.pub_prog = self.create_publisher(ProgressMsg, "~/progress", q("/inf3dp/trajectory/progress"))
+        self.pub_jt = self.create_publisher(JointTrajectory, JOINT_TRAJECTORY_TOPIC, q(JOINT_TRAJECTORY_TOPIC))
+        self.pub_ext = self.create_publisher(ExtrusionTrajectory, EXTRUSION_TRAJECTORY_TOPIC,
+                                             q(EXTRUSION_TRAJECTORY_TOPIC))
+        self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", q("/tf_static"))
+        self.static_tf: dict[str, object] = {}
+        if self.get_parameter("publish_robot_description").value:
+            self.pub_desc = self.create_publisher(String, "/robot_description", q("/robot_description"))
+            self.pub_desc.publish(String(data=robot_description()))
+        if self.get_parameter("publish_nozzle_tf").value:
+            from inf3dp_ros.ros_io.tf import RobotFrames
 
-    def current_q(timeout: float = 2.0):
-        """The robot's joint positions from one /joint_states message (None if none arrives in time).
-        Subscribed only for this: a permanent 500 Hz (times the mock's speed) subscription cost this node
-        most of a core, taken from the planner's training."""
+            for parent, child, T in RobotFrames().fixed():
+                if child == "nozzle_tip":
+                    self._set_static(parent, child, T)
+        self.clock_est = ControllerClock()
+        self.state_q = None  # (joint positions, when) from the controller's state
+        self.exec_state = {"msg": None, "t": 0.0}
+        self.create_subscription(ExecutionState, EXECUTION_TOPIC, self.on_exec, 10, callback_group=self.grp)
+        self.create_subscription(JointTrajectoryControllerState, CONTROLLER_STATE_TOPIC, self.on_state, 10,
+                                 callback_group=self.grp)
+        self.create_subscription(Float64, SPEED_SCALING_TOPIC, self.on_scaling, 10, callback_group=self.grp)
+        self.fjt = ActionClient(self, FollowJointTrajectory, FOLLOW_JOINT_TRAJECTORY_ACTION, callback_group=self.grp)
+        self._FJT = FollowJointTrajectory
+        self.started = 0.0
+        self.closing = False
+        self.jobs = JobRunner(self.publish_progress)
+        self.stream = {"thread": None, "cancel": threading.Event(), "id": "", "state": "idle", "message": "",
+                       "goal": None}
+        self.create_service(ComputeTrajectory, "~/compute_trajectory", self.handle_compute, callback_group=self.grp)
+        self.create_service(GetStatus, "~/get_status", self.handle_status, callback_group=self.grp)
+        self.create_service(Trigger, "~/cancel", self.handle_cancel, callback_group=self.grp)
+        self.get_logger().info(f"trajectory node ready (execute_mode {mode})")
+
+    # -- feedback from the controller ----------------------------------------------------------
+    def on_exec(self, msg) -> None:
+        self.exec_state["msg"], self.exec_state["t"] = msg, time.monotonic()
+        if msg.speed > 0:
+            self.clock_est.nominal = float(msg.speed)
+
+    def on_state(self, msg, info) -> None:
+        from nodes.common import ns_from_stamp
+
+        d = msg.reference.time_from_start
+        if list(msg.joint_names) == list(JOINT_NAMES) and len(msg.feedback.positions) == len(JOINT_NAMES):
+            self.state_q = (np.array(msg.feedback.positions, float), time.monotonic())
+        self.clock_est.on_state(ns_from_stamp(msg.header.stamp), int(d.sec) + int(d.nanosec) * 1e-9,
+                                int(info.get("source_timestamp", 0) if isinstance(info, dict) else
+                                    getattr(info, "source_timestamp", 0)))
+
+    def on_scaling(self, msg) -> None:
+        v = float(msg.data)
+        if np.isfinite(v) and 0.0 <= v <= 100.0:
+            if v / 100.0 != self.clock_est.scaling:
+                self.clock_est.scaling_changes += 1
+            self.clock_est.scaling = v / 100.0
+
+    def publish_progress(self, d: dict) -> None:
+        from nodes.jobs import progress_msg
+
+        if self.closing:
+            return
+        try:
+            self.pub_prog.publish(progress_msg(d, self.get_clock().now().to_msg(), self.started))
+        except Exception:  # the node is being destroyed
+            pass
+
+    def _set_static(self, parent: str, child: str, T: np.ndarray) -> None:
+        from tf2_msgs.msg import TFMessage
+
+        from nodes.mock_hardware import _transform
+
+        self.static_tf[child] = _transform(parent, child, T, self.get_clock().now().to_msg())
+        self.pub_tf_static.publish(TFMessage(transforms=list(self.static_tf.values())))
+
+    def current_q(self, timeout: float = 2.0):
+        """The robot's joint positions: from the controller's state (50 Hz, subscribed anyway), else from one
+        /joint_states message (None if none arrives in time; a permanent 500 Hz subscription would cost this
+        node most of a core)."""
+        from sensor_msgs.msg import JointState
+
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            sq = self.state_q
+            if sq is not None and time.monotonic() - sq[1] < 0.5:
+                return sq[0].copy()
+            if sq is None and self.clock_est.t_ns is None and time.monotonic() > end - timeout + 0.5:
+                break  # no controller state at all: ask /joint_states
+            time.sleep(0.02)
+
         got = threading.Event()
         box = {}
 
         def on_js(msg):
-            if not got.is_set() and list(msg.name) == list(JOINT_NAMES):
-                box["q"] = np.array(msg.position, float)
+            if not got.is_set() and sorted(msg.name) == sorted(JOINT_NAMES):
+                box["q"] = np.array([msg.position[list(msg.name).index(j)] for j in JOINT_NAMES], float)
                 got.set()
 
-        sub = node.create_subscription(JointState, "/joint_states", on_js, 10, callback_group=grp)
+        sub = self.create_subscription(JointState, "/joint_states", on_js, 10, callback_group=self.grp)
         try:
             got.wait(timeout)
         finally:
-            node.destroy_subscription(sub)
+            self.destroy_subscription(sub)
         return box.get("q")
 
-    def on_exec(msg):
-        feedback["exec"], feedback["exec_t"] = msg, time.monotonic()
+    # -- publishing ----------------------------------------------------------------------------
+    def _publish(self, m, stamp_ns: int, traj_id: str) -> None:
+        from builtin_interfaces.msg import Duration
+        from inf3dp_msgs.msg import ExtrusionTrajectory
+        from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-    node.create_subscription(ExecutionState, EXECUTION_TOPIC, on_exec, 10, callback_group=grp)
+        from nodes.common import stamp_from_ns
 
-    started = {"t": 0.0}
+        stamp = stamp_from_ns(stamp_ns)
+        durs = [Duration(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+                for ns in np.round(m.tfs * 1e9).astype(np.int64)]
+        e = ExtrusionTrajectory()
+        e.header.stamp, e.header.frame_id = stamp, self.get_parameter("base_frame").value
+        e.trajectory_id, e.chunk_index, e.chunk_count = traj_id, m.index, m.count
+        e.time_from_start = durs
+        e.flow, e.feed_rate = m.flow.tolist(), m.feed_rate.tolist()
+        e.extruding = [bool(v) for v in m.extruding]
+        self.pub_ext.publish(e)
+        jt = JointTrajectory()
+        jt.header.stamp = stamp
+        jt.joint_names = list(JOINT_NAMES)
+        pts = []
+        for i in range(len(durs)):
+            p = JointTrajectoryPoint()
+            p.positions, p.velocities, p.time_from_start = m.q[i].tolist(), m.qd[i].tolist(), durs[i]
+            pts.append(p)
+        jt.points = pts
+        return jt
 
-    closing = {"v": False}
-
-    def publish_progress(d: dict) -> None:
-        if closing["v"]:
-            return
-        try:
-            pub_prog.publish(progress_msg(d, node.get_clock().now().to_msg(), started["t"]))
-        except Exception:  # the node is being destroyed
-            pass
-
-    jobs = JobRunner(publish_progress)
-    stream = {"thread": None, "cancel": threading.Event(), "id": "", "state": "idle", "message": ""}
-
-    def stream_trajectory(plan_dir: Path, traj_id: str, chunks, progress) -> None:
-        stream["state"], stream["message"] = "streaming", ""
-        look = int(node.get_parameter("lookahead_chunks").value)
-        base_ns = time.time_ns()
-        t_start = time.monotonic()
-        sim_sent = 0.0
-        n = len(chunks)
-        had_feedback = False
-        progress.stage("execute", n)
-        want = int(node.get_parameter("wait_subscribers").value)
+    def _wait_subscribers(self) -> None:
+        want = int(self.get_parameter("wait_subscribers").value)
         end = time.monotonic() + 15.0
-        while (min(pub_jt.get_subscription_count(), pub_ext.get_subscription_count()) < want
-               and time.monotonic() < end and not stream["cancel"].is_set()):
+        while (min(self.pub_jt.get_subscription_count(), self.pub_ext.get_subscription_count()) < want
+               and time.monotonic() < end and not self.stream["cancel"].is_set()):
             time.sleep(0.05)
-        if pub_jt.get_subscription_count() < want:
-            log.warning(f"streaming with {pub_jt.get_subscription_count()} subscriber(s) matched, wanted {want}")
-        def idx_of(t) -> int | None:
-            k = int(t.sec) * 1_000_000_000 + int(t.nanosec)
-            return (k - base_ns) // 1000 if base_ns <= k < base_ns + n * 1000 else None
+        if self.pub_jt.get_subscription_count() < want:
+            self.get_logger().warning(f"executing with {self.pub_jt.get_subscription_count()} subscriber(s) "
+                                      f"matched, wanted {want}")
 
-        def publish(c) -> None:
-            stamp = stamp_from_ns(base_ns + c.index * 1000)
-            e = ExtrusionTrajectory()
-            e.header.stamp = stamp
-            e.header.frame_id = "base_link"
-            e.trajectory_id, e.chunk_index, e.chunk_count = traj_id, c.index, c.count
-            e.time_from_start = [Duration(sec=int(t), nanosec=int(round((t - int(t)) * 1e9))) for t in c.tfs]
-            e.flow = c.flow.tolist()
-            e.feed_rate = c.feed_rate.tolist()
-            e.extruding = [bool(v) for v in c.extruding]
-            pub_ext.publish(e)
-            jt = JointTrajectory()
-            jt.header.stamp = stamp
-            jt.joint_names = list(JOINT_NAMES)
-            pts = []
-            for i in range(len(c.tfs)):
-                p = JointTrajectoryPoint()
-                p.positions = c.q[i].tolist()
-                p.velocities = c.qd[i].tolist()
-                p.time_from_start = e.time_from_start[i]
-                pts.append(p)
-            jt.points = pts
-            pub_jt.publish(jt)
+    def _check_exec(self, refused0: int | None) -> int | None:
+        """Raise on a controller fault (refusal count up, or fault state); returns the refusal count seen."""
+        ex = self.exec_state["msg"]
+        if ex is None or time.monotonic() - self.exec_state["t"] > 2.0:
+            return refused0
+        if refused0 is not None and int(ex.refused_chunks) > refused0:
+            raise RuntimeError(f"controller fault: {ex.message}")
+        return int(ex.refused_chunks) if refused0 is None else refused0
 
-        # At-least-once streaming: chunks the controller has not acknowledged (~/execution last_chunk_stamp)
-        # within 2 s are sent again (the controller ignores chunks it already has, by header stamp).
-        sent = acked = 0
-        done_idx = 0
-        last_ack = time.monotonic()
-        resends = 0
-        refused0 = None
+    def stream_trajectory(self, hs, traj_id: str, progress) -> None:
+        """Receding-horizon streaming (see the module docstring)."""
+        from inf3dp_ros.ros_io.horizon import StreamSchedule
+
+        st, clk, log = self.stream, self.clock_est, self.get_logger()
+        st["state"], st["message"] = "streaming", ""
+        progress.stage("execute", hs.count)
+        self._wait_subscribers()
+        sched = StreamSchedule(hs)
+        refused0 = self._check_exec(None)
+        latency = 0.002
+        anchor = None  # (controller time, plan time) of the latest progress known to refer to our messages
+        valid_after = None
+        late = 0
+        last = None  # the latest message sent
+        changes = clk.scaling_changes  # speed scaling changes seen when it was sent
+        braked = False  # the robot reached a message's braking tail since then
+        had_state = clk.t_ns is not None
         try:
-            while not stream["cancel"].is_set():
-                now = time.monotonic()
-                ex = feedback["exec"]
-                fresh = ex is not None and now - feedback["exec_t"] < 2.0
-                had_feedback = had_feedback or fresh
-                if had_feedback and not fresh:
-                    raise RuntimeError("lost the controller's feedback (~/execution) for 2 s: stopped streaming")
-                if fresh:
-                    if refused0 is None:
-                        refused0 = int(ex.refused_chunks)
-                    if int(ex.refused_chunks) > refused0:
-                        raise RuntimeError(f"controller fault: {ex.message}")
-                    a = idx_of(ex.last_chunk_stamp)
-                    if a is not None and a + 1 > acked:
-                        acked, last_ack = a + 1, now
-                        progress.update(0, acknowledged=acked)
-                    d = idx_of(ex.executing_chunk_stamp)
-                    if d is not None:
-                        done_idx = d
-                    if sent == n and acked == n and d == n - 1 and ex.state == "idle":
-                        break
-                    # keep about a second of wall time queued whatever the controller's speed: at 10x, 4 chunks
-                    # of 0.5 s were 0.2 s of wall time and the queue ran dry (908 empty cycles in the demo)
-                    look_now = max(look, int(math.ceil(2.0 * max(1.0, float(ex.speed)))))
-                    while sent < n and sent - done_idx <= look_now:
-                        publish(chunks[sent])
-                        sent += 1
-                        progress.update(1, chunk=sent - 1)
-                    if acked < sent and now - last_ack > 2.0:
-                        resends += 1
-                        if resends > 15:
-                            raise RuntimeError(f"the controller does not acknowledge chunk {acked} "
-                                               f"(is it subscribed to {JOINT_TRAJECTORY_TOPIC}?)")
-                        for c in chunks[acked:sent]:
-                            publish(c)
-                        last_ack = now
-                elif not had_feedback:  # a controller without ~/execution: pace on the wall clock
-                    while sent < n and sim_sent - (now - t_start) <= look * chunks[sent].duration:
-                        publish(chunks[sent])
-                        sim_sent += chunks[sent].duration
-                        sent += 1
-                        progress.update(1, chunk=sent - 1)
-                    if sent == n and now - t_start > sim_sent + 2.0:
-                        break
-                time.sleep(0.01)
-            if stream["cancel"].is_set():
-                pub_jt.publish(JointTrajectory())  # empty trajectory: stop
-                stream["state"], stream["message"] = "cancelled", "streaming cancelled; controller stopped"
+            while not st["cancel"].is_set():
+                refused0 = self._check_exec(refused0)
+                if had_state and clk.age() > 3.0:
+                    raise RuntimeError("lost the controller's feedback (controller_state) for 3 s: stopped streaming")
+                now = clk.now_ns()
+                if now is None:
+                    now = self.get_clock().now().nanoseconds
+                with clk.lock:
+                    t_fb, rel_fb = clk.t_ns, clk.rel
+                had_state = had_state or t_fb is not None
+                if t_fb is not None and valid_after is not None and t_fb >= valid_after:
+                    # the state of our latest message (sampled by now); a state far from where our plan time
+                    # must be belongs to another trajectory (sent before ours arrived): ignored
+                    pred = None if anchor is None else anchor[1] + clk.scaling * (t_fb - anchor[0]) * 1e-9
+                    if pred is not None and abs(rel_fb - pred) >= 0.3:
+                        pass  # not our trajectory's state (an earlier one's, sent before ours arrived)
+                    elif last is not None and rel_fb > last.path_end_s + 1e-6:
+                        # late: the robot is braking in our latest message's tail; where it is on the path
+                        tau = min(rel_fb - last.path_end_s, hs.cfg.stop_s)
+                        anchor = (t_fb, last.path_end_s + tau - tau**2 / (2 * hs.cfg.stop_s))
+                        braked = True
+                    else:
+                        anchor = (t_fb, rel_fb)
+                scaling = clk.scaling
+                s_now = -1.0 if anchor is None else anchor[1] + scaling * (now - anchor[0]) * 1e-9
+                if sched.done:
+                    if anchor is not None and anchor[1] >= hs.duration - 1e-6:
+                        ex = self.exec_state["msg"]
+                        if ex is None or time.monotonic() - self.exec_state["t"] > 1.0 or ex.state != "executing":
+                            break
+                elif sched.due(s_now):
+                    k = sched.next
+                    if k > 0 and s_now > (k - 1) * hs.cfg.period_s + hs.cfg.horizon_s:
+                        late += 1
+                    t_arr = now + int(latency * clk.rate * 1e9)
+                    keep = abs(scaling - 1.0) < 1e-9 and clk.scaling_changes == changes and not braked
+                    stamp, m = sched.take(t_arr, s_now + scaling * latency * clk.rate, keep_stamp=keep)
+                    self.pub_jt.publish(self._publish(m, stamp, traj_id))
+                    last, changes, braked = m, clk.scaling_changes, False
+                    log.debug(f"message {k}: plan time {s_now:.3f} s, stamp {stamp}, scaling {scaling:g}")
+                    valid_after = t_arr + int(0.01 * 1e9)
+                    if k == 0:
+                        anchor = (t_arr, -(stamp - t_arr) * 1e-9)  # plan time 0 start_delay_s later
+                    progress.update(1, chunk=k)
+                time.sleep(0.002)
+            if st["cancel"].is_set():
+                now = clk.now_ns() or self.get_clock().now().nanoseconds
+                s_now = 0.0 if anchor is None else anchor[1] + clk.scaling * (now - anchor[0]) * 1e-9
+                if sched.next > 0:
+                    m = hs.stop_message(max(0.0, s_now), ahead_s=0.02 * clk.rate)
+                    t_arr = now + int(latency * clk.rate * 1e9)
+                    from inf3dp_ros.ros_io.horizon import anchor as anchor_stamp
+
+                    stamp = anchor_stamp(t_arr, s_now + clk.scaling * latency * clk.rate)
+                    self.pub_jt.publish(self._publish(m, stamp, traj_id))
+                st["state"], st["message"] = "cancelled", "streaming cancelled; the robot brakes to rest on the path"
                 return
-            stream["state"], stream["message"] = "succeeded", (
-                f"trajectory {traj_id} executed ({n} chunks, {resends} resends)")
+            st["state"], st["message"] = "succeeded", (
+                f"trajectory {traj_id} executed ({hs.count} messages" + (f", {late} late" if late else "") + ")")
         except Exception as exc:
-            stream["state"], stream["message"] = "failed", str(exc)
+            st["state"], st["message"] = "failed", str(exc)
             log.error(f"streaming {traj_id} stopped: {exc}")
 
-    def handle_compute(req, resp):
+    def execute_goal(self, hs, traj_id: str, progress) -> None:
+        """The whole print as one FollowJointTrajectory goal."""
+        st, log = self.stream, self.get_logger()
+        st["state"], st["message"] = "executing", ""
+        progress.stage("execute", 1)
+        try:
+            if not self.fjt.wait_for_server(timeout_sec=10.0):
+                raise RuntimeError(f"no action server on {FOLLOW_JOINT_TRAJECTORY_ACTION}")
+            self._wait_subscribers()
+            m = hs.whole(float(self.get_parameter("goal_point_spacing").value))
+            goal = self._FJT.Goal()
+            goal.trajectory = self._publish(m, 0, traj_id)  # stamp 0: start when the controller gets it
+            fut = self.fjt.send_goal_async(goal, feedback_callback=lambda fb: None)
+            end = time.monotonic() + 30.0
+            while not fut.done():
+                if time.monotonic() > end:
+                    raise RuntimeError("the controller did not answer the goal within 30 s")
+                time.sleep(0.01)
+            gh = fut.result()
+            if not gh.accepted:
+                ex = self.exec_state["msg"]
+                raise RuntimeError("the controller rejected the goal" + (f": {ex.message}" if ex is not None else ""))
+            st["goal"] = gh
+            res = gh.get_result_async()
+            while not res.done():
+                if st["cancel"].is_set():
+                    gh.cancel_goal_async()
+                    st["cancel"].clear()
+                    st["state"] = "cancelling"
+                time.sleep(0.02)
+            r = res.result()
+            from action_msgs.msg import GoalStatus
+
+            if r.status == GoalStatus.STATUS_CANCELED:
+                st["state"], st["message"] = "cancelled", "goal cancelled; the controller holds position"
+            elif r.status == GoalStatus.STATUS_SUCCEEDED and r.result.error_code == 0:
+                st["state"], st["message"] = "succeeded", f"trajectory {traj_id} executed (one goal)"
+            else:
+                raise RuntimeError(f"goal ended with status {r.status}: {r.result.error_string}")
+        except Exception as exc:
+            st["state"], st["message"] = "failed", str(exc)
+            log.error(f"executing {traj_id} stopped: {exc}")
+        finally:
+            st["goal"] = None
+
+    # -- services ------------------------------------------------------------------------------
+    def handle_compute(self, req, resp):
+        from nodes.jobs import metrics_json, resolve_under
+        from inf3dp_ros.ros_io.horizon import HorizonConfig, HorizonStream
+        from inf3dp_ros.ros_io.options import parse_options
+        from inf3dp_ros.ros_io.stream import approach, concat, load_trajectory, sample
+
         t0 = time.monotonic()
         resp.success = False
         try:
-            plan_dir = resolve_under(req.plan_dir, node.get_parameter("plan_root").value, "plan_dir",
+            plan_dir = resolve_under(req.plan_dir, self.get_parameter("plan_root").value, "plan_dir",
                                      must_exist=True)
             options = parse_options(req.options_json)
+            mode = options.pop("execute_mode", self.get_parameter("execute_mode").value)
+            if mode not in EXECUTE_MODES:
+                raise InputError(f"execute_mode must be one of {', '.join(EXECUTE_MODES)}, got {mode!r}")
+            hcfg = HorizonConfig(period_s=float(self.get_parameter("period").value),
+                                 horizon_s=float(self.get_parameter("horizon").value),
+                                 stop_s=float(self.get_parameter("stop_time").value))
         except InputError as e:
             resp.message = str(e)
             return resp
-        if stream["thread"] is not None and stream["thread"].is_alive():
-            resp.message = f"refused: still streaming trajectory {stream['id']}; call ~/cancel first"
+        if self.stream["thread"] is not None and self.stream["thread"].is_alive():
+            resp.message = f"refused: still executing trajectory {self.stream['id']}; call ~/cancel first"
             return resp
-        why = jobs.try_start("compute_trajectory", str(plan_dir))
+        why = self.jobs.try_start("compute_trajectory", str(plan_dir))
         if why:
             resp.message = why
             return resp
-        started["t"] = time.monotonic()
+        self.started = time.monotonic()
         prep = {}
 
         def work(progress):
             metrics = compute(plan_dir, options, progress)
             d = load_trajectory(plan_dir)
             s = sample(d["t"], d["q"], d.get("flow"))
-            cur = current_q()
+            cur = self.current_q()
             if cur is not None and float(np.max(np.abs(cur - s.q[0]))) > 1e-4:
-                s = concat(approach(cur, s.q[0], max_vel=float(node.get_parameter("approach_speed").value)), s)
-            prep["chunks"] = make_chunks(s, float(node.get_parameter("chunk_duration").value))
-            prep["sampled"] = s
+                s = concat(approach(cur, s.q[0], max_vel=float(self.get_parameter("approach_speed").value)), s)
+            prep["stream"] = HorizonStream(s, hcfg)
+            prep["T_base_part"] = np.asarray(d["T_base_part"], float) if "T_base_part" in d else None
             return dict(metrics)
 
-        ok, msg, metrics = jobs.run(work)
+        ok, msg, metrics = self.jobs.run(work)
         resp.success, resp.message = ok, msg
         resp.metrics_json = metrics_json(metrics)
         resp.duration = time.monotonic() - t0
         if ok:
-            s, chunks = prep["sampled"], prep["chunks"]
-            resp.point_count, resp.chunk_count = len(s.t), len(chunks)
-            resp.trajectory_duration = s.duration
+            hs = prep["stream"]
+            resp.point_count, resp.chunk_count = len(hs.s.t), (hs.count if mode == "stream" else 1)
+            resp.trajectory_duration = hs.duration
+            T = prep["T_base_part"]
+            if T is not None and T.shape == (4, 4) and np.all(np.isfinite(T)):
+                self._set_static(self.get_parameter("base_frame").value, "part", T)
             if req.execute:
                 traj_id = uuid.uuid4().hex[:12]
-                stream["id"] = traj_id
-                stream["cancel"] = threading.Event()
+                self.stream["id"] = traj_id
+                self.stream["cancel"] = threading.Event()
                 from inf3dp_ros.progress import Progress
+
+                node = self
 
                 class P(Progress):
                     def on_event(self, kind, stage, done, total, info):
-                        publish_progress(dict(plan_dir=str(plan_dir), request="execute", stage=stage,
-                                              state="running", done=done, total=total, info=info, message=""))
+                        node.publish_progress(dict(plan_dir=str(plan_dir), request="execute", stage=stage,
+                                                   state="running", done=done, total=total, info=info, message=""))
 
-                th = threading.Thread(target=stream_trajectory, args=(plan_dir, traj_id, chunks, P()), daemon=True)
-                stream["thread"] = th
+                target = self.stream_trajectory if mode == "stream" else self.execute_goal
+                th = threading.Thread(target=target, args=(hs, traj_id, P()), daemon=True)
+                self.stream["thread"] = th
                 th.start()
                 resp.trajectory_id = traj_id
-                resp.message = f"{msg}; streaming {len(chunks)} chunks as trajectory {traj_id}"
-        log.info(resp.message)
+                what = f"streaming {hs.count} messages" if mode == "stream" else "sending it as one goal"
+                resp.message = f"{msg}; {what} as trajectory {traj_id}"
+        self.get_logger().info(resp.message)
         return resp
 
-    def handle_status(req, resp):
-        st = jobs.status()
-        if not st["busy"] and stream["thread"] is not None:
-            st["request"], st["state"], st["message"] = "execute", stream["state"], stream["message"]
-            st["busy"] = stream["thread"].is_alive()
-            ex = feedback["exec"]
-            st["fraction"] = float(ex.progress) if ex is not None and ex.trajectory_id == stream["id"] else 0.0
+    def handle_status(self, req, resp):
+        from nodes.jobs import completed_stages
+
+        st = self.jobs.status()
+        s = self.stream
+        if not st["busy"] and s["thread"] is not None:
+            st["request"], st["state"], st["message"] = "execute", s["state"], s["message"]
+            st["busy"] = s["thread"].is_alive()
+            ex = self.exec_state["msg"]
+            st["fraction"] = float(ex.progress) if ex is not None and ex.trajectory_id == s["id"] else 0.0
             st["stage"] = "execute"
         for k in ("busy", "request", "plan_dir", "stage", "state", "fraction", "elapsed", "message"):
             setattr(resp, k, st[k])
         resp.completed_stages = completed_stages(req.plan_dir or st["plan_dir"])
         return resp
 
-    def handle_cancel(req, resp):
+    def handle_cancel(self, req, resp):
         msgs = []
-        if jobs.busy:
-            msgs.append(jobs.cancel())
-        if stream["thread"] is not None and stream["thread"].is_alive():
-            stream["cancel"].set()
-            msgs.append(f"stopping stream {stream['id']}")
+        if self.jobs.busy:
+            msgs.append(self.jobs.cancel())
+        if self.stream["thread"] is not None and self.stream["thread"].is_alive():
+            self.stream["cancel"].set()
+            msgs.append(f"stopping trajectory {self.stream['id']}")
         resp.success = bool(msgs)
         resp.message = "; ".join(msgs) or "nothing to cancel"
         return resp
 
-    node.create_service(ComputeTrajectory, "~/compute_trajectory", handle_compute, callback_group=grp)
-    node.create_service(GetStatus, "~/get_status", handle_status, callback_group=grp)
-    node.create_service(Trigger, "~/cancel", handle_cancel, callback_group=grp)
-
-    stop = threading.Event()
-    install_shutdown_signals(stop.set)
-    ex = MultiThreadedExecutor(num_threads=4)
-    ex.add_node(node)
-    log.info("trajectory node ready")
-    try:
-        while not stop.is_set() and rclpy.ok():
-            ex.spin_once(timeout_sec=0.1)
-    finally:
-        stream["cancel"].set()
-        if jobs.busy:
-            jobs.cancel()
+    def close(self) -> None:
+        self.stream["cancel"].set()
+        th = self.stream["thread"]
+        if th is not None:
+            th.join(timeout=2.0)
+        if self.jobs.busy:
+            self.jobs.cancel()
             end = time.monotonic() + 20.0  # let the stage stop at its next progress update
-            while jobs.busy and time.monotonic() < end:
+            while self.jobs.busy and time.monotonic() < end:
                 time.sleep(0.05)
-        closing["v"] = True
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+        self.closing = True
+
+
+def main(argv: list[str] | None = None) -> int:
+    from nodes.common import ros_args, run_node
+
+    ours, ros = ros_args(argv)
+    ap = argparse.ArgumentParser(prog="inf3dp-trajectory", description=__doc__.split("\n")[0])
+    ap.add_argument("--plan-root", default=None, help="plan directories must lie under this (parameter plan_root)")
+    ap.add_argument("--wait-subscribers", type=int, default=1,
+                    help="before executing, wait (up to 15 s) until this many subscribers (controller, recorder...) "
+                         "are matched on the trajectory topics (parameter wait_subscribers; default 1)")
+    ap.add_argument("--execute-mode", choices=EXECUTE_MODES, default="stream",
+                    help="stream: receding-horizon JointTrajectory messages; action: one FollowJointTrajectory goal "
+                         "(parameter execute_mode; default stream)")
+    args = ap.parse_args(ours)
+    return run_node(lambda: TrajectoryNode(args), ros, "inf3dp-trajectory", threads=4)
 
 
 if __name__ == "__main__":

@@ -98,7 +98,7 @@ def test_pipeline_executes_and_records(suite):
                options_json=json.dumps({"reuse_existing": True}), execute=True)
     rtt = time.monotonic() - t0
     assert r.success, r.message
-    assert r.trajectory_id and r.chunk_count >= 8 and r.point_count >= 2000
+    assert r.trajectory_id and r.chunk_count >= 6 and r.point_count >= 2000  # messages of the receding horizon
     tid = r.trajectory_id
 
     def finished():
@@ -152,6 +152,7 @@ def _check_recording(path: Path, tid: str, chunk_count: int) -> None:
     ext_ids = set()
     jt_stamps = set()
     tid_stamps = set()
+    tid_indices = []
     with AnyReader([path]) as reader:
         types = {c.topic: c.msgtype for c in reader.connections}
         assert types["/joint_states"] == "sensor_msgs/msg/JointState"
@@ -171,8 +172,9 @@ def _check_recording(path: Path, tid: str, chunk_count: int) -> None:
                 ext_ids.add(e.trajectory_id)
                 if e.trajectory_id == tid:
                     tid_stamps.add((e.header.stamp.sec, e.header.stamp.nanosec))
-    # every chunk recorded (a chunk resent because its acknowledgement was late may appear twice)
-    assert len(tid_stamps) == chunk_count and tid_stamps <= jt_stamps
+                    tid_indices.append(e.chunk_index)
+    # every message of the receding-horizon stream recorded, each with its extrusion (same header stamp)
+    assert sorted(tid_indices) == list(range(chunk_count)) and tid_stamps <= jt_stamps
     assert tid in ext_ids
     assert counts.get("/robot_description", 0) == 1
     s = np.array(js_stamps)
@@ -253,21 +255,39 @@ def test_mock_hardware_refuses_invalid_commands(suite):
     assert c.spin_until(lambda: len(js) > 0 and pub.get_subscription_count() > 0, 10.0)
     q0 = np.array(js[-1].position)
 
-    def send(points):
-        jt = JointTrajectory()
-        ns = time.time_ns()  # a fresh stamp per chunk (the controller ignores chunks it already accepted)
-        jt.header.stamp.sec, jt.header.stamp.nanosec = ns // 10**9, ns % 10**9
-        jt.joint_names = list(JOINT_NAMES)
+    def send(points, names=JOINT_NAMES, end_velocity=None, times=None):
+        jt = JointTrajectory()  # header.stamp zero: start now (on the controller's clock)
+        jt.joint_names = list(names)
         for i, q in enumerate(points):
             p = JointTrajectoryPoint()
             p.positions = [float(v) for v in q]
-            p.time_from_start = Duration(sec=0, nanosec=2_000_000 * (i + 1))
+            p.time_from_start = Duration(sec=0, nanosec=2_000_000 * (i + 1) if times is None else times[i])
             jt.points.append(p)
+        if end_velocity is not None:
+            for p in jt.points:
+                p.velocities = [0.0] * 6
+            jt.points[-1].velocities = [float(end_velocity)] + [0.0] * 5
         execs.clear()
         pub.publish(jt)
 
     def fault_with(word):
         return c.spin_until(lambda: any(e.state == "fault" and word in e.message for e in execs), 10.0)
+
+    def ignored_with(word):
+        return c.spin_until(lambda: any(e.state != "fault" and "ignored by the controller" in e.message
+                                        and word in e.message for e in execs), 10.0)
+
+    # refused as the JointTrajectoryController refuses them: ignored, nothing stops
+    still = np.tile(q0, (5, 1))
+    send(still, names=list(JOINT_NAMES[:5]) + ["gripper_joint"])
+    assert ignored_with("Incoming joint gripper_joint")
+    send(still, end_velocity=0.5)
+    assert ignored_with("Velocity of last trajectory point of joint shoulder_pan_joint is not zero")
+    send(still, times=[2_000_000, 4_000_000, 4_000_000, 6_000_000, 8_000_000])
+    assert ignored_with("not strictly increasing")
+    send([])
+    assert ignored_with("Empty trajectory received")
+    # refused as unsafe by the mock hardware: the robot stops (fault)
 
     bad = np.tile(q0, (5, 1))
     bad[2, 1] = math.nan

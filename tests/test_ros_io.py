@@ -187,63 +187,58 @@ def test_options_are_checked():
 
 
 def test_mock_controller_state_machine():
-    pytest.importorskip("trajectory_msgs.msg")
-    pytest.importorskip("inf3dp_msgs.msg")
-    from builtin_interfaces.msg import Duration
-    from inf3dp_msgs.msg import ExtrusionTrajectory
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
+    """The mock hardware's state machine: JTC refusals ignored, unsafe commands fault, a safe trajectory clears
+    the fault, pause (speed scaling 0, extruder retracted) / resume (primed first) / stop, message counters."""
+    from inf3dp_ros.ros_io.jtc import ExtrusionPlan, TrajectoryCommand
+    from inf3dp_ros.ros_io.mock import HOME_Q, MockController
     from inf3dp_ros.ros_io.topics import JOINT_NAMES
-    from nodes.mock_hardware import HOME_Q, MockController
 
-    ctl = MockController()
+    t0 = 1_000 * 10**9
+    ctl = MockController(HOME_Q, time_ns=t0)
     q0 = np.array(HOME_Q)
-
-    def chunk(points, sec, idx, count, names=JOINT_NAMES):
-        jt = JointTrajectory()
-        jt.header.stamp.sec = sec
-        jt.joint_names = list(names)
-        e = ExtrusionTrajectory()
-        e.header.stamp.sec = sec
-        e.trajectory_id, e.chunk_index, e.chunk_count = "t1", idx, count
-        for i, q in enumerate(points):
-            p = JointTrajectoryPoint()
-            p.positions = [float(v) for v in q]
-            p.time_from_start = Duration(sec=0, nanosec=2_000_000 * (i + 1))
-            jt.points.append(p)
-        e.flow = [1e-9] * len(points)
-        e.feed_rate = [1e-4] * len(points)
-        e.extruding = [True] * len(points)
-        return jt, e
-
-    path = [q0 + np.r_[0.001 * k, 0, 0, 0, 0, 0] for k in range(1, 21)]
-    j1, e1 = chunk(path[:10], 1, 0, 2)
-    j2, e2 = chunk(path[10:], 2, 1, 2)
-    ctl.add_extrusion(e1)
-    ctl.add_extrusion(e2)
-    assert ctl.add_chunk(j1) == "" and ctl.add_chunk(j2) == ""
-    assert ctl.add_chunk(j1) == "" and ctl.duplicates == 1 and ctl.chunks_received == 2  # a resend is ignored
-    assert ctl.state == "executing" and ctl.traj_id == "t1"
-    for _ in range(5):
+    path = np.array([q0 + np.r_[0.001 * k, 0, 0, 0, 0, 0] for k in range(1, 201)])
+    tfs = np.arange(1, 201) * 0.002
+    stamp = t0 + 10 * 2_000_000
+    ctl.add_extrusion(ExtrusionPlan(stamp, np.round(tfs * 1e9).astype(np.int64), np.full(200, 1e-9),
+                                    np.full(200, 1e-4), np.ones(200, bool), "t1", 0, 1))
+    assert ctl.receive(TrajectoryCommand.from_arrays(stamp, tfs, path)) == ""
+    assert ctl.state == "executing" and ctl.traj_id == "t1" and ctl.received == 1
+    for _ in range(40):
         ctl.step()
-    assert np.allclose(ctl.q, path[4]) and ctl.extruding and ctl.flow == pytest.approx(1e-9)
+    assert ctl.ext.extruding and ctl.ext.flow == pytest.approx(1e-9)
+    q_mid = ctl.q.copy()
     assert ctl.pause() == "" and ctl.state == "paused"
     ctl.step()
-    assert np.allclose(ctl.q, path[4]) and not ctl.extruding
-    assert ctl.resume() == ""
+    assert ctl.ext.flow == 0.0 and ctl.ext.feed < 0  # flow 0 in the cycle of the pause, retracting
     for _ in range(30):
         ctl.step()
-    assert ctl.state == "idle" and np.allclose(ctl.q, path[-1]) and ctl.chunks_done == 2
-    assert ctl.progress == pytest.approx(1.0)
-    assert ctl.filament_fed == pytest.approx(20 * 1e-4 * 0.002)
-    # permuted joint names are reordered; unknown names refused
+    assert np.allclose(ctl.q, q_mid) and ctl.ext.priming
+    assert ctl.resume() == ""
+    for _ in range(13):  # priming: the motion waits
+        ctl.step()
+        assert np.allclose(ctl.q, q_mid)
+    for _ in range(400):
+        ctl.step()
+    assert ctl.state == "idle" and np.allclose(ctl.q, path[-1]) and ctl.progress == pytest.approx(1.0)
+    # refused as the controller refuses: ignored, state kept
+    bad = TrajectoryCommand.from_arrays(0, [0.1], [path[-1]], joint_names=list(JOINT_NAMES[:5]) + ["x"])
+    assert "doesn't match" in ctl.receive(bad) and ctl.state == "idle" and ctl.refused == 1
+    # unsafe: fault, the robot holds; a safe trajectory from where it stands clears it
+    jump = np.tile(path[-1], (3, 1))
+    jump[1, 0] += 0.3
+    assert "discontinuous" in ctl.receive(TrajectoryCommand.from_arrays(0, [0.002, 0.004, 0.006], jump))
+    assert ctl.state == "fault"
+    ctl.step()
+    assert np.allclose(ctl.q, path[-1]) and ctl.ext.flow == 0.0
+    assert ctl.receive(TrajectoryCommand.from_arrays(0, [0.1], [path[-1]])) == "" and ctl.state == "executing"
+    # permuted joint names are reordered
     perm = list(reversed(JOINT_NAMES))
-    j3, e3 = chunk([np.array(path[-1])[::-1]], 3, 0, 1, names=perm)
-    assert ctl.add_chunk(j3) == ""
-    j4, _ = chunk([path[-1]], 4, 0, 1, names=["a", "b", "c", "d", "e", "f"])
-    assert "joint_names" in ctl.add_chunk(j4) and ctl.state == "fault"
-    # an empty trajectory stops
-    assert ctl.add_chunk(JointTrajectory()) == "" and ctl.state == "stopped"
+    assert ctl.receive(TrajectoryCommand.from_arrays(0, [0.1], [path[-1][::-1]], joint_names=perm)) == ""
+    for _ in range(60):
+        ctl.step()
+    assert np.allclose(ctl.q, path[-1]) and ctl.state == "idle"
+    assert ctl.stop() == "" and ctl.state == "stopped"
+    assert "cannot resume" in ctl.resume()
 
 
 def test_toolpath_arrays_in_metres_and_print_order(tmp_path):

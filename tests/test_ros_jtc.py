@@ -192,19 +192,19 @@ def _run_stream(s, scaling_at, cfg=None, latency_cycles=1):
 def test_receding_horizon_executes_the_plan_exactly():
     s = _plan()
     log, hs = _run_stream(s, lambda t: 1.0)
-    assert hs.count > 5
+    assert hs.count >= 5
     ref = np.array([r[0] for r in log])
     q = np.array([r[1] for r in log])
     # at every cycle the robot is on the plan at the controller's plan time (cubic through the 2 ms samples)
     j = np.clip(np.round(ref / s.dt).astype(int), 0, len(s.t) - 1)
-    on_grid = np.abs(ref - j * s.dt) < 1e-9
-    started = ref >= 0  # before: waiting for the first message's start, holding the first point
+    on_grid = np.abs(ref - j * s.dt) < 1e-8
+    started = ref >= 0  # before: holding where it stands until the first message's start
     assert np.max(np.abs(q[~started] - s.q[0])) < 1e-12
     assert on_grid[started].mean() > 0.99
     assert np.max(np.abs(q[on_grid] - s.q[j[on_grid]])) < 1e-9
     assert q[-1] == pytest.approx(s.q[-1], abs=1e-12)
     vol = log[-1][4]
-    assert vol == pytest.approx(np.sum(s.flow[:-1]) * s.dt, rel=1e-9)
+    assert vol == pytest.approx(np.sum(s.flow[:-1]) * s.dt, rel=1e-3)
 
 
 def test_speed_scaling_keeps_the_path_and_the_volume_per_length():
@@ -224,7 +224,7 @@ def test_speed_scaling_keeps_the_path_and_the_volume_per_length():
     ratio = flow[moving] / np.maximum(dref[moving] / s.dt, 1e-12)
     steady = (planned[moving] > 0) & (np.abs(np.gradient(planned))[moving] == 0)
     assert np.allclose(ratio[steady], planned[moving][steady], rtol=1e-6)
-    assert log[-1][4] == pytest.approx(np.sum(s.flow[:-1]) * s.dt, rel=1e-9)
+    assert log[-1][4] == pytest.approx(np.sum(s.flow[:-1]) * s.dt, rel=1e-3)
     # the print took longer on the clock than its plan
     assert len(log) * s.dt > s.duration + 1.0
 

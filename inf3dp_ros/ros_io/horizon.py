@@ -34,7 +34,7 @@ from .stream import Sampled
 class HorizonConfig:
     """Timing of the receding-horizon stream (seconds of plan time)."""
 
-    period_s: float = 0.25
+    period_s: float = 0.5
     """Plan time between the send points of consecutive messages."""
     horizon_s: float = 1.0
     """Plan time each message holds beyond its send point (the stream may be late by up to
@@ -43,9 +43,10 @@ class HorizonConfig:
     """Plan time each message holds before its send point."""
     stop_s: float = 0.2
     """Duration of the braking tail (s)."""
-    start_delay_s: float = 0.2
-    """The first message starts this long after it is sent (the controller moves from where the robot
-    stands to the first point meanwhile)."""
+    start_delay_s: float = 0.5
+    """The first message (and a whole-trajectory goal, :meth:`HorizonStream.whole`) starts this long after
+    it is sent (s of controller time): longer than any delivery delay, so that where it starts is set by
+    its stamp, not by when it arrives."""
 
     def __post_init__(self) -> None:
         for k in ("period_s", "horizon_s", "back_s", "stop_s", "start_delay_s"):
@@ -97,11 +98,19 @@ class HorizonStream:
     def message(self, k: int) -> HorizonMessage:
         if not 0 <= k < self.count:
             raise IndexError(k)
+        sk = k * self.cfg.period_s
+        return self._segment(sk - self.cfg.back_s, sk + self.cfg.horizon_s, k, self.send_point(k))
+
+    def stop_message(self, s_now: float, ahead_s: float = 0.05) -> HorizonMessage:
+        """A message that brakes along the path to rest from about plan time ``s_now + ahead_s`` (to stop a
+        stream smoothly; index = count - 1: nothing follows)."""
+        return self._segment(s_now - self.cfg.back_s, s_now + ahead_s, self.count - 1, s_now)
+
+    def _segment(self, s_from: float, s_to: float, k: int, send_s: float) -> HorizonMessage:
         c, dt, s = self.cfg, self.dt, self.s
         m = len(s.t)
-        sk = k * c.period_s
-        j0 = max(0, int(math.floor((sk - c.back_s) / dt + 1e-9)))
-        j1 = min(m - 1, int(math.ceil((sk + c.horizon_s) / dt - 1e-9)))
+        j0 = min(m - 1, max(0, int(math.floor(s_from / dt + 1e-9))))
+        j1 = min(m - 1, max(j0, int(math.ceil(s_to / dt - 1e-9))))
         idx = np.arange(j0, j1 + 1)
         tfs, q, qd = s.t[idx], s.q[idx], self.qd[idx]
         flow, ext = s.flow[idx], s.extruding[idx]
@@ -116,13 +125,26 @@ class HorizonStream:
             qt = np.stack([np.interp(sp, s.t, s.q[:, j]) for j in range(s.q.shape[1])], axis=1)
             vt = np.stack([np.interp(sp, s.t, self.qd[:, j]) for j in range(s.q.shape[1])], axis=1) * rate[:, None]
             vt[-1] = 0.0
-            ii = np.clip(np.searchsorted(s.t, sp, side="left"), 0, m - 1)
+            ii = np.clip(np.searchsorted(s.t, sp, side="right") - 1, 0, m - 1)
             tfs = np.r_[tfs, path_end + tau]
             q, qd = np.vstack([q, qt]), np.vstack([qd, vt])
             flow = np.r_[flow, s.flow[ii] * rate]
             feed = np.r_[feed, s.feed_rate[ii] * rate]
             ext = np.r_[ext, s.extruding[ii] & (rate > 0)]
-        return HorizonMessage(k, self.count, self.send_point(k), tfs, q, qd, flow, feed, ext.astype(bool), path_end)
+        return HorizonMessage(k, self.count, send_s, tfs, q, qd, flow, feed, ext.astype(bool), path_end)
+
+    def whole(self, spacing_s: float = 0.01, start_delay_s: float | None = None) -> HorizonMessage:
+        """The whole trajectory as one message (a FollowJointTrajectory goal): every ``spacing_s`` of plan
+        time (and the last sample), ``time_from_start`` = plan time + ``start_delay_s``."""
+        d = self.cfg.start_delay_s if start_delay_s is None else start_delay_s
+        s, m = self.s, len(self.s.t)
+        step = max(1, int(round(spacing_s / s.dt)))
+        idx = np.unique(np.r_[np.arange(0, m, step), m - 1])
+        # the flow of each kept point: the mean over the samples it stands for (the volume is kept)
+        seg = np.add.reduceat(s.flow, idx) / np.diff(np.r_[idx, m])
+        fseg = np.add.reduceat(s.feed_rate, idx) / np.diff(np.r_[idx, m])
+        return HorizonMessage(0, 1, 0.0, s.t[idx] + d, s.q[idx], self.qd[idx], seg, fseg, seg > 0,
+                              float(s.t[-1]))
 
 
 def anchor(t_arrival_ns: int, s_at_arrival: float) -> int:
@@ -147,16 +169,18 @@ class StreamSchedule:
     def due(self, s_now: float) -> bool:
         return not self.done and (self.next == 0 or s_now >= self.stream.send_point(self.next))
 
-    def take(self, t_arrival_ns: int, s_at_arrival: float) -> tuple[int, HorizonMessage]:
+    def take(self, t_arrival_ns: int, s_at_arrival: float, keep_stamp: bool = False) -> tuple[int, HorizonMessage]:
         """(header stamp, message) of the next message, for an arrival at controller time ``t_arrival_ns``
         when the controller will have reached plan time ``s_at_arrival``. The first message starts
-        ``start_delay_s`` after its arrival; every later one is anchored so that it continues from the plan
-        time reached (at speed scaling 1 the stamp then stays the same whatever the arrival estimate: the
-        controller's clock and its plan time advance together)."""
+        ``start_delay_s`` after its expected arrival, from where the robot stands at rest (the controller
+        holds it there until then, whatever the delivery delay). Every later one is anchored so that it
+        continues from the plan time reached; ``keep_stamp`` (the speed scaling has been 1 since the previous
+        message: the controller's clock and its plan time advance together) reuses the previous stamp, which
+        is then exact whatever the arrival estimate."""
         k = self.next
         if k == 0:
             self.stamp_ns = int(t_arrival_ns + round(self.stream.cfg.start_delay_s * 1e9))
-        else:
+        elif not (keep_stamp and self.stamp_ns is not None):
             self.stamp_ns = anchor(t_arrival_ns, s_at_arrival)
         self.next += 1
         return self.stamp_ns, self.stream.message(k)

@@ -29,6 +29,8 @@ the joint velocity limits.
 
 from __future__ import annotations
 
+import bisect
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -117,21 +119,32 @@ def validate(cmd: TrajectoryCommand, now_ns: int, cfg: JtcConfig | None = None) 
             return (f"Received trajectory with non-zero start time ({cmd.stamp_ns * 1e-9:f}) that ends in the past "
                     f"({end * 1e-9:f})")
     n = len(names)
-    for i in range(len(cmd.positions)):
-        if i > 0 and cmd.tfs_ns[i] <= cmd.tfs_ns[i - 1]:
-            return (f"Time between points {i - 1} and {i} is not strictly increasing, it is "
-                    f"{cmd.tfs_ns[i - 1] * 1e-9:f} and {cmd.tfs_ns[i] * 1e-9:f} respectively")
-        for label, arr, allow_empty in (("positions", cmd.positions, False), ("velocities", cmd.velocities, True),
-                                        ("accelerations", cmd.accelerations, True)):
-            v = arr[i] if i < len(arr) else np.zeros(0)
-            if allow_empty and len(v) == 0:
-                continue
-            if len(v) != n:
-                return f"Mismatch between joint_names size ({n}) and {label} ({len(v)}) at point #{i}."
-        if not cfg.has_effort_command_interface and i < len(cmd.efforts) and len(cmd.efforts[i]):
-            return ("Trajectories with effort fields are only supported for controllers using the 'effort' "
-                    "command interface.")
-    return ""
+    t = np.asarray(cmd.tfs_ns, np.int64)
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    first_bad_time = int(bad[0]) + 1 if len(bad) else len(t)
+    sizes = {"positions": [len(v) for v in cmd.positions], "velocities": [len(v) for v in cmd.velocities],
+             "accelerations": [len(v) for v in cmd.accelerations]}
+    first_bad_size = len(t)
+    for label, ls in sizes.items():
+        for i, k in enumerate(ls):
+            if k != n and not (label != "positions" and k == 0):
+                first_bad_size = min(first_bad_size, i)
+                break
+    efforts = [i for i, v in enumerate(cmd.efforts) if len(v)] if not cfg.has_effort_command_interface else []
+    first_effort = efforts[0] if efforts else len(t)
+    i = min(first_bad_time, first_bad_size, first_effort)
+    if i == len(t):
+        return ""
+    if i == first_bad_time:
+        return (f"Time between points {i - 1} and {i} is not strictly increasing, it is "
+                f"{t[i - 1] * 1e-9:f} and {t[i] * 1e-9:f} respectively")
+    if i == first_bad_size:
+        for label, ls in sizes.items():
+            k = ls[i] if i < len(ls) else 0
+            if k != n and not (label != "positions" and k == 0):
+                return f"Mismatch between joint_names size ({n}) and {label} ({k}) at point #{i}."
+    return ("Trajectories with effort fields are only supported for controllers using the 'effort' "
+            "command interface.")
 
 
 @dataclass
@@ -149,6 +162,25 @@ class _Trajectory:
     before_q: np.ndarray | None = None
     before_qd: np.ndarray | None = None
     tag: object = None  # whatever the caller attached (e.g. the message's header stamp)
+    coef: np.ndarray | None = None  # (m-1, 4, n) polynomial coefficients per segment (linear / cubic)
+    t_list: list | None = None
+
+    def __post_init__(self) -> None:
+        if len(self.t_ns) < 2 or self.qdd is not None:
+            return  # one point, or quintic segments: sampled by interpolate()
+        T = (np.diff(self.t_ns) * 1e-9)[:, None]
+        qa, qb = self.q[:-1], self.q[1:]
+        c = np.zeros((len(T), 4, self.q.shape[1]))
+        c[:, 0] = qa
+        if self.qd is None:
+            c[:, 1] = (qb - qa) / T
+        else:
+            va, vb = self.qd[:-1], self.qd[1:]
+            c[:, 1] = va
+            c[:, 2] = (-3 * qa + 3 * qb - 2 * va * T - vb * T) / T**2
+            c[:, 3] = (2 * qa - 2 * qb + va * T + vb * T) / T**3
+        self.coef = c
+        self.t_list = self.t_ns.tolist()
 
 
 def _sorted(cmd: TrajectoryCommand, joints) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -228,7 +260,7 @@ class ScaledJointTrajectoryController:
 
     def set_scaling(self, factor: float) -> None:
         """Speed scaling in [0, 1] (the UR driver's ``speed_scaling_factor``)."""
-        if not np.isfinite(factor) or not 0.0 <= factor <= 1.0:
+        if not math.isfinite(factor) or not 0.0 <= factor <= 1.0:
             raise ValueError(f"speed scaling {factor!r} is not in [0, 1]")
         self.scaling = float(factor)
 
@@ -272,11 +304,18 @@ class ScaledJointTrajectoryController:
             return True, q, qd, False
         rel = t_ns - tr.start_ns
         m = len(tr.t_ns)
-        i = int(np.searchsorted(tr.t_ns, rel, side="right")) - 1
+        if tr.t_list is not None:
+            i = bisect.bisect_right(tr.t_list, rel) - 1
+        else:
+            i = int(np.searchsorted(tr.t_ns, rel, side="right")) - 1
         if i >= m - 1:
             qd = tr.qd[-1].copy() if tr.qd is not None else np.zeros(tr.q.shape[1])
             return True, tr.q[-1].copy(), qd, True
         t0, t1 = int(tr.t_ns[i]), int(tr.t_ns[i + 1])
+        if tr.coef is not None:
+            x = (rel - t0) * 1e-9
+            c0, c1, c2, c3 = tr.coef[i]
+            return True, c0 + x * (c1 + x * (c2 + x * c3)), c1 + x * (2 * c2 + 3 * x * c3), False
         q, qd = interpolate(0.0, tr.q[i], None if tr.qd is None else tr.qd[i],
                             None if tr.qdd is None else tr.qdd[i], (t1 - t0) * 1e-9, tr.q[i + 1],
                             None if tr.qd is None else tr.qd[i + 1], None if tr.qdd is None else tr.qdd[i + 1],

@@ -15,7 +15,13 @@ TRAJECTORY_NODE = "/inf3dp/trajectory"
 MOCK_HARDWARE_NODE = "/inf3dp/mock_hardware"
 RECORDER_NODE = "/inf3dp/recorder"
 
-JOINT_TRAJECTORY_TOPIC = "/scaled_joint_trajectory_controller/joint_trajectory"
+CONTROLLER = "/scaled_joint_trajectory_controller"
+"""The UR driver's trajectory controller (ros2_control JointTrajectoryController with speed scaling)."""
+JOINT_TRAJECTORY_TOPIC = CONTROLLER + "/joint_trajectory"
+CONTROLLER_STATE_TOPIC = CONTROLLER + "/controller_state"
+FOLLOW_JOINT_TRAJECTORY_ACTION = CONTROLLER + "/follow_joint_trajectory"
+SPEED_SCALING_TOPIC = "/speed_scaling_state_broadcaster/speed_scaling"
+"""The UR driver's speed scaling (``std_msgs/Float64``, percent)."""
 EXTRUSION_TRAJECTORY_TOPIC = "/inf3dp/extruder/trajectory"
 EXECUTION_TOPIC = MOCK_HARDWARE_NODE + "/execution"
 
@@ -35,6 +41,10 @@ SUITE_TOPICS: dict[str, tuple[str, QosSpec]] = {
     "/inf3dp/tool_pose": ("geometry_msgs/msg/PoseStamped", RELIABLE_DEEP),
     EXECUTION_TOPIC: ("inf3dp_msgs/msg/ExecutionState", RELIABLE_DEEP),
     "/robot_description": ("std_msgs/msg/String", LATCHED),
+    "/tf": ("tf2_msgs/msg/TFMessage", QosSpec(depth=100)),
+    "/tf_static": ("tf2_msgs/msg/TFMessage", QosSpec(durability="transient_local", depth=10)),
+    CONTROLLER_STATE_TOPIC: ("control_msgs/msg/JointTrajectoryControllerState", DEFAULT),
+    SPEED_SCALING_TOPIC: ("std_msgs/msg/Float64", DEFAULT),
     PLANNER_NODE + "/progress": ("inf3dp_msgs/msg/Progress", STREAM),
     TRAJECTORY_NODE + "/progress": ("inf3dp_msgs/msg/Progress", STREAM),
     PLANNER_NODE + "/toolpath": ("geometry_msgs/msg/PoseArray", LATCHED),
