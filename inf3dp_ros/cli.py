@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, str] = {
     "plan": "inf3dp_ros.pipeline_cli",
     "demo": "nodes.demo",
     "replay": "nodes.replay",
+    "recover": "nodes.replay",
     "call": "nodes.shell",
     "echo": "nodes.shell",
     "topics": "nodes.shell",

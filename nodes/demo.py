@@ -6,7 +6,7 @@ discovery, a private ``ROS_DOMAIN_ID``), then calls ``~/train_fields``, ``~/gene
 ``examples/models/cheburashka.obj``, up = y, 70 mm tall, the CPU preset with 600 SDF steps, 2 mm beads and
 1 mm layers as for the paper's 2.5 mm nozzle), prints their progress, waits for the
 mock hardware to execute the print, shuts everything down (SIGINT, recorder last) and writes
-``DIR/print.mcap``, the plan in ``DIR/plan/``, ``DIR/summary.json`` and ``DIR/summary.png``.
+``DIR/print/`` (a rosbag2 bag: ``metadata.yaml`` + ``print_0.mcap``), the plan in ``DIR/plan/``, ``DIR/summary.json`` and ``DIR/summary.png``.
 ``--from-plan PLAN`` skips the planning stages and executes an existing plan's ``trajectory.npz``.
 """
 
@@ -40,7 +40,7 @@ DEMO_FIELDS_OPTIONS = {"preset": "cpu", "sdf": {"steps": 600}}
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", nargs="?", default=str(DEFAULT_MODEL), help="part (default: the bundled cheburashka)")
-    p.add_argument("--out", required=True, help="output directory (print.mcap, plan/, summary.json/.png)")
+    p.add_argument("--out", required=True, help="output directory (print/ bag, plan/, summary.json/.png)")
     p.add_argument("--up", default="y", help="model axis that points up (default y, as for the bundled OBJs)")
     p.add_argument("--height", type=float, default=70.0, help="part height in mm (default 70)")
     p.add_argument("--speed", default="auto",
@@ -139,7 +139,11 @@ def run(args) -> int:
             if plan_dir.exists():
                 shutil.rmtree(plan_dir)
             shutil.copytree(src, plan_dir)
-    mcap = out / "print.mcap"
+    mcap = out / "print"  # the recording: a rosbag2 bag directory
+    if mcap.is_dir() and (mcap / "metadata.yaml").is_file():
+        shutil.rmtree(mcap)  # this demo's previous recording
+    if (out / "print.mcap").is_file():
+        (out / "print.mcap").unlink()  # the single-file recording of earlier versions
     env = demo.env()
     print(f"demo: ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} (localhost only); logs in {out / 'logs'}", flush=True)
     demo.start("recorder", "nodes.recorder", ["--out", str(mcap), "--stats", str(out / "recorder_stats.json")], env)
@@ -213,7 +217,7 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
             print("demo: the nodes did not come up within 60 s (see logs/)", file=sys.stderr)
             return False
 
-        mcap_path = demo.out / "print.mcap"
+        mcap_path = demo.out / "print"
 
         def recorder_has_joint_states() -> bool:
             # Nothing executes before the recorder has written /joint_states to the file: the DDS match of the

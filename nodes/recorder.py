@@ -1,9 +1,12 @@
-"""MCAP recorder node ``/inf3dp/recorder``: the suite's topics to one MCAP file in rosbag2's layout.
+"""Recorder node ``/inf3dp/recorder``: the suite's topics to a rosbag2 bag (MCAP storage).
 
-Subscribes to every suite topic (``--all``: also to any other topic that appears) with raw (serialised)
-subscriptions and writes the CDR bytes as received, with ``ros2msg`` schemas, chunked and compressed
-(``inf3dp_ros.ros_io.mcap_io.BagWriter``). Chunks are closed every ``--flush-interval`` s, so a crash loses at
-most that much; SIGINT/SIGTERM finalise the file (summary + footer). ``--stats FILE`` writes a JSON summary on
+``--out DIR`` writes the bag directory ``DIR/`` (``metadata.yaml`` + ``DIR_0.mcap``, as
+``ros2 bag record -s mcap -o DIR`` does); ``--out FILE.mcap`` writes that one file. Subscribes to every suite
+topic (``/tf``, ``/tf_static``, ``/robot_description`` included; ``--all``: also to any other topic that appears)
+with raw (serialised) subscriptions and writes the CDR bytes as received, with ``ros2msg`` schemas, chunked and
+compressed (``inf3dp_ros.ros_io.mcap_io.BagWriter``). Chunks are closed every ``--flush-interval`` s, and after
+each the file is a complete MCAP and ``metadata.yaml`` current: a SIGKILL loses at most that much, and the
+standard readers open what is left. SIGINT/SIGTERM close the last chunk. ``--stats FILE`` writes a JSON summary on
 exit: per-topic counts and, for ``/joint_states``, gaps between consecutive header stamps and messages lost
 (gaps in the publisher's sequence numbers). As rosbag2 does, the log time of a message is its reception time
 and the publish time its send time (both from the middleware).
@@ -21,7 +24,7 @@ from pathlib import Path
 from inf3dp_ros.ros_io.mcap_io import BagWriter, QosSpec
 from inf3dp_ros.ros_io.topics import SUITE_TOPICS
 
-HELP = "record the suite's topics to MCAP"
+HELP = "record the suite's topics to a rosbag2 bag (MCAP)"
 
 
 class StampGaps:
@@ -74,7 +77,8 @@ class StampGaps:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", "-o", default="print.mcap", help="MCAP file to write (default print.mcap)")
+    p.add_argument("--out", "-o", default="print",
+                   help="bag directory to create (new or empty; default print), or a file ending in .mcap")
     p.add_argument("--topics", nargs="+", default=None, help="record only these topics (default: the suite's)")
     p.add_argument("--all", action="store_true", help="also record any other topic that appears")
     p.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd")
@@ -111,8 +115,19 @@ def run_node(args, ros: list[str]) -> int:
     polled: list = []
     log = node.get_logger()
     out = Path(args.out)
-    writer = BagWriter(out, chunk_size=args.chunk_size, compression=args.compression,
-                       flush_interval_s=args.flush_interval)
+    from inf3dp_ros.errors import InputError
+
+    try:
+        writer = BagWriter(out, chunk_size=args.chunk_size, compression=args.compression,
+                           flush_interval_s=args.flush_interval)
+    except InputError as e:
+        import sys
+
+        print(f"inf3dp-recorder: error: {e}", file=sys.stderr)
+        node.destroy_node()
+        sub_node.destroy_node()
+        rclpy.try_shutdown()
+        return 2
     gaps = {"/joint_states": StampGaps()}
     subs = {}
     lock = threading.Lock()
@@ -212,9 +227,10 @@ def run_node(args, ros: list[str]) -> int:
             writer.close()
         wall = time.monotonic() - t0
         stats = {
-            "file": str(out),
+            "file": str(writer.path),
+            "bag": str(writer.bag_dir) if writer.bag_dir is not None else "",
             "wall_s": wall,
-            "bytes_written": out.stat().st_size if out.exists() else 0,
+            "bytes_written": writer.path.stat().st_size if writer.path.exists() else 0,
             "payload_bytes": writer.bytes_in,
             "topics": {t: s.count for t, s in writer.stats.items()},
             "joint_states": gaps["/joint_states"].to_dict(),

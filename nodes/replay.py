@@ -1,8 +1,10 @@
-"""``inf3dp replay FILE.mcap``: republish a recording with its original timing (like ``ros2 bag play``).
+"""``inf3dp replay BAG``: republish a recording with its original timing (like ``ros2 bag play``);
+``inf3dp recover BAG OUT``: rewrite what a cut-short recording holds into a new, complete one.
 
-Messages are published in file order as their recorded CDR bytes, spaced by their recorded (log) times
-divided by ``--rate``; each topic is offered with the QoS stored in the file (transient-local topics stay
-latched). Files left by a crash (no summary) replay up to their last complete chunk.
+A recording is a rosbag2 bag directory (``metadata.yaml`` + MCAP files, as ``ros2 bag record -s mcap``
+writes it) or one ``.mcap`` file. Messages are published in file order as their recorded CDR bytes, spaced by
+their recorded (log) times divided by ``--rate``; each topic is offered with the QoS stored in the file
+(transient-local topics stay latched). Files cut short (no summary) replay up to their last complete chunk.
 """
 
 from __future__ import annotations
@@ -11,11 +13,29 @@ import argparse
 import sys
 import time
 
-HELP = "republish an MCAP recording with its original timing"
+HELP = "republish a recording (rosbag2 bag directory or .mcap file) with its original timing"
+HELP_RECOVER = "rewrite the complete messages of a cut-short recording into a new bag (or .mcap file)"
+
+
+def add_recover_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", help="the recording: a rosbag2 bag directory or an .mcap file")
+    p.add_argument("out", help="new bag directory to write (or a new file ending in .mcap)")
+
+
+def run_recover(args) -> int:
+    from inf3dp_ros.ros_io.mcap_io import recover, scan
+
+    before = scan(args.file)
+    after = recover(args.file, args.out)
+    print(f"recovered {after.message_count} messages on {len(after.topics)} topics into {args.out}"
+          + (f" (the input ended in an incomplete record: {before.error})" if before.truncated else ""),
+          file=sys.stderr)
+    return 0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", help="MCAP file written by the recorder (or by ros2 bag record -s mcap)")
+    p.add_argument("file", help="the recording: a rosbag2 bag directory (ros2 bag record -s mcap, or inf3dp's "
+                                "recorder) or an .mcap file")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
     p.add_argument("--topics", nargs="+", default=None, help="replay only these topics")
     p.add_argument("--wait", type=float, default=1.0, help="wait up to this many seconds for each topic to have a subscriber before playing (default 1)")
@@ -28,9 +48,10 @@ def run(args) -> int:
 
     if not args.rate > 0:
         raise InputError("--rate must be positive")
-    summary = scan(args.file)
+    summary = scan(args.file)  # a clear error for a missing path, a non-MCAP file, a directory that is no bag
     if not summary.topics:
-        raise InputError(f"{args.file} holds no messages")
+        raise InputError(f"{args.file} is a recording without messages" + (
+            f" (it ends in an incomplete record: {summary.error})" if summary.truncated else ""))
     missing = [t for t in (args.topics or []) if t not in summary.topics]
     if missing:
         raise InputError(f"not in {args.file}: {', '.join(missing)}; it has {', '.join(summary.topics)}")

@@ -142,7 +142,7 @@ class TrajectoryNode(Node):
 
         self.declare_parameter("plan_root", args.plan_root or str(Path.cwd()))
         self.declare_parameter("execute_mode", args.execute_mode)
-        self.declare_parameter("horizon", 1.5)
+        self.declare_parameter("horizon", 2.0)
         self.declare_parameter("period", 0.5)
         self.declare_parameter("stop_time", 0.2)
         self.declare_parameter("goal_point_spacing", 0.01)

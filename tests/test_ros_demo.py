@@ -31,9 +31,17 @@ def test_demo_from_plan(tmp_path):
     assert {"startup", "compute_trajectory", "execute", "shutdown", "total"} <= set(s["timings_s"])
     assert (out / "summary.png").stat().st_size > 10_000
     assert (out / "plan" / "trajectory.npz").is_file()
-    assert is_finalised(out / "print.mcap")
-    bag = scan(out / "print.mcap")
+    # the recording is a rosbag2 bag directory: rosbags' rosbag2 reader opens it
+    from rosbags.rosbag2 import Reader
+
+    bag_dir = out / "print"
+    assert (bag_dir / "metadata.yaml").is_file() and is_finalised(bag_dir)
+    bag = scan(bag_dir)
     assert bag.topics["/joint_states"].count > 0.9 * 500 * 6.0  # the 6 s plan at 500 Hz (simulated clock)
+    with Reader(bag_dir) as reader:
+        topics = {c.topic for c in reader.connections}
+        assert reader.message_count == bag.message_count
+    assert {"/tf", "/tf_static", "/robot_description"} <= topics
     for name in ("planner", "trajectory", "mock", "recorder"):
         assert (out / "logs" / f"{name}.log").is_file()
     assert "closed" in (out / "logs" / "recorder.log").read_text()

@@ -15,6 +15,12 @@ from inf3dp_ros.errors import InputError
 from inf3dp_ros.ros_io import mcap_io, msgdefs, options, stream
 
 
+def _ts():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
 def _cdr_joint_states(n: int):
     from rosbags.typesys import Stores, get_typestore
 
@@ -77,9 +83,11 @@ def test_mcap_truncated_file_is_readable_and_recoverable(tmp_path):
     for i, d in enumerate(_cdr_joint_states(2000)):
         w.write("/joint_states", d, 10**18 + i * 2_000_000)
     w.flush()
-    # simulate a crash: no close(); plus a half-written record at the end
-    with open(f, "ab") as fh:
-        fh.write(b"\x06\xff\xff\x00\x00")
+    # after each closed chunk the file is complete, so a kill leaves a readable file; a file cut short otherwise
+    # (here: inside its summary, plus a half-written record) is still read up to the last complete chunk
+    assert mcap_io.is_finalised(f)
+    raw = f.read_bytes()
+    f.write_bytes(raw[:-100] + b"\x06\xff\xff\x00\x00")
     s = mcap_io.scan(f)
     assert not s.finalised and s.truncated and s.topics["/joint_states"].count == 2000
     with pytest.raises(Exception):
@@ -264,3 +272,74 @@ def test_toolpath_arrays_in_metres_and_print_order(tmp_path):
     q = _quat_z_to(np.array([[0, 0, 1.0], [1.0, 0, 0], [0, 0, -1.0]]))
     assert np.allclose(np.linalg.norm(q, axis=1), 1.0)
     assert np.allclose(q[0], [0, 0, 0, 1])
+
+
+def test_bag_directory_and_serialized_metadata_as_rosbag2_reads_them(tmp_path):
+    """A bag directory opens with rosbags' rosbag2 Reader; the MCAP's ``serialized_metadata`` has rosbag2's
+    fields at its root (version 9, QoS as a list) and, wrapped as rosbag2 wraps it in metadata.yaml, is a bag
+    that reader opens; the file is a complete MCAP after each closed chunk (the standard reader reads it while
+    it is still being written)."""
+    import shutil
+
+    import yaml
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import Reader
+
+    ts = _ts()
+    String = ts.types["std_msgs/msg/String"]
+    w = mcap_io.BagWriter(tmp_path / "bag", flush_interval_s=3600.0)
+    w.add_topic("/chatter", "std_msgs/msg/String", mcap_io.QosSpec(depth=100))
+    w.add_topic("/latched", "std_msgs/msg/String", mcap_io.QosSpec(durability="transient_local", depth=1))
+    for i in range(30):
+        w.write("/chatter", ts.serialize_cdr(String(data=f"m{i}"), "std_msgs/msg/String"), 10**18 + i * 10**7)
+    w.flush()
+    with open(w.path, "rb") as f:  # mid-recording: a complete MCAP already
+        assert sum(1 for _ in make_reader(f).iter_messages()) == 30
+    w.write("/latched", ts.serialize_cdr(String(data="kept"), "std_msgs/msg/String"), 10**18 + 10**9)
+    w.close()
+    assert w.path == tmp_path / "bag" / "bag_0.mcap"
+    with Reader(tmp_path / "bag") as r:
+        assert r.message_count == 31 and {c.topic for c in r.connections} == {"/chatter", "/latched"}
+        assert r.duration == 10**9 + 1
+    with AnyReader([w.path]) as r:
+        assert sum(1 for _ in r.messages()) == 31
+    with open(w.path, "rb") as f:
+        (md,) = [m for m in make_reader(f).iter_metadata() if m.name == "rosbag2"]
+    d = yaml.safe_load(md.metadata["serialized_metadata"])
+    # the fields rosbag2's YAML decoder reads (version 9), at the root
+    assert d["version"] == 9 and d["storage_identifier"] == "mcap" and d["relative_file_paths"] == ["bag_0.mcap"]
+    assert d["duration"]["nanoseconds"] == 10**9 and d["starting_time"]["nanoseconds_since_epoch"] == 10**18
+    assert d["message_count"] == 31 and d["compression_format"] == "" and d["compression_mode"] == ""
+    tm = {t["topic_metadata"]["name"]: t for t in d["topics_with_message_count"]}
+    chatter = tm["/chatter"]["topic_metadata"]
+    assert chatter["type"] == "std_msgs/msg/String" and chatter["serialization_format"] == "cdr"
+    assert chatter["type_description_hash"].startswith("RIHS01_")
+    assert isinstance(chatter["offered_qos_profiles"], list)  # version 9: a sequence, not a string
+    assert tm["/latched"]["topic_metadata"]["offered_qos_profiles"][0]["durability"] == "transient_local"
+    assert d["files"][0]["path"] == "bag_0.mcap" and d["files"][0]["message_count"] == 31
+    assert "custom_data" in d and d["ros_distro"] == "jazzy"
+    # rosbag2 writes metadata.yaml as that same mapping under rosbag2_bagfile_information
+    other = tmp_path / "reindexed"
+    other.mkdir()
+    shutil.copy(w.path, other / "bag_0.mcap")
+    (other / "metadata.yaml").write_text(yaml.safe_dump({"rosbag2_bagfile_information": d}))
+    with Reader(other) as r:
+        assert r.message_count == 31
+    # a new bag needs a new or empty directory
+    with pytest.raises(InputError, match="exists"):
+        mcap_io.BagWriter(tmp_path / "bag")
+
+
+def test_recordings_that_are_not_bags_are_named(tmp_path):
+    (tmp_path / "notes.mcap").write_text("not a recording\n")
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    (tmp_path / "dir").mkdir()
+    (tmp_path / "sqlite_bag").mkdir()
+    (tmp_path / "sqlite_bag" / "metadata.yaml").write_text(
+        "rosbag2_bagfile_information:\n  storage_identifier: sqlite3\n  relative_file_paths: [a.db3]\n")
+    for path, word in ((tmp_path / "notes.mcap", "not an MCAP file"), (tmp_path / "empty.mcap", "is empty"),
+                       (tmp_path / "dir", "not a rosbag2 bag"), (tmp_path / "none", "no such file"),
+                       (tmp_path / "sqlite_bag", "sqlite3")):
+        with pytest.raises(InputError, match=word):
+            mcap_io.scan(path)

@@ -191,7 +191,7 @@ def _run_stream(s, scaling_at, cfg=None, latency_cycles=1):
 
 def test_receding_horizon_executes_the_plan_exactly():
     s = _plan()
-    log, hs = _run_stream(s, lambda t: 1.0)
+    log, hs = _run_stream(s, lambda t: 1.0, HorizonConfig(period_s=0.25, horizon_s=1.0))
     assert hs.count >= 5
     ref = np.array([r[0] for r in log])
     q = np.array([r[1] for r in log])
@@ -210,7 +210,7 @@ def test_receding_horizon_executes_the_plan_exactly():
 def test_speed_scaling_keeps_the_path_and_the_volume_per_length():
     s = _plan()
     sc = lambda t: 1.0 if t < 1.2e9 else (0.3 if t < 3.0e9 else 1.0)  # noqa: E731
-    log, hs = _run_stream(s, sc)
+    log, hs = _run_stream(s, sc, HorizonConfig(period_s=0.25, horizon_s=1.0))
     ref = np.array([r[0] for r in log])
     q = np.array([r[1] for r in log])
     flow = np.array([r[2] for r in log])

@@ -36,7 +36,7 @@ class HorizonConfig:
 
     period_s: float = 0.5
     """Plan time between the send points of consecutive messages."""
-    horizon_s: float = 1.0
+    horizon_s: float = 2.0
     """Plan time each message holds beyond its send point (the stream may be late by up to
     ``horizon_s - period_s`` before the robot starts braking)."""
     back_s: float = 0.1
