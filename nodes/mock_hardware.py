@@ -14,7 +14,7 @@ Controller interface (as the real one; see ``inf3dp_ros.ros_io.jtc``):
   50 Hz): ``reference.time_from_start`` is the trajectory time reached.
 - Speed scaling as the UR driver's: parameter ``speed_scaling`` (percent, 0-100, settable at any time) slows
   the trajectory's time; published on ``/speed_scaling_state_broadcaster/speed_scaling`` (``std_msgs/Float64``,
-  percent; 0 while paused).
+  percent, 10 Hz and on each change; 0 while paused).
 
 Beyond the controller (the robot's own protection): trajectories with NaN, positions beyond the joint limits or
 jumps faster than the velocity limits stop the robot (hold, extruder off and retracted) in state ``fault``,
@@ -166,6 +166,7 @@ class MockHardwareNode(Node):
         self._GoalResponse = GoalResponse
         self.add_on_set_parameters_callback(self.on_params)
         self.stats = {"published": 0, "max_lag": 0.0, "slips": 0}
+        self._last_scaling = -1.0
         self.stop_event = threading.Event()
         self.sched_lock = threading.Lock()
         self.sched = {"wall0": time.monotonic(), "k0": 0, "k": 0}
@@ -372,7 +373,9 @@ class MockHardwareNode(Node):
         st.error.positions, st.error.velocities = [0.0] * 6, [0.0] * 6
         st.output.positions = q
         self.pub_state.publish(st)
-        self.pub_scaling.publish(M["Float64"](data=100.0 * scaling))
+        if k % max(1, int(round(self.rate / 10))) == 0 or scaling != self._last_scaling:  # 10 Hz and on change
+            self._last_scaling = scaling
+            self.pub_scaling.publish(M["Float64"](data=100.0 * scaling))
         if k % max(1, int(round(self.rate / 25))) == 0:  # robot_state_publisher's rate order
             self.pub_tf.publish(M["TFMessage"](transforms=[
                 _transform(p, ch, Tj, stamp) for p, ch, Tj in self.frames.moving(dict(zip(JOINT_NAMES, q)))]))

@@ -372,7 +372,7 @@ class TrajectoryNode(Node):
                     if k == 0:
                         anchor = (t_arr, -(stamp - t_arr) * 1e-9)  # plan time 0 start_delay_s later
                     progress.update(1, chunk=k)
-                time.sleep(0.002)
+                time.sleep(0.01)
             if st["cancel"].is_set():
                 now = clk.now_ns() or self.get_clock().now().nanoseconds
                 s_now = 0.0 if anchor is None else anchor[1] + clk.scaling * (now - anchor[0]) * 1e-9

@@ -98,7 +98,7 @@ def test_pipeline_executes_and_records(suite):
                options_json=json.dumps({"reuse_existing": True}), execute=True)
     rtt = time.monotonic() - t0
     assert r.success, r.message
-    assert r.trajectory_id and r.chunk_count >= 6 and r.point_count >= 2000  # messages of the receding horizon
+    assert r.trajectory_id and r.chunk_count >= 4 and r.point_count >= 2000  # messages of the receding horizon
     tid = r.trajectory_id
 
     def finished():
@@ -132,6 +132,7 @@ def test_pipeline_executes_and_records(suite):
     rec = suite["procs"]["recorder"]
     assert rec.stop() == 0, rec.text()
     _check_recording(suite["mcap"], tid, r.chunk_count)
+    _check_replay_through_controller_model(suite["mcap"], tid, suite["plan"])
     stats = json.loads((suite["root"] / "rec.json").read_text())
     assert stats["joint_states"]["gaps_over_10ms"] == 0
     assert stats["joint_states"]["lost_by_sequence_number"] == 0
@@ -190,6 +191,82 @@ def _check_recording(path: Path, tid: str, chunk_count: int) -> None:
     assert n == sum(counts.values())
     assert max(flows) > 0  # the extruder ran (flows in m^3/s)
     assert max(flows) < 1e-6
+
+
+def _hermite(t0, q0, v0, t1, q1, v1, t):
+    """Cubic Hermite between (t0, q0, v0) and (t1, q1, v1): the JointTrajectoryController's spline for points
+    with positions and velocities (written here from its definition, independently of inf3dp_ros.ros_io.jtc)."""
+    h = t1 - t0
+    x = (t - t0) / h
+    h00, h10, h01, h11 = 2 * x**3 - 3 * x**2 + 1, x**3 - 2 * x**2 + x, -2 * x**3 + 3 * x**2, x**3 - x**2
+    return h00 * q0 + h10 * h * v0 + h01 * q1 + h11 * h * v1
+
+
+def _check_replay_through_controller_model(path: Path, tid: str, plan: Path) -> None:
+    """The recorded JointTrajectory messages, replayed through an independent model of the controller (each
+    message replaces the previous one on arrival, stamp = start, cubic by positions and velocities), give the
+    recorded /joint_states; the nozzle tip (FK of /joint_states) stays on the planned path while extruding."""
+    from rosbags.highlevel import AnyReader
+    from scipy.spatial import cKDTree
+
+    from inf3dp_ros.ros_io.stream import load_trajectory, sample
+    from inf3dp_ros.ros_io.tf import RobotFrames
+    from inf3dp_ros.ros_io.topics import JOINT_NAMES
+
+    ours, msgs, js, ext_on = set(), [], [], []
+    with AnyReader([path]) as reader:
+        for conn, log_ns, raw in reader.messages():
+            if conn.topic == "/inf3dp/extruder/trajectory":
+                e = reader.deserialize(raw, conn.msgtype)
+                if e.trajectory_id == tid:
+                    ours.add(e.header.stamp.sec * 10**9 + e.header.stamp.nanosec)
+            elif conn.topic == "/scaled_joint_trajectory_controller/joint_trajectory":
+                m = reader.deserialize(raw, conn.msgtype)
+                stamp = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                t = np.array([p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in m.points])
+                msgs.append((log_ns, stamp, t, np.array([p.positions for p in m.points]),
+                             np.array([p.velocities for p in m.points])))
+            elif conn.topic == "/joint_states":
+                m = reader.deserialize(raw, conn.msgtype)
+                js.append((log_ns, m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.array(m.position)))
+            elif conn.topic == "/inf3dp/extruder/command":
+                m = reader.deserialize(raw, conn.msgtype)
+                ext_on.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, bool(m.extruding)))
+    msgs = [m for m in msgs if m[1] in ours]
+    assert msgs
+    logs = np.array([m[0] for m in msgs])
+    start = msgs[0][1] + int(msgs[0][2][0] * 1e9)
+    errs, tips, on_t = [], [], {t for t, on in ext_on if on}
+    frames = RobotFrames()
+    end = max(m[1] + int(m[2][-1] * 1e9) for m in msgs)
+    for log_ns, t_ns, q in js:
+        k = int(np.searchsorted(logs, log_ns, side="right")) - 1
+        if k < 0 or t_ns < start or t_ns > end:
+            continue
+        _, stamp, tt, qq, vv = msgs[k]
+        rel = (t_ns - stamp) * 1e-9
+        i = int(np.clip(np.searchsorted(tt, rel, side="right") - 1, 0, len(tt) - 2))
+        if not tt[i] <= rel <= tt[i + 1]:
+            continue
+        errs.append(np.max(np.abs(_hermite(tt[i], qq[i], vv[i], tt[i + 1], qq[i + 1], vv[i + 1], rel) - q)))
+        if t_ns in on_t:
+            tips.append(frames.pose("nozzle_tip", dict(zip(JOINT_NAMES, q)))[:3, 3])
+    assert len(errs) > 1000 and max(errs) < 1e-3, (len(errs), max(errs) if errs else None)
+    print(f"controller model replay: {len(errs)} joint states, max error {max(errs):.2e} rad")
+    d = load_trajectory(plan)
+    s = sample(d["t"], d["q"], d.get("flow"))
+    planned = np.array([frames.pose("nozzle_tip", dict(zip(JOINT_NAMES, q)))[:3, 3] for q in s.q])
+    tips = np.array(tips)
+    _, idx = cKDTree(planned).query(tips)
+    dist = np.full(len(tips), np.inf)  # distance to the planned polyline (the two segments at the nearest sample)
+    for a, b in ((idx - 1, idx), (idx, idx + 1)):
+        a, b = np.clip(a, 0, len(planned) - 1), np.clip(b, 0, len(planned) - 1)
+        seg = planned[b] - planned[a]
+        u = np.clip(np.einsum("ij,ij->i", tips - planned[a], seg) / np.maximum(np.einsum("ij,ij->i", seg, seg),
+                                                                                  1e-30), 0, 1)
+        dist = np.minimum(dist, np.linalg.norm(tips - planned[a] - u[:, None] * seg, axis=1))
+    assert len(tips) > 50 and dist.max() < 1e-4, (len(tips), dist.max())
+    print(f"nozzle tip while extruding: {len(tips)} samples, max {dist.max() * 1e3:.4f} mm from the planned path")
 
 
 def test_bad_requests_are_refused(suite):

@@ -343,3 +343,31 @@ def test_recordings_that_are_not_bags_are_named(tmp_path):
                        (tmp_path / "sqlite_bag", "sqlite3")):
         with pytest.raises(InputError, match=word):
             mcap_io.scan(path)
+
+
+def test_robot_description_builds_in_pinocchio_with_the_nozzle_tip():
+    """/robot_description (the project's URDF) builds in Pinocchio; its tool0 is the DH flange and its nozzle_tip
+    the mount's; the frames published on /tf and /tf_static chain to the same poses."""
+    pin = pytest.importorskip("pinocchio")
+    from inf3dp_ros.robot.description import MOUNT_MM
+    from inf3dp_ros.ros_io.tf import RobotFrames
+    from inf3dp_ros.ros_io.topics import JOINT_NAMES
+    from nodes.trajectory import robot_description
+
+    urdf = robot_description()
+    model = pin.buildModelFromXML(urdf)
+    assert model.existFrame("nozzle_tip") and model.existFrame("tool0")
+    data = model.createData()
+    q = np.array([0.3, -1.2, 1.4, -1.6, -1.5, 0.7])
+    qp = np.zeros(model.nq)
+    for i, name in enumerate(JOINT_NAMES):
+        qp[model.joints[model.getJointId(name)].idx_q] = q[i]
+    pin.framesForwardKinematics(model, data, qp)
+    tip = data.oMf[model.getFrameId("nozzle_tip")].homogeneous
+    T_tip = stream.ur5e_fk(q) @ np.diag([1.0, 1.0, 1.0, 1.0])
+    M = MOUNT_MM.copy()
+    M[:3, 3] *= 1e-3
+    assert np.allclose(tip, T_tip @ M, atol=1e-9)  # nozzle tip = Tz(137 mm) Rx(pi) in tool0
+    frames = RobotFrames(urdf)
+    assert np.allclose(frames.pose("nozzle_tip", dict(zip(JOINT_NAMES, q))), tip, atol=1e-9)
+    assert ("tool0", "nozzle_tip") in [(p, c) for p, c, _ in frames.fixed()]
