@@ -162,6 +162,7 @@ class TrajectoryNode(Node):
                                              q(EXTRUSION_TRAJECTORY_TOPIC))
         self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", q("/tf_static"))
         self.static_tf: dict[str, object] = {}
+        self._last_ext = None  # the ExtrusionTrajectory built with the latest JointTrajectory
         if self.get_parameter("publish_robot_description").value:
             self.pub_desc = self.create_publisher(String, "/robot_description", q("/robot_description"))
             self.pub_desc.publish(String(data=robot_description()))
@@ -278,7 +279,7 @@ class TrajectoryNode(Node):
         e.time_from_start = durs
         e.flow, e.feed_rate = m.flow.tolist(), m.feed_rate.tolist()
         e.extruding = [bool(v) for v in m.extruding]
-        self.pub_ext.publish(e)
+        self._last_ext = e
         jt = JointTrajectory()
         jt.header.stamp = stamp
         jt.joint_names = list(JOINT_NAMES)
@@ -365,7 +366,21 @@ class TrajectoryNode(Node):
                     t_arr = now + int(latency * clk.rate * 1e9)
                     keep = abs(scaling - 1.0) < 1e-9 and clk.scaling_changes == changes and not braked
                     stamp, m = sched.take(t_arr, s_now + scaling * latency * clk.rate, keep_stamp=keep)
-                    self.pub_jt.publish(self._publish(m, stamp, traj_id))
+                    jt = self._publish(m, stamp, traj_id)
+                    e = self._last_ext
+                    if k > 0 and not keep:
+                        # building the message took time: stamp it for the arrival as estimated now
+                        now2 = clk.now_ns() or self.get_clock().now().nanoseconds
+                        t_arr = now2 + int(latency * clk.rate * 1e9)
+                        s_arr = anchor[1] + scaling * (t_arr - anchor[0]) * 1e-9
+                        from inf3dp_ros.ros_io.horizon import anchor as anchor_stamp
+                        from nodes.common import stamp_from_ns
+
+                        stamp = anchor_stamp(t_arr, s_arr)
+                        sched.stamp_ns = stamp
+                        jt.header.stamp = e.header.stamp = stamp_from_ns(stamp)
+                    self.pub_ext.publish(e)
+                    self.pub_jt.publish(jt)
                     last, changes, braked = m, clk.scaling_changes, False
                     log.debug(f"message {k}: plan time {s_now:.3f} s, stamp {stamp}, scaling {scaling:g}")
                     valid_after = t_arr + int(0.01 * 1e9)
@@ -382,7 +397,9 @@ class TrajectoryNode(Node):
                     from inf3dp_ros.ros_io.horizon import anchor as anchor_stamp
 
                     stamp = anchor_stamp(t_arr, s_now + clk.scaling * latency * clk.rate)
-                    self.pub_jt.publish(self._publish(m, stamp, traj_id))
+                    jt = self._publish(m, stamp, traj_id)
+                    self.pub_ext.publish(self._last_ext)
+                    self.pub_jt.publish(jt)
                 st["state"], st["message"] = "cancelled", "streaming cancelled; the robot brakes to rest on the path"
                 return
             st["state"], st["message"] = "succeeded", (
@@ -403,6 +420,7 @@ class TrajectoryNode(Node):
             m = hs.whole(float(self.get_parameter("goal_point_spacing").value))
             goal = self._FJT.Goal()
             goal.trajectory = self._publish(m, 0, traj_id)  # stamp 0: start when the controller gets it
+            self.pub_ext.publish(self._last_ext)
             fut = self.fjt.send_goal_async(goal, feedback_callback=lambda fb: None)
             end = time.monotonic() + 30.0
             while not fut.done():

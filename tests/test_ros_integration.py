@@ -243,10 +243,15 @@ def _check_replay_through_controller_model(path: Path, tid: str, plan: Path) -> 
         k = int(np.searchsorted(logs, log_ns, side="right")) - 1
         if k < 0 or t_ns < start or t_ns > end:
             continue
-        _, stamp, tt, qq, vv = msgs[k]
-        rel = (t_ns - stamp) * 1e-9
-        i = int(np.clip(np.searchsorted(tt, rel, side="right") - 1, 0, len(tt) - 2))
-        if not tt[i] <= rel <= tt[i + 1]:
+        # the message in force: the latest the recorder had received, or one before it (the recorder may get a
+        # message before the controller does); each holds the plan up to its horizon
+        for kk in range(k, max(-1, k - 4), -1):
+            _, stamp, tt, qq, vv = msgs[kk]
+            rel = (t_ns - stamp) * 1e-9
+            i = int(np.clip(np.searchsorted(tt, rel, side="right") - 1, 0, len(tt) - 2))
+            if tt[i] <= rel <= tt[i + 1]:
+                break
+        else:
             continue
         errs.append(np.max(np.abs(_hermite(tt[i], qq[i], vv[i], tt[i + 1], qq[i + 1], vv[i + 1], rel) - q)))
         if t_ns in on_t:

@@ -165,14 +165,19 @@ def _run_stream(s, scaling_at, cfg=None, latency_cycles=1):
     inflight = []
     log = []
     stamps = {}
+    scalings = []
     for k in range(200_000):
         now = t + k * dt
         ctl.set_scaling(scaling_at(now - t))
+        scalings.append(ctl.scaling)
         s_now = ctl.reference_time_ns * 1e-9
         if sched.due(s_now):
             arrive = now + latency_cycles * dt
-            # s_now was reached in the previous cycle: the arrival is latency_cycles + 1 cycles later
-            stamp, m = sched.take(arrive, s_now + ctl.scaling * (latency_cycles + 1) * dt * 1e-9)
+            # s_now was reached in the previous cycle: the arrival is latency_cycles + 1 cycles later; the stamp is
+            # kept while the speed scaling has stayed 1 since the previous message (as the trajectory node does)
+            keep = ctl.scaling == 1.0 and all(v == 1.0 for v in scalings)
+            stamp, m = sched.take(arrive, s_now + ctl.scaling * (latency_cycles + 1) * dt * 1e-9, keep_stamp=keep)
+            scalings.clear()
             inflight.append((arrive, stamp, m))
         while inflight and inflight[0][0] <= now:
             _, stamp, m = inflight.pop(0)
@@ -214,9 +219,14 @@ def test_speed_scaling_keeps_the_path_and_the_volume_per_length():
     ref = np.array([r[0] for r in log])
     q = np.array([r[1] for r in log])
     flow = np.array([r[2] for r in log])
-    # on the path: positions are the plan's at the reached plan time (cubic between samples: within 1e-6 rad)
-    qp = np.stack([np.interp(ref, s.t, s.q[:, i]) for i in range(6)], axis=1)
-    assert np.max(np.abs(q - qp)) < 1e-5
+    # on the path: where a message was re-stamped for the slowed-down controller, it moves from where the robot
+    # is to the new first point (no jump); everywhere the robot stays on the planned path (joint space)
+    from scipy.spatial import cKDTree
+
+    dense = np.stack([np.interp(np.arange(0, s.duration, s.dt / 20), s.t, s.q[:, i]) for i in range(6)], axis=1)
+    dist, _ = cKDTree(dense).query(q)
+    assert np.max(dist) < 5e-5, np.max(dist)  # rad: under 0.05 mm at the UR5e's 0.85 m reach
+    assert np.max(np.abs(np.diff(q, axis=0))) < 0.01  # no jump
     # flow follows the trajectory time: volume per plan second (hence per length of path) as planned
     dref = np.diff(np.r_[0.0, ref])
     moving = dref > 0

@@ -95,11 +95,14 @@ class HorizonStream:
         """Plan time once past which message ``k`` is sent (0 for the first)."""
         return 0.0 if k == 0 else max(0.0, k * self.cfg.period_s - self.cfg.back_s / 2)
 
-    def message(self, k: int) -> HorizonMessage:
+    def message(self, k: int, s_from: float | None = None) -> HorizonMessage:
+        """Message ``k``; ``s_from``: start it there instead (a message re-anchored under speed scaling starts
+        just ahead of the controller, which then moves from where it is to the first point)."""
         if not 0 <= k < self.count:
             raise IndexError(k)
         sk = k * self.cfg.period_s
-        return self._segment(sk - self.cfg.back_s, sk + self.cfg.horizon_s, k, self.send_point(k))
+        a = sk - self.cfg.back_s if s_from is None else min(s_from, sk + self.cfg.horizon_s - self.dt)
+        return self._segment(a, sk + self.cfg.horizon_s, k, self.send_point(k))
 
     def stop_message(self, s_now: float, ahead_s: float = 0.05) -> HorizonMessage:
         """A message that brakes along the path to rest from about plan time ``s_now + ahead_s`` (to stop a
@@ -157,10 +160,11 @@ class StreamSchedule:
     """Which message is due and how to stamp it, from the controller's progress (plan time ``s_now`` it has
     reached at controller time ``t_now_ns``, and its speed scaling)."""
 
-    def __init__(self, stream: HorizonStream):
+    def __init__(self, stream: HorizonStream, lead_s: float = 0.1):
         self.stream = stream
         self.next = 0
         self.stamp_ns: int | None = None
+        self.lead_s = float(lead_s)  # plan time between a re-anchored message's arrival and its first point
 
     @property
     def done(self) -> bool:
@@ -178,9 +182,13 @@ class StreamSchedule:
         message: the controller's clock and its plan time advance together) reuses the previous stamp, which
         is then exact whatever the arrival estimate."""
         k = self.next
+        s_from = None
         if k == 0:
             self.stamp_ns = int(t_arrival_ns + round(self.stream.cfg.start_delay_s * 1e9))
         elif not (keep_stamp and self.stamp_ns is not None):
             self.stamp_ns = anchor(t_arrival_ns, s_at_arrival)
+            # no points behind the estimated arrival: an arrival a little earlier or later than estimated makes
+            # the controller move from where the robot is to the first point, never jump
+            s_from = s_at_arrival + self.lead_s
         self.next += 1
-        return self.stamp_ns, self.stream.message(k)
+        return self.stamp_ns, self.stream.message(k, s_from)

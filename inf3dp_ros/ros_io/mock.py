@@ -142,7 +142,8 @@ class MockController:
             tr = self.jtc.active
             tag = tr.tag if tr is not None else None
             moving = self.state == "executing" and not self.jtc.finished
-            self.ext.step(tag, self.jtc.reference_time_ns, scaling, moving, halted)
+            approaching = bool(np.max(np.abs(self.jtc.qd)) > 1e-4)  # rad/s: moving to the first point, not waiting
+            self.ext.step(tag, self.jtc.reference_time_ns, scaling, moving, halted, approaching)
             if self.state == "executing" and self.jtc.finished:
                 plan = self.ext.plans.get(tag) if tag is not None else None
                 if plan is not None and plan.index + 1 < plan.count:
