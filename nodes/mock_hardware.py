@@ -50,9 +50,17 @@ from inf3dp_ros.errors import InputError
 from inf3dp_ros.ros_io.jtc import ExtrusionPlan, JtcConfig, TrajectoryCommand
 from inf3dp_ros.ros_io.mock import HOME_Q, MockController
 from inf3dp_ros.ros_io.stream import rot_to_quat, ur5e_fk
-from inf3dp_ros.ros_io.topics import (CONTROL_RATE_HZ, CONTROLLER_STATE_TOPIC, EXECUTION_TOPIC,
-                                      EXTRUSION_TRAJECTORY_TOPIC, FOLLOW_JOINT_TRAJECTORY_ACTION, JOINT_NAMES,
-                                      JOINT_TRAJECTORY_TOPIC, SPEED_SCALING_TOPIC, SUITE_TOPICS)
+from inf3dp_ros.ros_io.topics import (
+    CONTROL_RATE_HZ,
+    CONTROLLER_STATE_TOPIC,
+    EXECUTION_TOPIC,
+    EXTRUSION_TRAJECTORY_TOPIC,
+    FOLLOW_JOINT_TRAJECTORY_ACTION,
+    JOINT_NAMES,
+    JOINT_TRAJECTORY_TOPIC,
+    SPEED_SCALING_TOPIC,
+    SUITE_TOPICS,
+)
 
 MAX_SPEED = 10.0
 MAX_CATCH_UP_S = 0.05
@@ -97,6 +105,8 @@ class MockHardwareNode(Node):
 
     def __init__(self, args):
         super().__init__("mock_hardware", namespace="/inf3dp")
+        from control_msgs.action import FollowJointTrajectory
+        from control_msgs.msg import JointTrajectoryControllerState
         from geometry_msgs.msg import PoseStamped
         from inf3dp_msgs.msg import ExecutionState, ExtruderCommand, ExtruderState, ExtrusionTrajectory
         from rcl_interfaces.msg import SetParametersResult
@@ -106,12 +116,10 @@ class MockHardwareNode(Node):
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64
         from std_srvs.srv import Trigger
+        from tf2_msgs.msg import TFMessage
         from trajectory_msgs.msg import JointTrajectory
 
-        from control_msgs.action import FollowJointTrajectory
-        from control_msgs.msg import JointTrajectoryControllerState
         from nodes.common import qos_profile
-        from tf2_msgs.msg import TFMessage
 
         self._SetParametersResult = SetParametersResult
         self._msgs = dict(JointState=JointState, Clock=Clock, ExtruderCommand=ExtruderCommand,
@@ -133,7 +141,7 @@ class MockHardwareNode(Node):
         self.ctl = MockController(args.initial_q, self.dt_ns, self.sim0_ns,
                                   cfg=JtcConfig(allow_nonzero_velocity_at_trajectory_end=nonzero_end))
         self.ctl.set_scaling(scaling / 100.0)
-        q = lambda topic: qos_profile(SUITE_TOPICS[topic][1])  # noqa: E731
+        q = lambda topic: qos_profile(SUITE_TOPICS[topic][1])
         self.pub_js = self.create_publisher(JointState, "/joint_states", q("/joint_states"))
         self.pub_clock = self.create_publisher(Clock, "/clock", q("/clock")) if self.publish_clock else None
         self.pub_cmd = self.create_publisher(ExtruderCommand, "/inf3dp/extruder/command", q("/inf3dp/extruder/command"))

@@ -36,18 +36,25 @@ from __future__ import annotations
 
 import argparse
 import threading
-from collections import deque
 import time
 import uuid
+from collections import deque
 from pathlib import Path
 
 import numpy as np
 from rclpy.node import Node
 
 from inf3dp_ros.errors import InputError, PlanError
-from inf3dp_ros.ros_io.topics import (CONTROLLER_STATE_TOPIC, EXECUTION_TOPIC, EXTRUSION_TRAJECTORY_TOPIC,
-                                      FOLLOW_JOINT_TRAJECTORY_ACTION, JOINT_NAMES, JOINT_TRAJECTORY_TOPIC,
-                                      SPEED_SCALING_TOPIC, SUITE_TOPICS)
+from inf3dp_ros.ros_io.topics import (
+    CONTROLLER_STATE_TOPIC,
+    EXECUTION_TOPIC,
+    EXTRUSION_TRAJECTORY_TOPIC,
+    FOLLOW_JOINT_TRAJECTORY_ACTION,
+    JOINT_NAMES,
+    JOINT_TRAJECTORY_TOPIC,
+    SPEED_SCALING_TOPIC,
+    SUITE_TOPICS,
+)
 
 EXECUTE_MODES = ("stream", "action")
 
@@ -109,12 +116,14 @@ class ControllerClock:
     def rate(self) -> float:
         return self.measured if self.measured is not None else self.nominal
 
-    def now_ns(self) -> int | None:
+    def now_ns(self, early: bool = True) -> int | None:
+        """The controller's time now: extrapolated at the faster of the measured and nominal rates with
+        ``early`` (errs towards sending early), else at the measured rate (the best estimate)."""
         with self.lock:
             if self.t_ns is None:
                 return None
-            # extrapolated at the faster of the measured and nominal rates: errs towards sending early
-            return int(self.t_ns + (time.time_ns() - self.sent_ns) * max(self.rate, self.nominal))
+            rate = max(self.rate, self.nominal) if early else self.rate
+            return int(self.t_ns + (time.time_ns() - self.sent_ns) * rate)
 
     def age(self) -> float:
         with self.lock:
@@ -126,19 +135,20 @@ class TrajectoryNode(Node):
 
     def __init__(self, args):
         super().__init__("trajectory", namespace="/inf3dp")
-        from inf3dp_msgs.msg import ExecutionState, ExtrusionTrajectory, Progress as ProgressMsg
+        from control_msgs.action import FollowJointTrajectory
+        from control_msgs.msg import JointTrajectoryControllerState
+        from inf3dp_msgs.msg import ExecutionState, ExtrusionTrajectory
+        from inf3dp_msgs.msg import Progress as ProgressMsg
         from inf3dp_msgs.srv import ComputeTrajectory, GetStatus
         from rclpy.action import ActionClient
         from rclpy.callback_groups import ReentrantCallbackGroup
         from std_msgs.msg import Float64, String
         from std_srvs.srv import Trigger
+        from tf2_msgs.msg import TFMessage
         from trajectory_msgs.msg import JointTrajectory
 
-        from control_msgs.action import FollowJointTrajectory
-        from control_msgs.msg import JointTrajectoryControllerState
         from nodes.common import qos_profile
         from nodes.jobs import JobRunner
-        from tf2_msgs.msg import TFMessage
 
         self.declare_parameter("plan_root", args.plan_root or str(Path.cwd()))
         self.declare_parameter("execute_mode", args.execute_mode)
@@ -155,7 +165,7 @@ class TrajectoryNode(Node):
         if mode not in EXECUTE_MODES:
             raise InputError(f"execute_mode must be one of {', '.join(EXECUTE_MODES)}, got {mode!r}")
         self.grp = ReentrantCallbackGroup()
-        q = lambda t: qos_profile(SUITE_TOPICS[t][1])  # noqa: E731
+        q = lambda t: qos_profile(SUITE_TOPICS[t][1])
         self.pub_prog = self.create_publisher(ProgressMsg, "~/progress", q("/inf3dp/trajectory/progress"))
         self.pub_jt = self.create_publisher(JointTrajectory, JOINT_TRAJECTORY_TOPIC, q(JOINT_TRAJECTORY_TOPIC))
         self.pub_ext = self.create_publisher(ExtrusionTrajectory, EXTRUSION_TRAJECTORY_TOPIC,
@@ -271,12 +281,16 @@ class TrajectoryNode(Node):
         from nodes.common import stamp_from_ns
 
         stamp = stamp_from_ns(stamp_ns)
-        durs = [Duration(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
-                for ns in np.round(m.tfs * 1e9).astype(np.int64)]
+
+        def durations(t):
+            return [Duration(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+                    for ns in np.round(t * 1e9).astype(np.int64)]
+
+        durs = durations(m.tfs)
         e = ExtrusionTrajectory()
         e.header.stamp, e.header.frame_id = stamp, self.get_parameter("base_frame").value
         e.trajectory_id, e.chunk_index, e.chunk_count = traj_id, m.index, m.count
-        e.time_from_start = durs
+        e.time_from_start = durs if m.etfs is None else durations(m.etfs)
         e.flow, e.feed_rate = m.flow.tolist(), m.feed_rate.tolist()
         e.extruding = [bool(v) for v in m.extruding]
         self._last_ext = e
@@ -327,6 +341,7 @@ class TrajectoryNode(Node):
         last = None  # the latest message sent
         changes = clk.scaling_changes  # speed scaling changes seen when it was sent
         braked = False  # the robot reached a message's braking tail since then
+        fb_scaled = False  # the controller's states show a trajectory time slower than its clock
         had_state = clk.t_ns is not None
         try:
             while not st["cancel"].is_set():
@@ -351,6 +366,9 @@ class TrajectoryNode(Node):
                         anchor = (t_fb, last.path_end_s + tau - tau**2 / (2 * hs.cfg.stop_s))
                         braked = True
                     else:
+                        if anchor is not None and t_fb > anchor[0]:
+                            # the speed scaling as the controller's own progress shows it (the topic may lag)
+                            fb_scaled = abs((rel_fb - anchor[1]) / ((t_fb - anchor[0]) * 1e-9) - 1.0) > 1e-3
                         anchor = (t_fb, rel_fb)
                 scaling = clk.scaling
                 s_now = -1.0 if anchor is None else anchor[1] + scaling * (now - anchor[0]) * 1e-9
@@ -364,21 +382,20 @@ class TrajectoryNode(Node):
                     if k > 0 and s_now > (k - 1) * hs.cfg.period_s + hs.cfg.horizon_s:
                         late += 1
                     t_arr = now + int(latency * clk.rate * 1e9)
-                    keep = abs(scaling - 1.0) < 1e-9 and clk.scaling_changes == changes and not braked
-                    stamp, m = sched.take(t_arr, s_now + scaling * latency * clk.rate, keep_stamp=keep)
+                    keep = (abs(scaling - 1.0) < 1e-9 and clk.scaling_changes == changes and not braked
+                            and not fb_scaled)
+                    if k == 0 or anchor is None:
+                        stamp, m = sched.take(t_arr, 0.0)
+                    else:
+                        # stamped from the controller's latest state itself (no clock extrapolation in the stamp:
+                        # an estimate behind the controller's clock would make the message start behind the robot);
+                        # under speed scaling the message starts ahead of where the robot can be on arrival
+                        # (the controller restarts its trajectory time at its clock: the first point must lie ahead of
+                        # the clock time elapsed since that state, not of the slowed-down plan time)
+                        ahead = anchor[1] + (now - anchor[0]) * 1e-9 + (latency + 0.05) * clk.rate
+                        stamp, m = sched.take(anchor[0], anchor[1], keep_stamp=keep, s_ahead=ahead)
                     jt = self._publish(m, stamp, traj_id)
                     e = self._last_ext
-                    if k > 0 and not keep:
-                        # building the message took time: stamp it for the arrival as estimated now
-                        now2 = clk.now_ns() or self.get_clock().now().nanoseconds
-                        t_arr = now2 + int(latency * clk.rate * 1e9)
-                        s_arr = anchor[1] + scaling * (t_arr - anchor[0]) * 1e-9
-                        from inf3dp_ros.ros_io.horizon import anchor as anchor_stamp
-                        from nodes.common import stamp_from_ns
-
-                        stamp = anchor_stamp(t_arr, s_arr)
-                        sched.stamp_ns = stamp
-                        jt.header.stamp = e.header.stamp = stamp_from_ns(stamp)
                     self.pub_ext.publish(e)
                     self.pub_jt.publish(jt)
                     last, changes, braked = m, clk.scaling_changes, False
@@ -456,10 +473,10 @@ class TrajectoryNode(Node):
 
     # -- services ------------------------------------------------------------------------------
     def handle_compute(self, req, resp):
-        from nodes.jobs import metrics_json, resolve_under
         from inf3dp_ros.ros_io.horizon import HorizonConfig, HorizonStream
         from inf3dp_ros.ros_io.options import parse_options
         from inf3dp_ros.ros_io.stream import approach, concat, load_trajectory, sample
+        from nodes.jobs import metrics_json, resolve_under
 
         t0 = time.monotonic()
         resp.success = False

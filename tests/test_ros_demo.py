@@ -42,6 +42,20 @@ def test_demo_from_plan(tmp_path):
         topics = {c.topic for c in reader.connections}
         assert reader.message_count == bag.message_count
     assert {"/tf", "/tf_static", "/robot_description"} <= topics
+    # /tf_static relates the part to the robot and the nozzle tip to the flange; the description has the extruder
+    from rosbags.highlevel import AnyReader
+
+    children, urdf = set(), ""
+    with AnyReader([bag_dir]) as reader:
+        for conn, _, raw in reader.messages([c for c in reader.connections
+                                             if c.topic in ("/tf_static", "/robot_description")]):
+            m = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == "/tf_static":
+                children |= {(t.header.frame_id, t.child_frame_id) for t in m.transforms}
+            else:
+                urdf = m.data
+    assert {("base_link", "part"), ("tool0", "nozzle_tip")} <= children
+    assert 'link name="nozzle_tip"' in urdf
     for name in ("planner", "trajectory", "mock", "recorder"):
         assert (out / "logs" / f"{name}.log").is_file()
     assert "closed" in (out / "logs" / "recorder.log").read_text()

@@ -213,25 +213,36 @@ def _check_replay_through_controller_model(path: Path, tid: str, plan: Path) -> 
     from inf3dp_ros.ros_io.tf import RobotFrames
     from inf3dp_ros.ros_io.topics import JOINT_NAMES
 
+    from mcap.reader import make_reader
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
     ours, msgs, js, ext_on = set(), [], [], []
+    with open(path, "rb") as f:  # publish times (the senders' system clock) order the messages as sent
+        for _, channel, rec in make_reader(f).iter_messages():
+            topic = channel.topic
+            if topic == "/inf3dp/extruder/trajectory":
+                continue
+            if topic == "/scaled_joint_trajectory_controller/joint_trajectory":
+                m = ts.deserialize_cdr(rec.data, "trajectory_msgs/msg/JointTrajectory")
+                stamp = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                t = np.array([p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in m.points])
+                msgs.append((rec.publish_time, stamp, t, np.array([p.positions for p in m.points]),
+                             np.array([p.velocities for p in m.points])))
+            elif topic == "/joint_states":
+                m = ts.deserialize_cdr(rec.data, "sensor_msgs/msg/JointState")
+                js.append((rec.publish_time, m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                           np.array(m.position)))
     with AnyReader([path]) as reader:
-        for conn, log_ns, raw in reader.messages():
+        for conn, _, raw in reader.messages():
             if conn.topic == "/inf3dp/extruder/trajectory":
                 e = reader.deserialize(raw, conn.msgtype)
                 if e.trajectory_id == tid:
                     ours.add(e.header.stamp.sec * 10**9 + e.header.stamp.nanosec)
-            elif conn.topic == "/scaled_joint_trajectory_controller/joint_trajectory":
-                m = reader.deserialize(raw, conn.msgtype)
-                stamp = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
-                t = np.array([p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in m.points])
-                msgs.append((log_ns, stamp, t, np.array([p.positions for p in m.points]),
-                             np.array([p.velocities for p in m.points])))
-            elif conn.topic == "/joint_states":
-                m = reader.deserialize(raw, conn.msgtype)
-                js.append((log_ns, m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.array(m.position)))
             elif conn.topic == "/inf3dp/extruder/command":
                 m = reader.deserialize(raw, conn.msgtype)
                 ext_on.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, bool(m.extruding)))
+    msgs.sort(key=lambda m: m[0])
     msgs = [m for m in msgs if m[1] in ours]
     assert msgs
     logs = np.array([m[0] for m in msgs])
@@ -243,15 +254,12 @@ def _check_replay_through_controller_model(path: Path, tid: str, plan: Path) -> 
         k = int(np.searchsorted(logs, log_ns, side="right")) - 1
         if k < 0 or t_ns < start or t_ns > end:
             continue
-        # the message in force: the latest the recorder had received, or one before it (the recorder may get a
-        # message before the controller does); each holds the plan up to its horizon
-        for kk in range(k, max(-1, k - 4), -1):
-            _, stamp, tt, qq, vv = msgs[kk]
-            rel = (t_ns - stamp) * 1e-9
-            i = int(np.clip(np.searchsorted(tt, rel, side="right") - 1, 0, len(tt) - 2))
-            if tt[i] <= rel <= tt[i + 1]:
-                break
-        else:
+        # the message in force: the latest one sent before this state was; a state inside a message's first
+        # moments (the controller may not have it yet, or moves to its first point) is not compared
+        _, stamp, tt, qq, vv = msgs[k]
+        rel = (t_ns - stamp) * 1e-9
+        i = int(np.clip(np.searchsorted(tt, rel, side="right") - 1, 0, len(tt) - 2))
+        if not tt[i] <= rel <= tt[i + 1]:
             continue
         errs.append(np.max(np.abs(_hermite(tt[i], qq[i], vv[i], tt[i + 1], qq[i + 1], vv[i + 1], rel) - q)))
         if t_ns in on_t:

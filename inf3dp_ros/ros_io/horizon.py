@@ -72,6 +72,11 @@ class HorizonMessage:
     feed_rate: np.ndarray
     extruding: np.ndarray
     path_end_s: float  # plan time where the path part ends (the tail follows)
+    etfs: np.ndarray | None = None  # times of flow/feed_rate/extruding when they start before tfs (else tfs)
+
+    @property
+    def extrusion_times(self) -> np.ndarray:
+        return self.tfs if self.etfs is None else self.etfs
 
 
 class HorizonStream:
@@ -101,8 +106,14 @@ class HorizonStream:
         if not 0 <= k < self.count:
             raise IndexError(k)
         sk = k * self.cfg.period_s
-        a = sk - self.cfg.back_s if s_from is None else min(s_from, sk + self.cfg.horizon_s - self.dt)
-        return self._segment(a, sk + self.cfg.horizon_s, k, self.send_point(k))
+        m = self._segment(sk - self.cfg.back_s, sk + self.cfg.horizon_s, k, self.send_point(k))
+        if s_from is None:
+            return m
+        # the motion starts at s_from; the extrusion keeps its earlier points, so that while the controller moves
+        # the robot from where it is to the first point the extruder still has the plan's flow
+        keep = m.tfs >= min(s_from, m.path_end_s - self.dt) - 1e-9
+        return HorizonMessage(m.index, m.count, m.send_s, m.tfs[keep], m.q[keep], m.qd[keep], m.flow, m.feed_rate,
+                              m.extruding, m.path_end_s, etfs=m.tfs)
 
     def stop_message(self, s_now: float, ahead_s: float = 0.05) -> HorizonMessage:
         """A message that brakes along the path to rest from about plan time ``s_now + ahead_s`` (to stop a
@@ -173,22 +184,23 @@ class StreamSchedule:
     def due(self, s_now: float) -> bool:
         return not self.done and (self.next == 0 or s_now >= self.stream.send_point(self.next))
 
-    def take(self, t_arrival_ns: int, s_at_arrival: float, keep_stamp: bool = False) -> tuple[int, HorizonMessage]:
-        """(header stamp, message) of the next message, for an arrival at controller time ``t_arrival_ns``
-        when the controller will have reached plan time ``s_at_arrival``. The first message starts
-        ``start_delay_s`` after its expected arrival, from where the robot stands at rest (the controller
-        holds it there until then, whatever the delivery delay). Every later one is anchored so that it
-        continues from the plan time reached; ``keep_stamp`` (the speed scaling has been 1 since the previous
-        message: the controller's clock and its plan time advance together) reuses the previous stamp, which
-        is then exact whatever the arrival estimate."""
+    def take(self, t_ns: int, s_at: float, keep_stamp: bool = False,
+             s_ahead: float | None = None) -> tuple[int, HorizonMessage]:
+        """(header stamp, message) of the next message, given that the controller was at plan time ``s_at`` at
+        controller time ``t_ns`` (its latest state) and will be at most at ``s_ahead`` (default ``s_at``) when
+        the message arrives. The first message starts ``start_delay_s`` after ``t_ns``, from where the robot
+        stands at rest (the controller holds it there until then, whatever the delivery delay). A later one
+        is stamped ``t_ns - s_at``: at full speed the previous stamp (``keep_stamp``: the speed scaling has been
+        1 since the previous message), which makes the message continue the path exactly; under speed scaling
+        (the controller restarts its trajectory time at its clock on each new message) it starts ``lead_s``
+        of plan time beyond ``s_ahead``, so that the controller moves the robot from where it is to the first
+        point, never jumps, however late the message arrives within that lead."""
         k = self.next
         s_from = None
         if k == 0:
-            self.stamp_ns = int(t_arrival_ns + round(self.stream.cfg.start_delay_s * 1e9))
+            self.stamp_ns = int(t_ns + round(self.stream.cfg.start_delay_s * 1e9))
         elif not (keep_stamp and self.stamp_ns is not None):
-            self.stamp_ns = anchor(t_arrival_ns, s_at_arrival)
-            # no points behind the estimated arrival: an arrival a little earlier or later than estimated makes
-            # the controller move from where the robot is to the first point, never jump
-            s_from = s_at_arrival + self.lead_s
+            self.stamp_ns = anchor(t_ns, s_at)
+            s_from = (s_at if s_ahead is None else s_ahead) + self.lead_s
         self.next += 1
         return self.stamp_ns, self.stream.message(k, s_from)

@@ -58,7 +58,7 @@ class TrajectoryCommand:
     efforts: list[np.ndarray] = field(default_factory=list)
 
     @classmethod
-    def from_arrays(cls, stamp_ns: int, tfs_s, q, qd=None, qdd=None, joint_names=JOINT_NAMES) -> "TrajectoryCommand":
+    def from_arrays(cls, stamp_ns: int, tfs_s, q, qd=None, qdd=None, joint_names=JOINT_NAMES) -> TrajectoryCommand:
         """From (m,) times in seconds and (m, n) arrays."""
         tfs = np.asarray(tfs_s, float)
         q = np.asarray(q, float)
@@ -69,7 +69,7 @@ class TrajectoryCommand:
                    vel, acc, [np.zeros(0)] * m)
 
     @classmethod
-    def from_msg(cls, msg) -> "TrajectoryCommand":
+    def from_msg(cls, msg) -> TrajectoryCommand:
         """From a ``trajectory_msgs/JointTrajectory`` (duck-typed: anything with its fields)."""
         pts = list(msg.points)
         return cls(
@@ -381,15 +381,11 @@ class ExtrusionPlan:
     index: int = 0
     count: int = 0
 
-    def at(self, rel_ns: int, approaching: bool = False) -> tuple[float, float, bool]:
+    def at(self, rel_ns: int) -> tuple[float, float, bool]:
         """(flow, feed rate, extruding) at trajectory time ``rel_ns`` since the trajectory's start; nothing
-        beyond the last point; before the first point, point 0's values if ``approaching`` (the robot moves
-        along the path to it), else nothing (it waits there)."""
-        if len(self.tfs_ns) < 2 or rel_ns >= int(self.tfs_ns[-1]):
+        before the first point or beyond the last."""
+        if len(self.tfs_ns) < 2 or rel_ns >= int(self.tfs_ns[-1]) or rel_ns < int(self.tfs_ns[0]):
             return 0.0, 0.0, False
-        if rel_ns < int(self.tfs_ns[0]):
-            return (float(self.flow[0]), float(self.feed_rate[0]), bool(self.extruding[0])) if approaching \
-                else (0.0, 0.0, False)
         i = int(np.searchsorted(self.tfs_ns, rel_ns, side="right")) - 1
         return float(self.flow[i]), float(self.feed_rate[i]), bool(self.extruding[i])
 
@@ -424,11 +420,10 @@ class ExtruderModel:
         """Filament is still retracted: the motion must wait."""
         return self.retracted > 1e-12
 
-    def step(self, stamp_ns: int | None, rel_ns: int, scaling: float, moving: bool, halted: bool = False,
-             approaching: bool = False) -> None:
+    def step(self, stamp_ns: int | None, rel_ns: int, scaling: float, moving: bool, halted: bool = False) -> None:
         """One cycle: ``stamp_ns`` the active trajectory's header stamp (None: no trajectory), ``rel_ns`` its
         trajectory time, ``moving`` False past the trajectory's end, ``halted`` True while paused, stopped or
-        faulted, ``approaching`` True while the robot moves to the trajectory's first point."""
+        faulted."""
         plan = self.plans.get(stamp_ns) if stamp_ns is not None else None
         self.current = plan
         step = self.retract_speed * self.dt
@@ -445,7 +440,7 @@ class ExtruderModel:
         else:
             self._was_printing = False
             if plan is not None and moving and scaling > 0:
-                flow, feed, on = plan.at(rel_ns, approaching)
+                flow, feed, on = plan.at(rel_ns)
                 if on and flow > 0:
                     self.flow, self.feed, self.extruding = flow * scaling, feed * scaling, True
                     self._was_printing = True

@@ -1,7 +1,8 @@
 """The mock hardware's state machine, ROS-free: a UR5e under ``scaled_joint_trajectory_controller`` with an
 extruder, one :meth:`MockController.step` per control cycle.
 
-- Trajectories (topic messages or action goals) go to the :class:`~inf3dp_ros.ros_io.jtc.ScaledJointTrajectoryController`
+- Trajectories (topic messages or action goals) go to the
+  :class:`~inf3dp_ros.ros_io.jtc.ScaledJointTrajectoryController`
   model: refused as the controller refuses them (ignored; what runs goes on), or, when the controller would
   accept them, checked by :func:`~inf3dp_ros.ros_io.jtc.safety_check` (NaN, limits, jumps): an unsafe one
   stops the robot (hold, extruder off and retracted) in state ``fault``; a safe one clears the fault.
@@ -18,8 +19,15 @@ import threading
 
 import numpy as np
 
-from .jtc import (ExtruderModel, ExtrusionPlan, JtcConfig, ScaledJointTrajectoryController, TrajectoryCommand,
-                  safety_check, validate)
+from .jtc import (
+    ExtruderModel,
+    ExtrusionPlan,
+    JtcConfig,
+    ScaledJointTrajectoryController,
+    TrajectoryCommand,
+    safety_check,
+    validate,
+)
 from .stream import Limits
 
 HOME_Q = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
@@ -142,8 +150,7 @@ class MockController:
             tr = self.jtc.active
             tag = tr.tag if tr is not None else None
             moving = self.state == "executing" and not self.jtc.finished
-            approaching = bool(np.max(np.abs(self.jtc.qd)) > 1e-4)  # rad/s: moving to the first point, not waiting
-            self.ext.step(tag, self.jtc.reference_time_ns, scaling, moving, halted, approaching)
+            self.ext.step(tag, self.jtc.reference_time_ns, scaling, moving, halted)
             if self.state == "executing" and self.jtc.finished:
                 plan = self.ext.plans.get(tag) if tag is not None else None
                 if plan is not None and plan.index + 1 < plan.count:
