@@ -358,8 +358,10 @@ class TrajectoryNode(Node):
                     # the state of our latest message (sampled by now); a state far from where our plan time
                     # must be belongs to another trajectory (sent before ours arrived): ignored
                     pred = None if anchor is None else anchor[1] + clk.scaling * (t_fb - anchor[0]) * 1e-9
-                    if pred is not None and abs(rel_fb - pred) >= 0.3:
-                        pass  # not our trajectory's state (an earlier one's, sent before ours arrived)
+                    if pred is not None and (abs(rel_fb - pred) >= 0.3 or (pred < -0.02 and rel_fb >= 0.0)):
+                        # not our trajectory's state (an earlier one's, or none yet: sent before ours arrived;
+                        # while ours waits for its start its trajectory time is negative)
+                        pass
                     elif last is not None and rel_fb > last.path_end_s + 1e-6:
                         # late: the robot is braking in our latest message's tail; where it is on the path
                         tau = min(rel_fb - last.path_end_s, hs.cfg.stop_s)
