@@ -97,7 +97,7 @@ def test_pipeline_executes_and_records(suite):
                options_json=json.dumps({"reuse_existing": True}), execute=True)
     rtt = time.monotonic() - t0
     assert r.success, r.message
-    assert r.trajectory_id and r.chunk_count >= 8 and r.point_count >= 2000
+    assert r.trajectory_id and r.chunk_count >= 4 and r.point_count >= 2000  # messages of the receding horizon
     tid = r.trajectory_id
 
     def finished():
@@ -131,6 +131,7 @@ def test_pipeline_executes_and_records(suite):
     rec = suite["procs"]["recorder"]
     assert rec.stop() == 0, rec.text()
     _check_recording(suite["mcap"], tid, r.chunk_count)
+    _check_replay_through_controller_model(suite["mcap"], tid, suite["plan"])
     stats = json.loads((suite["root"] / "rec.json").read_text())
     assert stats["joint_states"]["gaps_over_10ms"] == 0
     assert stats["joint_states"]["lost_by_sequence_number"] == 0
@@ -151,6 +152,7 @@ def _check_recording(path: Path, tid: str, chunk_count: int) -> None:
     ext_ids = set()
     jt_stamps = set()
     tid_stamps = set()
+    tid_indices = []
     with AnyReader([path]) as reader:
         types = {c.topic: c.msgtype for c in reader.connections}
         assert types["/joint_states"] == "sensor_msgs/msg/JointState"
@@ -170,8 +172,9 @@ def _check_recording(path: Path, tid: str, chunk_count: int) -> None:
                 ext_ids.add(e.trajectory_id)
                 if e.trajectory_id == tid:
                     tid_stamps.add((e.header.stamp.sec, e.header.stamp.nanosec))
-    # every chunk recorded (a chunk resent because its acknowledgement was late may appear twice)
-    assert len(tid_stamps) == chunk_count and tid_stamps <= jt_stamps
+                    tid_indices.append(e.chunk_index)
+    # every message of the receding-horizon stream recorded, each with its extrusion (same header stamp)
+    assert sorted(tid_indices) == list(range(chunk_count)) and tid_stamps <= jt_stamps
     assert tid in ext_ids
     assert counts.get("/robot_description", 0) == 1
     s = np.array(js_stamps)
@@ -187,6 +190,94 @@ def _check_recording(path: Path, tid: str, chunk_count: int) -> None:
     assert n == sum(counts.values())
     assert max(flows) > 0  # the extruder ran (flows in m^3/s)
     assert max(flows) < 1e-6
+
+
+def _hermite(t0, q0, v0, t1, q1, v1, t):
+    """Cubic Hermite between (t0, q0, v0) and (t1, q1, v1): the JointTrajectoryController's spline for points
+    with positions and velocities (written here from its definition, independently of inf3dp_ros.ros_io.jtc)."""
+    h = t1 - t0
+    x = (t - t0) / h
+    h00, h10, h01, h11 = 2 * x**3 - 3 * x**2 + 1, x**3 - 2 * x**2 + x, -2 * x**3 + 3 * x**2, x**3 - x**2
+    return h00 * q0 + h10 * h * v0 + h01 * q1 + h11 * h * v1
+
+
+def _check_replay_through_controller_model(path: Path, tid: str, plan: Path) -> None:
+    """The recorded JointTrajectory messages, replayed through an independent model of the controller (each
+    message replaces the previous one on arrival, stamp = start, cubic by positions and velocities), give the
+    recorded /joint_states; the nozzle tip (FK of /joint_states) stays on the planned path while extruding."""
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+    from scipy.spatial import cKDTree
+
+    from inf3dp_ros.ros_io.stream import load_trajectory, sample
+    from inf3dp_ros.ros_io.tf import RobotFrames
+    from inf3dp_ros.ros_io.topics import JOINT_NAMES
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    ours, msgs, js, ext_on = set(), [], [], []
+    with open(path, "rb") as f:  # publish times (the senders' system clock) order the messages as sent
+        for _, channel, rec in make_reader(f).iter_messages():
+            topic = channel.topic
+            if topic == "/inf3dp/extruder/trajectory":
+                continue
+            if topic == "/scaled_joint_trajectory_controller/joint_trajectory":
+                m = ts.deserialize_cdr(rec.data, "trajectory_msgs/msg/JointTrajectory")
+                stamp = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                t = np.array([p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in m.points])
+                msgs.append((rec.publish_time, stamp, t, np.array([p.positions for p in m.points]),
+                             np.array([p.velocities for p in m.points])))
+            elif topic == "/joint_states":
+                m = ts.deserialize_cdr(rec.data, "sensor_msgs/msg/JointState")
+                js.append((rec.publish_time, m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                           np.array(m.position)))
+    with AnyReader([path]) as reader:
+        for conn, _, raw in reader.messages():
+            if conn.topic == "/inf3dp/extruder/trajectory":
+                e = reader.deserialize(raw, conn.msgtype)
+                if e.trajectory_id == tid:
+                    ours.add(e.header.stamp.sec * 10**9 + e.header.stamp.nanosec)
+            elif conn.topic == "/inf3dp/extruder/command":
+                m = reader.deserialize(raw, conn.msgtype)
+                ext_on.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, bool(m.extruding)))
+    msgs.sort(key=lambda m: m[0])
+    msgs = [m for m in msgs if m[1] in ours]
+    assert msgs
+    logs = np.array([m[0] for m in msgs])
+    start = msgs[0][1] + int(msgs[0][2][0] * 1e9)
+    errs, tips, on_t = [], [], {t for t, on in ext_on if on}
+    frames = RobotFrames()
+    end = max(m[1] + int(m[2][-1] * 1e9) for m in msgs)
+    for log_ns, t_ns, q in js:
+        k = int(np.searchsorted(logs, log_ns, side="right")) - 1
+        if k < 0 or t_ns < start or t_ns > end:
+            continue
+        # the message in force: the latest one sent before this state was; a state inside a message's first
+        # moments (the controller may not have it yet, or moves to its first point) is not compared
+        _, stamp, tt, qq, vv = msgs[k]
+        rel = (t_ns - stamp) * 1e-9
+        i = int(np.clip(np.searchsorted(tt, rel, side="right") - 1, 0, len(tt) - 2))
+        if not tt[i] <= rel <= tt[i + 1]:
+            continue
+        errs.append(np.max(np.abs(_hermite(tt[i], qq[i], vv[i], tt[i + 1], qq[i + 1], vv[i + 1], rel) - q)))
+        if t_ns in on_t:
+            tips.append(frames.pose("nozzle_tip", dict(zip(JOINT_NAMES, q)))[:3, 3])
+    assert len(errs) > 1000 and max(errs) < 1e-3, (len(errs), max(errs) if errs else None)
+    print(f"controller model replay: {len(errs)} joint states, max error {max(errs):.2e} rad")
+    d = load_trajectory(plan)
+    s = sample(d["t"], d["q"], d.get("flow"))
+    planned = np.array([frames.pose("nozzle_tip", dict(zip(JOINT_NAMES, q)))[:3, 3] for q in s.q])
+    tips = np.array(tips)
+    _, idx = cKDTree(planned).query(tips)
+    dist = np.full(len(tips), np.inf)  # distance to the planned polyline (the two segments at the nearest sample)
+    for a, b in ((idx - 1, idx), (idx, idx + 1)):
+        a, b = np.clip(a, 0, len(planned) - 1), np.clip(b, 0, len(planned) - 1)
+        seg = planned[b] - planned[a]
+        u = np.clip(np.einsum("ij,ij->i", tips - planned[a], seg) / np.maximum(np.einsum("ij,ij->i", seg, seg),
+                                                                                  1e-30), 0, 1)
+        dist = np.minimum(dist, np.linalg.norm(tips - planned[a] - u[:, None] * seg, axis=1))
+    assert len(tips) > 50 and dist.max() < 1e-4, (len(tips), dist.max())
+    print(f"nozzle tip while extruding: {len(tips)} samples, max {dist.max() * 1e3:.4f} mm from the planned path")
 
 
 def test_bad_requests_are_refused(suite):
@@ -262,21 +353,39 @@ def test_mock_hardware_refuses_invalid_commands(suite):
     assert c.spin_until(lambda: len(js) > 0 and pub.get_subscription_count() > 0, 10.0)
     q0 = np.array(js[-1].position)
 
-    def send(points):
-        jt = JointTrajectory()
-        ns = time.time_ns()  # a fresh stamp per chunk (the controller ignores chunks it already accepted)
-        jt.header.stamp.sec, jt.header.stamp.nanosec = ns // 10**9, ns % 10**9
-        jt.joint_names = list(JOINT_NAMES)
+    def send(points, names=JOINT_NAMES, end_velocity=None, times=None):
+        jt = JointTrajectory()  # header.stamp zero: start now (on the controller's clock)
+        jt.joint_names = list(names)
         for i, q in enumerate(points):
             p = JointTrajectoryPoint()
             p.positions = [float(v) for v in q]
-            p.time_from_start = Duration(sec=0, nanosec=2_000_000 * (i + 1))
+            p.time_from_start = Duration(sec=0, nanosec=2_000_000 * (i + 1) if times is None else times[i])
             jt.points.append(p)
+        if end_velocity is not None:
+            for p in jt.points:
+                p.velocities = [0.0] * 6
+            jt.points[-1].velocities = [float(end_velocity)] + [0.0] * 5
         execs.clear()
         pub.publish(jt)
 
     def fault_with(word):
         return c.spin_until(lambda: any(e.state == "fault" and word in e.message for e in execs), 10.0)
+
+    def ignored_with(word):
+        return c.spin_until(lambda: any(e.state != "fault" and "ignored by the controller" in e.message
+                                        and word in e.message for e in execs), 10.0)
+
+    # refused as the JointTrajectoryController refuses them: ignored, nothing stops
+    still = np.tile(q0, (5, 1))
+    send(still, names=list(JOINT_NAMES[:5]) + ["gripper_joint"])
+    assert ignored_with("Incoming joint gripper_joint")
+    send(still, end_velocity=0.5)
+    assert ignored_with("Velocity of last trajectory point of joint shoulder_pan_joint is not zero")
+    send(still, times=[2_000_000, 4_000_000, 4_000_000, 6_000_000, 8_000_000])
+    assert ignored_with("not strictly increasing")
+    send([])
+    assert ignored_with("Empty trajectory received")
+    # refused as unsafe by the mock hardware: the robot stops (fault)
 
     bad = np.tile(q0, (5, 1))
     bad[2, 1] = math.nan

@@ -15,6 +15,12 @@ from inf3dp_ros.errors import InputError
 from inf3dp_ros.ros_io import mcap_io, msgdefs, options, stream
 
 
+def _ts():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
 def _cdr_joint_states(n: int):
     from rosbags.typesys import Stores, get_typestore
 
@@ -78,9 +84,11 @@ def test_mcap_truncated_file_is_readable_and_recoverable(tmp_path):
     for i, d in enumerate(_cdr_joint_states(2000)):
         w.write("/joint_states", d, 10**18 + i * 2_000_000)
     w.flush()
-    # simulate a crash: no close(); plus a half-written record at the end
-    with open(f, "ab") as fh:
-        fh.write(b"\x06\xff\xff\x00\x00")
+    # after each closed chunk the file is complete, so a kill leaves a readable file; a file cut short otherwise
+    # (here: inside its summary, plus a half-written record) is still read up to the last complete chunk
+    assert mcap_io.is_finalised(f)
+    raw = f.read_bytes()
+    f.write_bytes(raw[:-100] + b"\x06\xff\xff\x00\x00")
     s = mcap_io.scan(f)
     assert not s.finalised and s.truncated and s.topics["/joint_states"].count == 2000
     with pytest.raises(AnyReaderError, match="magic"), AnyReader([f]):
@@ -187,63 +195,58 @@ def test_options_are_checked():
 
 
 def test_mock_controller_state_machine():
-    pytest.importorskip("trajectory_msgs.msg")
-    pytest.importorskip("inf3dp_msgs.msg")
-    from builtin_interfaces.msg import Duration
-    from inf3dp_msgs.msg import ExtrusionTrajectory
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
+    """The mock hardware's state machine: JTC refusals ignored, unsafe commands fault, a safe trajectory clears
+    the fault, pause (speed scaling 0, extruder retracted) / resume (primed first) / stop, message counters."""
+    from inf3dp_ros.ros_io.jtc import ExtrusionPlan, TrajectoryCommand
+    from inf3dp_ros.ros_io.mock import HOME_Q, MockController
     from inf3dp_ros.ros_io.topics import JOINT_NAMES
-    from nodes.mock_hardware import HOME_Q, MockController
 
-    ctl = MockController()
+    t0 = 1_000 * 10**9
+    ctl = MockController(HOME_Q, time_ns=t0)
     q0 = np.array(HOME_Q)
-
-    def chunk(points, sec, idx, count, names=JOINT_NAMES):
-        jt = JointTrajectory()
-        jt.header.stamp.sec = sec
-        jt.joint_names = list(names)
-        e = ExtrusionTrajectory()
-        e.header.stamp.sec = sec
-        e.trajectory_id, e.chunk_index, e.chunk_count = "t1", idx, count
-        for i, q in enumerate(points):
-            p = JointTrajectoryPoint()
-            p.positions = [float(v) for v in q]
-            p.time_from_start = Duration(sec=0, nanosec=2_000_000 * (i + 1))
-            jt.points.append(p)
-        e.flow = [1e-9] * len(points)
-        e.feed_rate = [1e-4] * len(points)
-        e.extruding = [True] * len(points)
-        return jt, e
-
-    path = [q0 + np.r_[0.001 * k, 0, 0, 0, 0, 0] for k in range(1, 21)]
-    j1, e1 = chunk(path[:10], 1, 0, 2)
-    j2, e2 = chunk(path[10:], 2, 1, 2)
-    ctl.add_extrusion(e1)
-    ctl.add_extrusion(e2)
-    assert ctl.add_chunk(j1) == "" and ctl.add_chunk(j2) == ""
-    assert ctl.add_chunk(j1) == "" and ctl.duplicates == 1 and ctl.chunks_received == 2  # a resend is ignored
-    assert ctl.state == "executing" and ctl.traj_id == "t1"
-    for _ in range(5):
+    path = np.array([q0 + np.r_[0.001 * k, 0, 0, 0, 0, 0] for k in range(1, 201)])
+    tfs = np.arange(1, 201) * 0.002
+    stamp = t0 + 10 * 2_000_000
+    ctl.add_extrusion(ExtrusionPlan(stamp, np.round(tfs * 1e9).astype(np.int64), np.full(200, 1e-9),
+                                    np.full(200, 1e-4), np.ones(200, bool), "t1", 0, 1))
+    assert ctl.receive(TrajectoryCommand.from_arrays(stamp, tfs, path)) == ""
+    assert ctl.state == "executing" and ctl.traj_id == "t1" and ctl.received == 1
+    for _ in range(40):
         ctl.step()
-    assert np.allclose(ctl.q, path[4]) and ctl.extruding and ctl.flow == pytest.approx(1e-9)
+    assert ctl.ext.extruding and ctl.ext.flow == pytest.approx(1e-9)
+    q_mid = ctl.q.copy()
     assert ctl.pause() == "" and ctl.state == "paused"
     ctl.step()
-    assert np.allclose(ctl.q, path[4]) and not ctl.extruding
-    assert ctl.resume() == ""
+    assert ctl.ext.flow == 0.0 and ctl.ext.feed < 0  # flow 0 in the cycle of the pause, retracting
     for _ in range(30):
         ctl.step()
-    assert ctl.state == "idle" and np.allclose(ctl.q, path[-1]) and ctl.chunks_done == 2
-    assert ctl.progress == pytest.approx(1.0)
-    assert ctl.filament_fed == pytest.approx(20 * 1e-4 * 0.002)
-    # permuted joint names are reordered; unknown names refused
+    assert np.allclose(ctl.q, q_mid) and ctl.ext.priming
+    assert ctl.resume() == ""
+    for _ in range(13):  # priming: the motion waits
+        ctl.step()
+        assert np.allclose(ctl.q, q_mid)
+    for _ in range(400):
+        ctl.step()
+    assert ctl.state == "idle" and np.allclose(ctl.q, path[-1]) and ctl.progress == pytest.approx(1.0)
+    # refused as the controller refuses: ignored, state kept
+    bad = TrajectoryCommand.from_arrays(0, [0.1], [path[-1]], joint_names=list(JOINT_NAMES[:5]) + ["x"])
+    assert "doesn't match" in ctl.receive(bad) and ctl.state == "idle" and ctl.refused == 1
+    # unsafe: fault, the robot holds; a safe trajectory from where it stands clears it
+    jump = np.tile(path[-1], (3, 1))
+    jump[1, 0] += 0.3
+    assert "discontinuous" in ctl.receive(TrajectoryCommand.from_arrays(0, [0.002, 0.004, 0.006], jump))
+    assert ctl.state == "fault"
+    ctl.step()
+    assert np.allclose(ctl.q, path[-1]) and ctl.ext.flow == 0.0
+    assert ctl.receive(TrajectoryCommand.from_arrays(0, [0.1], [path[-1]])) == "" and ctl.state == "executing"
+    # permuted joint names are reordered
     perm = list(reversed(JOINT_NAMES))
-    j3, e3 = chunk([np.array(path[-1])[::-1]], 3, 0, 1, names=perm)
-    assert ctl.add_chunk(j3) == ""
-    j4, _ = chunk([path[-1]], 4, 0, 1, names=["a", "b", "c", "d", "e", "f"])
-    assert "joint_names" in ctl.add_chunk(j4) and ctl.state == "fault"
-    # an empty trajectory stops
-    assert ctl.add_chunk(JointTrajectory()) == "" and ctl.state == "stopped"
+    assert ctl.receive(TrajectoryCommand.from_arrays(0, [0.1], [path[-1][::-1]], joint_names=perm)) == ""
+    for _ in range(60):
+        ctl.step()
+    assert np.allclose(ctl.q, path[-1]) and ctl.state == "idle"
+    assert ctl.stop() == "" and ctl.state == "stopped"
+    assert "cannot resume" in ctl.resume()
 
 
 def test_toolpath_arrays_in_metres_and_print_order(tmp_path):
@@ -269,3 +272,102 @@ def test_toolpath_arrays_in_metres_and_print_order(tmp_path):
     q = _quat_z_to(np.array([[0, 0, 1.0], [1.0, 0, 0], [0, 0, -1.0]]))
     assert np.allclose(np.linalg.norm(q, axis=1), 1.0)
     assert np.allclose(q[0], [0, 0, 0, 1])
+
+
+def test_bag_directory_and_serialized_metadata_as_rosbag2_reads_them(tmp_path):
+    """A bag directory opens with rosbags' rosbag2 Reader; the MCAP's ``serialized_metadata`` has rosbag2's
+    fields at its root (version 9, QoS as a list) and, wrapped as rosbag2 wraps it in metadata.yaml, is a bag
+    that reader opens; the file is a complete MCAP after each closed chunk (the standard reader reads it while
+    it is still being written)."""
+    import shutil
+
+    import yaml
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import Reader
+
+    ts = _ts()
+    String = ts.types["std_msgs/msg/String"]
+    w = mcap_io.BagWriter(tmp_path / "bag", flush_interval_s=3600.0)
+    w.add_topic("/chatter", "std_msgs/msg/String", mcap_io.QosSpec(depth=100))
+    w.add_topic("/latched", "std_msgs/msg/String", mcap_io.QosSpec(durability="transient_local", depth=1))
+    for i in range(30):
+        w.write("/chatter", ts.serialize_cdr(String(data=f"m{i}"), "std_msgs/msg/String"), 10**18 + i * 10**7)
+    w.flush()
+    with open(w.path, "rb") as f:  # mid-recording: a complete MCAP already
+        assert sum(1 for _ in make_reader(f).iter_messages()) == 30
+    w.write("/latched", ts.serialize_cdr(String(data="kept"), "std_msgs/msg/String"), 10**18 + 10**9)
+    w.close()
+    assert w.path == tmp_path / "bag" / "bag_0.mcap"
+    with Reader(tmp_path / "bag") as r:
+        assert r.message_count == 31 and {c.topic for c in r.connections} == {"/chatter", "/latched"}
+        assert r.duration == 10**9 + 1
+    with AnyReader([w.path]) as r:
+        assert sum(1 for _ in r.messages()) == 31
+    with open(w.path, "rb") as f:
+        (md,) = [m for m in make_reader(f).iter_metadata() if m.name == "rosbag2"]
+    d = yaml.safe_load(md.metadata["serialized_metadata"])
+    # the fields rosbag2's YAML decoder reads (version 9), at the root
+    assert d["version"] == 9 and d["storage_identifier"] == "mcap" and d["relative_file_paths"] == ["bag_0.mcap"]
+    assert d["duration"]["nanoseconds"] == 10**9 and d["starting_time"]["nanoseconds_since_epoch"] == 10**18
+    assert d["message_count"] == 31 and d["compression_format"] == "" and d["compression_mode"] == ""
+    tm = {t["topic_metadata"]["name"]: t for t in d["topics_with_message_count"]}
+    chatter = tm["/chatter"]["topic_metadata"]
+    assert chatter["type"] == "std_msgs/msg/String" and chatter["serialization_format"] == "cdr"
+    assert chatter["type_description_hash"].startswith("RIHS01_")
+    assert isinstance(chatter["offered_qos_profiles"], list)  # version 9: a sequence, not a string
+    assert tm["/latched"]["topic_metadata"]["offered_qos_profiles"][0]["durability"] == "transient_local"
+    assert d["files"][0]["path"] == "bag_0.mcap" and d["files"][0]["message_count"] == 31
+    assert "custom_data" in d and d["ros_distro"] == "jazzy"
+    # rosbag2 writes metadata.yaml as that same mapping under rosbag2_bagfile_information
+    other = tmp_path / "reindexed"
+    other.mkdir()
+    shutil.copy(w.path, other / "bag_0.mcap")
+    (other / "metadata.yaml").write_text(yaml.safe_dump({"rosbag2_bagfile_information": d}))
+    with Reader(other) as r:
+        assert r.message_count == 31
+    # a new bag needs a new or empty directory
+    with pytest.raises(InputError, match="exists"):
+        mcap_io.BagWriter(tmp_path / "bag")
+
+
+def test_recordings_that_are_not_bags_are_named(tmp_path):
+    (tmp_path / "notes.mcap").write_text("not a recording\n")
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    (tmp_path / "dir").mkdir()
+    (tmp_path / "sqlite_bag").mkdir()
+    (tmp_path / "sqlite_bag" / "metadata.yaml").write_text(
+        "rosbag2_bagfile_information:\n  storage_identifier: sqlite3\n  relative_file_paths: [a.db3]\n")
+    for path, word in ((tmp_path / "notes.mcap", "not an MCAP file"), (tmp_path / "empty.mcap", "is empty"),
+                       (tmp_path / "dir", "not a rosbag2 bag"), (tmp_path / "none", "no such file"),
+                       (tmp_path / "sqlite_bag", "sqlite3")):
+        with pytest.raises(InputError, match=word):
+            mcap_io.scan(path)
+
+
+def test_robot_description_builds_in_pinocchio_with_the_nozzle_tip():
+    """/robot_description (the project's URDF) builds in Pinocchio; its tool0 is the DH flange and its nozzle_tip
+    the mount's; the frames published on /tf and /tf_static chain to the same poses."""
+    pin = pytest.importorskip("pinocchio")
+    from inf3dp_ros.robot.description import MOUNT_MM
+    from inf3dp_ros.ros_io.tf import RobotFrames
+    from inf3dp_ros.ros_io.topics import JOINT_NAMES
+    from nodes.trajectory import robot_description
+
+    urdf = robot_description()
+    model = pin.buildModelFromXML(urdf)
+    assert model.existFrame("nozzle_tip") and model.existFrame("tool0")
+    data = model.createData()
+    q = np.array([0.3, -1.2, 1.4, -1.6, -1.5, 0.7])
+    qp = np.zeros(model.nq)
+    for i, name in enumerate(JOINT_NAMES):
+        qp[model.joints[model.getJointId(name)].idx_q] = q[i]
+    pin.framesForwardKinematics(model, data, qp)
+    tip = data.oMf[model.getFrameId("nozzle_tip")].homogeneous
+    T_tip = stream.ur5e_fk(q) @ np.diag([1.0, 1.0, 1.0, 1.0])
+    M = MOUNT_MM.copy()
+    M[:3, 3] *= 1e-3
+    assert np.allclose(tip, T_tip @ M, atol=1e-9)  # nozzle tip = Tz(137 mm) Rx(pi) in tool0
+    frames = RobotFrames(urdf)
+    assert np.allclose(frames.pose("nozzle_tip", dict(zip(JOINT_NAMES, q))), tip, atol=1e-9)
+    assert ("tool0", "nozzle_tip") in [(p, c) for p, c, _ in frames.fixed()]
