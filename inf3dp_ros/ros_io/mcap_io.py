@@ -438,17 +438,17 @@ def recover(src: str | Path, dst: str | Path) -> BagSummary:
         raise InputError(f"recover: {dst} exists; give a new path")
     mcap_files(src)  # a clear error for what is not a recording
     if dst.suffix != ".mcap":
-        w = BagWriter(dst, flush_interval_s=3600.0, chunk_size=4 * 1024 * 1024)
-        try:
-            for m in read_messages(src):
-                if m.topic not in w.stats:
-                    w.add_topic(m.topic, m.type_name, QosSpec.from_yaml(m.qos) if m.qos else None)
-                w.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
-        finally:
-            w.close()
+        _copy_messages(src, dst)
         return scan(dst)
     tmp = dst.with_name(f".{dst.name}.part")
-    w = BagWriter(tmp, flush_interval_s=3600.0, chunk_size=4 * 1024 * 1024)
+    _copy_messages(src, tmp)
+    tmp.replace(dst)
+    return scan(dst)
+
+
+def _copy_messages(src: Path, dst: Path) -> None:
+    """Every complete message of ``src`` into a new recording at ``dst``, topics and QoS kept."""
+    w = BagWriter(dst, flush_interval_s=3600.0, chunk_size=4 * 1024 * 1024)
     try:
         for m in read_messages(src):
             if m.topic not in w.stats:
@@ -456,5 +456,3 @@ def recover(src: str | Path, dst: str | Path) -> BagSummary:
             w.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
     finally:
         w.close()
-    tmp.replace(dst)
-    return scan(dst)
