@@ -14,7 +14,10 @@ Controller interface (as the real one; see ``inf3dp_ros.ros_io.jtc``):
   50 Hz): ``reference.time_from_start`` is the trajectory time reached.
 - Speed scaling as the UR driver's: parameter ``speed_scaling`` (percent, 0-100, settable at any time) slows
   the trajectory's time; published on ``/speed_scaling_state_broadcaster/speed_scaling`` (``std_msgs/Float64``,
-  percent, 10 Hz and on each change; 0 while paused).
+  percent, 10 Hz and on each change; 0 while paused). A change, like ``~/pause``, ``~/resume`` and ``~/stop``,
+  takes effect at the first control cycle after the next ``~/execution`` message (a 50 Hz window), so the
+  recorded ``controller_state`` and ``~/execution`` say exactly which cycles ran at which scaling; a request is
+  answered once it has been applied.
 
 Beyond the controller (the robot's own protection): trajectories with NaN, positions beyond the joint limits or
 jumps faster than the velocity limits stop the robot (hold, extruder off and retracted) in state ``fault``,
@@ -22,7 +25,8 @@ reason on ``~/execution`` and in the log; a safe trajectory clears the fault.
 
 The extruder follows the controller's trajectory time: ``inf3dp_msgs/ExtrusionTrajectory`` on
 ``/inf3dp/extruder/trajectory`` with the same header stamp and times as a JointTrajectory gives the planned flow;
-the commanded flow is that flow at the trajectory time reached, times the speed scaling. A pause, stop or fault
+each cycle the extruder lays what the plan lays over the trajectory time the controller advanced (at speed
+scaling c: the planned flow times c), so the volume per length of path is the plan's. A pause, stop or fault
 sets the flow to 0 in the same control cycle and retracts the filament; it is primed back before motion resumes.
 
 Publishes ``/joint_states`` at 500 Hz of simulated time (one message per control cycle, stamped on the
@@ -40,6 +44,7 @@ Parameters: ``speed`` (simulated seconds per wall-clock second, 0 < S <= 10, set
 from __future__ import annotations
 
 import argparse
+import queue
 import threading
 import time
 
@@ -164,6 +169,8 @@ class MockHardwareNode(Node):
                                  q(JOINT_TRAJECTORY_TOPIC))
         self.create_subscription(ExtrusionTrajectory, EXTRUSION_TRAJECTORY_TOPIC, self.on_extrusion,
                                  q(EXTRUSION_TRAJECTORY_TOPIC))
+        self._requests: queue.SimpleQueue = queue.SimpleQueue()
+        self.window = max(1, int(round(self.rate / 50)))  # cycles between ~/execution and controller_state
         self.create_service(Trigger, "~/pause", self._trigger(self.ctl.pause, "paused"))
         self.create_service(Trigger, "~/resume", self._trigger(self.ctl.resume, "resumed"))
         self.create_service(Trigger, "~/stop", self._trigger(self.ctl.stop, "stopped"))
@@ -193,9 +200,31 @@ class MockHardwareNode(Node):
 
         return stamp_from_ns(ns)
 
+    def at_window(self, fn):
+        """Run ``fn`` in the control loop right after the next cycle that publishes ``~/execution`` (so what
+        it changes takes effect at the first cycle of a window, as the recorded states say); its result."""
+        if not self.thread.is_alive():
+            return fn()
+        done, box = threading.Event(), {}
+        self._requests.put((fn, done, box))
+        if not done.wait(max(1.0, 2.0 * self.window * self.dt_ns * 1e-9 / self.speed)):
+            return "the control loop did not take the command in time"
+        return box.get("result")
+
+    def _run_requests(self) -> None:
+        while True:
+            try:
+                fn, done, box = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                box["result"] = fn()
+            finally:
+                done.set()
+
     def _trigger(self, fn, verb):
         def cb(req, resp):
-            why = fn()
+            why = self.at_window(fn)
             resp.success, resp.message = (not why), (why or f"{verb} (state: {self.ctl.state})")
             self.get_logger().info(resp.message)
             return resp
@@ -295,7 +324,8 @@ class MockHardwareNode(Node):
                     self.speed = float(prm.value)
                 self.get_logger().info(f"speed set to {self.speed:g}x")
             elif prm.name == "speed_scaling":
-                self.ctl.set_scaling(float(prm.value) / 100.0)
+                v = float(prm.value) / 100.0
+                self.at_window(lambda v=v: self.ctl.set_scaling(v))
                 self.get_logger().info(f"speed scaling set to {float(prm.value):g} %")
         return R(successful=True)
 
@@ -319,9 +349,11 @@ class MockHardwareNode(Node):
                 with self.sched_lock:
                     self.sched["wall0"], self.sched["k0"] = now, k
                 self.stats["slips"] += 1
-            self.ctl.step()
+            self.ctl.step(boundary=self.window == 1 or k % self.window == 1)
             try:
                 self.publish_cycle(k)
+                if k % self.window == 0:
+                    self._run_requests()
             except Exception as e:  # the context is shutting down
                 if not self.stop_event.is_set():
                     self.get_logger().error(f"publishing failed: {e}")
@@ -355,7 +387,8 @@ class MockHardwareNode(Node):
             e.underruns, e.refused_chunks, e.message = ctl.underruns, ctl.refused, ctl.message
             e.last_chunk_stamp = self._stamp(ctl.last_stamp)
             tr = ctl.jtc.active
-            e.executing_chunk_stamp = self._stamp(tr.tag if tr is not None and isinstance(tr.tag, int) else 0)
+            e.executing_chunk_stamp = self._stamp(tr.tag[0] if tr is not None and isinstance(tr.tag, tuple) else 0)
+            e.executing_since = self._stamp(tr.before_t if tr is not None and tr.sampled else 0)
             e.progress = ctl.progress
         c = M["ExtruderCommand"]()
         c.header.stamp = stamp

@@ -100,7 +100,6 @@ class ControllerClock:
         self.measured: float | None = None
         self.hist: deque = deque(maxlen=50)
         self.scaling = 1.0
-        self.scaling_changes = 0  # counts changes of the speed scaling seen
 
     def on_state(self, t_ns: int, rel: float, sent_ns: int) -> None:
         with self.lock:
@@ -184,10 +183,12 @@ class TrajectoryNode(Node):
         self.clock_est = ControllerClock()
         self.state_q = None  # (joint positions, when) from the controller's state
         self.exec_state = {"msg": None, "t": 0.0}
-        self.create_subscription(ExecutionState, EXECUTION_TOPIC, self.on_exec, 10, callback_group=self.grp)
-        self.create_subscription(JointTrajectoryControllerState, CONTROLLER_STATE_TOPIC, self.on_state, 10,
-                                 callback_group=self.grp)
-        self.create_subscription(Float64, SPEED_SCALING_TOPIC, self.on_scaling, 10, callback_group=self.grp)
+        self.first_sampled: deque = deque(maxlen=64)  # (message stamp, controller time of its first sample)
+        # the controller's feedback is followed only while it is needed (a trajectory being prepared or executed):
+        # a waiting node costs nearly nothing
+        self._feedback_types = (ExecutionState, JointTrajectoryControllerState, Float64)
+        self._feedback_subs: list = []
+        self._feedback_lock = threading.Lock()
         self.fjt = ActionClient(self, FollowJointTrajectory, FOLLOW_JOINT_TRAJECTORY_ACTION, callback_group=self.grp)
         self._FJT = FollowJointTrajectory
         self.started = 0.0
@@ -202,9 +203,14 @@ class TrajectoryNode(Node):
 
     # -- feedback from the controller ----------------------------------------------------------
     def on_exec(self, msg) -> None:
+        from nodes.common import ns_from_stamp
+
         self.exec_state["msg"], self.exec_state["t"] = msg, time.monotonic()
         if msg.speed > 0:
             self.clock_est.nominal = float(msg.speed)
+        stamp, since = ns_from_stamp(msg.executing_chunk_stamp), ns_from_stamp(msg.executing_since)
+        if stamp and since and (not self.first_sampled or self.first_sampled[-1] != (stamp, since)):
+            self.first_sampled.append((stamp, since))  # when the controller first sampled a message
 
     def on_state(self, msg, info) -> None:
         from nodes.common import ns_from_stamp
@@ -219,8 +225,6 @@ class TrajectoryNode(Node):
     def on_scaling(self, msg) -> None:
         v = float(msg.data)
         if np.isfinite(v) and 0.0 <= v <= 100.0:
-            if v / 100.0 != self.clock_est.scaling:
-                self.clock_est.scaling_changes += 1
             self.clock_est.scaling = v / 100.0
 
     def publish_progress(self, d: dict) -> None:
@@ -241,10 +245,39 @@ class TrajectoryNode(Node):
         self.static_tf[child] = _transform(parent, child, T, self.get_clock().now().to_msg())
         self.pub_tf_static.publish(TFMessage(transforms=list(self.static_tf.values())))
 
+    def follow_controller(self, on: bool) -> None:
+        """Subscribe to (or drop) the controller's state, the mock's ~/execution and the speed scaling."""
+        with self._feedback_lock:
+            if on and not self._feedback_subs:
+                ExecutionState, State, Float64 = self._feedback_types
+                self.clock_est = ControllerClock()
+                self.state_q = None
+                g = self.grp
+                self._feedback_subs = [
+                    self.create_subscription(ExecutionState, EXECUTION_TOPIC, self.on_exec, 10, callback_group=g),
+                    self.create_subscription(State, CONTROLLER_STATE_TOPIC, self.on_state, 10, callback_group=g),
+                    self.create_subscription(Float64, SPEED_SCALING_TOPIC, self.on_scaling, 10, callback_group=g)]
+            elif not on and self._feedback_subs:
+                for sub in self._feedback_subs:
+                    self.destroy_subscription(sub)
+                self._feedback_subs = []
+
+    def _streaming(self) -> bool:
+        th = self.stream["thread"]
+        return th is not None and th.is_alive()
+
     def current_q(self, timeout: float = 2.0):
-        """The robot's joint positions: from the controller's state (50 Hz, subscribed anyway), else from one
-        /joint_states message (None if none arrives in time; a permanent 500 Hz subscription would cost this
+        """The robot's joint positions: from the controller's state (50 Hz, followed for the request), else from
+        one /joint_states message (None if none arrives in time; a permanent 500 Hz subscription would cost this
         node most of a core)."""
+        self.follow_controller(True)
+        try:
+            return self._current_q(timeout)
+        finally:
+            if not self._streaming():
+                self.follow_controller(False)
+
+    def _current_q(self, timeout: float):
         from sensor_msgs.msg import JointState
 
         end = time.monotonic() + timeout
@@ -289,7 +322,7 @@ class TrajectoryNode(Node):
         e = ExtrusionTrajectory()
         e.header.stamp, e.header.frame_id = stamp, self.get_parameter("base_frame").value
         e.trajectory_id, e.chunk_index, e.chunk_count = traj_id, m.index, m.count
-        e.time_from_start = durs if m.etfs is None else durations(m.etfs)
+        e.time_from_start = durs
         e.flow, e.feed_rate = m.flow.tolist(), m.feed_rate.tolist()
         e.extruding = [bool(v) for v in m.extruding]
         self._last_ext = e
@@ -323,6 +356,17 @@ class TrajectoryNode(Node):
             raise RuntimeError(f"controller fault: {ex.message}")
         return int(ex.refused_chunks) if refused0 is None else refused0
 
+    def run_execution(self, target, hs, traj_id: str, progress) -> None:
+        """Follow the controller while ``target`` executes the trajectory (after its first state, or 5 s)."""
+        self.follow_controller(True)
+        try:
+            end = time.monotonic() + 5.0
+            while self.clock_est.t_ns is None and time.monotonic() < end and not self.stream["cancel"].is_set():
+                time.sleep(0.02)
+            target(hs, traj_id, progress)
+        finally:
+            self.follow_controller(False)
+
     def stream_trajectory(self, hs, traj_id: str, progress) -> None:
         """Receding-horizon streaming (see the module docstring)."""
         from inf3dp_ros.ros_io.horizon import StreamSchedule
@@ -333,14 +377,13 @@ class TrajectoryNode(Node):
         self._wait_subscribers()
         sched = StreamSchedule(hs)
         refused0 = self._check_exec(None)
-        latency = 0.002
+        latency_ns = int(0.002 * clk.rate * 1e9)  # message delivery to its first sample, learnt as it goes
+        predicted: dict[int, int] = {}  # stamp -> controller time it was sent at, until its first sample is known
+        delays: list[int] = []
         anchor = None  # (controller time, plan time) of the latest progress known to refer to our messages
         valid_after = None
         late = 0
         last = None  # the latest message sent
-        changes = clk.scaling_changes  # speed scaling changes seen when it was sent
-        braked = False  # the robot reached a message's braking tail since then
-        fb_scaled = False  # the controller's states show a trajectory time slower than its clock
         had_state = clk.t_ns is not None
         try:
             while not st["cancel"].is_set():
@@ -365,11 +408,7 @@ class TrajectoryNode(Node):
                         # late: the robot is braking in our latest message's tail; where it is on the path
                         tau = min(rel_fb - last.path_end_s, hs.cfg.stop_s)
                         anchor = (t_fb, last.path_end_s + tau - tau**2 / (2 * hs.cfg.stop_s))
-                        braked = True
                     else:
-                        if anchor is not None and t_fb > anchor[0]:
-                            # the speed scaling as the controller's own progress shows it (the topic may lag)
-                            fb_scaled = abs((rel_fb - anchor[1]) / ((t_fb - anchor[0]) * 1e-9) - 1.0) > 1e-3
                         anchor = (t_fb, rel_fb)
                 scaling = clk.scaling
                 s_now = -1.0 if anchor is None else anchor[1] + scaling * (now - anchor[0]) * 1e-9
@@ -382,24 +421,26 @@ class TrajectoryNode(Node):
                     k = sched.next
                     if k > 0 and s_now > (k - 1) * hs.cfg.period_s + hs.cfg.horizon_s:
                         late += 1
-                    t_arr = now + int(latency * clk.rate * 1e9)
-                    keep = (abs(scaling - 1.0) < 1e-9 and clk.scaling_changes == changes and not braked
-                            and not fb_scaled)
+                    for st_ns, sent in list(predicted.items()):
+                        since = [u for v, u in list(self.first_sampled) if v == st_ns and u >= sent]
+                        if since:
+                            delays.append(min(since) - sent)
+                            del predicted[st_ns]
+                            latency_ns = int(np.clip(np.median(delays[-8:]), 0, 0.5e9 * clk.rate))
+                    t_arr = (clk.now_ns(early=False) or now) + latency_ns
                     if k == 0 or anchor is None:
                         stamp, m = sched.take(t_arr, 0.0)
                     else:
-                        # stamped from the controller's latest state itself (no clock extrapolation in the stamp:
-                        # an estimate behind the controller's clock would make the message start behind the robot);
-                        # under speed scaling the message starts ahead of where the robot can be on arrival
-                        # (the controller restarts its trajectory time at its clock: the first point must lie ahead of
-                        # the clock time elapsed since that state, not of the slowed-down plan time)
-                        ahead = anchor[1] + (now - anchor[0]) * 1e-9 + (latency + 0.05) * clk.rate
-                        stamp, m = sched.take(anchor[0], anchor[1], keep_stamp=keep, s_ahead=ahead)
+                        # stamped from the controller's latest state: the plan time it will have reached when it
+                        # first samples the message (exact at full speed; under speed scaling off by the arrival
+                        # misprediction times (1 - scaling), along the path)
+                        stamp, m = sched.take(anchor[0], anchor[1], scaling, t_arr)
+                    predicted[stamp] = t_arr - latency_ns
                     jt = self._publish(m, stamp, traj_id)
                     e = self._last_ext
                     self.pub_ext.publish(e)
                     self.pub_jt.publish(jt)
-                    last, changes, braked = m, clk.scaling_changes, False
+                    last = m
                     log.debug(f"message {k}: plan time {s_now:.3f} s, stamp {stamp}, scaling {scaling:g}")
                     valid_after = t_arr + int(0.01 * 1e9)
                     if k == 0:
@@ -411,10 +452,10 @@ class TrajectoryNode(Node):
                 s_now = 0.0 if anchor is None else anchor[1] + clk.scaling * (now - anchor[0]) * 1e-9
                 if sched.next > 0:
                     m = hs.stop_message(max(0.0, s_now), ahead_s=0.02 * clk.rate)
-                    t_arr = now + int(latency * clk.rate * 1e9)
+                    t_arr = now + latency_ns
                     from inf3dp_ros.ros_io.horizon import anchor as anchor_stamp
 
-                    stamp = anchor_stamp(t_arr, s_now + clk.scaling * latency * clk.rate)
+                    stamp = anchor_stamp(t_arr, s_now + clk.scaling * latency_ns * 1e-9)
                     jt = self._publish(m, stamp, traj_id)
                     self.pub_ext.publish(self._last_ext)
                     self.pub_jt.publish(jt)
@@ -540,7 +581,7 @@ class TrajectoryNode(Node):
                                                    state="running", done=done, total=total, info=info, message=""))
 
                 target = self.stream_trajectory if mode == "stream" else self.execute_goal
-                th = threading.Thread(target=target, args=(hs, traj_id, P()), daemon=True)
+                th = threading.Thread(target=self.run_execution, args=(target, hs, traj_id, P()), daemon=True)
                 self.stream["thread"] = th
                 th.start()
                 resp.trajectory_id = traj_id

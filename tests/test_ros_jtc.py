@@ -161,9 +161,10 @@ def _plan(duration=3.0):
     return concat(approach(HOME, s.q[0], max_vel=0.5), s) if np.max(np.abs(s.q[0] - HOME)) > 1e-9 else s
 
 
-def _run_stream(s, scaling_at, cfg=None, latency_cycles=1):
+def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0):
     """The controller fed by the stream as the trajectory node feeds it (messages due by the controller's
-    reference time, stamped on its clock, arriving ``latency_cycles`` later)."""
+    reference time, stamped on its clock from its latest state, arriving ``latency_cycles`` later; the
+    arrival is predicted ``error_cycles`` off)."""
     hs = HorizonStream(s, cfg or HorizonConfig())
     sched = StreamSchedule(hs)
     ctl = ScaledJointTrajectoryController(s.q[0])
@@ -173,28 +174,21 @@ def _run_stream(s, scaling_at, cfg=None, latency_cycles=1):
     inflight = []
     log = []
     stamps = {}
-    scalings = []
     for k in range(200_000):
         now = t + k * dt
         ctl.set_scaling(scaling_at(now - t))
-        scalings.append(ctl.scaling)
-        s_now = ctl.reference_time_ns * 1e-9
+        s_now = ctl.reference_time_ns * 1e-9  # the latest state: plan time s_now at the previous cycle
         if sched.due(s_now):
             arrive = now + latency_cycles * dt
-            # s_now was reached in the previous cycle: the arrival is latency_cycles + 1 cycles later; the stamp is
-            # kept while the speed scaling has stayed 1 since the previous message (as the trajectory node does)
-            keep = ctl.scaling == 1.0 and all(v == 1.0 for v in scalings)
-            # the latest state: plan time s_now at the previous cycle
-            stamp, m = sched.take(now - dt, s_now, keep_stamp=keep,
-                                  s_ahead=s_now + ctl.scaling * (latency_cycles + 1) * dt * 1e-9)
-            scalings.clear()
+            stamp, m = sched.take(now - dt, s_now, ctl.scaling, arrive + error_cycles * dt)
             inflight.append((arrive, stamp, m))
         while inflight and inflight[0][0] <= now:
             _, stamp, m = inflight.pop(0)
             c = TrajectoryCommand.from_arrays(stamp, m.tfs, m.q, m.qd)
-            assert ctl.receive(c, now, tag=stamp) == "", validate(c, now)
-            et = np.round(m.extrusion_times * 1e9).astype(np.int64)
-            ext.add(ExtrusionPlan(stamp, et, m.flow, m.feed_rate, m.extruding, "x", m.index, m.count))
+            et = np.round(m.tfs * 1e9).astype(np.int64)
+            plan = ExtrusionPlan(stamp, et, m.flow, m.feed_rate, m.extruding, "x", m.index, m.count)
+            assert ctl.receive(c, now, tag=plan.key) == "", validate(c, now)
+            ext.add(plan)
             stamps[stamp] = m
         ctl.update(now)
         tag = ctl.active.tag if ctl.active is not None else None
@@ -223,32 +217,42 @@ def test_receding_horizon_executes_the_plan_exactly():
     assert vol == pytest.approx(np.sum(s.flow[:-1]) * s.dt, rel=1e-3)
 
 
-def test_speed_scaling_keeps_the_path_and_the_volume_per_length():
+@pytest.mark.parametrize("error_cycles", [0, 2, -2])
+def test_speed_scaling_keeps_the_path_and_the_volume_per_length(error_cycles):
     s = _plan()
+
     def sc(t):
         return 1.0 if t < 1.2e9 else (0.3 if t < 3.0e9 else 1.0)
-    log, _hs = _run_stream(s, sc, HorizonConfig(period_s=0.25, horizon_s=1.0))
+
+    log, _hs = _run_stream(s, sc, HorizonConfig(period_s=0.25, horizon_s=1.0), error_cycles=error_cycles)
     ref = np.array([r[0] for r in log])
     q = np.array([r[1] for r in log])
-    flow = np.array([r[2] for r in log])
-    # on the path: where a message was re-stamped for the slowed-down controller, it moves from where the robot
-    # is to the new first point (no jump); everywhere the robot stays on the planned path (joint space)
+    vol = np.array([r[4] for r in log])
+    # on the path: each message re-stamped for the slowed-down controller is sampled inside at once, at the plan
+    # time predicted for its arrival (a misprediction moves the robot along the path, never off it)
     from scipy.spatial import cKDTree
 
     dense = np.stack([np.interp(np.arange(0, s.duration, s.dt / 20), s.t, s.q[:, i]) for i in range(6)], axis=1)
     dist, _ = cKDTree(dense).query(q)
     assert np.max(dist) < 5e-5, np.max(dist)  # rad: under 0.05 mm at the UR5e's 0.85 m reach
     assert np.max(np.abs(np.diff(q, axis=0))) < 0.01  # no jump
-    # flow follows the trajectory time: volume per plan second (hence per length of path) as planned
-    dref = np.diff(np.r_[0.0, ref])
-    moving = dref > 0
-    planned = np.interp(ref, s.t, s.flow)
-    ratio = flow[moving] / np.maximum(dref[moving] / s.dt, 1e-12)
-    steady = (planned[moving] > 0) & (np.abs(np.gradient(planned))[moving] == 0)
-    assert np.median(np.abs(ratio[steady] / planned[moving][steady] - 1)) < 1e-6
-    # each message re-stamped under scaling starts the controller's trajectory time at its clock, ahead of the
-    # robot by (1 - scaling) x the age of the state it was stamped from: that plan time is not extruded
-    assert log[-1][4] == pytest.approx(np.sum(s.flow[:-1]) * s.dt, rel=1e-2)
+    if error_cycles == 0:
+        started = ref >= 0
+        j = np.clip(np.round(ref / s.dt).astype(int), 0, len(s.t) - 1)
+        on_grid = started & (np.abs(ref - j * s.dt) < 1e-8)
+        assert np.max(np.abs(q[on_grid] - s.q[j[on_grid]])) < 1e-9  # exactly the plan at its plan time
+    # the extruder follows the plan time reached: the volume laid up to each plan time is the plan's, so the
+    # volume per length of path is as planned everywhere (bins of 50 ms of plan time)
+    planned_cum = np.r_[0.0, np.cumsum(s.flow[:-1] * s.dt)]
+    vplan = np.interp(ref, s.t, planned_cum)
+    bins = np.arange(0.0, s.duration, 0.05)
+    v_at = np.interp(bins, np.maximum.accumulate(ref), vol)
+    p_at = np.interp(bins, s.t, planned_cum)
+    dv, dp = np.diff(v_at), np.diff(p_at)
+    printing = dp > 0.5 * np.max(dp)
+    assert np.max(np.abs(dv[printing] / dp[printing] - 1)) < 0.01
+    assert vol[-1] == pytest.approx(planned_cum[-1], rel=1e-6)
+    assert np.max(np.abs(vol - vplan)) < 0.01 * planned_cum[-1]
     # the print took longer on the clock than its plan
     assert len(log) * s.dt > s.duration + 1.0
 
@@ -260,20 +264,20 @@ def test_extruder_stops_in_the_same_cycle_and_retracts():
     for k in range(10):
         ext.step(7, k * 2 * MS + 2 * MS, 1.0, True)
     assert ext.flow == pytest.approx(2e-9) and ext.extruding
-    ext.step(7, 22 * MS, 0.3, True)  # speed scaling 30 %: the flow follows in the same cycle
+    ext.step(7, 20_600_000, 0.3, True)  # speed scaling 30 %: 0.6 ms of trajectory time in 2 ms, flow follows at once
     assert ext.flow == pytest.approx(0.6e-9)
     fed = ext.filament_fed
-    ext.step(7, 22 * MS, 0.3, True, halted=True)  # paused: flow 0 in this very cycle, retracting
+    ext.step(7, 20_600_000, 0.3, True, halted=True)  # paused: flow 0 in this very cycle, retracting
     assert ext.flow == 0.0 and not ext.extruding and ext.feed < 0
     for _ in range(50):
-        ext.step(7, 22 * MS, 0.0, True, halted=True)
+        ext.step(7, 20_600_000, 0.0, True, halted=True)
     assert ext.filament_fed == pytest.approx(fed - 1e-3) and ext.priming
-    ext.step(7, 22 * MS, 1.0, True)  # resume: primes before flowing
+    ext.step(7, 20_600_000, 1.0, True)  # resume: primes before flowing
     assert ext.flow == 0.0 and ext.feed > 0
     n = 1
     while ext.priming:
         assert ext.flow == 0.0
-        ext.step(7, 22 * MS, 1.0, True)
+        ext.step(7, 20_600_000, 1.0, True)
         n += 1
     assert n == 13 and ext.filament_fed == pytest.approx(fed, abs=1e-12)  # 1 mm at 40 mm/s: 25 ms
     ext.step(7, 24 * MS, 1.0, True)

@@ -14,9 +14,14 @@ moving (``allow_nonzero_velocity_at_trajectory_end`` false). So each message k h
   the current state), and consecutive messages agree on every shared sample: the path is executed exactly.
 
 Under speed scaling the controller's trajectory time runs slower than its clock and restarts at its clock on
-each new message; :func:`anchor` stamps each message so that its plan time at arrival is the one the
-controller has reached. The extrusion follows the same plan time (``inf3dp_msgs/ExtrusionTrajectory`` with
-the same stamp and times), scaled by the tail's rate in the braking tail.
+each new message (at the message's first sample). :meth:`StreamSchedule.take` stamps each message so that its
+plan time at that first sample is the plan time the controller would have reached there: predicted from the
+controller's latest state (clock time and plan time reached) and its speed scaling. At full speed the
+prediction is exact whatever the delivery delay (the stamp is the previous one); under scaling ``c`` an error
+``e`` in the predicted arrival shifts the plan time by ``(1 - c) e`` along the path (the robot stays on the
+path). The extrusion follows the plan time the controller reaches, not the clock
+(:class:`~inf3dp_ros.ros_io.jtc.ExtruderModel`), so such a shift changes neither the path nor the volume laid
+per millimetre of it.
 """
 
 from __future__ import annotations
@@ -72,11 +77,6 @@ class HorizonMessage:
     feed_rate: np.ndarray
     extruding: np.ndarray
     path_end_s: float  # plan time where the path part ends (the tail follows)
-    etfs: np.ndarray | None = None  # times of flow/feed_rate/extruding when they start before tfs (else tfs)
-
-    @property
-    def extrusion_times(self) -> np.ndarray:
-        return self.tfs if self.etfs is None else self.etfs
 
 
 class HorizonStream:
@@ -100,20 +100,12 @@ class HorizonStream:
         """Plan time once past which message ``k`` is sent (0 for the first)."""
         return 0.0 if k == 0 else max(0.0, k * self.cfg.period_s - self.cfg.back_s / 2)
 
-    def message(self, k: int, s_from: float | None = None) -> HorizonMessage:
-        """Message ``k``; ``s_from``: start it there instead (a message re-anchored under speed scaling starts
-        just ahead of the controller, which then moves from where it is to the first point)."""
+    def message(self, k: int) -> HorizonMessage:
+        """Message ``k``."""
         if not 0 <= k < self.count:
             raise IndexError(k)
         sk = k * self.cfg.period_s
-        m = self._segment(sk - self.cfg.back_s, sk + self.cfg.horizon_s, k, self.send_point(k))
-        if s_from is None:
-            return m
-        # the motion starts at s_from; the extrusion keeps its earlier points, so that while the controller moves
-        # the robot from where it is to the first point the extruder still has the plan's flow
-        keep = m.tfs >= min(s_from, m.path_end_s - self.dt) - 1e-9
-        return HorizonMessage(m.index, m.count, m.send_s, m.tfs[keep], m.q[keep], m.qd[keep], m.flow, m.feed_rate,
-                              m.extruding, m.path_end_s, etfs=m.tfs)
+        return self._segment(sk - self.cfg.back_s, sk + self.cfg.horizon_s, k, self.send_point(k))
 
     def stop_message(self, s_now: float, ahead_s: float = 0.05) -> HorizonMessage:
         """A message that brakes along the path to rest from about plan time ``s_now + ahead_s`` (to stop a
@@ -168,14 +160,13 @@ def anchor(t_arrival_ns: int, s_at_arrival: float) -> int:
 
 
 class StreamSchedule:
-    """Which message is due and how to stamp it, from the controller's progress (plan time ``s_now`` it has
-    reached at controller time ``t_now_ns``, and its speed scaling)."""
+    """Which message is due and how to stamp it, from the controller's progress (plan time it has reached at
+    a controller time, and its speed scaling)."""
 
-    def __init__(self, stream: HorizonStream, lead_s: float = 0.1):
+    def __init__(self, stream: HorizonStream):
         self.stream = stream
         self.next = 0
         self.stamp_ns: int | None = None
-        self.lead_s = float(lead_s)  # plan time between a re-anchored message's arrival and its first point
 
     @property
     def done(self) -> bool:
@@ -184,23 +175,20 @@ class StreamSchedule:
     def due(self, s_now: float) -> bool:
         return not self.done and (self.next == 0 or s_now >= self.stream.send_point(self.next))
 
-    def take(self, t_ns: int, s_at: float, keep_stamp: bool = False,
-             s_ahead: float | None = None) -> tuple[int, HorizonMessage]:
+    def take(self, t_ns: int, s_at: float, scaling: float = 1.0,
+             t_arrival_ns: int | None = None) -> tuple[int, HorizonMessage]:
         """(header stamp, message) of the next message, given that the controller was at plan time ``s_at`` at
-        controller time ``t_ns`` (its latest state) and will be at most at ``s_ahead`` (default ``s_at``) when
-        the message arrives. The first message starts ``start_delay_s`` after ``t_ns``, from where the robot
-        stands at rest (the controller holds it there until then, whatever the delivery delay). A later one
-        is stamped ``t_ns - s_at``: at full speed the previous stamp (``keep_stamp``: the speed scaling has been
-        1 since the previous message), which makes the message continue the path exactly; under speed scaling
-        (the controller restarts its trajectory time at its clock on each new message) it starts ``lead_s``
-        of plan time beyond ``s_ahead``, so that the controller moves the robot from where it is to the first
-        point, never jumps, however late the message arrives within that lead."""
+        controller time ``t_ns`` (its latest state), runs at speed scaling ``scaling`` and will first sample
+        the message at about ``t_arrival_ns`` (default ``t_ns``). The first message starts ``start_delay_s``
+        after ``t_ns``, from where the robot stands at rest (the controller holds it there until then,
+        whatever the delivery delay). A later one is stamped so that at ``t_arrival_ns`` its plan time is
+        ``s_at + scaling * (t_arrival_ns - t_ns)``: the controller samples inside it at once (its first point
+        lies ``back_s / 2`` or more in the past) and continues the path."""
         k = self.next
-        s_from = None
         if k == 0:
             self.stamp_ns = int(t_ns + round(self.stream.cfg.start_delay_s * 1e9))
-        elif not (keep_stamp and self.stamp_ns is not None):
-            self.stamp_ns = anchor(t_ns, s_at)
-            s_from = (s_at if s_ahead is None else s_ahead) + self.lead_s
+        else:
+            ta = int(t_ns if t_arrival_ns is None else t_arrival_ns)
+            self.stamp_ns = anchor(ta, s_at + float(scaling) * (ta - int(t_ns)) * 1e-9)
         self.next += 1
-        return self.stamp_ns, self.stream.message(k, s_from)
+        return self.stamp_ns, self.stream.message(k)

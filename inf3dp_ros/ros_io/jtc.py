@@ -381,6 +381,12 @@ class ExtrusionPlan:
     index: int = 0
     count: int = 0
 
+    @property
+    def key(self) -> tuple[int, int]:
+        """(header stamp, first ``time_from_start``): pairs it with its JointTrajectory (the stamps of a stream's
+        messages repeat)."""
+        return int(self.stamp_ns), int(self.tfs_ns[0]) if len(self.tfs_ns) else 0
+
     def at(self, rel_ns: int) -> tuple[float, float, bool]:
         """(flow, feed rate, extruding) at trajectory time ``rel_ns`` since the trajectory's start; nothing
         before the first point or beyond the last."""
@@ -389,15 +395,44 @@ class ExtrusionPlan:
         i = int(np.searchsorted(self.tfs_ns, rel_ns, side="right")) - 1
         return float(self.flow[i]), float(self.feed_rate[i]), bool(self.extruding[i])
 
+    def _cumulative(self) -> tuple[np.ndarray, np.ndarray]:
+        c = getattr(self, "_cum", None)
+        if c is None:
+            dt = np.diff(self.tfs_ns.astype(float)) * 1e-9
+            on = np.asarray(self.extruding[:-1], bool)
+            vol = np.r_[0.0, np.cumsum(np.where(on, self.flow[:-1], 0.0) * dt)]
+            fil = np.r_[0.0, np.cumsum(np.where(on, self.feed_rate[:-1], 0.0) * dt)]
+            c = self._cum = (vol, fil)
+        return c
+
+    def amount_to(self, rel_ns: float) -> tuple[float, float]:
+        """(volume m^3, filament m) the plan extrudes from its first point to trajectory time ``rel_ns``."""
+        if len(self.tfs_ns) < 2:
+            return 0.0, 0.0
+        vol, fil = self._cumulative()
+        t = self.tfs_ns
+        if rel_ns <= t[0]:
+            return 0.0, 0.0
+        if rel_ns >= t[-1]:
+            return float(vol[-1]), float(fil[-1])
+        i = int(np.searchsorted(t, rel_ns, side="right")) - 1
+        frac = (rel_ns - float(t[i])) * 1e-9
+        on = bool(self.extruding[i])
+        return (float(vol[i] + (self.flow[i] * frac if on else 0.0)),
+                float(fil[i] + (self.feed_rate[i] * frac if on else 0.0)))
+
 
 class ExtruderModel:
-    """The extruder driven by the controller's trajectory time: each cycle its flow is the planned flow at
-    the trajectory time of the active trajectory times the speed scaling (the path is traversed ``scaling``
-    times as fast, so the volume per length of path stays as planned). When the motion is halted (pause,
-    stop, fault) the flow is 0 in that same cycle and the filament is retracted by ``retract_m`` at
-    ``retract_speed`` m/s; before the motion resumes it is primed back by the same length (:attr:`priming`:
-    the controller keeps the motion held meanwhile). Planned travel (flow 0 in the plan) is not retracted:
-    the plan's flow says what to extrude."""
+    """The extruder driven by the controller's progress along the trajectory, as an extrusion axis is driven
+    with the motion: each cycle it extrudes what the plan extrudes over the trajectory time the controller
+    advanced in that cycle (beyond the furthest it had reached), so under any speed scaling, and when a new
+    message moves the trajectory time slightly, the volume laid per length of path stays as planned (at speed
+    scaling ``c`` the flow is the planned flow times ``c``). Messages of one trajectory id share its time
+    axis (plan time); a new trajectory id starts afresh. When the motion is halted (pause, stop, fault) the
+    flow is 0 in that same cycle and the filament is retracted by ``retract_m`` at ``retract_speed`` m/s;
+    before the motion resumes it is primed back by the same length (:attr:`priming`: the controller keeps the
+    motion held meanwhile). Planned travel (flow 0 in the plan) is not retracted: the plan's flow says what
+    to extrude."""
 
     def __init__(self, retract_m: float = 1.0e-3, retract_speed: float = 0.04, dt: float = 0.002):
         self.plans: dict[int, ExtrusionPlan] = {}
@@ -409,22 +444,33 @@ class ExtruderModel:
         self.volume = 0.0
         self.current: ExtrusionPlan | None = None
         self._was_printing = False
+        self._reached: tuple[str, float] | None = None  # (trajectory, furthest trajectory time reached in ns)
+        self._by_stamp: dict[int, ExtrusionPlan] = {}
 
     def add(self, plan: ExtrusionPlan) -> None:
-        self.plans[plan.stamp_ns] = plan
+        self.plans[plan.key] = plan
+        self._by_stamp[plan.stamp_ns] = plan
         while len(self.plans) > 2000:
             del self.plans[next(iter(self.plans))]
+        while len(self._by_stamp) > 2000:
+            del self._by_stamp[next(iter(self._by_stamp))]
+
+    def plan_for(self, key) -> ExtrusionPlan | None:
+        """The plan of trajectory ``key``: (stamp, first time_from_start) or a stamp alone (its latest plan)."""
+        if key is None:
+            return None
+        return self.plans.get(key) if isinstance(key, tuple) else self._by_stamp.get(key)
 
     @property
     def priming(self) -> bool:
         """Filament is still retracted: the motion must wait."""
         return self.retracted > 1e-12
 
-    def step(self, stamp_ns: int | None, rel_ns: int, scaling: float, moving: bool, halted: bool = False) -> None:
-        """One cycle: ``stamp_ns`` the active trajectory's header stamp (None: no trajectory), ``rel_ns`` its
-        trajectory time, ``moving`` False past the trajectory's end, ``halted`` True while paused, stopped or
-        faulted."""
-        plan = self.plans.get(stamp_ns) if stamp_ns is not None else None
+    def step(self, key, rel_ns: int, scaling: float, moving: bool, halted: bool = False) -> None:
+        """One cycle: ``key`` the active trajectory's (see :meth:`plan_for`; None: no trajectory), ``rel_ns`` its
+        trajectory time reached in this cycle, ``scaling`` the speed scaling, ``moving`` False past the
+        trajectory's end, ``halted`` True while paused, stopped or faulted."""
+        plan = self.plan_for(key)
         self.current = plan
         step = self.retract_speed * self.dt
         self.flow, self.extruding, self.feed = 0.0, False, 0.0
@@ -437,14 +483,21 @@ class ExtruderModel:
             d = min(self.retracted, step)
             self.retracted -= d
             self.feed = d / self.dt
+        elif plan is not None:
+            tid = plan.trajectory_id or f"stamp {plan.stamp_ns}"  # an unnamed message is its own trajectory
+            if self._reached is None or self._reached[0] != tid:
+                self._reached = (tid, float(plan.tfs_ns[0]) if len(plan.tfs_ns) else 0.0)
+            t0 = self._reached[1]
+            t1 = float(rel_ns) if moving else float(plan.tfs_ns[-1])
+            if t1 > t0:
+                v0, f0 = plan.amount_to(t0)
+                v1, f1 = plan.amount_to(t1)
+                self.flow, self.feed = max(0.0, v1 - v0) / self.dt, max(0.0, f1 - f0) / self.dt
+                self._reached = (tid, t1)
+            on = bool(plan.at(int(rel_ns))[2]) and moving and scaling > 0
+            self.extruding = self.flow > 0 or on
+            self._was_printing = self.extruding
         else:
             self._was_printing = False
-            if plan is not None and moving and scaling > 0:
-                flow, feed, on = plan.at(rel_ns)
-                if on and flow > 0:
-                    self.flow, self.feed, self.extruding = flow * scaling, feed * scaling, True
-                    self._was_printing = True
-            if not self._was_printing and plan is not None and moving:
-                self._was_printing = bool(plan.at(rel_ns)[2])
         self.filament_fed += self.feed * self.dt
         self.volume += self.flow * self.dt

@@ -8,6 +8,9 @@ extruder, one :meth:`MockController.step` per control cycle.
   stops the robot (hold, extruder off and retracted) in state ``fault``; a safe one clears the fault.
 - The speed scaling (the UR driver's, 0-1) is :attr:`MockController.user_scaling`; a pause sets the
   effective scaling to 0 (as the UR's paused program does), a resume primes the extruder, then restores it.
+  The effective scaling changes only at *boundary* cycles (``step(boundary=True)``; the node makes every
+  cycle that publishes ``~/execution`` and ``controller_state`` one, and applies the commands it receives
+  right after such a cycle), so the recorded states say exactly what scaling every cycle ran at.
 - The extruder follows the controller's trajectory time (:class:`~inf3dp_ros.ros_io.jtc.ExtruderModel`).
 - Counters for ``inf3dp_msgs/ExecutionState``: the trajectory id, messages of it accepted, refused messages,
   underruns (cycles spent at the end of a message while the stream announced more).
@@ -53,6 +56,7 @@ class MockController:
         self.received = 0
         self.count = 0
         self.last_stamp = 0
+        self.scaling = 1.0  # effective speed scaling of the latest cycle
         self.lock = threading.RLock()
 
     # -- commands --------------------------------------------------------------------------------
@@ -68,7 +72,7 @@ class MockController:
         with self.lock:
             self.ext.add(plan)
             tr = self.jtc.active if self.jtc.pending is None else self.jtc.pending
-            if tr is not None and tr.tag == plan.stamp_ns and plan.trajectory_id != self.traj_id:
+            if tr is not None and tr.tag == plan.key and plan.trajectory_id != self.traj_id:
                 # the trajectory came first (two topics: either may arrive first)
                 self.traj_id, self.received, self.count = plan.trajectory_id, 1, plan.count
 
@@ -93,8 +97,9 @@ class MockController:
                 self.refused += 1
                 self._halt(f"refused trajectory: {unsafe}", "fault")
                 return unsafe
-            self.jtc.receive(cmd, self.time_ns, tag=cmd.stamp_ns)
-            plan = self.ext.plans.get(cmd.stamp_ns)
+            key = (int(cmd.stamp_ns), int(cmd.tfs_ns[0]))
+            self.jtc.receive(cmd, self.time_ns, tag=key)
+            plan = self.ext.plan_for(key)
             tid = plan.trajectory_id if plan is not None else ""
             if tid != self.traj_id or not tid:
                 self.traj_id, self.received = tid, 0
@@ -140,11 +145,17 @@ class MockController:
             self.user_scaling = float(factor)
 
     # -- one control cycle ------------------------------------------------------------------------
-    def step(self) -> None:
+    def step(self, boundary: bool = True) -> None:
+        """One control cycle; the effective speed scaling may change only when ``boundary`` (the first cycle
+        of a window), except that a pause freezes the motion at once; once the extruder is primed the motion
+        waits for the next boundary."""
         with self.lock:
             self.time_ns += self.dt_ns
             halted = self.state in ("paused", "stopped", "fault")
-            scaling = 0.0 if (self.state == "paused" or self.ext.priming) else self.user_scaling
+            want = 0.0 if (self.state == "paused" or self.ext.priming) else self.user_scaling
+            if boundary or want == 0.0 and self.state == "paused":
+                self.scaling = want
+            scaling = self.scaling
             self.jtc.set_scaling(scaling)
             self.jtc.update(self.time_ns)
             tr = self.jtc.active
@@ -152,7 +163,7 @@ class MockController:
             moving = self.state == "executing" and not self.jtc.finished
             self.ext.step(tag, self.jtc.reference_time_ns, scaling, moving, halted)
             if self.state == "executing" and self.jtc.finished:
-                plan = self.ext.plans.get(tag) if tag is not None else None
+                plan = self.ext.plan_for(tag) if isinstance(tag, tuple) else None
                 if plan is not None and plan.index + 1 < plan.count:
                     self.underruns += 1  # the stream announced more, none has come: the robot waits at rest
                 else:
@@ -161,7 +172,7 @@ class MockController:
     @property
     def active_plan(self) -> ExtrusionPlan | None:
         tr = self.jtc.active
-        return self.ext.plans.get(tr.tag) if tr is not None else None
+        return self.ext.plan_for(tr.tag) if tr is not None and isinstance(tr.tag, tuple) else None
 
     @property
     def progress(self) -> float:

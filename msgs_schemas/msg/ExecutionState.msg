@@ -7,6 +7,7 @@ uint32 chunks_done              # chunks fully executed
 uint32 chunk_count              # chunks the trajectory has in total (0 if unknown)
 builtin_interfaces/Time last_chunk_stamp       # header stamp of the most recently accepted chunk (acknowledgement)
 builtin_interfaces/Time executing_chunk_stamp  # header stamp of the chunk executing now (or executed last)
+builtin_interfaces/Time executing_since        # controller time of that chunk's first sample (its trajectory time starts there)
 float64 progress                # executed fraction of the received trajectory time [0, 1]
 float64 sim_time                # simulated time since start-up (s)
 float64 speed                   # simulated seconds per wall-clock second
