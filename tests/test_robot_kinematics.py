@@ -6,8 +6,14 @@ import pytest
 from inf3dp_ros.robot.description import MOUNT_MM, ROBOT_DIR, get_robot
 from inf3dp_ros.robot.head import HeadConfig, head_parts
 from inf3dp_ros.robot.ik import (
+    WRAP_JOINTS,
     IKConfig,
     Placement,
+    _fit_limits,
+    _unwrap_runs,
+    evaluate_branch,
+    evaluate_branches,
+    flange_pose,
     flange_targets,
     mount_m,
     quat_to_rot,
@@ -211,3 +217,61 @@ def test_branch_flip_detected_by_joint_step():
     sub = _SubPoses(spec, T, np.array([100]))
     assert not sub.continuous(q, res.branch, 0.25, np.array([100]))[0]
     assert sub.continuous(res.q, res.branch, 0.25, np.array([100]))[0]
+
+
+def test_flange_pose_matches_dh_frames():
+    spec = get_robot("ur5e")
+    q = np.random.default_rng(3).uniform(-np.pi, np.pi, (500, 6))
+    R, p = flange_pose(spec, q)
+    F = dh_frames(spec, q)[:, 6]
+    assert np.abs(R - F[:, :3, :3]).max() < 1e-12 and np.abs(p - F[:, :3, 3]).max() < 1e-12
+
+
+def _unwrap_reference(q, breaks):
+    """np.unwrap of the wrap joints over each run's finite rows."""
+    out = q.copy()
+    starts = np.r_[0, np.flatnonzero(breaks[1:]) + 1]
+    for s, e in zip(starts, np.r_[starts[1:], len(q)]):
+        good = np.flatnonzero(np.isfinite(q[s:e, 0])) + s
+        for j in WRAP_JOINTS:
+            if len(good):
+                out[good, j] = np.unwrap(q[good, j])
+    return out
+
+
+def test_unwrap_and_fit_of_many_branches_match_one_branch_at_a_time():
+    spec = get_robot("ur5e")
+    rng = np.random.default_rng(5)
+    n, B = 3000, 3
+    # angles wandering across +-pi (a run spans less than the limits allow) with NaN stretches (no solution) and travel breaks
+    q = np.cumsum(rng.normal(0.0, 0.08, (n, B, 6)), axis=0)
+    q = (q + np.pi) % (2 * np.pi) - np.pi
+    V = np.ones((n, B), dtype=bool)
+    for b in range(B):
+        for s in rng.choice(n - 40, 6, replace=False):
+            V[s:s + rng.integers(1, 30), b] = False
+    V[:5, 1] = False  # a branch starting without a solution
+    q[~V] = np.nan
+    breaks = np.zeros(n, dtype=bool)
+    breaks[rng.choice(np.arange(1, n), 25, replace=False)] = True
+    lo, hi = np.asarray(spec.q_lower), np.asarray(spec.q_upper)
+    uw = _unwrap_runs(q, breaks)
+    home = np.array([0.0, -1.5, 1.4, -1.5, -1.5, 7.0])
+    fit = _fit_limits(uw, lo, hi, home, breaks)
+    sh = np.full(n, 0.5)
+    QB, RB, SB, MB = evaluate_branches(spec, q, V, IKConfig(), breaks, home, sh)
+    for b in range(B):
+        ref = _unwrap_reference(q[:, b], breaks)
+        np.testing.assert_allclose(uw[:, b], ref, atol=1e-12, rtol=0)
+        np.testing.assert_allclose(fit[:, b], _fit_limits(ref, lo, hi, home, breaks), atol=1e-12, rtol=0)
+        qb, rb, sb, mb = evaluate_branch(spec, q[:, b], V[:, b], IKConfig(), breaks, home, sh)
+        np.testing.assert_array_equal(QB[:, b], qb)
+        np.testing.assert_array_equal(RB[:, b], rb)
+        np.testing.assert_array_equal(SB[:, b], sb)
+        np.testing.assert_array_equal(MB["wrist"][:, b], mb["wrist"])
+    # unwrapped runs are continuous and fitted ones stay inside the limits, shifted by whole turns
+    fin = np.isfinite(fit).all(-1)
+    assert ((fit[fin] >= lo - 1e-9) & (fit[fin] <= hi + 1e-9)).all()
+    k = (fit - q) / (2 * np.pi)
+    assert np.abs(k[fin] - np.rint(k[fin])).max() < 1e-9
+    assert (RB[~V] & 1).all() and not (RB[V] & 1).any()

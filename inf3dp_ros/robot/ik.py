@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .description import MOUNT_MM, RobotSpec
-from .kinematics import dh_frames, dls_polish, ik_closed_form, pose_error
+from .kinematics import dh_frames, dls_polish, ik_closed_form
 
 WRAP_JOINTS = (0, 1, 3, 5)  # joints whose closed-form angle can jump by 2 pi along a path
 
@@ -151,91 +151,154 @@ def _run_starts(n: int, breaks: np.ndarray | None) -> np.ndarray:
     return np.flatnonzero(b)
 
 
-def _unwrap_runs(q: np.ndarray, breaks: np.ndarray | None = None) -> np.ndarray:
+def _run_id(n: int, breaks: np.ndarray | None) -> np.ndarray:
+    """Extrusion run of every row (0 for the first run)."""
+    run = np.zeros(n, dtype=np.int64)
+    starts = _run_starts(n, breaks)
+    if len(starts) > 1:
+        run[starts[1:]] = 1
+        np.cumsum(run, out=run)
+    return run
+
+
+def _wrap_columns(ncol: int) -> np.ndarray:
+    """Columns of a ``(N, B * 6)`` joint array that hold a wrap joint."""
+    return np.isin(np.arange(ncol) % 6, WRAP_JOINTS)
+
+
+def _unwrap_runs(q: np.ndarray, breaks: np.ndarray | None = None, inplace: bool = False) -> np.ndarray:
     """np.unwrap along each extrusion run for the wrap joints, skipping NaN rows. Runs are unwrapped
-    separately: a travel move between them may turn a wrap joint by whole turns (see :func:`_fit_limits`)."""
-    out = q.copy()
+    separately: a travel move between them may turn a wrap joint by whole turns (see :func:`_fit_limits`).
+    ``q`` is ``(N, 6)`` or ``(N, B, 6)`` (B branches at once); ``inplace`` reuses a C-contiguous float64 ``q``."""
+    out = q if inplace and q.dtype == np.float64 and q.flags.c_contiguous else np.array(q, np.float64, order="C")
     n = len(q)
     if n < 2:
         return out
-    run = np.cumsum(np.isin(np.arange(n), _run_starts(n, breaks))) - 1  # run id of every row
-    good = np.flatnonzero(np.isfinite(q[:, 0]))
-    if len(good) < 2:
+    x = out.reshape(n, -1)  # (N, C) columns (branch, joint): a view
+    wrap = _wrap_columns(x.shape[1])
+    # jumps of at least pi are rare: find them chunk by chunk between consecutive rows, correct them one
+    # by one (a NaN on either side is no jump: the rows around NaN rows are bridged below)
+    ps, cs = [], []
+    chunk = 16384
+    for r0 in range(0, n - 1, chunk):
+        r1 = min(n - 1, r0 + chunk)
+        d = x[r0 + 1:r1 + 1] - x[r0:r1]
+        np.abs(d, out=d)
+        with np.errstate(invalid="ignore"):
+            r, c = np.nonzero(d >= np.pi)
+        k = wrap[c]
+        ps.append(r[k] + r0)
+        cs.append(c[k])
+    nxt = [p + 1 for p in ps]
+    # NaN rows (a branch without a solution there): the step from the last good row before them to the
+    # first good row after them
+    bc, br = np.nonzero(~np.isfinite(x.T))  # sorted by column, then row
+    sel = wrap[bc]
+    bc, br = bc[sel], br[sel]
+    if len(br):
+        new_seg = np.r_[True, (np.diff(br) != 1) | (np.diff(bc) != 0)]
+        seg_first = np.maximum.accumulate(np.where(new_seg, np.arange(len(br)), 0))
+        last = np.r_[new_seg[1:], True]  # last NaN row of each stretch
+        p0 = br[seg_first][last] - 1  # the good row before the stretch (-1: none)
+        i0 = br[last] + 1  # the good row after it
+        c0 = bc[last]
+        ok = (p0 >= 0) & (i0 < n)
+        p0, i0, c0 = p0[ok], i0[ok], c0[ok]
+        jump = np.abs(x[i0, c0] - x[p0, c0]) >= np.pi
+        ps.append(p0[jump])
+        nxt.append(i0[jump])
+        cs.append(c0[jump])
+    prev, i, c = np.concatenate(ps), np.concatenate(nxt), np.concatenate(cs)
+    if len(i) == 0:
         return out
-    same_run = run[good][1:] == run[good][:-1]
-    # position (among the good rows) of the first good row of each good row's run
-    new_run = np.r_[True, ~same_run]
-    run_first = np.maximum.accumulate(np.where(new_run, np.arange(len(good)), 0))
-    for j in WRAP_JOINTS:
-        x = q[good, j]
-        dx = np.diff(x)
-        dm = np.mod(dx + np.pi, 2 * np.pi) - np.pi
-        dm[(dm == -np.pi) & (dx > 0)] = np.pi  # np.unwrap's convention
-        corr = np.where(same_run & (np.abs(dx) >= np.pi), dm - dx, 0.0)
-        cum = np.r_[0.0, np.cumsum(corr)]
-        out[good, j] = x + cum - cum[run_first]  # each run starts from its own first value
+    d = x[i, c] - x[prev, c]
+    run = _run_id(n, breaks)
+    keep = run[i] == run[prev]
+    i, c, d = i[keep], c[keep], d[keep]
+    if len(i) == 0:
+        return out
+    dm = np.mod(d + np.pi, 2 * np.pi) - np.pi
+    dm[(dm == -np.pi) & (d > 0)] = np.pi  # np.unwrap's convention
+    cols = np.unique(c)
+    corr = np.zeros((n, len(cols)))
+    np.add.at(corr, (i, np.searchsorted(cols, c)), dm - d)
+    cum = np.cumsum(corr, axis=0)
+    # each run starts from its own first value (the correction is zero up to a run's first good row)
+    cum -= cum[_run_starts(n, breaks)[run]]
+    x[:, cols] += cum
     return out
 
 
 def _fit_limits(q: np.ndarray, lo: np.ndarray, hi: np.ndarray, home: np.ndarray | None,
-                breaks: np.ndarray | None = None) -> np.ndarray:
+                breaks: np.ndarray | None = None, inplace: bool = False) -> np.ndarray:
     """Shift each run's wrap joints by multiples of 2 pi so that every run fits the limits: among the
     shifts that fit (or, if none does, that exceed them least), the one that continues the previous run
     most closely (the first run: closest to ``home``). Wrist 3 turning with the tool along a print
     otherwise winds up past its ±2 pi range; the travel moves unwind it (a whole turn of a wrap joint
-    between runs is a spin of the tool about its axis at the top of the travel move)."""
-    out = q.copy()
-    starts = _run_starts(len(q), breaks)
+    between runs is a spin of the tool about its axis at the top of the travel move).
+    ``q`` is ``(N, 6)`` or ``(N, B, 6)`` (B branches at once); ``inplace`` reuses a C-contiguous float64 ``q``."""
+    out = q if inplace and q.dtype == np.float64 and q.flags.c_contiguous else np.array(q, np.float64, order="C")
+    n = len(q)
+    starts = _run_starts(n, breaks)
     if len(starts) == 0:
         return out
     two_pi = 2 * np.pi
-    for j in WRAP_JOINTS:
-        col = q[:, j]
-        fin = np.isfinite(col)
-        if not fin.any():
+    col = out.reshape(n, -1)  # (N, C): a view
+    C = col.shape[1]
+    wrap = _wrap_columns(C)
+    jl = np.arange(C) % 6  # joint of every column
+    lo_c, hi_c = np.asarray(lo, dtype=np.float64)[jl], np.asarray(hi, dtype=np.float64)[jl]
+    fin = np.isfinite(col)
+    ends = np.r_[starts[1:], n]
+    # per run and column: min, max, first and last finite value (runs without one are skipped)
+    if fin.all():
+        cmin = np.minimum.reduceat(col, starts, axis=0)
+        cmax = np.maximum.reduceat(col, starts, axis=0)
+        first_i = np.repeat(starts[:, None], C, axis=1)
+        last_i = np.repeat((ends - 1)[:, None], C, axis=1)
+    else:
+        cmin = np.minimum.reduceat(np.where(fin, col, np.inf), starts, axis=0)
+        cmax = np.maximum.reduceat(np.where(fin, col, -np.inf), starts, axis=0)
+        idx = np.arange(n)[:, None]
+        first_i = np.minimum.reduceat(np.where(fin, idx, n), starts, axis=0)
+        last_i = np.maximum.reduceat(np.where(fin, idx, -1), starts, axis=0)
+    ok_r = (last_i >= 0) & wrap
+    cmin0, cmax0 = np.where(ok_r, cmin, 0.0), np.where(ok_r, cmax, 0.0)
+    # shifts k (whole turns, |k| <= 4) that keep the run inside the limits: an interval [kmin, kmax];
+    # where there is none, the one that exceeds them least
+    kmin = np.maximum(np.ceil((lo_c - cmin0) / two_pi - 1e-12), -4)
+    kmax = np.minimum(np.floor((hi_c - cmax0) / two_pi + 1e-12), 4)
+    ks = np.arange(-4, 5) * two_pi
+    over = (np.maximum(0.0, lo_c[:, None] - (cmin0[..., None] + ks))
+            + np.maximum(0.0, (cmax0[..., None] + ks) - hi_c[:, None]))
+    k_least = np.argmin(over, axis=-1) - 4
+    feasible = kmin <= kmax
+    c_first = np.take_along_axis(col, np.minimum(first_i, n - 1), axis=0)
+    c_last = np.take_along_axis(col, np.maximum(last_i, 0), axis=0)
+    mid = 0.5 * (cmin0 + cmax0)
+    prev = np.zeros(C) if home is None else np.asarray(home, dtype=np.float64)[jl]
+    first = np.ones(C, dtype=bool)
+    for r in range(len(starts)):
+        okc = ok_r[r]
+        if not okc.any():
             continue
-        # per run: min, max, first and last finite value (runs without one are skipped)
-        big = np.where(fin, col, np.inf)
-        small = np.where(fin, col, -np.inf)
-        cmin = np.minimum.reduceat(big, starts)
-        cmax = np.maximum.reduceat(small, starts)
-        idx = np.arange(len(col))
-        first_i = np.minimum.reduceat(np.where(fin, idx, len(col)), starts)
-        last_i = np.maximum.reduceat(np.where(fin, idx, -1), starts)
-        ok_r = last_i >= 0
-        # shifts k (whole turns, |k| <= 4) that keep the run inside the limits: an interval [kmin, kmax];
-        # where there is none, the one that exceeds them least
-        kmin = np.ceil((float(lo[j]) - np.where(ok_r, cmin, 0.0)) / two_pi - 1e-12)
-        kmax = np.floor((float(hi[j]) - np.where(ok_r, cmax, 0.0)) / two_pi + 1e-12)
-        kmin, kmax = np.maximum(kmin, -4), np.minimum(kmax, 4)
-        ks = np.arange(-4, 5)[None, :] * two_pi
-        over = (np.maximum(0.0, float(lo[j]) - (np.where(ok_r, cmin, 0.0)[:, None] + ks))
-                + np.maximum(0.0, (np.where(ok_r, cmax, 0.0)[:, None] + ks) - float(hi[j])))
-        k_least = np.argmin(over, axis=1) - 4
-        feasible = kmin <= kmax
-        c_first = col[np.minimum(first_i, len(col) - 1)]
-        c_last = col[np.maximum(last_i, 0)]
-        mid = 0.5 * (np.where(ok_r, cmin, 0.0) + np.where(ok_r, cmax, 0.0))
-        shift = np.zeros(len(starts))
-        prev = 0.0 if home is None else float(home[j])
-        first = True
-        for r in np.flatnonzero(ok_r).tolist():
-            anchor = float(mid[r]) if first else float(c_first[r])
-            if feasible[r]:
-                k = min(max(round((prev - anchor) / two_pi), int(kmin[r])), int(kmax[r]))
-            else:
-                k = int(k_least[r])
-            shift[r] = two_pi * k
-            prev = float(c_last[r]) + shift[r]
-            first = False
-        out[:, j] = col + np.repeat(shift, np.diff(np.r_[starts, len(col)]))
+        anchor = np.where(first, mid[r], c_first[r])
+        k = np.where(feasible[r], np.minimum(np.maximum(np.rint((prev - anchor) / two_pi), kmin[r]), kmax[r]),
+                     k_least[r])
+        shift = np.where(okc, two_pi * k, 0.0)
+        prev = np.where(okc, c_last[r] + shift, prev)
+        first &= ~okc
+        if shift.any():
+            col[starts[r]:ends[r]] += shift
     return out
 
 
 def _steps(q: np.ndarray, breaks: np.ndarray | None) -> np.ndarray:
-    st = np.zeros(len(q))
+    """Max |dq| to the previous row (0 for the first row, after a break and next to NaN rows);
+    ``q`` ``(N, 6)`` or ``(N, B, 6)``."""
+    st = np.zeros(q.shape[:-1])
     if len(q) > 1:
-        d = np.abs(np.diff(q, axis=0)).max(axis=1)
+        d = np.abs(q[1:] - q[:-1]).max(axis=-1)
         st[1:] = np.where(np.isfinite(d), d, 0.0)
     if breaks is not None:
         st[np.asarray(breaks, dtype=bool)] = 0.0
@@ -249,26 +312,68 @@ def shoulder_margin(spec: RobotSpec, T_flange: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(r2 - spec.d[3] ** 2, 0.0)) / spec.reach_m
 
 
-def evaluate_branch(spec: RobotSpec, Qb: np.ndarray, Vb: np.ndarray, cfg: IKConfig, breaks=None, home=None,
-                    shoulder: np.ndarray | None = None):
-    """Unwrap/fit one branch's solutions and classify every waypoint; returns ``(q, reason, step, margins)``."""
+def evaluate_branches(spec: RobotSpec, Q: np.ndarray, V: np.ndarray, cfg: IKConfig, breaks=None, home=None,
+                      shoulder: np.ndarray | None = None):
+    """:func:`evaluate_branch` for several branches at once: ``Q (N, B, 6)``, ``V (N, B)``; returns
+    ``(q (N, B, 6), reason (N, B), step (N, B), margins)`` (margins ``wrist``/``elbow`` ``(N, B)``,
+    ``shoulder`` ``(N,)``)."""
     lo, hi = np.asarray(spec.q_lower), np.asarray(spec.q_upper)
-    q = np.where(Vb[:, None], Qb, np.nan)
-    q = _fit_limits(_unwrap_runs(q, breaks), lo, hi, home, breaks)
-    reason = np.zeros(len(q), dtype=np.uint8)
-    reason[~Vb] |= 1
-    fin = np.isfinite(q).all(1)
-    lim = np.zeros(len(q), dtype=bool)
-    lim[fin] = ((q[fin] < lo - 1e-9) | (q[fin] > hi + 1e-9)).any(1)
+    q = np.where(V[..., None], Q, np.nan)
+    q = _fit_limits(_unwrap_runs(q, breaks, inplace=True), lo, hi, home, breaks, inplace=True)
+    reason = np.where(V, np.uint8(0), np.uint8(1))
+    fin = np.isfinite(q).all(-1)
+    with np.errstate(invalid="ignore"):
+        lim = fin & ((q < lo - 1e-9) | (q > hi + 1e-9)).any(-1)
     reason[lim] |= 2
-    m = {"wrist": np.abs(np.sin(q[:, 4])), "elbow": np.abs(np.sin(q[:, 2])),
-         "shoulder": np.full(len(q), np.inf) if shoulder is None else shoulder}
+    sh = np.full(len(q), np.inf) if shoulder is None else np.asarray(shoulder)
+    m = {"wrist": np.abs(np.sin(q[..., 4])), "elbow": np.abs(np.sin(q[..., 2])), "shoulder": sh}
     sing = fin & ((m["wrist"] < cfg.min_wrist_margin) | (m["elbow"] < cfg.min_elbow_margin)
-                  | (m["shoulder"] < cfg.min_shoulder_margin))
+                  | (sh < cfg.min_shoulder_margin)[:, None])
     reason[sing] |= 4
     step = _steps(q, breaks)
     reason[step > cfg.max_joint_step_rad] |= 8
     return q, reason, step, m
+
+
+def evaluate_branch(spec: RobotSpec, Qb: np.ndarray, Vb: np.ndarray, cfg: IKConfig, breaks=None, home=None,
+                    shoulder: np.ndarray | None = None):
+    """Unwrap/fit one branch's solutions and classify every waypoint; returns ``(q, reason, step, margins)``."""
+    q, reason, step, m = evaluate_branches(spec, Qb[:, None], Vb[:, None], cfg, breaks, home, shoulder)
+    return q[:, 0], reason[:, 0], step[:, 0], {"wrist": m["wrist"][:, 0], "elbow": m["elbow"][:, 0],
+                                                "shoulder": m["shoulder"]}
+
+
+def flange_pose(spec: RobotSpec, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flange rotation ``(N, 3, 3)`` and position ``(N, 3)`` of joint vectors ``q (N, 6)``: the DH chain
+    composed column by column (the same pose as ``dh_frames(spec, q)[:, 6]``, without batched 4x4 products)."""
+    q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+    ct, st = np.cos(q), np.sin(q)
+    n = len(q)
+    x = np.zeros((n, 3))
+    y = np.zeros((n, 3))
+    z = np.zeros((n, 3))
+    p = np.zeros((n, 3))
+    x[:, 0] = y[:, 1] = z[:, 2] = 1.0
+    for i in range(6):
+        ca, sa = float(np.cos(spec.alpha_arr[i])), float(np.sin(spec.alpha_arr[i]))
+        a, d = float(spec.a_arr[i]), float(spec.d_arr[i])
+        c, s = ct[:, i:i + 1], st[:, i:i + 1]
+        xn = x * c + y * s  # F @ (ct, st, 0)
+        yr = y * c - x * s  # F @ (-st, ct, 0)
+        p = p + z * d + (a * xn if a != 0.0 else 0.0)
+        yn = yr * ca + z * sa if sa != 0.0 else yr * ca
+        zn = z * ca - yr * sa if sa != 0.0 else z * ca
+        x, y, z = xn, yn, zn
+    return np.stack([x, y, z], axis=2), p
+
+
+def _pose_errors(T_target: np.ndarray, R: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position error (m) and rotation angle (rad) between flange targets and poses ``(R, p)``."""
+    ep = np.linalg.norm(T_target[:, :3, 3] - p, axis=1)
+    E = np.einsum("nij,nkj->nik", T_target[:, :3, :3], R)
+    v = np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], 1)
+    tr = E[:, 0, 0] + E[:, 1, 1] + E[:, 2, 2]
+    return ep, np.arctan2(np.linalg.norm(v, axis=1), tr - 1.0)
 
 
 class _SubPoses:
@@ -347,17 +452,19 @@ def solve_path(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig | None = Non
     T_flange = np.asarray(T_flange, dtype=np.float64)
     n = len(T_flange)
     Q, V = ik_closed_form(spec, T_flange)
-    branches = range(8) if cfg.branch is None else [int(cfg.branch)]
+    branches = list(range(8)) if cfg.branch is None else [int(cfg.branch)]
     best = None
     scores = []
     sh = shoulder_margin(spec, T_flange)
-    evals = {b: evaluate_branch(spec, Q[:, b], V[:, b], cfg, breaks, home, sh) for b in branches}
+    # every branch at once (vectorised over rows and branches)
+    QB, RB, SB, MB = evaluate_branches(spec, Q[:, branches], V[:, branches], cfg, breaks, home, sh)
     # large joint steps where the plan's tool frame turns fast: a reorientation the branch performs
     # continuously (the trajectory stage inserts knots there) is not a branch flip
-    big_all = np.unique(np.concatenate([np.flatnonzero((ev[1] & 8) != 0) for ev in evals.values()]))
+    big_all = np.flatnonzero(((RB & 8) != 0).any(axis=1))
     sub = _SubPoses(spec, T_flange, big_all) if len(big_all) else None
-    for b in branches:
-        q, reason, step, m = evals[b]
+    for i, b in enumerate(branches):
+        q, reason, step = QB[:, i], RB[:, i], SB[:, i]
+        m = {"wrist": MB["wrist"][:, i], "elbow": MB["elbow"][:, i], "shoulder": MB["shoulder"]}
         big = np.flatnonzero((reason & 8) != 0)
         reo = np.zeros(len(q), dtype=bool)
         if len(big) and sub is not None:
@@ -365,7 +472,7 @@ def solve_path(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig | None = Non
             reason[big[cont]] &= np.uint8(0xFF ^ 8)
             reo[big[cont]] = True
         m["reoriented"] = reo
-        n_bad = int((reason != 0).sum())
+        n_bad = int(np.count_nonzero(reason))
         fin = np.isfinite(q).all(1)
         margin = min(float(m["wrist"][fin].min()), float(m["elbow"][fin].min()) * 2) if fin.any() else -1.0
         # elbow height: an elbow-up arm keeps the upper arm and forearm away from the part and the platform
@@ -375,15 +482,20 @@ def solve_path(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig | None = Non
         if best is None or score > best[0]:
             best = (score, b, q, reason, step, m)
     _, b, q, reason, step, m = best
+    q, reason, step = q.copy(), reason.copy(), step.copy()
+    m = {k: np.array(v, copy=True) for k, v in m.items()}
     pos_err = np.full(n, np.inf)
     rot_err = np.full(n, np.inf)
     fin = np.isfinite(q).all(1)
     if fin.any():
+        R, p = flange_pose(spec, q[fin])
+        ep, er = _pose_errors(T_flange[fin], R, p)
         if polish:
-            qp, ep, er = dls_polish(spec, q[fin], T_flange[fin], iters=2)
-            q[fin] = qp
-        else:
-            ep, er = pose_error(T_flange[fin], dh_frames(spec, q[fin])[:, 6])
+            # Newton steps only where the closed form left a residual (dls_polish's own tolerance)
+            redo = (ep > 1e-9) | (er > 1e-9)
+            if redo.any():
+                rows = np.flatnonzero(fin)[redo]
+                q[rows], ep[redo], er[redo] = dls_polish(spec, q[rows], T_flange[rows], iters=2)
         pos_err[fin], rot_err[fin] = ep, er
     bad_res = fin & ((pos_err > cfg.tol_pos_m) | (rot_err > cfg.tol_rot_rad))
     reason[bad_res] |= 1
