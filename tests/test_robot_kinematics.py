@@ -243,7 +243,8 @@ def test_unwrap_and_fit_of_many_branches_match_one_branch_at_a_time():
     spec = get_robot("ur5e")
     rng = np.random.default_rng(5)
     n, B = 3000, 3
-    # angles wandering across +-pi (a run spans less than the limits allow) with NaN stretches (no solution) and travel breaks
+    # angles wandering across +-pi (a run spans less than the limits allow), NaN stretches (no solution),
+    # travel breaks
     q = np.cumsum(rng.normal(0.0, 0.08, (n, B, 6)), axis=0)
     q = (q + np.pi) % (2 * np.pi) - np.pi
     V = np.ones((n, B), dtype=bool)

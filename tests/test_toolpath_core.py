@@ -309,3 +309,39 @@ def test_fast_siren_matches_scalar_field():
     assert torch.allclose(fast(x), v0, atol=1e-12)
     # analytic fields are copied as they are
     assert not isinstance(prepare_field(SphereSDF(0.5), torch.float64, torch.device("cpu")), FastSiren)
+
+
+def test_groups_refined_in_parallel_threads_give_the_sequential_toolpath():
+    sdf, g = SphereSDF(0.5), LinearField((0, 0, 1))
+    psi = [LinearField((1, 0, 0)), LinearField((0, 1, 0))]
+    cfg = _cfg(infill=True, layer_height_mm=2.0, infill_spacing_mm=2.0, grid_resolution=40)
+    n = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)  # one group after the other
+        seq = generate_toolpath(sdf, g, psi, TR, cfg)
+        torch.set_num_threads(2)  # the shell and the two infill groups in two threads
+        par = generate_toolpath(sdf, g, psi, TR, cfg)
+        assert torch.get_num_threads() == 2  # restored after the parallel section
+    finally:
+        torch.set_num_threads(n)
+    assert len(seq) == len(par) and (par.kind == 1).sum() > 500
+    for k, a in seq.arrays().items():
+        np.testing.assert_allclose(getattr(par, k), a, atol=1e-9, rtol=0, err_msg=k)
+    assert seq.metrics["projected_points"] == par.metrics["projected_points"]
+    # infill normals: ∇φ of the sphere, the radial direction
+    p = TR.to_normalized(par.position[par.kind == 1])
+    np.testing.assert_allclose(par.normal[par.kind == 1], p / np.linalg.norm(p, axis=1, keepdims=True), atol=1e-9)
+
+
+def test_fast_siren_gradient_in_chunks():
+    from inf3dp_ros.fields.siren import Siren, SirenConfig
+    from inf3dp_ros.toolpath.grid import FastSiren
+
+    torch.manual_seed(1)
+    fast = FastSiren(Siren(SirenConfig(width=16, depth=3)), torch.float64, torch.device("cpu"))
+    x = torch.rand(2500, 3, dtype=torch.float64) * 2 - 1
+    v0, g0 = fast.value_and_grad(x)
+    fast.GRAD_CHUNK = 1000  # three chunks, the last one partial
+    v1, g1 = fast.value_and_grad(x)
+    assert v1.shape == (2500,) and g1.shape == (2500, 3)
+    assert torch.allclose(v0, v1, atol=1e-13) and torch.allclose(g0, g1, atol=1e-13)

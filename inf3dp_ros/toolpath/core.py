@@ -365,27 +365,27 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
                                  target3=-inset_n, level=layer_k, dv=np.full(pl.count, dv)))
     T["candidates"] = time.perf_counter() - t0
 
-    # ---- 6. projection + resampling ----------------------------------------------------------------
+    # ---- 6. projection + resampling, the shell's snap onto the input mesh, ∇φ at the infill points ------
     t0 = time.perf_counter()
     total_cand = sum(g.polys.offsets[-1] for g in groups)
     _progress_stage(progress, "toolpath: projection", max(1, len(groups)))
-    stats = {"rounds": 0, "dropped_unprojectable": 0, "dropped_short": 0, "iters": []}
-    for grp in groups:
-        _refine(grp, spacing_n, min_len_n, cfg, proj_kw, stats)
-        _progress_update(progress, 1, waypoints=int(sum(g.polys.offsets[-1] for g in groups)))
-    groups = [g for g in groups if g.polys.count]
+    snap_mesh = mesh if (mesh is not None and cfg.snap_to_mesh) else None
+    ev = dict(dtype=dtype, device=dev, batch=bs)
+    outs = _refine_groups(groups, spacing_n, min_len_n, cfg, proj_kw, snap_mesh, gf, phi, transform, tol, ev,
+                          progress)
+    stats = {"rounds": max([o.stats["rounds"] for o in outs], default=0),
+             "dropped_unprojectable": sum(o.stats["dropped_unprojectable"] for o in outs),
+             "dropped_short": sum(o.stats["dropped_short"] for o in outs),
+             "iters": [it for o in outs for it in o.stats["iters"]],
+             "projected": sum(o.stats.get("projected", 0) for o in outs),
+             "preprojected": sum(o.stats.get("preprojected", 0) for o in outs)}
+    snap_stats = next((o.snap for o in outs if o.snap is not None), None)
+    keep_g = [i for i, g in enumerate(groups) if g.polys.count]
+    clip_grads = [outs[i].clip_grads for i in keep_g]
+    groups = [groups[i] for i in keep_g]
     T["projection"] = time.perf_counter() - t0
-
-    # ---- 6b. shell waypoints onto the input mesh ---------------------------------------------------
-    snap_stats = None
-    if mesh is not None and cfg.snap_to_mesh:
-        t0 = time.perf_counter()
-        for grp in groups:
-            if grp.kind != 0 or grp.polys.count == 0:
-                continue
-            snap_stats = _snap_shell(grp, mesh, gf, transform, spacing_n, cfg, tol,
-                                     dict(dtype=dtype, device=dev, batch=bs))
-        T["snap"] = time.perf_counter() - t0
+    if snap_mesh is not None:
+        T["snap"] = sum(o.snap_s for o in outs)  # CPU-parallel with the projection of the other groups
 
     # ---- 7. order and per-waypoint attributes -------------------------------------------------------
     t0 = time.perf_counter()
@@ -424,8 +424,9 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
     sh = kind == 0
     normal[sh] = G[index[sh], 1]
     if (~sh).any():
-        _, gp = eval_values_grads(phi, pos_n[~sh], dtype, dev, bs)
-        normal[~sh] = gp
+        GP = np.concatenate([c if c is not None else np.zeros((g.polys.offsets[-1], 3))
+                             for c, g in zip(clip_grads, groups)])
+        normal[~sh] = GP[index[~sh]]
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
     height = all_du[layer] / np.maximum(gnorm, 1e-12) * scale
     width = np.full(N, float(cfg.bead_width_mm))
@@ -500,6 +501,58 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
     sing_pts = transform.to_mm(np.array([c["center"] for c in clusters])) if clusters else np.zeros((0, 3))
     return Toolpath(position, direction, normal, tangent, kind, layer, curve.astype(np.int32), width, height,
                     travel, gval, res, all_levels, sing_pts, metrics, T)
+
+
+@dataclass
+class _GroupOut:
+    stats: dict
+    snap: SnapResult | None = None
+    snap_s: float = 0.0
+    clip_grads: np.ndarray | None = None  # (M, 3) ∇φ at an infill group's waypoints
+
+
+def _refine_groups(groups: list, spacing_n: float, min_len_n: float, cfg: ToolpathConfig, proj_kw: dict, mesh,
+                   gf, phi, transform, tol: float, ev: dict, progress) -> list[_GroupOut]:
+    """Refine every group (:func:`_refine`), snap the shell group onto ``mesh`` (when given) and evaluate
+    ∇φ at the infill groups' waypoints. On the CPU the groups run in parallel threads, the torch threads
+    shared out among them (the numpy work of one group overlaps the field evaluations of another); the
+    results do not depend on the scheduling."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def work(grp: _Group) -> _GroupOut:
+        out = _GroupOut({"rounds": 0, "dropped_unprojectable": 0, "dropped_short": 0, "iters": []})
+        _refine(grp, spacing_n, min_len_n, cfg, proj_kw, out.stats)
+        if grp.polys.count == 0:
+            return out
+        if grp.kind == 0 and mesh is not None:
+            c0 = time.perf_counter()
+            out.snap = _snap_shell(grp, mesh, gf, transform, spacing_n, cfg, tol, ev)
+            out.snap_s = time.perf_counter() - c0
+        if grp.kind != 0:
+            out.clip_grads = eval_values_grads(phi, grp.polys.points, ev["dtype"], ev["device"], ev["batch"])[1]
+        return out
+
+    nthreads = torch.get_num_threads()
+    workers = min(len(groups), nthreads) if ev["device"].type == "cpu" else 1
+    if workers <= 1:
+        outs = []
+        for i, grp in enumerate(groups):
+            outs.append(work(grp))
+            _progress_update(progress, 1, waypoints=int(sum(g.polys.offsets[-1] for g in groups[:i + 1])))
+        return outs
+    torch.set_num_threads(max(1, nthreads // workers))
+    try:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            # the biggest groups first: the last one to start is a small one
+            order = sorted(range(len(groups)), key=lambda i: -int(groups[i].polys.offsets[-1]))
+            futs = {i: pool.submit(work, groups[i]) for i in order}
+            outs = []
+            for i in range(len(groups)):
+                outs.append(futs[i].result())
+                _progress_update(progress, 1, waypoints=int(sum(g.polys.offsets[-1] for g in groups[:i + 1])))
+    finally:
+        torch.set_num_threads(nthreads)
+    return outs
 
 
 def _snap_shell(grp: _Group, mesh, gf, transform, spacing_n: float, cfg: ToolpathConfig, tol: float,

@@ -40,7 +40,13 @@ class FastSiren(torch.nn.Module):
                 h = torch.addmm(b, h, WT).sin_()
             return torch.addmm(self.bL, h, self.WL.t()).reshape(-1)
 
+    GRAD_CHUNK = 8192
+    """Points per reverse pass: the activations of a chunk stay in the CPU's cache."""
+
     def value_and_grad(self, x: torch.Tensor):
+        if len(x) > self.GRAD_CHUNK:
+            parts = [self.value_and_grad(x[i:i + self.GRAD_CHUNK]) for i in range(0, len(x), self.GRAD_CHUNK)]
+            return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
         with torch.no_grad():
             zs, h = [], x
             for WT, b in zip(self.WT, self.b):
