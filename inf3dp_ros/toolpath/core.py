@@ -209,59 +209,9 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
 
     # ---- 3. iso-values -----------------------------------------------------------------------------
     t0 = time.perf_counter()
-    gmin, gmax = float(gv.min()), float(gv.max())
-    if ggrid is not None:
-        inside = iphg < 0
-        if inside.any():
-            gmin, gmax = min(gmin, float(ggrid[inside].min())), max(gmax, float(ggrid[inside].max()))
-    du0 = cfg.layer_height_mm / scale * gnorm_med
-    if levels is None:
-        K = max(1, int(round((gmax - gmin) / du0)))
-        du = (gmax - gmin) / K
-        reg_levels = gmin + (np.arange(K) + 0.5) * du
-    else:
-        reg_levels = np.unique(np.asarray(levels, dtype=np.float64))
-        du = float(np.median(np.diff(reg_levels))) if len(reg_levels) > 1 else du0
-    layer_du = np.full(len(reg_levels), du)
-    nrm = gphv / np.maximum(np.linalg.norm(gphv, axis=1, keepdims=True), 1e-12)
-    tang = ggv - (ggv * nrm).sum(1, keepdims=True) * nrm
-    ratio = np.linalg.norm(tang, axis=1) / np.maximum(gn, 1e-12)
-    edges = _mesh_edges(faces)
-    clusters = _singular_clusters(verts, edges, gv, ratio < cfg.singular_threshold)
-    ins_levels, ins_du, ins_caps = [], [], []
-    if cfg.insert_singular_levels and levels is None and len(reg_levels):
-        for cl in clusters:
-            if cl["type"] not in ("max", "min"):
-                continue
-            gs = cl["g"]
-            if cl["type"] == "max":
-                below = reg_levels[reg_levels < gs]
-                if len(below) == 0:
-                    continue
-                top = below.max() + 0.5 * du
-                cap = gs - top
-                if cap <= 0.25 * du:
-                    continue
-                u_ins = top + 0.5 * cap
-            else:
-                above = reg_levels[reg_levels > gs]
-                if len(above) == 0:
-                    continue
-                bot = above.min() - 0.5 * du
-                cap = bot - gs
-                if cap <= 0.25 * du:
-                    continue
-                u_ins = bot - 0.5 * cap
-            capmask = _cap_component(edges, len(verts), gv, u_ins, cl["seed"], cl["type"] == "max")
-            ins_levels.append(u_ins)
-            ins_du.append(cap)
-            ins_caps.append(capmask)
-    all_levels = np.concatenate([reg_levels, np.array(ins_levels, dtype=np.float64)])
-    all_du = np.concatenate([layer_du, np.array(ins_du, dtype=np.float64)])
-    is_ins = np.concatenate([np.zeros(len(reg_levels), bool), np.ones(len(ins_levels), bool)])
-    cap_of = np.concatenate([np.full(len(reg_levels), -1), np.arange(len(ins_levels))])
-    srt = np.argsort(all_levels, kind="stable")
-    all_levels, all_du, is_ins, cap_of = all_levels[srt], all_du[srt], is_ins[srt], cap_of[srt]
+    lay = _iso_values(verts, faces, gv, ggv, gphv, gnorm_med, ggrid, iphg, scale, cfg, levels)
+    reg_levels, du, all_levels, all_du, cap_of = lay.regular, lay.du, lay.levels, lay.du_of, lay.cap_of
+    ins_levels, ins_caps, clusters = lay.inserted, lay.caps, lay.clusters
     T["levels"] = time.perf_counter() - t0
 
     # ---- 4. shell candidates -----------------------------------------------------------------------
@@ -291,78 +241,10 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
     # ---- 5. infill candidates ----------------------------------------------------------------------
     n_infill_cand = 0
     if use_infill:
-        inside_nodes = igrid.points()[(iphg < -inset_n).ravel()] if (iphg < -inset_n).any() else np.zeros((0, 3))
-        rng = np.random.default_rng(0)
-        vinfo = []
-        for p in psis:
-            if len(inside_nodes) == 0:
-                vinfo.append(None)
-                continue
-            smp = inside_nodes[rng.choice(len(inside_nodes), size=min(20000, len(inside_nodes)), replace=False)]
-            pv, pg = eval_values_grads(p, smp, dtype, dev, bs)
-            gm = float(np.median(np.linalg.norm(pg, axis=1)))
-            if not (gm > 1e-9 and np.isfinite(pv).all()):
-                raise InputError("an infill field is constant or not finite inside the part")
-            dv = cfg.infill_spacing / scale * gm
-            m0, m1 = int(np.floor(pv.min() / dv)) - 2, int(np.ceil(pv.max() / dv)) + 2
-            vinfo.append((dv, (np.arange(m0, m1 + 1) + 0.5) * dv))
-        ih = igrid.h
-        gmag = np.sqrt(sum(gd ** 2 for gd in np.gradient(ggrid, ih))) if min(ggrid.shape) > 1 else np.ones(1)
-        band = 1.5 * ih * max(float(gmag.max()), 1e-6)
-        phi_ok = iphg < -inset_n + 2 * ih
-        # per infill field: the layers' g-surfaces (marching cubes, one per layer), contoured in ψ all
-        # at once below (one vertex-value offset per layer keeps the layers' levels apart)
-        meshes: dict[int, list] = {j: [] for j in range(len(psis))}
-        # the nodes that may carry infill, sorted by g: a layer's band is a contiguous slice of them
-        ok_idx = np.argwhere(phi_ok)
-        ok_g = ggrid[phi_ok]
-        g_order = np.argsort(ok_g, kind="stable")
-        ok_idx, ok_g = ok_idx[g_order], ok_g[g_order]
-        for k in np.nonzero(~is_ins)[0]:
-            u = all_levels[k]
-            which = [int(k) % len(psis)] if cfg.infill_alternate else list(range(len(psis)))
-            i0, i1 = np.searchsorted(ok_g, u - band, side="right"), np.searchsorted(ok_g, u + band, side="left")
-            if i1 <= i0:
-                _progress_update(progress, 1)
-                continue
-            idx = ok_idx[i0:i1]
-            a = np.maximum(idx.min(0) - 1, 0)
-            b = np.minimum(idx.max(0) + 2, np.array(igrid.shape))
-            sub = Grid(igrid.lo + ih * a, ih, tuple(int(v) for v in (b - a)))
-            gsub = ggrid[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
-            msk = phi_ok[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
-            lv, lf = marching_cubes(gsub, float(u), sub, mask=msk)
-            if len(lf):
-                for j in which:
-                    if vinfo[j] is not None:
-                        meshes[j].append((int(k), lv, lf))
-            _progress_update(progress, 1)
-        for j, parts in meshes.items():
-            if not parts:
-                continue
-            dv, vlev = vinfo[j]
-            nv_off = np.cumsum([0] + [len(q[1]) for q in parts])
-            lv = np.concatenate([q[1] for q in parts])
-            lf = np.concatenate([q[2] + o for q, o in zip(parts, nv_off[:-1])])
-            slot = np.repeat(np.arange(len(parts)), np.diff(nv_off))
-            pv = eval_values(psis[j], lv, dtype, dev, bs)
-            clipv = grid.interpolate(phg, lv) + inset_n
-            span = float(vlev[-1] - vlev[0]) + float(np.ptp(pv)) + 1.0
-            levels_all = (vlev[None, :] + span * np.arange(len(parts))[:, None]).ravel()
-            seg = contour_segments(lv, lf, pv + span * slot, levels_all, clip=clipv)
-            pl = chain_segments(seg)
-            if pl.count == 0:
-                continue
-            n_infill_cand += pl.count
-            pl = pl.select(pl.lengths() >= min_len_n)
-            if pl.count == 0:
-                continue
-            layer_k = np.array([q[0] for q in parts])[pl.level // len(vlev)]
-            vl = vlev[pl.level % len(vlev)]
-            pl.level = pl.level % len(vlev)
-            # one group per infill field: every layer's curves are projected together (few, big batches)
-            groups.append(_Group(pl, 1, [gf, psis[j]], np.column_stack([all_levels[layer_k], vl]), field3=phi,
-                                 target3=-inset_n, level=layer_k, dv=np.full(pl.count, dv)))
+        inf_groups, n_infill_cand = _infill_candidates(psis, gf, phi, grid, phg, igrid, ggrid, iphg, lay, cfg, scale,
+                                                       inset_n, min_len_n, dict(dtype=dtype, device=dev, batch=bs),
+                                                       progress)
+        groups += inf_groups
     T["candidates"] = time.perf_counter() - t0
 
     # ---- 6. projection + resampling, the shell's snap onto the input mesh, ∇φ at the infill points ------
@@ -501,6 +383,169 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
     sing_pts = transform.to_mm(np.array([c["center"] for c in clusters])) if clusters else np.zeros((0, 3))
     return Toolpath(position, direction, normal, tangent, kind, layer, curve.astype(np.int32), width, height,
                     travel, gval, res, all_levels, sing_pts, metrics, T)
+
+
+@dataclass
+class Layers:
+    """Iso-values of g (step 3 of :func:`generate_toolpath`), sorted, regular and inserted ones together."""
+
+    levels: np.ndarray  # (L,) iso-value of each layer, increasing
+    du_of: np.ndarray  # (L,) g step of each layer (the bead height is du / ‖∇g‖)
+    inserted_mask: np.ndarray  # (L,) bool: a local layer added in a singular cap
+    cap_of: np.ndarray  # (L,) index into ``caps`` for inserted layers, -1 for regular ones
+    regular: np.ndarray  # (K,) the regular iso-values
+    du: float  # the regular layers' g step
+    inserted: list  # iso-values of the inserted layers
+    caps: list  # per inserted layer: the shell-mesh vertex mask of its cap
+    clusters: list  # singular clusters of the shell mesh (see _singular_clusters)
+
+
+def _iso_values(verts, faces, gv, ggv, gphv, gnorm_med: float, ggrid, iphg, scale: float, cfg: ToolpathConfig,
+                levels: np.ndarray | None) -> Layers:
+    """The layers' iso-values of g: ``levels`` when given, else evenly spaced by ``cfg.layer_height_mm`` times
+    the median ‖∇g‖ over g's range on the part (shell mesh vertices ``verts``/``faces`` with g values ``gv``
+    and gradients ``ggv``; the infill grid ``ggrid`` where ``iphg`` < 0), plus a local layer in every singular
+    cap the regular layers leave uncovered (``cfg.insert_singular_levels``)."""
+    gmin, gmax = float(gv.min()), float(gv.max())
+    if ggrid is not None:
+        inside = iphg < 0
+        if inside.any():
+            gmin, gmax = min(gmin, float(ggrid[inside].min())), max(gmax, float(ggrid[inside].max()))
+    du0 = cfg.layer_height_mm / scale * gnorm_med
+    if levels is None:
+        K = max(1, int(round((gmax - gmin) / du0)))
+        du = (gmax - gmin) / K
+        reg_levels = gmin + (np.arange(K) + 0.5) * du
+    else:
+        reg_levels = np.unique(np.asarray(levels, dtype=np.float64))
+        du = float(np.median(np.diff(reg_levels))) if len(reg_levels) > 1 else du0
+    layer_du = np.full(len(reg_levels), du)
+    nrm = gphv / np.maximum(np.linalg.norm(gphv, axis=1, keepdims=True), 1e-12)
+    tang = ggv - (ggv * nrm).sum(1, keepdims=True) * nrm
+    ratio = np.linalg.norm(tang, axis=1) / np.maximum(np.linalg.norm(ggv, axis=1), 1e-12)
+    edges = _mesh_edges(faces)
+    clusters = _singular_clusters(verts, edges, gv, ratio < cfg.singular_threshold)
+    ins_levels, ins_du, ins_caps = [], [], []
+    if cfg.insert_singular_levels and levels is None and len(reg_levels):
+        for cl in clusters:
+            if cl["type"] not in ("max", "min"):
+                continue
+            gs = cl["g"]
+            if cl["type"] == "max":
+                below = reg_levels[reg_levels < gs]
+                if len(below) == 0:
+                    continue
+                top = below.max() + 0.5 * du
+                cap = gs - top
+                if cap <= 0.25 * du:
+                    continue
+                u_ins = top + 0.5 * cap
+            else:
+                above = reg_levels[reg_levels > gs]
+                if len(above) == 0:
+                    continue
+                bot = above.min() - 0.5 * du
+                cap = bot - gs
+                if cap <= 0.25 * du:
+                    continue
+                u_ins = bot - 0.5 * cap
+            capmask = _cap_component(edges, len(verts), gv, u_ins, cl["seed"], cl["type"] == "max")
+            ins_levels.append(u_ins)
+            ins_du.append(cap)
+            ins_caps.append(capmask)
+    all_levels = np.concatenate([reg_levels, np.array(ins_levels, dtype=np.float64)])
+    all_du = np.concatenate([layer_du, np.array(ins_du, dtype=np.float64)])
+    is_ins = np.concatenate([np.zeros(len(reg_levels), bool), np.ones(len(ins_levels), bool)])
+    cap_of = np.concatenate([np.full(len(reg_levels), -1), np.arange(len(ins_levels))])
+    srt = np.argsort(all_levels, kind="stable")
+    all_levels, all_du, is_ins, cap_of = all_levels[srt], all_du[srt], is_ins[srt], cap_of[srt]
+    return Layers(all_levels, all_du, is_ins, cap_of, reg_levels, float(du), ins_levels, ins_caps, clusters)
+
+
+def _infill_candidates(psis: list, gf, phi, grid: Grid, phg: np.ndarray, igrid: Grid, ggrid: np.ndarray,
+                       iphg: np.ndarray, lay: Layers, cfg: ToolpathConfig, scale: float, inset_n: float,
+                       min_len_n: float, ev: dict, progress) -> tuple[list[_Group], int]:
+    """Infill candidate curves (step 5 of :func:`generate_toolpath`): per regular layer, the marching-cubes
+    surface of g = u on the infill grid (``ggrid``, inside ``iphg`` < -inset), contoured in ψ at every line
+    value of its field and clipped at φ = -inset. Returns one group per infill field and the number of
+    candidate curves before the short ones were dropped."""
+    dtype, dev, bs = ev["dtype"], ev["device"], ev["batch"]
+    is_ins, all_levels = lay.inserted_mask, lay.levels
+    out: list[_Group] = []
+    n_infill_cand = 0
+    inside_nodes = igrid.points()[(iphg < -inset_n).ravel()] if (iphg < -inset_n).any() else np.zeros((0, 3))
+    rng = np.random.default_rng(0)
+    vinfo = []
+    for p in psis:
+        if len(inside_nodes) == 0:
+            vinfo.append(None)
+            continue
+        smp = inside_nodes[rng.choice(len(inside_nodes), size=min(20000, len(inside_nodes)), replace=False)]
+        pv, pg = eval_values_grads(p, smp, dtype, dev, bs)
+        gm = float(np.median(np.linalg.norm(pg, axis=1)))
+        if not (gm > 1e-9 and np.isfinite(pv).all()):
+            raise InputError("an infill field is constant or not finite inside the part")
+        dv = cfg.infill_spacing / scale * gm
+        m0, m1 = int(np.floor(pv.min() / dv)) - 2, int(np.ceil(pv.max() / dv)) + 2
+        vinfo.append((dv, (np.arange(m0, m1 + 1) + 0.5) * dv))
+    ih = igrid.h
+    gmag = np.sqrt(sum(gd ** 2 for gd in np.gradient(ggrid, ih))) if min(ggrid.shape) > 1 else np.ones(1)
+    band = 1.5 * ih * max(float(gmag.max()), 1e-6)
+    phi_ok = iphg < -inset_n + 2 * ih
+    # per infill field: the layers' g-surfaces (marching cubes, one per layer), contoured in ψ all
+    # at once below (one vertex-value offset per layer keeps the layers' levels apart)
+    meshes: dict[int, list] = {j: [] for j in range(len(psis))}
+    # the nodes that may carry infill, sorted by g: a layer's band is a contiguous slice of them
+    ok_idx = np.argwhere(phi_ok)
+    ok_g = ggrid[phi_ok]
+    g_order = np.argsort(ok_g, kind="stable")
+    ok_idx, ok_g = ok_idx[g_order], ok_g[g_order]
+    for k in np.nonzero(~is_ins)[0]:
+        u = all_levels[k]
+        which = [int(k) % len(psis)] if cfg.infill_alternate else list(range(len(psis)))
+        i0, i1 = np.searchsorted(ok_g, u - band, side="right"), np.searchsorted(ok_g, u + band, side="left")
+        if i1 <= i0:
+            _progress_update(progress, 1)
+            continue
+        idx = ok_idx[i0:i1]
+        a = np.maximum(idx.min(0) - 1, 0)
+        b = np.minimum(idx.max(0) + 2, np.array(igrid.shape))
+        sub = Grid(igrid.lo + ih * a, ih, tuple(int(v) for v in (b - a)))
+        gsub = ggrid[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
+        msk = phi_ok[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
+        lv, lf = marching_cubes(gsub, float(u), sub, mask=msk)
+        if len(lf):
+            for j in which:
+                if vinfo[j] is not None:
+                    meshes[j].append((int(k), lv, lf))
+        _progress_update(progress, 1)
+    for j, parts in meshes.items():
+        if not parts:
+            continue
+        dv, vlev = vinfo[j]
+        nv_off = np.cumsum([0] + [len(q[1]) for q in parts])
+        lv = np.concatenate([q[1] for q in parts])
+        lf = np.concatenate([q[2] + o for q, o in zip(parts, nv_off[:-1])])
+        slot = np.repeat(np.arange(len(parts)), np.diff(nv_off))
+        pv = eval_values(psis[j], lv, dtype, dev, bs)
+        clipv = grid.interpolate(phg, lv) + inset_n
+        span = float(vlev[-1] - vlev[0]) + float(np.ptp(pv)) + 1.0
+        levels_all = (vlev[None, :] + span * np.arange(len(parts))[:, None]).ravel()
+        seg = contour_segments(lv, lf, pv + span * slot, levels_all, clip=clipv)
+        pl = chain_segments(seg)
+        if pl.count == 0:
+            continue
+        n_infill_cand += pl.count
+        pl = pl.select(pl.lengths() >= min_len_n)
+        if pl.count == 0:
+            continue
+        layer_k = np.array([q[0] for q in parts])[pl.level // len(vlev)]
+        vl = vlev[pl.level % len(vlev)]
+        pl.level = pl.level % len(vlev)
+        # one group per infill field: every layer's curves are projected together (few, big batches)
+        out.append(_Group(pl, 1, [gf, psis[j]], np.column_stack([all_levels[layer_k], vl]), field3=phi,
+                             target3=-inset_n, level=layer_k, dv=np.full(pl.count, dv)))
+    return out, n_infill_cand
 
 
 @dataclass

@@ -31,17 +31,19 @@ def order_curves(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray, la
         infill = ids[kind[ids] != 0]
         starts_this: list[np.ndarray] = []
         if len(shell):
-            # seam candidate of each loop: nearest point to the previous layer's starts
-            seam = np.empty(len(shell), dtype=np.int64)
-            tree = cKDTree(prev_starts) if prev_starts is not None and len(prev_starts) else None
-            for a, c in enumerate(shell):
-                P = points[offsets[c]:offsets[c + 1]]
-                if not closed[c]:
-                    seam[a] = 0
-                elif tree is not None:
-                    seam[a] = int(np.argmin(tree.query(P)[0]))
+            # seam candidate of each loop: nearest point to the previous layer's starts (all loops of the
+            # layer in one query), else the point of largest x (+ 1e-3 y)
+            cl = shell[closed[shell]]
+            seam = np.zeros(len(shell), dtype=np.int64)
+            if len(cl):
+                lo, hi = offsets[cl], offsets[cl + 1]
+                rows = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi)])
+                P = points[rows]
+                if prev_starts is not None and len(prev_starts):
+                    key = cKDTree(prev_starts).query(P)[0]
                 else:
-                    seam[a] = int(np.argmax(P[:, 0] + 1e-3 * P[:, 1]))
+                    key = -(P[:, 0] + 1e-3 * P[:, 1])
+                seam[closed[shell]] = _segment_argmin(key, hi - lo)
             left = list(range(len(shell)))
             while left:
                 if cur is None:
@@ -89,3 +91,14 @@ def order_curves(points: np.ndarray, offsets: np.ndarray, closed: np.ndarray, la
             progress.check()
     lens = np.array([len(p) for p in pieces], dtype=np.int64)
     return np.concatenate(pieces), np.concatenate([[0], np.cumsum(lens)]), np.array(src, dtype=np.int64)
+
+
+def _segment_argmin(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """First position of the minimum within each consecutive segment of ``values`` (segment sizes >= 1),
+    as ``np.argmin`` of each segment."""
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    mins = np.minimum.reduceat(values, starts)
+    seg = np.repeat(np.arange(len(sizes)), sizes)
+    hit = np.flatnonzero(values == mins[seg])
+    _, first = np.unique(seg[hit], return_index=True)
+    return hit[first] - starts
