@@ -9,7 +9,8 @@ Shell curves  L_u  = {g = u, φ = 0};  infill curves  L_uv = {g = u, ψ = v, φ 
 3. Arc-length resampling at Δl and re-projection, repeated until every curve is uniformly spaced.
 4. Ordering (:mod:`.order`), per-waypoint direction ∇g/‖∇g‖, normal, bead height Δu/‖∇g‖ and width.
 
-Everything but the ordering is vectorised; the field evaluations run in torch batches (CPU or CUDA).
+Everything but the ordering is vectorised; the field evaluations run in torch batches (CPU or CUDA). On the
+CPU the shell and infill groups of step 2-3 are refined in parallel threads (:func:`_refine_groups`).
 """
 
 from __future__ import annotations
