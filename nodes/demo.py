@@ -207,7 +207,11 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
     execs = []
     node.create_subscription(Progress, "/inf3dp/planner/progress", on_progress, 100)
     node.create_subscription(Progress, "/inf3dp/trajectory/progress", on_progress, 100)
-    node.create_subscription(ExecutionState, "/inf3dp/mock_hardware/execution", lambda m: execs.append(m), 100)
+
+    def follow_execution():  # the mock's 50 Hz state, followed only while it matters (waiting costs nearly nothing)
+        return node.create_subscription(ExecutionState, "/inf3dp/mock_hardware/execution", execs.append, 100)
+
+    exec_sub = follow_execution()
     deadline = demo.t0 + args.timeout
     try:
         t = time.monotonic()
@@ -221,6 +225,7 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
             print("demo: the nodes did not come up within 60 s (see logs/)", file=sys.stderr)
             return False
 
+        node.destroy_subscription(exec_sub)
         mcap_path = demo.out / "print"
 
         def recorder_has_joint_states() -> bool:
@@ -248,7 +253,7 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
             print(f"demo: {name}", flush=True)
             t = time.monotonic()
             fut = cli.call_async(req)
-            if not spin_until(ex, fut.done, max(1.0, deadline - time.monotonic())):
+            if not spin_until(ex, fut.done, max(1.0, deadline - time.monotonic()), 0.25):
                 raise TimeoutError(f"{name} did not finish before the demo timeout")
             r = fut.result()
             stage = name.rsplit("/", 1)[1]
@@ -298,6 +303,8 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
         o = json.loads(traj_opts or "{}")
         o["reuse_existing"] = True
         t_c = demo.timings["compute_trajectory"]
+        execs.clear()
+        exec_sub = follow_execution()
         r = call("/inf3dp/trajectory/compute_trajectory", plan_dir=str(plan_dir), options_json=json.dumps(o),
                  execute=True)
         demo.timings["stream_start"] = demo.timings.pop("compute_trajectory")
@@ -323,6 +330,9 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
 
         spin_until(ex, done, max(1.0, deadline - time.monotonic()), 0.05)
         demo.timings["execute"] = time.monotonic() - t
+        if not execs:
+            print("demo: execution FAILED: no state from the mock hardware", flush=True)
+            return False
         fin = execs[-1]
         demo.results["execute"].update(state=fin.state, message=fin.message, underruns=int(fin.underruns),
                                        refused_chunks=int(fin.refused_chunks),
