@@ -39,6 +39,8 @@ class PartTransform:
     center_mm: tuple[float, float, float]  # part-frame point mapped to the cube's origin
     source_to_part_scale: float = 1.0  # multiply source-file units by this to get mm
     source_to_part_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # added after scaling
+    source_to_part_rotation: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+    """Rotation (row-major 3x3) applied to the source file's coordinates before scaling (``--up``, the pose)."""
 
     def to_normalized(self, p_mm: np.ndarray) -> np.ndarray:
         return (np.asarray(p_mm, dtype=np.float64) - np.asarray(self.center_mm)) / self.scale_mm
@@ -56,6 +58,8 @@ class PartTransform:
             center_mm=tuple(float(v) for v in d["center_mm"]),
             source_to_part_scale=float(d.get("source_to_part_scale", 1.0)),
             source_to_part_offset=tuple(float(v) for v in d.get("source_to_part_offset", (0, 0, 0))),
+            source_to_part_rotation=tuple(float(v) for v in d.get("source_to_part_rotation",
+                                                                  (1, 0, 0, 0, 1, 0, 0, 0, 1))),
         )
 
 

@@ -15,8 +15,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="triangle mesh (.obj/.stl/.ply/.off) or point cloud 'x y z nx ny nz' (.xyz/.pts/.txt)")
     p.add_argument("--out", required=True, help="plan directory to create")
     p.add_argument("--height", type=float, default=150.0, help="physical part height in mm (default 150)")
-    p.add_argument("--up", default="z", choices=["x", "y", "z", "-x", "-y", "-z"],
-                   help="axis of the model file that points up on the platform (default z)")
+    p.add_argument("--up", default="z", choices=["x", "y", "z", "-x", "-y", "-z", "auto"],
+                   help="axis of the model file that points up on the platform (default z); auto: search the "
+                        "pose (up direction and turn) that the mesh estimates as most printable")
     p.add_argument("--preset", default="cpu", choices=["cpu", "paper"],
                    help="cpu: fast 4x128 networks for a few CPU cores (default); paper: 5x256, meant for CUDA")
     p.add_argument("--infill", default="cross", choices=["none", "cross", "diamond", "hex"], help="infill pattern")
@@ -91,5 +92,8 @@ def run(args) -> int:
     summary = {"plan": str(out), "timings_s": {k: round(v, 2) for k, v in t.items()}, "sdf": m["sdf"],
                "guidance": {k: m["guidance"][k] for k in ("support_free_ratio", "singular_points",
                                                           "grad_norm_p1", "grad_norm_p99")}}
+    for k in ("input_repairs", "pose"):
+        if m.get(k):
+            summary[k] = m[k]
     print(json.dumps(summary, indent=2))
     return 0

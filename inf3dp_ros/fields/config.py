@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Literal
 
 from ..errors import InputError
+from ..geometry.pose import PoseConfig
 from ..validation import COUNT, FRACTION, NON_NEGATIVE_COUNT, POSITIVE, Range
 from .siren import SirenConfig
 
@@ -145,7 +146,12 @@ class FieldsConfig:
 
     preset: Literal["cpu", "paper"] = "cpu"
     height_mm: float = 150.0
-    up: Literal["x", "y", "z", "-x", "-y", "-z"] = "z"
+    up: Literal["x", "y", "z", "-x", "-y", "-z", "auto"] = "z"
+    """Axis of the model file that points up; ``auto``: the pose search (``pose``) chooses the pose."""
+    rotation: tuple[float, ...] = ()
+    """A file -> part rotation (9 numbers, row-major) used instead of ``up``; the stage records the one it used."""
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    """The pose search (``up = auto``); its support-free angle is the guidance's."""
     device: str = "auto"
     seed: int = 0
     sdf: SDFConfig = field(default_factory=SDFConfig)
@@ -169,7 +175,9 @@ class FieldsConfig:
         from ..validation import check_choice, check_dataclass, check_device, check_number, height_range
 
         check_choice("preset", self.preset, ("cpu", "paper"))
-        check_choice("up", self.up, ("x", "y", "z", "-x", "-y", "-z"))
+        check_choice("up", self.up, ("x", "y", "z", "-x", "-y", "-z", "auto"))
+        if self.rotation and len(self.rotation) != 9:
+            raise InputError(f"rotation = {list(self.rotation)} must be 9 numbers (a 3x3 matrix, row-major)")
         check_choice("infill.pattern", self.infill.pattern, ("none", "cross", "diamond", "hex"))
         check_choice("infill.density", self.infill.density, ("constant", "feature"))
         check_number("height_mm", self.height_mm, height_range(None))
@@ -227,5 +235,9 @@ FIELDS_RANGES: dict[str, Range] = {
     "infill.steps": NON_NEGATIVE_COUNT, "infill.lr": POSITIVE, "infill.batch": COUNT,
     "infill.interior_points": COUNT, "infill.rho": POSITIVE, "infill.d_ref": Range(),
     "infill.beta_deg": Range(-360.0, 360.0, unit="degrees"),
+    "rotation": Range(-1.0, 1.0), "pose.directions": COUNT, "pose.turns": COUNT, "pose.samples": Range(100, None, integer=True),
+    "pose.ray_samples": COUNT, "pose.grid": Range(8, 256, integer=True), "pose.contact_mm": POSITIVE,
+    "pose.reach_mm": POSITIVE, "pose.descent_deg": Range(0.0, 90.0, hi_open=True, unit="degrees"),
+    "pose.max_radius_mm": POSITIVE, "pose.support_free_angle_deg": Range(0.0, 90.0, lo_open=True, unit="degrees"),
 }
 """Valid ranges of the fields stage's settings (the others: finite, non-negative where the default is)."""

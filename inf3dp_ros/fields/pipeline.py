@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -73,6 +73,21 @@ def sdf_metrics(part: Part, sdf_field, rng: np.random.Generator, grid_res: int =
     return m
 
 
+def record_pose(plan: Plan, part: Part, pictures: bool = True) -> list[str]:
+    """A searched pose (``up = auto``) into ``plan.json`` (``pose``: every candidate's score, the chosen one and
+    its rotation) and ``pose_ranking.png``; returns the files written."""
+    if part.pose is None:
+        return []
+    from ..geometry.pose import pose_picture
+
+    plan.meta["pose"] = part.pose.to_dict()
+    plan.save()
+    if not pictures:
+        return []
+    pose_picture(plan.path("pose_ranking.png"), part.pose)
+    return ["pose_ranking.png"]
+
+
 def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None = None,
                progress: Progress | None = None, overwrite: bool = False) -> Plan:
     """Train every field of ``model`` into the plan directory ``out_dir``; returns the :class:`Plan`.
@@ -83,7 +98,8 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     cfg = cfg or FieldsConfig()
     progress = progress or Progress()
     cfg.validate()
-    part = load_part(model, PartConfig(height_mm=cfg.height_mm, up=cfg.up))
+    part = load_part(model, PartConfig(height_mm=cfg.height_mm, up=cfg.up, rotation=tuple(cfg.rotation) or None,
+                                       pose=replace(cfg.pose, support_free_angle_deg=cfg.guidance.support_free_angle_deg)))
     check_output_dir(out_dir, allow_other=overwrite, what="plan directory")
     device = pick_device(cfg.device)
     rng = np.random.default_rng(cfg.seed)
@@ -93,6 +109,7 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     fdir = plan.path("fields")
     fdir.mkdir(exist_ok=True)
     tf = part.transform
+    files = record_pose(plan, part, cfg.pictures)
     if part.is_mesh:  # the input surface in the part frame: later stages need no source file
         atomic_savez(plan.path(PART_MESH_FILE), vertices_mm=part.vertices_mm.astype(np.float64),
                      faces=part.faces.astype(np.int64))
@@ -102,7 +119,11 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     timings["sdf"] = time.perf_counter() - t
     save_field(fdir / "sdf.pt", sdf_field, kind="sdf")
     t = time.perf_counter()
-    metrics = {"sdf": sdf_metrics(part, sdf_field, rng)}
+    metrics = {"sdf": sdf_metrics(part, sdf_field, rng), "input_repairs": list(part.notes)}
+    if part.pose is not None:
+        c = part.pose.chosen
+        metrics["pose"] = {"up": list(c.up), "turn_deg": c.turn_deg, "score": c.score,
+                           "candidates": len(part.pose.candidates), "search_cpu_s": part.pose.seconds}
     timings["sdf_metrics"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -124,7 +145,7 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     for k in ("height", "warmup", "stage1", "stage2"):
         histories[f"guidance {k}"] = {n.split("/", 1)[1]: v for n, v in g_hist.items() if n.startswith(k + "/")}
 
-    files = ["fields/sdf.pt", "fields/guidance.pt"] + ([PART_MESH_FILE] if part.is_mesh else [])
+    files += ["fields/sdf.pt", "fields/guidance.pt"] + ([PART_MESH_FILE] if part.is_mesh else [])
     if cfg.infill.pattern != "none":
         t = time.perf_counter()
         it = torch.as_tensor(interior, dtype=torch.float32, device=device)
@@ -157,6 +178,8 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     metrics["loss_final"] = {name: {k: v[-1] for k, v in h.items() if v and not k.startswith("_")}
                              for name, h in histories.items()}
     timings["total"] = sum(v for k, v in timings.items())
-    plan.record_stage("fields", config={**asdict(cfg), "device": str(device)}, metrics=metrics, timings=timings,
+    rotation = list(tf.source_to_part_rotation)  # the pose used, so that the part can be loaded again alike
+    plan.record_stage("fields", config={**asdict(cfg), "device": str(device), "rotation": rotation},
+                      metrics=metrics, timings=timings,
                       files=files)
     return plan

@@ -1,7 +1,10 @@
 """Loading a part: a triangle mesh (OBJ/STL/PLY/OFF/GLB via trimesh) or a point cloud with normals
 (``.xyz``/``.pts``/``.txt``: rows ``x y z nx ny nz``, normals of any non-zero length).
 
-The part is rotated so that the chosen ``up`` axis becomes +z, scaled to ``height_mm``, placed with its
+The input is first made one closed solid (:mod:`~inf3dp_ros.geometry.repair`: seams merged, holes closed,
+bodies joined or refused, scan normals normalised and oriented; each change is listed in ``Part.notes``).
+The part is rotated so that the chosen ``up`` axis becomes +z (``up="auto"``: the best pose that
+:func:`~inf3dp_ros.geometry.pose.search_pose` finds, kept in ``Part.pose``; ``rotation``: a given one), scaled to ``height_mm``, placed with its
 lowest point on the platform (z = 0) and centred over the origin in x and y. The normalised cube
 [-1, 1]^3 used by the networks is centred on the part's bounding box and leaves ``margin`` free space
 around the longest side.
@@ -17,6 +20,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..plan import PartTransform
+from .pose import PoseConfig, PoseResult, search_pose
+from .repair import RepairConfig, clean_mesh, clean_normals
 
 MESH_SUFFIXES = {".obj", ".stl", ".ply", ".off", ".glb", ".gltf"}
 POINT_SUFFIXES = {".xyz", ".pts", ".txt", ".npts"}
@@ -37,10 +42,15 @@ class PartConfig:
 
     height_mm: float = 150.0
     """Physical height of the printed part (mm) after scaling."""
-    up: Literal["x", "y", "z", "-x", "-y", "-z"] = "z"
-    """Axis of the source file that points up on the platform."""
+    up: Literal["x", "y", "z", "-x", "-y", "-z", "auto"] = "z"
+    """Axis of the source file that points up on the platform; ``auto``: search the pose (``pose``)."""
     margin: float = 0.9
     """The part's longest half-extent maps to this fraction of the normalised half-cube."""
+    rotation: tuple[float, ...] | None = None
+    """A file -> part rotation (9 numbers, row-major) used instead of ``up`` (a pose found earlier)."""
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    """The pose search's settings (``up="auto"``)."""
+    repair: RepairConfig = field(default_factory=RepairConfig)
 
 
 @dataclass
@@ -55,6 +65,8 @@ class Part:
     points_mm: np.ndarray | None = None  # (N, 3) scan points in the part frame
     normals: np.ndarray | None = None  # (N, 3) unit normals of the scan points
     config: PartConfig = field(default_factory=PartConfig)
+    notes: list[str] = field(default_factory=list)  # what the loader repaired
+    pose: PoseResult | None = None  # the pose search (up="auto")
 
     @property
     def is_mesh(self) -> bool:
@@ -172,11 +184,30 @@ def _load_points(path: Path):
         raise _fail(path, f"expected 6 columns 'x y z nx ny nz', found {data.shape[1]}")
     if not np.isfinite(data).all():
         raise _fail(path, f"{int((~np.isfinite(data)).any(1).sum())} rows contain NaN or infinite values")
-    p, n = data[:, :3], data[:, 3:]
-    nn = np.linalg.norm(n, axis=1)
-    if (nn < 1e-12).any():
-        raise _fail(path, f"{int((nn < 1e-12).sum())} points have a zero normal")
-    return p, n / nn[:, None]
+    return data[:, :3], data[:, 3:]
+
+
+def _check_not_flat(path: Path, pts: np.ndarray) -> None:
+    """Refuse a model without volume (all its points on a line or in a plane) before any repair."""
+    ext = np.ptp(pts, axis=0)
+    if ext.max() <= 0 or ext.min() <= 1e-9 * ext.max():
+        raise _fail(path, f"the model is degenerate: zero volume (extent {ext.tolist()})")
+    if len(pts) >= 3:
+        sv = np.linalg.svd(pts - pts.mean(0), compute_uv=False)
+        if sv[-1] <= 1e-9 * sv[0]:
+            raise _fail(path, "the model is flat (zero volume): all its points lie in one plane")
+
+
+def _rotation(cfg: PartConfig) -> np.ndarray | None:
+    if cfg.rotation is None:
+        return None if cfg.up == "auto" else _UP[cfg.up]
+    R = np.asarray(cfg.rotation, dtype=np.float64)
+    if R.size != 9 or not np.isfinite(R).all():
+        raise InputError(f"rotation must be 9 finite numbers (a 3x3 matrix, row-major), got {list(cfg.rotation)}")
+    R = R.reshape(3, 3)
+    if not (np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0):
+        raise InputError("rotation is not a rotation matrix (orthonormal with determinant 1)")
+    return R
 
 
 def load_part(path: str | Path, config: PartConfig | None = None) -> Part:
@@ -185,8 +216,9 @@ def load_part(path: str | Path, config: PartConfig | None = None) -> Part:
     path = Path(path)
     if not (cfg.height_mm > 0 and np.isfinite(cfg.height_mm)):
         raise InputError(f"--height must be a positive number of millimetres, got {cfg.height_mm}")
-    if cfg.up not in _UP:
-        raise InputError(f"up axis must be one of {sorted(_UP)}, got {cfg.up!r}")
+    if cfg.up not in _UP and cfg.up != "auto":
+        raise InputError(f"up axis must be one of {sorted(_UP)} or auto, got {cfg.up!r}")
+    R = _rotation(cfg)
     if not path.exists():
         raise _fail(path, "no such file")
     if not path.is_file():
@@ -202,15 +234,22 @@ def load_part(path: str | Path, config: PartConfig | None = None) -> Part:
     if suffix in MESH_SUFFIXES:
         kind = "mesh"
         pts, faces = _load_mesh(path)
+        _check_not_flat(path, pts)
+        pts, faces, notes = clean_mesh(pts, faces, cfg.repair, what=str(path))
         normals = None
     elif suffix in POINT_SUFFIXES:
         kind = "points"
         pts, normals = _load_points(path)
+        _check_not_flat(path, pts)
+        normals, notes = clean_normals(pts, normals, cfg.repair, what=str(path))
         faces = None
     else:
         raise _fail(path, f"unsupported file type '{suffix}'; use a mesh ({', '.join(sorted(MESH_SUFFIXES))}) "
                           f"or a point cloud with normals ({', '.join(sorted(POINT_SUFFIXES))})")
-    R = _UP[cfg.up]
+    pose = None
+    if R is None:
+        pose = search_pose(pts, faces, normals, cfg.height_mm, cfg.pose)
+        R = pose.rotation
     pts = pts @ R.T
     if normals is not None:
         normals = normals @ R.T
@@ -236,7 +275,8 @@ def load_part(path: str | Path, config: PartConfig | None = None) -> Part:
     center = 0.5 * (lo_mm + hi_mm)
     scale = 0.5 * float((hi_mm - lo_mm).max()) / cfg.margin
     tf = PartTransform(scale_mm=scale, center_mm=tuple(float(c) for c in center),
-                       source_to_part_scale=float(s), source_to_part_offset=tuple(float(o) for o in offset))
+                       source_to_part_scale=float(s), source_to_part_offset=tuple(float(o) for o in offset),
+                       source_to_part_rotation=tuple(float(x) for x in R.reshape(-1)))
     if kind == "mesh":
-        return Part("mesh", str(path), tf, vertices_mm=pmm, faces=faces, config=cfg)
-    return Part("points", str(path), tf, points_mm=pmm, normals=normals, config=cfg)
+        return Part("mesh", str(path), tf, vertices_mm=pmm, faces=faces, config=cfg, notes=notes, pose=pose)
+    return Part("points", str(path), tf, points_mm=pmm, normals=normals, config=cfg, notes=notes, pose=pose)

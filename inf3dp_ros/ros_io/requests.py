@@ -19,7 +19,7 @@ from typing import Any
 from ..errors import InputError, PlanError
 from .options import build_config, parse_options
 
-UP_CHOICES = ("x", "y", "z", "-x", "-y", "-z")
+UP_CHOICES = ("x", "y", "z", "-x", "-y", "-z", "auto")
 
 
 def resolve_under(path: str, root: str, what: str, must_exist: bool = False) -> Path:
@@ -54,7 +54,7 @@ def train_fields_request(model_path: str, plan_dir: str, height_m: float, up: st
                          model_root: str, plan_root: str) -> TrainFieldsJob:
     """Check a ``TrainFields`` request: the model a file under ``model_root``; ``plan_dir`` under ``plan_root``,
     new, empty or an existing plan; ``height_m`` finite, 0 (the default) or up to the tallest part a supported
-    robot reaches; ``up`` one of x, y, z, -x, -y, -z ('' = z); the options a valid ``FieldsConfig``."""
+    robot reaches; ``up`` one of x, y, z, -x, -y, -z or auto (the pose search; '' = z); the options a valid ``FieldsConfig``."""
     from ..fields.config import FieldsConfig, preset
     from ..validation import check_output_dir, height_range
 

@@ -54,7 +54,8 @@ def load_input_mesh(plan: Plan):
     except Exception:  # noqa: BLE001 - no fields stage recorded
         fc = {}
     try:
-        part = load_part(src, PartConfig(height_mm=float(meta["height_mm"]), up=fc.get("up", "z")))
+        part = load_part(src, PartConfig(height_mm=float(meta["height_mm"]), up=fc.get("up", "z"),
+                                         rotation=tuple(fc["rotation"]) if fc.get("rotation") else None))
     except Exception as e:  # noqa: BLE001 - missing/changed source file: snap skipped, said in the notes
         return None, f"{bad}the input mesh {src} could not be read ({e})"
     tr, ptr = plan.transform, part.transform
