@@ -113,12 +113,14 @@ def run(args) -> int:
             print(f"inf3dp plan: warning: {w}", file=sys.stderr)
     print(json.dumps({"plan": str(out), "timings_s": {k: round(v, 1) for k, v in timings.items()},
                       "stages": list(plan.meta.get("stages", {}))}, indent=2))
-    return _verdict(plan, last)
+    return _verdict(plan, last, pictures=not args.no_pictures)
 
 
-def _verdict(plan, last: int) -> int:
+def _verdict(plan, last: int, pictures: bool = True) -> int:
     """0 when every stage run left a clean plan; 3 (with what is wrong) when the motion stage left colliding
-    waypoints or the robot program is not ``ok``, as the stages' own commands exit."""
+    waypoints or the robot program is not ``ok``, as the stages' own commands exit. Then the failure report
+    (:mod:`~inf3dp_ros.report`: regions, causes, what would help) is printed, stored in ``plan.json``
+    (``failure_report``) and drawn (``failure_regions.png``)."""
     import sys
 
     problems = []
@@ -136,4 +138,11 @@ def _verdict(plan, last: int) -> int:
             problems.append("the robot program is not ok: " + ", ".join(parts))
     for p in problems:
         print(f"inf3dp plan: {p}", file=sys.stderr)
+    if last >= 1:
+        from .report import failure_report, format_report, write_report
+
+        rep = write_report(plan, failure_report(plan, "trajectory" if last >= 2 else "motion") if problems else None,
+                           pictures=pictures)
+        if rep is not None:
+            print("inf3dp plan: " + format_report(rep, plan.root), file=sys.stderr)
     return 3 if problems else 0

@@ -211,9 +211,15 @@ def run_node(args, ros) -> int:
                 _, cfg = stage_request(request, str(plan_dir), req.options_json,
                                        node.get_parameter("plan_root").value)
                 plan = Plan.load(plan_dir)
-                metrics = getattr(mod, fn)(plan, cfg, progress) or {}
+                metrics = dict(getattr(mod, fn)(plan, cfg, progress) or {})
                 after(plan_dir)
-                return dict(metrics)
+                if request == "plan_motion":  # colliding waypoints left: success false, with the failure report
+                    from inf3dp_ros.report import stage_verdict
+
+                    why = stage_verdict(plan, "motion", pictures=cfg.pictures)
+                    if why:
+                        metrics.update(_message=why, _failed=True)
+                return metrics
 
             res = guarded(request, req.plan_dir, resp, work)
             if res is not None:
