@@ -81,7 +81,8 @@ class JobRunner:
         try:
             res = fn(p) or {}
             failed = bool(res.pop("_failed", False))  # the work ran, but its result is not usable as it is
-            ok, msg, state = not failed, res.pop("_message", f"{self.request} done"), "failed" if failed else "succeeded"
+            ok, msg = not failed, res.pop("_message", f"{self.request} done")
+            state = "failed" if failed else "succeeded"
         except Cancelled as e:
             ok, msg, res, state = False, f"cancelled: {e}; files written earlier are kept", {}, "cancelled"
         except Inf3dpError as e:

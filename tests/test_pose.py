@@ -97,7 +97,8 @@ def test_pose_recorded_with_every_candidate_and_drawn(tmp_path):
 
     f = tmp_path / "cone.obj"
     _cone_pointing(np.array([0.0, 1.0, 0.0])).export(f)
-    part = load_part(f, PartConfig(height_mm=30.0, up="auto", pose=PoseConfig(directions=30, samples=3000, grid=32, rest_poses=5)))
+    pose = PoseConfig(directions=30, samples=3000, grid=32, rest_poses=5)
+    part = load_part(f, PartConfig(height_mm=30.0, up="auto", pose=pose))
     plan = Plan.create(tmp_path / "plan", str(f), part.transform, 30.0, part.kind)
     assert record_pose(plan, part) == ["pose_ranking.png"]
     meta = json.loads((tmp_path / "plan" / "plan.json").read_text())

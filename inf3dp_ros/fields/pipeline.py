@@ -98,8 +98,9 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     cfg = cfg or FieldsConfig()
     progress = progress or Progress()
     cfg.validate()
+    pose = replace(cfg.pose, support_free_angle_deg=cfg.guidance.support_free_angle_deg)
     part = load_part(model, PartConfig(height_mm=cfg.height_mm, up=cfg.up, rotation=tuple(cfg.rotation) or None,
-                                       pose=replace(cfg.pose, support_free_angle_deg=cfg.guidance.support_free_angle_deg)))
+                                       pose=pose))
     check_output_dir(out_dir, allow_other=overwrite, what="plan directory")
     device = pick_device(cfg.device)
     rng = np.random.default_rng(cfg.seed)

@@ -4,7 +4,8 @@
 The input is first made one closed solid (:mod:`~inf3dp_ros.geometry.repair`: seams merged, holes closed,
 bodies joined or refused, scan normals normalised and oriented; each change is listed in ``Part.notes``).
 The part is rotated so that the chosen ``up`` axis becomes +z (``up="auto"``: the best pose that
-:func:`~inf3dp_ros.geometry.pose.search_pose` finds, kept in ``Part.pose``; ``rotation``: a given one), scaled to ``height_mm``, placed with its
+:func:`~inf3dp_ros.geometry.pose.search_pose` finds, kept in ``Part.pose``; ``rotation``: a given one),
+scaled to ``height_mm`` (the height in that pose), placed with its
 lowest point on the platform (z = 0) and centred over the origin in x and y. The normalised cube
 [-1, 1]^3 used by the networks is centred on the part's bounding box and leaves ``margin`` free space
 around the longest side.

@@ -2,7 +2,8 @@
 
 Candidates: ``directions`` "up" directions on a Fibonacci sphere, the six axes of the file, and the
 ``rest_poses`` largest faces of the convex hull put down on the platform (the poses a part comes to rest in;
-a flat bottom is only flat when exactly down); for each, ``turns`` turns about the vertical. Each is ranked by a printability estimate from the surface alone
+a flat bottom is only flat when exactly down); for each, ``turns`` turns about the vertical. Each is ranked
+by a printability estimate from the surface alone
 (``samples`` area-weighted surface points with their normals, and an occupancy grid of the solid), the
 part scaled to ``height_mm`` along that up direction as the fields stage does. Lower scores are better::
 
@@ -116,7 +117,8 @@ class PoseResult:
                            "rotation": self.rotation.round(12).tolist()},
                 "candidates": [asdict(c) for c in self.candidates], "config": asdict(self.config),
                 "seconds": self.seconds,
-                "score": "w_overhang*overhang + w_confined*confined + w_base*b0/(b0 + base_area) (b0 = base_fraction*height^2) "
+                "score": "w_overhang*overhang + w_confined*confined + w_base*b0/(b0 + base_area) "
+                         "(b0 = base_fraction*height^2) "
                          "+ w_away*away + w_size*max(0, radius/max_radius - 1); lower is better"}
 
 

@@ -16,7 +16,8 @@ Meshes (:func:`clean_mesh`), in this order:
 
 Genus is left as it is (handles and through-holes load unchanged). Point clouds (:func:`clean_normals`):
 normals are made unit length (zero normals are refused with a count), flipped where they disagree with
-most of their neighbours, and the whole set is turned outwards (where the points farthest from the centre have inward normals).
+most of their neighbours, and the whole set is turned outwards (where the points farthest from the centre have
+inward normals).
 
 Every change is described in the returned notes, which the fields stage records in ``plan.json``.
 """

@@ -54,7 +54,8 @@ def train_fields_request(model_path: str, plan_dir: str, height_m: float, up: st
                          model_root: str, plan_root: str) -> TrainFieldsJob:
     """Check a ``TrainFields`` request: the model a file under ``model_root``; ``plan_dir`` under ``plan_root``,
     new, empty or an existing plan; ``height_m`` finite, 0 (the default) or up to the tallest part a supported
-    robot reaches; ``up`` one of x, y, z, -x, -y, -z or auto (the pose search; '' = z); the options a valid ``FieldsConfig``."""
+    robot reaches; ``up`` one of x, y, z, -x, -y, -z or auto (the pose search; '' = z); the options a valid
+    ``FieldsConfig``."""
     from ..fields.config import FieldsConfig, preset
     from ..validation import check_output_dir, height_range
 
