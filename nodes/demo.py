@@ -283,8 +283,10 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
                 if stage in done:
                     print(f"demo: resuming: {stage} already done", flush=True)
                     continue
-                if not call(name, plan_dir=str(plan_dir), options_json=opts).success:
-                    return False
+                r = call(name, plan_dir=str(plan_dir), options_json=opts)
+                if not r.success and not (stage == "motion" and demo.results["plan_motion"]["metrics"].get(
+                        "colliding_after")):
+                    return False  # a motion plan with colliding waypoints is still shown on the mock hardware
         r = call("/inf3dp/trajectory/compute_trajectory", plan_dir=str(plan_dir), options_json=traj_opts,
                  execute=False)
         if not r.success:
