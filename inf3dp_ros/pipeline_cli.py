@@ -111,8 +111,13 @@ def run(args) -> int:
 
         for w in plan.stage("trajectory")["metrics"].get("warnings", ()):
             print(f"inf3dp plan: warning: {w}", file=sys.stderr)
-    print(json.dumps({"plan": str(out), "timings_s": {k: round(v, 1) for k, v in timings.items()},
-                      "stages": list(plan.meta.get("stages", {}))}, indent=2))
+    summary = {"plan": str(out), "timings_s": {k: round(v, 1) for k, v in timings.items()},
+               "stages": list(plan.meta.get("stages", {}))}
+    fm = plan.meta.get("stages", {}).get("fields", {}).get("metrics", {})
+    for k in ("input_repairs", "pose"):  # what the loader changed, the pose `--up auto` chose
+        if fm.get(k):
+            summary[k] = fm[k]
+    print(json.dumps(summary, indent=2))
     return _verdict(plan, last, pictures=not args.no_pictures)
 
 
