@@ -93,11 +93,30 @@ def test_overlapping_bodies_join_into_their_union(tmp_path):
 
 def test_cavity_inside_a_body_stays_a_cavity(tmp_path):
     outer = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
-    inner = trimesh.creation.icosphere(subdivisions=2, radius=4.0)  # outward faces, as modelling tools write
-    part = load_part(_write(tmp_path, "hollow.obj", outer, inner), PartConfig(height_mm=20.0))
+    inner = trimesh.creation.icosphere(subdivisions=2, radius=4.0)
+    cavity = trimesh.Trimesh(inner.vertices, inner.faces[:, ::-1])  # faces pointing into the hollow
+    part = load_part(_write(tmp_path, "hollow.obj", outer, cavity), PartConfig(height_mm=20.0))
     m = _solid(part)
     assert m.volume == pytest.approx(outer.volume - inner.volume, rel=1e-6)
     assert not _inside(part, part.vertices_mm.mean(0))[0]  # the centre is in the cavity
+    # an outward body inside is a solid enclosed in solid (an eyeball in a head): the union is the outer body
+    solid = load_part(_write(tmp_path, "eye.obj", outer, inner), PartConfig(height_mm=20.0))
+    assert _solid(solid).volume == pytest.approx(outer.volume, rel=1e-6)
+    assert any("enclosed in another solid" in n for n in solid.notes)
+
+
+def test_partly_overlapping_bodies_join(tmp_path):
+    box = trimesh.creation.box((20, 20, 20))
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=6.0)
+    ball.apply_translation((10.0, 3.0, 2.0))  # pokes out of the box's +x face
+    part = load_part(_write(tmp_path, "knob.obj", box, ball), PartConfig(height_mm=20.0))
+    assert any("joined 2 bodies" in n for n in part.notes)
+    # the half of the ball inside the box is gone: no triangle centre lies inside the box
+    c = part.vertices_mm[part.faces].mean(1)
+    lo = part.vertices_mm.min(0)
+    inside_box = np.all((c > lo + 1e-6) & (c < lo + 20.0 - 1e-6), axis=1)
+    assert not inside_box.any()
+    assert np.ptp(part.vertices_mm, axis=0)[0] == pytest.approx(26.0, rel=1e-3)
 
 
 def test_speck_of_scan_debris_removed_with_a_note(tmp_path):
@@ -150,6 +169,7 @@ def test_inverted_faces_turned_outwards(tmp_path):
     assert inv.volume < 0
     part = load_part(_write(tmp_path, "inverted.obj", inv), PartConfig(height_mm=30.0))
     _assert_closed_outwards(part)
+    assert any("outwards" in n for n in part.notes)
 
 
 CUBE_WITH_UV = """# a cube unwrapped into 6 UV islands: each corner appears under 3 texture coordinates

@@ -8,7 +8,8 @@ Meshes (:func:`clean_mesh`), in this order:
 3. the triangles of each body (connected component) are oriented consistently and every hole (a loop of
    boundary edges) is closed by a fan around the loop's centroid; a body whose holes would add more than
    ``max_fill_fraction`` of its surface is a sheet, not a solid, and is refused;
-4. each body is oriented outwards (inwards where it lies inside another body: a cavity);
+4. each body is oriented outwards; a body inside another is a cavity when its faces point inwards, and
+   otherwise a solid enclosed in solid, which is removed;
 5. several bodies: specks under ``speck_fraction`` of the largest body's volume are removed; bodies that
    overlap, touch or nest form one solid (triangles of one body that lie inside another are removed, which
    leaves their union's surface); bodies that stay apart are refused with a list of their sizes: the
@@ -188,7 +189,8 @@ def clean_mesh(v: np.ndarray, f: np.ndarray, cfg: RepairConfig | None = None,
         total = sum(float(_area(*b).sum()) for b in bodies)
         notes.append(f"closed {holes_total} hole(s) in the surface ({fill_area / max(total, 1e-300):.2%} of the "
                      "area added)")
-    bodies = _orient_bodies(bodies)
+    bodies, more = _orient_bodies(bodies)
+    notes += more
     if len(bodies) > 1:
         bodies, more = _join_bodies(bodies, cfg, diag, what)
         notes += more
@@ -208,11 +210,18 @@ def _winding(vb: np.ndarray, fb: np.ndarray, q: np.ndarray) -> np.ndarray:
                                               np.ascontiguousarray(q, dtype=np.float64)))
 
 
+def _inside_fraction(bodies, i: int, j: int) -> float:
+    """Share of body ``j``'s probe points (vertices, triangle centres) inside body ``i`` (|winding| > 0.5)."""
+    return float(np.mean(np.abs(_winding(*bodies[i], _probe_points(*bodies[j], 64))) > 0.5))
+
+
+NESTED = 0.98
+"""Share of a body's probe points inside another above which it lies inside it (below: they overlap)."""
+
+
 def _inside(bodies, i: int, j: int) -> bool:
-    """Body ``j`` lies inside body ``i`` (most of its vertices have |winding number| > 0.5 there)."""
-    vj = bodies[j][0]
-    sample = vj[np.linspace(0, len(vj) - 1, min(len(vj), 64)).astype(int)]
-    return bool(np.mean(np.abs(_winding(*bodies[i], sample)) > 0.5) > 0.5)
+    """Body ``j`` lies inside body ``i`` (all but a few of its probe points do)."""
+    return _inside_fraction(bodies, i, j) > NESTED
 
 
 def _probe_points(vb: np.ndarray, fb: np.ndarray, n: int = 400) -> np.ndarray:
@@ -233,14 +242,26 @@ def _distance(q: np.ndarray, vb: np.ndarray, fb: np.ndarray) -> float:
 
 
 def _orient_bodies(bodies):
-    """Each body outwards, or inwards when it lies inside an odd number of others (a cavity)."""
-    out = []
+    """Each body outwards; inside an odd number of others, an inward body is a cavity (kept) and an outward
+    one a solid enclosed in solid (removed: the union does not change). Returns ``(bodies, notes)``."""
+    out, flipped, enclosed = [], 0, 0
     for j, (vb, fb) in enumerate(bodies):
         depth = sum(_inside(bodies, i, j) for i in range(len(bodies)) if i != j) if len(bodies) > 1 else 0
-        if (_volume(vb, fb) < 0) == (depth % 2 == 0):
+        inward = _volume(vb, fb) < 0
+        if depth % 2 == 1:
+            if not inward:
+                enclosed += 1
+                continue
+        elif inward:
             fb = fb[:, ::-1].copy()
+            flipped += 1
         out.append((vb, fb))
-    return out
+    notes = []
+    if flipped:
+        notes.append(f"turned the faces of {flipped} body(ies) outwards (they pointed inwards)")
+    if enclosed:
+        notes.append(f"removed {enclosed} body(ies) enclosed in another solid (outward faces: not a cavity)")
+    return out, notes
 
 
 def _join_bodies(bodies, cfg: RepairConfig, diag: float, what: str):
@@ -272,10 +293,11 @@ def _join_bodies(bodies, cfg: RepairConfig, diag: float, what: str):
         for j in range(i + 1, n):
             if np.any(lo[i] > hi[j] + tol) or np.any(lo[j] > hi[i] + tol):
                 continue
-            if _inside(bodies, i, j) or _inside(bodies, j, i):
+            fij, fji = _inside_fraction(bodies, i, j), _inside_fraction(bodies, j, i)
+            if fij > NESTED or fji > NESTED:
                 nested.add((i, j))
                 parent[root(i)] = root(j)
-            elif _distance(probes[j], *bodies[i]) < tol or _distance(probes[i], *bodies[j]) < tol:
+            elif fij > 0 or fji > 0 or _distance(probes[j], *bodies[i]) < tol or _distance(probes[i], *bodies[j]) < tol:
                 parent[root(i)] = root(j)
     groups: dict[int, list[int]] = {}
     for i in range(n):
