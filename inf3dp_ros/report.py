@@ -108,7 +108,7 @@ def failure_report(plan: Plan, last_stage: str = "trajectory", cfg: ReportConfig
         plat = below_platform(P[pos], quat[pos], cfg.head_spacing_mm)
         searched = int(mm.get("repair_rounds", 0)) > 0
         timed_out = bool(mm.get("stopped_by_time_limit"))
-        why_frame = ("no collision-free tool frame found by the frame search" if searched
+        why_frame = ("no collision-free tool frame found by the frame search (within its budget)" if searched
                      else "the frame search did not run (repair_rounds = 0)")
         if timed_out:
             why_frame = "the motion stage's time limit ran out before the frame search finished"
@@ -204,6 +204,9 @@ def _suggestions(plan: Plan, causes: set[str]) -> list[str]:
     if "below the platform" in causes:
         out.append("below the platform: the lowest layers tilt the head into the platform; a pose with a flatter "
                    "base (--up auto rewards a large footprint) or a thicker flat base (guidance.base_height_mm)")
+    if any(c.startswith("no collision-free tool frame") for c in causes):
+        out.append("no free tool frame: the head does not fit there in this pose and at this scale; a larger "
+                   "MotionConfig.repair_budget searches longer")
     if any(c.startswith("the motion stage's time limit") for c in causes):
         out.append("more time for the motion stage (MotionConfig.time_limit_s)")
     if any(c.startswith("IK:") for c in causes):

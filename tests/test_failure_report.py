@@ -58,7 +58,7 @@ def test_regions_causes_and_suggestions(tmp_path):
     assert (r2["first"], r2["last"], r2["count"]) == (low[0], low[-1], len(low))
     assert np.allclose(r1["bbox_mm"], np.round([P[high].min(0), P[high].max(0)], 1))
     assert r2["reasons"] == {"below the platform": len(low)}
-    assert r1["reasons"] == {"no collision-free tool frame found by the frame search": len(high)}
+    assert r1["reasons"] == {"no collision-free tool frame found by the frame search (within its budget)": len(high)}
     text = format_report(rep)
     assert "60 waypoints" not in text.splitlines()[0] and f"{len(low) + len(high)} waypoints still collide" in text
     z0, z1 = r1["bbox_mm"][0][2], r1["bbox_mm"][1][2]
