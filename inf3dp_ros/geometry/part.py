@@ -236,7 +236,10 @@ def load_part(path: str | Path, config: PartConfig | None = None) -> Part:
         kind = "mesh"
         pts, faces = _load_mesh(path)
         _check_not_flat(path, pts)
-        pts, faces, notes = clean_mesh(pts, faces, cfg.repair, what=str(path))
+        try:
+            pts, faces, notes = clean_mesh(pts, faces, cfg.repair, what=str(path))
+        except (ValueError, IndexError, RuntimeError, MemoryError) as e:  # a mesh the repairs cannot handle
+            raise _fail(path, f"the mesh could not be repaired into a solid ({type(e).__name__}: {e})") from e
         normals = None
     elif suffix in POINT_SUFFIXES:
         kind = "points"

@@ -178,7 +178,7 @@ def clean_mesh(v: np.ndarray, f: np.ndarray, cfg: RepairConfig | None = None,
         vb, fb, holes, added = _fill_holes(vb, fb)
         if holes:
             if added > cfg.max_fill_fraction * max(area, 1e-300):
-                body = f"body {b + 1} of {n_bodies}" if n_bodies > 1 else what
+                body = f"{what}: body {b + 1} of {n_bodies}" if n_bodies > 1 else what
                 raise InputError(f"{body} is an open surface, not a solid: closing its {holes} hole(s) would add "
                                  f"{100 * added / max(area, 1e-300):.0f} % of its area; give a closed mesh")
             fb = _orient(vb, fb)
