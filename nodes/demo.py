@@ -289,8 +289,8 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
                     return False  # a motion plan with colliding waypoints is still shown on the mock hardware
         r = call("/inf3dp/trajectory/compute_trajectory", plan_dir=str(plan_dir), options_json=traj_opts,
                  execute=False)
-        if not r.success:
-            return False
+        if not r.success and demo.results["compute_trajectory"]["metrics"].get("ok") is not False:
+            return False  # a computed program that is not clean is still shown on the mock hardware
         speed = args.speed
         if speed == "auto":
             speed = float(min(10.0, max(1.0, math.ceil(2 * r.trajectory_duration / AUTO_EXECUTE_S) / 2)))

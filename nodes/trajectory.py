@@ -18,6 +18,8 @@
 
   The extrusion goes with every message as ``inf3dp_msgs/ExtrusionTrajectory`` on ``/inf3dp/extruder/trajectory``
   (same header stamp, same ``time_from_start``): the extruder follows the controller's trajectory time.
+  A computed program that is not ``ok`` (contacts, unreachable waypoints, broken limits) is answered with
+  ``success: false`` and the failure report (``inf3dp_ros.report``) as ``message``, and nothing is executed.
   Option ``{"reuse_existing": true}`` executes an existing ``trajectory.npz`` without recomputing it;
   ``{"execute_mode": "action"}`` overrides the parameter for one request.
 - ``~/get_status``, ``~/cancel`` (brakes a stream to rest along the path, or cancels the goal), progress on
@@ -506,6 +508,14 @@ class TrajectoryNode(Node):
 
         def work(progress):
             metrics = compute(plan_dir, options, progress)
+            if metrics.get("ok") is False and not options.get("reuse_existing"):
+                # contacts, unreachable waypoints or broken limits: success false, with the failure report
+                from inf3dp_ros.plan import Plan
+                from inf3dp_ros.report import stage_verdict
+
+                why = stage_verdict(Plan.load(plan_dir), "trajectory", pictures=bool(options.get("pictures", True)))
+                if why:
+                    return {**metrics, "_message": why, "_failed": True}
             d = load_trajectory(plan_dir)
             s = sample(d["t"], d["q"], d.get("flow"))
             cur = self.current_q()
