@@ -161,10 +161,10 @@ def _plan(duration=3.0):
     return concat(approach(HOME, s.q[0], max_vel=0.5), s) if np.max(np.abs(s.q[0] - HOME)) > 1e-9 else s
 
 
-def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0):
+def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0, lead_s=0.0, late=None):
     """The controller fed by the stream as the trajectory node feeds it (messages due by the controller's
     reference time, stamped on its clock from its latest state, arriving ``latency_cycles`` later; the
-    arrival is predicted ``error_cycles`` off)."""
+    arrival is predicted ``error_cycles`` off; ``late`` = (k, cycles): message k arrives that much later)."""
     hs = HorizonStream(s, cfg or HorizonConfig())
     sched = StreamSchedule(hs)
     ctl = ScaledJointTrajectoryController(s.q[0])
@@ -180,13 +180,16 @@ def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0):
         s_now = ctl.reference_time_ns * 1e-9  # the latest state: plan time s_now at the previous cycle
         if sched.due(s_now):
             arrive = now + latency_cycles * dt
-            stamp, m = sched.take(now - dt, s_now, ctl.scaling, arrive + error_cycles * dt)
+            if late is not None and sched.next == late[0]:
+                arrive += late[1] * dt
+            stamp, m = sched.take(now - dt, s_now, ctl.scaling, arrive + error_cycles * dt, lead_s=lead_s)
             inflight.append((arrive, stamp, m))
         while inflight and inflight[0][0] <= now:
             _, stamp, m = inflight.pop(0)
             c = TrajectoryCommand.from_arrays(stamp, m.tfs, m.q, m.qd)
-            et = np.round(m.tfs * 1e9).astype(np.int64)
-            plan = ExtrusionPlan(stamp, et, m.flow, m.feed_rate, m.extruding, "x", m.index, m.count)
+            et = np.round(m.extrusion_times * 1e9).astype(np.int64)
+            plan = ExtrusionPlan(stamp, et, m.flow, m.feed_rate, m.extruding, "x", m.index, m.count,
+                                 np.round(m.progress * 1e9).astype(np.int64))
             assert ctl.receive(c, now, tag=plan.key) == "", validate(c, now)
             ext.add(plan)
             stamps[stamp] = m
@@ -217,26 +220,28 @@ def test_receding_horizon_executes_the_plan_exactly():
     assert vol == pytest.approx(np.sum(s.flow[:-1]) * s.dt, rel=1e-3)
 
 
-@pytest.mark.parametrize("error_cycles", [0, 2, -2])
-def test_speed_scaling_keeps_the_path_and_the_volume_per_length(error_cycles):
+@pytest.mark.parametrize("error_cycles,lead_s", [(0, 0.0), (2, 0.0), (-2, 0.0), (0, 0.03), (12, 0.03), (-12, 0.03)])
+def test_speed_scaling_keeps_the_path_and_the_volume_per_length(error_cycles, lead_s):
     s = _plan()
 
     def sc(t):
         return 1.0 if t < 1.2e9 else (0.3 if t < 3.0e9 else 1.0)
 
-    log, _hs = _run_stream(s, sc, HorizonConfig(period_s=0.25, horizon_s=1.0), error_cycles=error_cycles)
+    log, _hs = _run_stream(s, sc, HorizonConfig(period_s=0.25, horizon_s=1.0), error_cycles=error_cycles,
+                           lead_s=lead_s)
     ref = np.array([r[0] for r in log])
     q = np.array([r[1] for r in log])
     vol = np.array([r[4] for r in log])
     # on the path: each message re-stamped for the slowed-down controller is sampled inside at once, at the plan
-    # time predicted for its arrival (a misprediction moves the robot along the path, never off it)
+    # time predicted for its arrival (a misprediction moves the robot along the path), or with a lead the
+    # controller blends from the robot's state to the message's first point (an arrival up to the lead late)
     from scipy.spatial import cKDTree
 
     dense = np.stack([np.interp(np.arange(0, s.duration, s.dt / 20), s.t, s.q[:, i]) for i in range(6)], axis=1)
     dist, _ = cKDTree(dense).query(q)
     assert np.max(dist) < 5e-5, np.max(dist)  # rad: under 0.05 mm at the UR5e's 0.85 m reach
     assert np.max(np.abs(np.diff(q, axis=0))) < 0.01  # no jump
-    if error_cycles == 0:
+    if error_cycles == 0 and lead_s == 0:
         started = ref >= 0
         j = np.clip(np.round(ref / s.dt).astype(int), 0, len(s.t) - 1)
         on_grid = started & (np.abs(ref - j * s.dt) < 1e-8)
@@ -255,6 +260,20 @@ def test_speed_scaling_keeps_the_path_and_the_volume_per_length(error_cycles):
     assert np.max(np.abs(vol - vplan)) < 0.01 * planned_cum[-1]
     # the print took longer on the clock than its plan
     assert len(log) * s.dt > s.duration + 1.0
+
+
+def test_a_late_message_after_a_braking_tail_keeps_the_volume():
+    """The stream is late: the robot brakes along the path in a message's tail, then the next message takes
+    over; the extruder follows the plan time reached (slower in the tail), so nothing is skipped or doubled."""
+    s = _plan()
+    cfg = HorizonConfig(period_s=0.25, horizon_s=1.0, stop_s=0.2)
+    log, hs = _run_stream(s, lambda t: 1.0, cfg, late=(3, 450))  # 0.9 s late: past the horizon, into the tail
+    q = np.array([r[1] for r in log])
+    vol = log[-1][4]
+    assert np.max(np.abs(np.diff(q, axis=0))) < 0.01  # no jump
+    # (the tail lays the flow of the 2 ms sample it passes: within a sample's worth of the plan)
+    assert vol == pytest.approx(np.sum(s.flow[:-1]) * s.dt, rel=1e-3)
+    assert len(log) * s.dt > s.duration + 0.3  # it did wait
 
 
 def test_extruder_stops_in_the_same_cycle_and_retracts():

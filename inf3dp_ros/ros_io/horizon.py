@@ -18,8 +18,10 @@ each new message (at the message's first sample). :meth:`StreamSchedule.take` st
 plan time at that first sample is the plan time the controller would have reached there: predicted from the
 controller's latest state (clock time and plan time reached) and its speed scaling. At full speed the
 prediction is exact whatever the delivery delay (the stamp is the previous one); under scaling ``c`` an error
-``e`` in the predicted arrival shifts the plan time by ``(1 - c) e`` along the path (the robot stays on the
-path). The extrusion follows the plan time the controller reaches, not the clock
+``e`` in the predicted arrival would shift the plan time by ``(1 - c) e`` along the path, in one control cycle;
+so under scaling each message's motion starts a lead beyond the predicted plan time (larger than the arrival
+errors seen), and the controller blends from the robot's state to that first point, then follows the path
+exactly. The extrusion follows the plan time the controller reaches, not the clock
 (:class:`~inf3dp_ros.ros_io.jtc.ExtruderModel`), so such a shift changes neither the path nor the volume laid
 per millimetre of it.
 """
@@ -77,6 +79,12 @@ class HorizonMessage:
     feed_rate: np.ndarray
     extruding: np.ndarray
     path_end_s: float  # plan time where the path part ends (the tail follows)
+    etfs: np.ndarray | None = None  # times of flow/feed_rate/extruding when they start before tfs (else tfs)
+    progress: np.ndarray | None = None  # plan time reached at each extrusion point (None: extrusion_times)
+
+    @property
+    def extrusion_times(self) -> np.ndarray:
+        return self.tfs if self.etfs is None else self.etfs
 
 
 class HorizonStream:
@@ -100,12 +108,18 @@ class HorizonStream:
         """Plan time once past which message ``k`` is sent (0 for the first)."""
         return 0.0 if k == 0 else max(0.0, k * self.cfg.period_s - self.cfg.back_s / 2)
 
-    def message(self, k: int) -> HorizonMessage:
-        """Message ``k``."""
+    def message(self, k: int, s_from: float | None = None) -> HorizonMessage:
+        """Message ``k``; ``s_from``: its motion starts there instead (the controller blends from where the
+        robot is to that first point; the extrusion keeps the earlier points, ``etfs``)."""
         if not 0 <= k < self.count:
             raise IndexError(k)
         sk = k * self.cfg.period_s
-        return self._segment(sk - self.cfg.back_s, sk + self.cfg.horizon_s, k, self.send_point(k))
+        m = self._segment(sk - self.cfg.back_s, sk + self.cfg.horizon_s, k, self.send_point(k))
+        if s_from is None or s_from <= m.tfs[0]:
+            return m
+        keep = m.tfs >= min(s_from, m.path_end_s - self.dt) - 1e-9
+        return HorizonMessage(m.index, m.count, m.send_s, m.tfs[keep], m.q[keep], m.qd[keep], m.flow, m.feed_rate,
+                              m.extruding, m.path_end_s, etfs=m.tfs, progress=m.progress)
 
     def stop_message(self, s_now: float, ahead_s: float = 0.05) -> HorizonMessage:
         """A message that brakes along the path to rest from about plan time ``s_now + ahead_s`` (to stop a
@@ -122,6 +136,7 @@ class HorizonStream:
         flow, ext = s.flow[idx], s.extruding[idx]
         feed = s.feed_rate[idx]
         path_end = float(s.t[j1])
+        prog = tfs.copy()
         if j1 < m - 1:
             nt = max(1, int(round(c.stop_s / dt)))
             tau = np.arange(1, nt + 1) * dt
@@ -133,11 +148,13 @@ class HorizonStream:
             vt[-1] = 0.0
             ii = np.clip(np.searchsorted(s.t, sp, side="right") - 1, 0, m - 1)
             tfs = np.r_[tfs, path_end + tau]
+            prog = np.r_[prog, sp]
             q, qd = np.vstack([q, qt]), np.vstack([qd, vt])
             flow = np.r_[flow, s.flow[ii] * rate]
             feed = np.r_[feed, s.feed_rate[ii] * rate]
             ext = np.r_[ext, s.extruding[ii] & (rate > 0)]
-        return HorizonMessage(k, self.count, send_s, tfs, q, qd, flow, feed, ext.astype(bool), path_end)
+        return HorizonMessage(k, self.count, send_s, tfs, q, qd, flow, feed, ext.astype(bool), path_end,
+                              progress=prog)
 
     def whole(self, spacing_s: float = 0.01, start_delay_s: float | None = None) -> HorizonMessage:
         """The whole trajectory as one message (a FollowJointTrajectory goal): every ``spacing_s`` of plan
@@ -150,7 +167,7 @@ class HorizonStream:
         seg = np.add.reduceat(s.flow, idx) / np.diff(np.r_[idx, m])
         fseg = np.add.reduceat(s.feed_rate, idx) / np.diff(np.r_[idx, m])
         return HorizonMessage(0, 1, 0.0, s.t[idx] + d, s.q[idx], self.qd[idx], seg, fseg, seg > 0,
-                              float(s.t[-1]))
+                              float(s.t[-1]), progress=s.t[idx] + d)
 
 
 def anchor(t_arrival_ns: int, s_at_arrival: float) -> int:
@@ -175,20 +192,28 @@ class StreamSchedule:
     def due(self, s_now: float) -> bool:
         return not self.done and (self.next == 0 or s_now >= self.stream.send_point(self.next))
 
-    def take(self, t_ns: int, s_at: float, scaling: float = 1.0,
-             t_arrival_ns: int | None = None) -> tuple[int, HorizonMessage]:
+    def take(self, t_ns: int, s_at: float, scaling: float = 1.0, t_arrival_ns: int | None = None,
+             lead_s: float = 0.0) -> tuple[int, HorizonMessage]:
         """(header stamp, message) of the next message, given that the controller was at plan time ``s_at`` at
         controller time ``t_ns`` (its latest state), runs at speed scaling ``scaling`` and will first sample
         the message at about ``t_arrival_ns`` (default ``t_ns``). The first message starts ``start_delay_s``
         after ``t_ns``, from where the robot stands at rest (the controller holds it there until then,
         whatever the delivery delay). A later one is stamped so that at ``t_arrival_ns`` its plan time is
         ``s_at + scaling * (t_arrival_ns - t_ns)``: the controller samples inside it at once (its first point
-        lies ``back_s / 2`` or more in the past) and continues the path."""
+        lies ``back_s / 2`` or more in the past) and continues the path. Under speed scaling below 1 with
+        ``lead_s`` > 0 the motion starts ``lead_s`` of plan time beyond that predicted plan time: the controller
+        blends from wherever the robot is to that first point, so an arrival up to ``lead_s`` of controller
+        time later than predicted never makes the robot jump (at full speed the stamp is exact whatever the
+        arrival, and the message is sampled inside)."""
         k = self.next
+        s_from = None
         if k == 0:
             self.stamp_ns = int(t_ns + round(self.stream.cfg.start_delay_s * 1e9))
         else:
             ta = int(t_ns if t_arrival_ns is None else t_arrival_ns)
-            self.stamp_ns = anchor(ta, s_at + float(scaling) * (ta - int(t_ns)) * 1e-9)
+            s_pred = s_at + float(scaling) * (ta - int(t_ns)) * 1e-9
+            self.stamp_ns = anchor(ta, s_pred)
+            if scaling < 1.0 and lead_s > 0:
+                s_from = s_pred + lead_s
         self.next += 1
-        return self.stamp_ns, self.stream.message(k)
+        return self.stamp_ns, self.stream.message(k, s_from)

@@ -380,12 +380,22 @@ class ExtrusionPlan:
     trajectory_id: str = ""
     index: int = 0
     count: int = 0
+    progress_ns: np.ndarray | None = None
+    """Plan time reached at each point (a braking tail slows down along the path); None: ``tfs_ns``."""
+
+    @property
+    def progress(self) -> np.ndarray:
+        return self.tfs_ns if self.progress_ns is None else self.progress_ns
+
+    def progress_at(self, rel_ns: float) -> float:
+        """Plan time reached at trajectory time ``rel_ns`` (clamped to the plan's points)."""
+        return float(np.interp(rel_ns, self.tfs_ns.astype(float), self.progress.astype(float)))
 
     @property
     def key(self) -> tuple[int, int]:
-        """(header stamp, first ``time_from_start``): pairs it with its JointTrajectory (the stamps of a stream's
-        messages repeat)."""
-        return int(self.stamp_ns), int(self.tfs_ns[0]) if len(self.tfs_ns) else 0
+        """(header stamp, last ``time_from_start``): pairs it with its JointTrajectory (the stamps of a stream's
+        messages repeat; the extrusion may start before the motion, both end together)."""
+        return int(self.stamp_ns), int(self.tfs_ns[-1]) if len(self.tfs_ns) else 0
 
     def at(self, rel_ns: int) -> tuple[float, float, bool]:
         """(flow, feed rate, extruding) at trajectory time ``rel_ns`` since the trajectory's start; nothing
@@ -405,27 +415,20 @@ class ExtrusionPlan:
             c = self._cum = (vol, fil)
         return c
 
-    def amount_to(self, rel_ns: float) -> tuple[float, float]:
-        """(volume m^3, filament m) the plan extrudes from its first point to trajectory time ``rel_ns``."""
+    def amount_to(self, progress_ns: float) -> tuple[float, float]:
+        """(volume m^3, filament m) the plan extrudes from its first point until plan time ``progress_ns``
+        is reached (linear between the points)."""
         if len(self.tfs_ns) < 2:
             return 0.0, 0.0
         vol, fil = self._cumulative()
-        t = self.tfs_ns
-        if rel_ns <= t[0]:
-            return 0.0, 0.0
-        if rel_ns >= t[-1]:
-            return float(vol[-1]), float(fil[-1])
-        i = int(np.searchsorted(t, rel_ns, side="right")) - 1
-        frac = (rel_ns - float(t[i])) * 1e-9
-        on = bool(self.extruding[i])
-        return (float(vol[i] + (self.flow[i] * frac if on else 0.0)),
-                float(fil[i] + (self.feed_rate[i] * frac if on else 0.0)))
+        p = self.progress.astype(float)
+        return float(np.interp(progress_ns, p, vol)), float(np.interp(progress_ns, p, fil))
 
 
 class ExtruderModel:
     """The extruder driven by the controller's progress along the trajectory, as an extrusion axis is driven
-    with the motion: each cycle it extrudes what the plan extrudes over the trajectory time the controller
-    advanced in that cycle (beyond the furthest it had reached), so under any speed scaling, and when a new
+    with the motion: each cycle it extrudes what the plan extrudes over the plan time the controller advanced
+    in that cycle (beyond the furthest it had reached; :attr:`ExtrusionPlan.progress`), so under any speed scaling, and when a new
     message moves the trajectory time slightly, the volume laid per length of path stays as planned (at speed
     scaling ``c`` the flow is the planned flow times ``c``). Messages of one trajectory id share its time
     axis (plan time); a new trajectory id starts afresh. When the motion is halted (pause, stop, fault) the
@@ -444,7 +447,7 @@ class ExtruderModel:
         self.volume = 0.0
         self.current: ExtrusionPlan | None = None
         self._was_printing = False
-        self._reached: tuple[str, float] | None = None  # (trajectory, furthest trajectory time reached in ns)
+        self._reached: tuple[str, float] | None = None  # (trajectory, furthest plan time reached in ns)
         self._by_stamp: dict[int, ExtrusionPlan] = {}
 
     def add(self, plan: ExtrusionPlan) -> None:
@@ -456,7 +459,7 @@ class ExtruderModel:
             del self._by_stamp[next(iter(self._by_stamp))]
 
     def plan_for(self, key) -> ExtrusionPlan | None:
-        """The plan of trajectory ``key``: (stamp, first time_from_start) or a stamp alone (its latest plan)."""
+        """The plan of trajectory ``key``: (stamp, last time_from_start) or a stamp alone (its latest plan)."""
         if key is None:
             return None
         return self.plans.get(key) if isinstance(key, tuple) else self._by_stamp.get(key)
@@ -486,9 +489,9 @@ class ExtruderModel:
         elif plan is not None:
             tid = plan.trajectory_id or f"stamp {plan.stamp_ns}"  # an unnamed message is its own trajectory
             if self._reached is None or self._reached[0] != tid:
-                self._reached = (tid, float(plan.tfs_ns[0]) if len(plan.tfs_ns) else 0.0)
-            t0 = self._reached[1]
-            t1 = float(rel_ns) if moving else float(plan.tfs_ns[-1])
+                self._reached = (tid, float(plan.progress[0]) if len(plan.tfs_ns) else 0.0)
+            t0 = self._reached[1]  # furthest plan time reached
+            t1 = plan.progress_at(float(rel_ns) if moving else float(plan.tfs_ns[-1]))
             if t1 > t0:
                 v0, f0 = plan.amount_to(t0)
                 v1, f1 = plan.amount_to(t1)

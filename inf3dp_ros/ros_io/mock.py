@@ -97,7 +97,7 @@ class MockController:
                 self.refused += 1
                 self._halt(f"refused trajectory: {unsafe}", "fault")
                 return unsafe
-            key = (int(cmd.stamp_ns), int(cmd.tfs_ns[0]))
+            key = (int(cmd.stamp_ns), int(cmd.tfs_ns[-1]))
             self.jtc.receive(cmd, self.time_ns, tag=key)
             plan = self.ext.plan_for(key)
             tid = plan.trajectory_id if plan is not None else ""
