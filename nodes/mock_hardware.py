@@ -235,13 +235,19 @@ class MockHardwareNode(Node):
 
         tfs = np.array([int(d.sec) * 1_000_000_000 + int(d.nanosec) for d in msg.time_from_start], np.int64)
         n = len(tfs)
-        if not (len(msg.flow) == n and len(msg.feed_rate) == n and len(msg.extruding) == n):
-            self.get_logger().error("extrusion trajectory ignored: time_from_start, flow, feed_rate and extruding "
-                                    "differ in length")
+        progress = np.asarray(getattr(msg, "progress", []), float)
+        if not (len(msg.flow) == n and len(msg.feed_rate) == n and len(msg.extruding) == n
+                and len(progress) in (0, n)):
+            self.get_logger().error("extrusion trajectory ignored: time_from_start, flow, feed_rate, extruding and "
+                                    "progress differ in length")
+            return
+        if len(progress) and not (np.all(np.isfinite(progress)) and np.all(np.diff(progress) >= 0)):
+            self.get_logger().error("extrusion trajectory ignored: progress must be finite and non-decreasing")
             return
         self.ctl.add_extrusion(ExtrusionPlan(ns_from_stamp(msg.header.stamp), tfs, np.asarray(msg.flow, float),
                                              np.asarray(msg.feed_rate, float), np.asarray(msg.extruding, bool),
-                                             msg.trajectory_id, int(msg.chunk_index), int(msg.chunk_count)))
+                                             msg.trajectory_id, int(msg.chunk_index), int(msg.chunk_count),
+                                             np.round(progress * 1e9).astype(np.int64) if len(progress) else None))
 
     def on_trajectory(self, msg) -> None:
         why = self.ctl.receive(TrajectoryCommand.from_msg(msg))

@@ -324,8 +324,9 @@ class TrajectoryNode(Node):
         e = ExtrusionTrajectory()
         e.header.stamp, e.header.frame_id = stamp, self.get_parameter("base_frame").value
         e.trajectory_id, e.chunk_index, e.chunk_count = traj_id, m.index, m.count
-        e.time_from_start = durs
+        e.time_from_start = durs if m.etfs is None else durations(m.etfs)
         e.flow, e.feed_rate = m.flow.tolist(), m.feed_rate.tolist()
+        e.progress = [] if m.progress is None else m.progress.tolist()
         e.extruding = [bool(v) for v in m.extruding]
         self._last_ext = e
         jt = JointTrajectory()
@@ -436,7 +437,11 @@ class TrajectoryNode(Node):
                         # stamped from the controller's latest state: the plan time it will have reached when it
                         # first samples the message (exact at full speed; under speed scaling off by the arrival
                         # misprediction times (1 - scaling), along the path)
-                        stamp, m = sched.take(anchor[0], anchor[1], scaling, t_arr)
+                        # under speed scaling the motion starts a lead beyond: larger than the delivery delays'
+                        # spread (an arrival later than predicted must not make the robot jump)
+                        spread = (max(delays[-8:]) - min(delays[-8:])) if len(delays) >= 2 else 0
+                        lead = min(0.5, max(0.03, 3e-9 * spread + 0.02 * clk.rate))
+                        stamp, m = sched.take(anchor[0], anchor[1], scaling, t_arr, lead_s=lead)
                     predicted[stamp] = t_arr - latency_ns
                     jt = self._publish(m, stamp, traj_id)
                     e = self._last_ext
