@@ -13,13 +13,15 @@ HELP = "run all planning stages offline: fields -> toolpath -> motion -> robot t
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from .fields.cli import add_arguments as add_fields
 
-    add_fields(p)
-    p.add_argument("--spacing", type=float, default=None, help="waypoint spacing in mm (toolpath default)")
-    p.add_argument("--layer-height", type=float, default=None, help="layer height in mm (toolpath default)")
+    add_fields(p)  # with --printer: every stage's defaults come from its profile
+    p.add_argument("--spacing", type=float, default=None, help="waypoint spacing in mm (default: the printer's)")
+    p.add_argument("--layer-height", type=float, default=None, help="layer height in mm (default: the printer's)")
     p.add_argument("--bead-width", type=float, default=None,
-                   help="bead width in mm: shell bead width and infill inset (toolpath default)")
-    p.add_argument("--robot", default="ur5e", choices=["ur5e", "ur5", "ur10"], help="robot model")
-    p.add_argument("--speed", type=float, default=None, help="nozzle speed while printing, mm/s")
+                   help="bead width in mm: shell bead width and infill inset (default: the printer's)")
+    p.add_argument("--robot", default=None, choices=["ur5e", "ur5", "ur10"],
+                   help="robot model (default: the printer's)")
+    p.add_argument("--speed", type=float, default=None,
+                   help="nozzle speed while printing, mm/s (default: the printer's)")
     p.add_argument("--stop-after", default="trajectory", choices=["fields", "toolpath", "motion", "trajectory"],
                    help="last stage to run")
 
@@ -34,12 +36,14 @@ def prepare(args):
 
     from .fields.cli import prepare as prepare_fields
     from .motion.config import MotionConfig
+    from .printer import get_profile
     from .robot.pipeline import TrajectoryConfig
     from .toolpath.config import TOOLPATH_RANGES, ToolpathConfig
     from .validation import check_number, check_options
 
     pictures = not args.no_pictures
-    tcfg = ToolpathConfig(infill=args.infill != "none", pictures=pictures, device=args.device)
+    printer = get_profile(args.printer)
+    tcfg = ToolpathConfig.for_printer(printer, infill=args.infill != "none", pictures=pictures, device=args.device)
     if args.spacing is not None:
         tcfg = replace(tcfg, spacing_mm=args.spacing)
     if args.layer_height is not None:
@@ -47,7 +51,7 @@ def prepare(args):
     if args.bead_width is not None:
         tcfg = replace(tcfg, bead_width_mm=args.bead_width)
     mcfg = MotionConfig(pictures=pictures, device=args.device)
-    rcfg = TrajectoryConfig(robot=args.robot, pictures=pictures)
+    rcfg = TrajectoryConfig.for_printer(printer, pictures=pictures, **({"robot": args.robot} if args.robot else {}))
     if args.speed is not None:
         check_number("--speed (speed_mm_s)", args.speed, rcfg.speed_range())
         rcfg = replace(rcfg, speed_mm_s=args.speed)
@@ -57,13 +61,14 @@ def prepare(args):
     for i, c in enumerate((tcfg, mcfg, rcfg)):
         if i <= last:
             c.validate()
-    fcfg, out = prepare_fields(args, robot=args.robot if last >= 2 else None)
+    fcfg, out = prepare_fields(args, robot=rcfg.robot if last >= 2 else None)
     return fcfg, out, tcfg, mcfg, rcfg
 
 
 def run(args) -> int:
     from .cli import install_sigint_cancel
     from .fields.pipeline import run_fields
+    from .printer import get_profile
     from .progress import TqdmProgress
 
     fcfg, out, tcfg, mcfg, rcfg = prepare(args)
@@ -73,6 +78,8 @@ def run(args) -> int:
     t = time.perf_counter()
     plan = run_fields(args.model, out, fcfg, progress, overwrite=args.overwrite)
     timings["fields"] = time.perf_counter() - t
+    printer = get_profile(args.printer).to_dict()
+    plan.record_printer("fields", printer)
     last = STAGES.index(args.stop_after) if args.stop_after in STAGES else -1
     if last >= 0:
         from .toolpath.pipeline import run_toolpath
@@ -80,18 +87,21 @@ def run(args) -> int:
         t = time.perf_counter()
         run_toolpath(plan, tcfg, progress)
         timings["toolpath"] = time.perf_counter() - t
+        plan.record_printer("toolpath", printer)
     if last >= 1:
         from .motion.pipeline import run_motion
 
         t = time.perf_counter()
         run_motion(plan, mcfg, progress)
         timings["motion"] = time.perf_counter() - t
+        plan.record_printer("motion", printer)
     if last >= 2:
         from .robot.pipeline import run_trajectory
 
         t = time.perf_counter()
         run_trajectory(plan, rcfg, progress)
         timings["trajectory"] = time.perf_counter() - t
+        plan.record_printer("trajectory", printer)
         # links the whole-arm check found colliding go back into the motion stage's head model: plan the
         # motion again with them (run_motion reads them from the plan) and redo the trajectory, once
         new = set(plan.stage("trajectory")["metrics"].get("head_extra_links") or ())
@@ -106,6 +116,8 @@ def run(args) -> int:
             t = time.perf_counter()
             run_trajectory(plan, rcfg, progress)
             timings["trajectory_again"] = time.perf_counter() - t
+            plan.record_printer("motion", printer)
+            plan.record_printer("trajectory", printer)
     if last >= 2:
         import sys
 

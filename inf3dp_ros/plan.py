@@ -187,6 +187,14 @@ class Plan:
         }
         self.save()
 
+    def record_printer(self, stage: str, printer: dict[str, Any]) -> None:
+        """Record the printer profile (``PrinterProfile.to_dict()``) that ``stage`` ran with: ``plan.json``'s
+        ``printer`` (the latest; later stages default to it) and the stage's ``printer`` name."""
+        self.meta["printer"] = dict(printer)
+        if stage in self.meta.get("stages", {}):
+            self.meta["stages"][stage]["printer"] = printer.get("name")
+        self.save()
+
     def stage(self, name: str) -> dict[str, Any]:
         try:
             return self.meta["stages"][name]

@@ -51,8 +51,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fields-options", default=json.dumps(DEMO_FIELDS_OPTIONS),
                    help="JSON options for ~/train_fields (default: the CPU preset, shortened so that the demo "
                         "fits in minutes on a few CPU cores; pass '{\"preset\": \"cpu\"}' for the full CPU preset)")
-    p.add_argument("--toolpath-options", default=json.dumps(DEMO_TOOLPATH_OPTIONS),
-                   help="JSON options for ~/generate_waypoints (default: 2 mm beads and spacing, 1 mm layers)")
+    p.add_argument("--toolpath-options", default=None,
+                   help="JSON options for ~/generate_waypoints (default: 2 mm beads and spacing, 1 mm layers; "
+                        "with --printer: the printer's)")
+    p.add_argument("--printer", default=None, metavar="NAME|FILE",
+                   help="printer profile for every stage (nozzle-2.5, nozzle-1.2 or a .toml/.yaml file), recorded "
+                        "in the plan; default: the library's default profile")
     p.add_argument("--motion-options", default=json.dumps(DEMO_MOTION_OPTIONS),
                    help="JSON options for ~/plan_motion (default: the library's, with at most 100 s of "
                         "optimisation)")
@@ -127,7 +131,23 @@ def run(args) -> int:
                          "/joint_states messages")
     from inf3dp_ros.validation import Range, check_number, height_range
 
-    check_number("--height", args.height, height_range(None))
+    robot = None
+    if args.printer is not None:
+        from inf3dp_ros.printer import get_profile
+
+        robot = get_profile(args.printer).robot
+        if Path(args.printer).exists():
+            args.printer = str(Path(args.printer).resolve())  # the nodes read it from their own directory
+        try:
+            o = json.loads(args.fields_options or "{}")
+        except ValueError as e:
+            raise InputError(f"--fields-options is not valid JSON: {e}") from None
+        if not isinstance(o, dict):
+            raise InputError("--fields-options must be a JSON object")
+        args.fields_options = json.dumps({**o, "printer": args.printer})
+    if args.toolpath_options is None:
+        args.toolpath_options = "{}" if args.printer is not None else json.dumps(DEMO_TOOLPATH_OPTIONS)
+    check_number("--height", args.height, height_range(robot))
     check_number("--timeout", args.timeout, Range(0.0, None, lo_open=True, unit="s"))
     if args.domain_id is not None:
         check_number("--domain-id", args.domain_id, Range(0, 232, integer=True))

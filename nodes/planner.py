@@ -26,20 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from inf3dp_ros.errors import InputError, PlanError
+from inf3dp_ros.rotations import quat_z_to
 
 MAX_MARKER_POINTS = 200_000
-
-
-def _quat_z_to(d: np.ndarray) -> np.ndarray:
-    """Quaternions (x, y, z, w) rotating +z onto the unit directions ``d`` (N, 3)."""
-    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    z = np.array([0.0, 0.0, 1.0])
-    axis = np.cross(np.broadcast_to(z, d.shape), d)
-    w = 1.0 + d[:, 2]
-    q = np.column_stack([axis, w])
-    flip = w < 1e-9
-    q[flip] = [1.0, 0.0, 0.0, 0.0]
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
 def toolpath_arrays(plan_dir: Path) -> dict:
@@ -61,7 +50,7 @@ def toolpath_arrays(plan_dir: Path) -> dict:
         pos, kind, curve, travel = pos[order], kind[order], curve[order], travel[order]
     else:
         d = np.asarray(wp["direction"], float) if "direction" in wp else np.tile([0, 0, 1.0], (len(pos), 1))
-        quat = _quat_z_to(d)
+        quat = quat_z_to(d)
     return dict(position_m=pos * 1e-3, quat=quat, kind=kind, curve=curve, travel=travel)
 
 
@@ -186,7 +175,9 @@ def run_node(args, ros) -> int:
             from inf3dp_ros.plan import Plan
 
             run_fields(job.model, plan_dir, job.config, progress)
-            return dict(Plan.load(plan_dir).stage("fields").get("metrics", {}))
+            plan = Plan.load(plan_dir)
+            plan.record_printer("fields", job.printer.to_dict())
+            return dict(plan.stage("fields").get("metrics", {}))
 
         res = guarded("train_fields", req.plan_dir, resp, work, must_exist=False)
         if res is not None:
@@ -208,10 +199,12 @@ def run_node(args, ros) -> int:
                 from inf3dp_ros.plan import Plan
 
                 # checked again under the job: the plan may have changed since the request was checked
-                _, cfg = stage_request(request, str(plan_dir), req.options_json,
-                                       node.get_parameter("plan_root").value)
+                _, cfg, printer = stage_request(request, str(plan_dir), req.options_json,
+                                                node.get_parameter("plan_root").value, with_printer=True)
                 plan = Plan.load(plan_dir)
                 metrics = getattr(mod, fn)(plan, cfg, progress) or {}
+                plan.record_printer({"generate_waypoints": "toolpath", "plan_motion": "motion"}[request],
+                                    printer.to_dict())
                 after(plan_dir)
                 return dict(metrics)
 

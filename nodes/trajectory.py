@@ -78,10 +78,17 @@ def compute(plan_dir: Path, options: dict, progress) -> dict:
         if not (plan_dir / "trajectory.npz").is_file():
             raise PlanError(f"{plan_dir} has no trajectory.npz to reuse; compute it first")
         return dict(plan.meta.get("stages", {}).get("trajectory", {}).get("metrics", {}))
+    from inf3dp_ros.printer import resolve_profile
     from inf3dp_ros.robot import pipeline as rp
 
-    cfg = build_config(rp.TrajectoryConfig, options)
-    return rp.run_trajectory(plan, cfg, progress) or {}
+    name = options.pop("printer", None)
+    if name is not None and not isinstance(name, str):
+        raise InputError(f"option printer must be a string (a bundled profile or a .toml/.yaml file), got {name!r}")
+    printer = resolve_profile(name, plan.meta)
+    cfg = build_config(rp.TrajectoryConfig, options, base=rp.TrajectoryConfig.for_printer(printer))
+    metrics = rp.run_trajectory(plan, cfg, progress) or {}
+    plan.record_printer("trajectory", printer.to_dict())
+    return metrics
 
 
 class ControllerClock:

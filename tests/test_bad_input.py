@@ -285,14 +285,16 @@ def test_trajectory_speed_beyond_the_robot_refused(traj_plan, capsys):
 
 
 def test_speed_above_the_extruder_flow_is_clamped_with_a_warning(tmp_path):
-    from inf3dp_ros.robot.pipeline import TrajectoryConfig, limit_speed_by_flow, load_print_path
+    from inf3dp_ros.robot.pipeline import TrajectoryConfig, _run_bounds, flow_limited_speeds, load_print_path
 
     plan = write_plan(tmp_path / "p", helix_path(turns=1, width_mm=1.2, height_mm=0.5))
     path = load_print_path(plan)
-    cfg, warn = limit_speed_by_flow(TrajectoryConfig(speed_mm_s=50.0, max_flow_mm3_s=12.0), path)
-    assert cfg.speed_mm_s == pytest.approx(12.0 / 0.6) and len(warn) == 1 and "lowered from 50" in warn[0]
-    same, none = limit_speed_by_flow(TrajectoryConfig(speed_mm_s=10.0, max_flow_mm3_s=12.0), path)
-    assert same.speed_mm_s == 10.0 and none == []
+    starts, ends = _run_bounds(path)
+    v, warn = flow_limited_speeds(TrajectoryConfig(speed_mm_s=50.0, max_flow_mm3_s=12.0), path, starts, ends)
+    assert v == pytest.approx(np.full(len(starts), 12.0 / 0.6)) and len(warn) == 1
+    assert "lowered below speed_mm_s = 50" in warn[0] and "max_flow_mm3_s = 12" in warn[0]
+    same, none = flow_limited_speeds(TrajectoryConfig(speed_mm_s=10.0, max_flow_mm3_s=12.0), path, starts, ends)
+    assert same == pytest.approx(np.full(len(starts), 10.0)) and none == []
 
 
 def test_plan_no_pictures_reaches_every_stage(tmp_path, monkeypatch, capsys):

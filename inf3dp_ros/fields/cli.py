@@ -33,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="replace an existing plan directory's fields, or write the plan into an existing directory "
                         "that holds other files (none of them is removed)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    from ..printer.profile import add_printer_argument
+
+    add_printer_argument(p, creates_plan=True)
 
 
 def build_config(args):
@@ -57,8 +60,13 @@ def build_config(args):
 def prepare(args, robot: str | None = None):
     """Check every option and ``--out`` before any work (InputError naming the option and its valid range);
     returns ``(FieldsConfig, out directory)``. ``robot``: the robot the plan is for (its reach bounds
-    ``--height``; ``None``: any supported robot)."""
+    ``--height``; ``None``: the ``--printer`` profile's robot when given, else any supported robot)."""
     from ..errors import InputError
+    from ..printer import get_profile
+
+    printer = get_profile(getattr(args, "printer", None))
+    if robot is None and getattr(args, "printer", None) is not None:
+        robot = printer.robot
     from ..validation import COUNT, NON_NEGATIVE_COUNT, check_number, check_output_dir, height_range, is_plan_dir
 
     check_number("--height", args.height, height_range(robot))
@@ -86,6 +94,9 @@ def run(args) -> int:
     progress = TqdmProgress(disable=args.quiet)
     install_sigint_cancel(progress)
     plan = run_fields(args.model, out, cfg, progress, overwrite=args.overwrite)
+    from ..printer import get_profile
+
+    plan.record_printer("fields", get_profile(args.printer).to_dict())
     st = plan.stage("fields")
     m, t = st["metrics"], st["timings_s"]
     summary = {"plan": str(out), "timings_s": {k: round(v, 2) for k, v in t.items()}, "sdf": m["sdf"],

@@ -33,6 +33,9 @@ def add_arguments(p) -> None:
     p.add_argument("--device", help="torch device: auto, cpu, cuda")
     p.add_argument("--no-pictures", action="store_true", help="do not write the PNG pictures")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    from ..printer.profile import add_printer_argument
+
+    add_printer_argument(p)
 
 
 def build_config(args):
@@ -69,14 +72,17 @@ def run(args) -> int:
 
     from ..cli import install_sigint_cancel
     from ..plan import Plan
+    from ..printer import resolve_profile
     from ..progress import TqdmProgress
     from .pipeline import run_motion
 
     cfg = build_config(args)
     plan = Plan.load(args.plan_dir)
+    printer = resolve_profile(args.printer, plan.meta)
     progress = TqdmProgress(disable=args.quiet)
     install_sigint_cancel(progress)
     m = run_motion(plan, cfg, progress)
+    plan.record_printer("motion", printer.to_dict())
     keys = ["waypoints", "head_extra_links", "colliding_before", "colliding_after", "iterations", "regions", "jumps",
             "support_free_ratio", "lpd_change_deg_per_mm", "self_rotation_change_deg_per_mm", "final_order",
             "bead_contacts_before", "bead_contacts_after"]

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..rotations import rot_to_quat
+
 
 def normalize(v: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     return v / v.norm(dim=-1, keepdim=True).clamp_min(eps)
@@ -28,37 +30,8 @@ def quat_axes(q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotation matrices -> (N, 4) unit quaternions w, x, y, z with w >= 0 (Shepperd's method)."""
-    R = np.asarray(R, dtype=np.float64)
-    n = R.shape[0]
-    q = np.empty((n, 4))
-    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
-    diag = np.stack([R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], 1)
-    case = np.where(tr > diag.max(1), 3, diag.argmax(1))
-    for c in range(4):
-        m = case == c
-        if not m.any():
-            continue
-        r = R[m]
-        if c == 3:
-            s = np.sqrt(1.0 + r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2]) * 2
-            q[m] = np.stack([0.25 * s, (r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s,
-                             (r[:, 1, 0] - r[:, 0, 1]) / s], 1)
-        elif c == 0:
-            s = np.sqrt(1.0 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2]) * 2
-            q[m] = np.stack([(r[:, 2, 1] - r[:, 1, 2]) / s, 0.25 * s, (r[:, 0, 1] + r[:, 1, 0]) / s,
-                             (r[:, 0, 2] + r[:, 2, 0]) / s], 1)
-        elif c == 1:
-            s = np.sqrt(1.0 + r[:, 1, 1] - r[:, 0, 0] - r[:, 2, 2]) * 2
-            q[m] = np.stack([(r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 0, 1] + r[:, 1, 0]) / s, 0.25 * s,
-                             (r[:, 1, 2] + r[:, 2, 1]) / s], 1)
-        else:
-            s = np.sqrt(1.0 + r[:, 2, 2] - r[:, 0, 0] - r[:, 1, 1]) * 2
-            q[m] = np.stack([(r[:, 1, 0] - r[:, 0, 1]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s,
-                             (r[:, 1, 2] + r[:, 2, 1]) / s, 0.25 * s], 1)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q[q[:, 0] < 0] *= -1
-    return q
+    """(N, 3, 3) rotation matrices -> (N, 4) unit quaternions w, x, y, z with w >= 0."""
+    return rot_to_quat(R)
 
 
 def frames_from_directions(d: np.ndarray, xref=(1.0, 0.0, 0.0)) -> np.ndarray:

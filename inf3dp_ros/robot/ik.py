@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..rotations import quat_to_rot, rot_to_quat  # noqa: F401 - also used from here
 from .description import MOUNT_MM, RobotSpec
 from .kinematics import dh_frames, dls_polish, ik_closed_form, pose_error
 
@@ -71,54 +72,6 @@ class PathIK:
 
 
 REASONS = {1: "unreachable", 2: "joint limit", 4: "near singularity", 8: "joint step (branch flip)"}
-
-
-def quat_to_rot(quat_wxyz: np.ndarray) -> np.ndarray:
-    """Rotation matrices ``(N, 3, 3)`` from unit quaternions ``(N, 4)`` (w, x, y, z); normalises them."""
-    q = np.asarray(quat_wxyz, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty(q.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - w * z)
-    R[..., 0, 2] = 2 * (x * z + w * y)
-    R[..., 1, 0] = 2 * (x * y + w * z)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - w * x)
-    R[..., 2, 0] = 2 * (x * z - w * y)
-    R[..., 2, 1] = 2 * (y * z + w * x)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
-def rot_to_quat(R: np.ndarray) -> np.ndarray:
-    """Unit quaternions (w, x, y, z) ``(N, 4)`` from rotation matrices ``(N, 3, 3)``."""
-    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
-    tr = np.trace(R, axis1=1, axis2=2)
-    q = np.empty((len(R), 4))
-    cands = np.stack([tr, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], 1)
-    k = np.argmax(cands, 1)
-    for case in range(4):
-        m = k == case
-        if not m.any():
-            continue
-        Rm = R[m]
-        if case == 0:
-            s = np.sqrt(1.0 + tr[m]) * 2
-            q[m] = np.stack([0.25 * s, (Rm[:, 2, 1] - Rm[:, 1, 2]) / s, (Rm[:, 0, 2] - Rm[:, 2, 0]) / s,
-                             (Rm[:, 1, 0] - Rm[:, 0, 1]) / s], 1)
-        else:
-            i = case - 1
-            j, kk = (i + 1) % 3, (i + 2) % 3
-            s = np.sqrt(1.0 + Rm[:, i, i] - Rm[:, j, j] - Rm[:, kk, kk]) * 2
-            qq = np.empty((m.sum(), 4))
-            qq[:, 0] = (Rm[:, kk, j] - Rm[:, j, kk]) / s
-            qq[:, 1 + i] = 0.25 * s
-            qq[:, 1 + j] = (Rm[:, j, i] + Rm[:, i, j]) / s
-            qq[:, 1 + kk] = (Rm[:, kk, i] + Rm[:, i, kk]) / s
-            q[m] = qq
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    return q
 
 
 def tool_poses_part(position_mm: np.ndarray, quat_wxyz: np.ndarray) -> np.ndarray:

@@ -147,9 +147,17 @@ class TrajectoryConfig:
     pictures: bool = True
     """Write PNG pictures."""
     max_flow_mm3_s: float = 0.0
-    """Largest volumetric flow the extruder delivers (mm^3/s; 0 = not checked). When the commanded
-    ``speed_mm_s`` would need more for the plan's largest bead cross-section (width x height), the speed is
-    lowered to what the flow allows and a warning says so."""
+    """Largest volumetric flow the extruder delivers (mm^3/s; 0 = not checked). On an extrusion run whose
+    largest bead cross-section (width x height) would need more at ``speed_mm_s``, that run's speed is
+    lowered to what the flow allows, and a warning says where (see :func:`flow_limited_speeds`)."""
+
+    @classmethod
+    def for_printer(cls, printer, **overrides) -> TrajectoryConfig:
+        """The config with the printer profile's robot, print and travel speeds and flow limit as defaults
+        (``overrides``: explicit settings, which win)."""
+        base = {"robot": printer.robot, "speed_mm_s": printer.print_speed_mm_s,
+                "travel_speed_mm_s": printer.travel_speed_mm_s, "max_flow_mm3_s": printer.max_flow_mm3_s}
+        return cls(**{**base, **overrides})
 
     def validate(self) -> None:
         """Refuse (InputError, naming the option and its valid range) what the stage cannot run with, among
@@ -271,18 +279,25 @@ def check_plan_height(plan: Plan, robot: str) -> None:
         check_number(f"the part height in {plan.path('plan.json')}", h, replace(height_range(robot), lo=None))
 
 
-def limit_speed_by_flow(cfg: TrajectoryConfig, path: PrintPath) -> tuple[TrajectoryConfig, list[str]]:
-    """``cfg`` with ``speed_mm_s`` lowered to what ``max_flow_mm3_s`` gives for the largest bead cross-section
-    of ``path`` (unchanged when the flow is not limited or suffices), and the warnings to show."""
-    if cfg.max_flow_mm3_s <= 0 or len(path.width) == 0:
-        return cfg, []
-    area = float(np.max(path.width * path.height))
-    v = cfg.max_flow_mm3_s / area
-    if cfg.speed_mm_s <= v:
-        return cfg, []
-    why = (f"speed_mm_s lowered from {cfg.speed_mm_s:g} to {v:.3g} mm/s: the largest bead ({area:.3g} mm^2) at the "
-           f"commanded speed needs {cfg.speed_mm_s * area:.3g} mm^3/s, the extruder gives {cfg.max_flow_mm3_s:g}")
-    return replace(cfg, speed_mm_s=v), [why]
+def flow_limited_speeds(cfg: TrajectoryConfig, path: PrintPath, starts, ends) -> tuple[np.ndarray, list[str]]:
+    """The commanded nozzle speed of every extrusion run ``starts[r]..ends[r]``: ``speed_mm_s``, lowered on the
+    runs whose largest bead cross-section (width x height) would need more than ``max_flow_mm3_s`` at it
+    (flow = width x height x speed); and the warning that says where it was lowered."""
+    v = np.full(len(starts), float(cfg.speed_mm_s))
+    if cfg.max_flow_mm3_s <= 0 or len(path.width) == 0 or len(starts) == 0:
+        return v, []
+    area = path.width * path.height
+    a_run = np.array([float(np.max(area[a:b + 1])) for a, b in zip(starts, ends)])
+    v = np.minimum(v, cfg.max_flow_mm3_s / a_run)
+    low = v < cfg.speed_mm_s * (1 - 1e-12)
+    if not low.any():
+        return v, []
+    k = int(np.argmin(v))
+    why = (f"nozzle speed lowered below speed_mm_s = {cfg.speed_mm_s:g} mm/s on {int(low.sum())} of {len(v)} extrusion "
+           f"runs ({int(sum(b - a + 1 for a, b, lo in zip(starts, ends, low) if lo))} waypoints; down to {v[k]:.3g} "
+           f"mm/s on the run from waypoint {int(path.wp_index[starts[k]])}, whose largest bead is {a_run[k]:.3g} "
+           f"mm^2): width x height x speed must stay within max_flow_mm3_s = {cfg.max_flow_mm3_s:g} mm^3/s")
+    return v, [why]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -478,7 +493,6 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     timings: dict[str, float] = {}
     path = load_print_path(plan, cfg.max_gap_mm, cfg.max_run_rotation_deg)
     n = len(path.position)
-    cfg, warnings = limit_speed_by_flow(cfg, path)
     progress.stage("ik", 1)
 
     # ---- placement + IK ----------------------------------------------------------------------
@@ -500,6 +514,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     lim = JointLimits(v=np.asarray(spec.v_max) * cfg.joint_velocity_scale,
                       a=np.full(6, cfg.joint_accel_rad_s2), j=np.full(6, cfg.joint_jerk_rad_s3))
     starts, ends = _run_bounds(path)
+    v_runs, warnings = flow_limited_speeds(cfg, path, starts, ends)
     if run_branch is None:
         run_branch = np.full(len(starts), branch, dtype=np.int64)
     q_all = ik.q
@@ -540,6 +555,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     T_pb = np.linalg.inv(T_bp)
     for r, (a, b) in enumerate(zip(starts, ends)):
         idx = np.arange(a, b + 1)
+        v_cmd = float(v_runs[r])  # this run's commanded speed (speed_mm_s, or lower where the flow binds)
         extra = np.ones(len(idx) - 1, dtype=np.int64)
         prev = None
         speed = None  # the tip speed of the current timing, once measured (reused by the metrics below)
@@ -559,7 +575,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             seg_len = np.r_[0.0, np.linalg.norm(np.diff(pos, axis=0), axis=1)]
             s = np.cumsum(seg_len)
             keep = np.r_[True, seg_len[1:] > 1e-6]
-            st = time_segment(s[keep], q_run[keep], cfg.speed_mm_s, cfg.path_accel_mm_s2, cfg.path_jerk_mm_s3,
+            st = time_segment(s[keep], q_run[keep], v_cmd, cfg.path_accel_mm_s2, cfg.path_jerk_mm_s3,
                               lim, cfg.limit_mode)
             speed = None
             prev = (dens, seg_len, s, keep, st, speed)
@@ -571,8 +587,8 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             speed = _tip_speed(spec, T_pb, Mm, s[keep], q_run[keep], st)
             prev = prev[:-1] + (speed,)
             td, sdn, sdd, _, vn = speed
-            at_cmd = (sdd[1:] >= 0.999 * cfg.speed_mm_s) & (sdd[:-1] >= 0.999 * cfg.speed_mm_s)
-            off = at_cmd & (np.abs(vn / cfg.speed_mm_s - 1) > cfg.knot_speed_tol)
+            at_cmd = (sdd[1:] >= 0.999 * v_cmd) & (sdd[:-1] >= 0.999 * v_cmd)
+            off = at_cmd & (np.abs(vn / v_cmd - 1) > cfg.knot_speed_tol)
             if not off.any():
                 break
             wp_s = s[wpi != -2]  # arc length of each waypoint
@@ -609,13 +625,13 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
             mid_sd = 0.5 * (sdd[1:] + sdd[:-1])
             cruise = (sdd[1:] >= 0.999 * st.v_run) & (sdd[:-1] >= 0.999 * st.v_run)
             # ramp = every sample where the 1-DOF profile is not at the commanded cruise speed
-            at_cmd = (sdd[1:] >= 0.999 * cfg.speed_mm_s) & (sdd[:-1] >= 0.999 * cfg.speed_mm_s)
+            at_cmd = (sdd[1:] >= 0.999 * v_cmd) & (sdd[:-1] >= 0.999 * v_cmd)
             dtd = np.diff(td)
             ramp_time += float(dtd[~at_cmd].sum())
             cruise_time += float(dtd[at_cmd].sum())
             below_len += float((0.5 * (sdd[1:] + sdd[:-1]) * dtd)[~at_cmd].sum())
             if at_cmd.any():
-                dv = np.abs(vn / cfg.speed_mm_s - 1)
+                dv = np.abs(vn / v_cmd - 1)
                 ia = int(np.flatnonzero(at_cmd)[np.argmax(dv[at_cmd])])
                 speed_dev_at_cmd.append(float(dv[ia]))
                 dev_all.append(dv[at_cmd])
@@ -625,18 +641,18 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
                     worst_at_cmd.update(deviation=float(dv[ia]), run=r,
                                         waypoint=int(wpi[kw[-1]]) if len(kw) else int(path.wp_index[a]),
                                         position_mm=[round(float(v), 3) for v in 0.5 * (tip[ia] + tip[ia + 1])])
-            if cfg.limit_mode == "zones" and st.mode == "ruckig" and st.v_run < cfg.speed_mm_s * 0.999:
+            if cfg.limit_mode == "zones" and st.mode == "ruckig" and st.v_run < v_cmd * 0.999:
                 zone_fallback += 1  # no zone layout within the limits: the whole run held at one speed
             if st.zones:
                 n_zones += len(st.zones)
                 zone_len += float(sum(z[1] - z[0] for z in st.zones))
             if cruise.any():
-                if st.v_run >= cfg.speed_mm_s * 0.999 and st.mode != "toppra":
-                    speed_dev_full.append(float(np.abs(vn[cruise] / cfg.speed_mm_s - 1).max()))
-                speed_dev_cmd.append(float(np.abs(vn[cruise] / cfg.speed_mm_s - 1).max()))
+                if st.v_run >= v_cmd * 0.999 and st.mode != "toppra":
+                    speed_dev_full.append(float(np.abs(vn[cruise] / v_cmd - 1).max()))
+                speed_dev_cmd.append(float(np.abs(vn[cruise] / v_cmd - 1).max()))
                 speed_dev_run.append(float(np.abs(vn[cruise] / st.v_run - 1).max()))
             dense_speed.append(np.column_stack([tcur + 0.5 * (td[1:] + td[:-1]), vn, mid_sd, np.ones(len(vn))]))
-            if st.v_run < cfg.speed_mm_s * 0.999 or st.mode in ("toppra", "zones"):  # speed varies along the run
+            if st.v_run < v_cmd * 0.999 or st.mode in ("toppra", "zones"):  # speed varies along the run
                 slow_len += float(s[-1])
                 binding[st.binding or "other"] = binding.get(st.binding or "other", 0) + 1
             print_len += float(s[-1])
@@ -731,6 +747,8 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
         "limits_ok": bool(np.all(peak["qd"] <= vel_lim * 1.001) and np.all(peak["qdd"] <= lim.a * 1.001)
                           and np.all(peak["qddd"] <= lim.j * 1.001)),
         "speed_mm_s": cfg.speed_mm_s,
+        "flow_limited_runs": int(np.sum(v_runs < cfg.speed_mm_s * (1 - 1e-12))),
+        "flow_limited_min_speed_mm_s": float(v_runs.min()) if len(v_runs) else None,
         "nozzle_speed_dev_max": max(speed_dev_cmd) if speed_dev_cmd else None,
         "nozzle_speed_dev_vs_run_max": max(speed_dev_run) if speed_dev_run else None,
         "nozzle_speed_dev_max_unslowed_runs": max(speed_dev_full) if speed_dev_full else None,

@@ -48,13 +48,15 @@ class TrainFieldsJob:
     model: Path
     plan_dir: Path
     config: Any  # FieldsConfig
+    printer: Any = None  # PrinterProfile: the options' "printer" (a bundled name or a profile file), else the default
 
 
 def train_fields_request(model_path: str, plan_dir: str, height_m: float, up: str, options_json: str,
                          model_root: str, plan_root: str) -> TrainFieldsJob:
     """Check a ``TrainFields`` request: the model a file under ``model_root``; ``plan_dir`` under ``plan_root``,
     new, empty or an existing plan; ``height_m`` finite, 0 (the default) or up to the tallest part a supported
-    robot reaches; ``up`` one of x, y, z, -x, -y, -z ('' = z); the options a valid ``FieldsConfig``."""
+    robot reaches (the ``printer`` option's robot, when given); ``up`` one of x, y, z, -x, -y, -z ('' = z); the
+    options a valid ``FieldsConfig`` and optionally ``printer``."""
     from ..fields.config import FieldsConfig, preset
     from ..validation import check_output_dir, height_range
 
@@ -62,7 +64,10 @@ def train_fields_request(model_path: str, plan_dir: str, height_m: float, up: st
     if not model.is_file():
         raise InputError(f"model_path {str(model)!r} is not a file")
     pd = resolve_under(plan_dir, plan_root, "plan_dir")
-    rng = height_range(None)
+    options = parse_options(options_json)
+    printer_opt = options.pop("printer", None)
+    printer = _printer_option(printer_opt, None)
+    rng = height_range(printer.robot if printer_opt is not None else None)
     if isinstance(height_m, bool) or not isinstance(height_m, (int, float)) or not math.isfinite(height_m):
         raise InputError(f"height = {height_m!r} m is not a finite number; valid: 0 (the default) or "
                          f"(0, {rng.hi / 1e3:g}] m")
@@ -72,7 +77,6 @@ def train_fields_request(model_path: str, plan_dir: str, height_m: float, up: st
     up = up or "z"
     if up not in UP_CHOICES:
         raise InputError(f"up = {up!r} must be one of {', '.join(UP_CHOICES)}")
-    options = parse_options(options_json)
     name = options.pop("preset", None)
     base = None
     if name is not None:
@@ -87,7 +91,16 @@ def train_fields_request(model_path: str, plan_dir: str, height_m: float, up: st
     cfg = dataclasses.replace(cfg, **extra)
     cfg.validate()
     check_output_dir(pd, allow_other=False, what="plan_dir")
-    return TrainFieldsJob(model, pd, cfg)
+    return TrainFieldsJob(model, pd, cfg, printer)
+
+
+def _printer_option(value: Any, meta: dict | None):
+    """The ``printer`` option (a bundled profile's name or a profile file), else the plan's, else the default."""
+    from ..printer import resolve_profile
+
+    if value is not None and not isinstance(value, str):
+        raise InputError(f"option printer must be a string (a bundled profile or a .toml/.yaml file), got {value!r}")
+    return resolve_profile(value, meta)
 
 
 STAGES = {
@@ -99,9 +112,12 @@ STAGES = {
 }
 
 
-def stage_request(request: str, plan_dir: str, options_json: str, plan_root: str) -> tuple[Path, Any]:
+def stage_request(request: str, plan_dir: str, options_json: str, plan_root: str,
+                  with_printer: bool = False) -> tuple:
     """Check a ``GenerateWaypoints`` / ``PlanMotion`` request: the plan a plan directory under ``plan_root``
-    whose previous stage ran, the options a valid config of the stage. Returns ``(plan directory, config)``."""
+    whose previous stage ran, the options a valid config of the stage on the defaults of the ``printer`` option
+    (else the printer the plan recorded, else the default profile). Returns ``(plan directory, config)``, and the
+    :class:`~inf3dp_ros.printer.PrinterProfile` third with ``with_printer``."""
     import importlib
 
     from ..plan import Plan
@@ -112,5 +128,8 @@ def stage_request(request: str, plan_dir: str, options_json: str, plan_root: str
     plan = Plan.load(pd)
     if not plan.has_stage(need) and not (pd / fname).exists():
         raise PlanError(f"the plan in {pd} has no {need} stage yet ({fname} missing): call {service} first")
-    cfg = build_config(getattr(importlib.import_module(modname), cls), options)
-    return pd, cfg
+    printer = _printer_option(options.pop("printer", None), plan.meta)
+    klass = getattr(importlib.import_module(modname), cls)
+    base = klass.for_printer(printer) if hasattr(klass, "for_printer") else None
+    cfg = build_config(klass, options, base=base)
+    return (pd, cfg, printer) if with_printer else (pd, cfg)

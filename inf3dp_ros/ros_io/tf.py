@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..errors import InputError
 
@@ -27,18 +28,13 @@ UR_DESCRIPTION_BASE_LINK_IN_BASE = np.array([[-1.0, 0, 0, 0], [0, -1.0, 0, 0], [
 
 def rpy_matrix(r: float, p: float, y: float) -> np.ndarray:
     """URDF rpy (fixed axes x, y, z) -> rotation matrix."""
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
+    return Rotation.from_euler("xyz", [r, p, y]).as_matrix()
 
 
 def axis_angle(axis: np.ndarray, a: float) -> np.ndarray:
-    x, y, z = axis / np.linalg.norm(axis)
-    c, s, C = np.cos(a), np.sin(a), 1 - np.cos(a)
-    return np.array([[c + x * x * C, x * y * C - z * s, x * z * C + y * s],
-                     [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
-                     [z * x * C - y * s, z * y * C + x * s, c + z * z * C]])
+    """Rotation by ``a`` rad about ``axis``."""
+    axis = np.asarray(axis, dtype=np.float64)
+    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * a).as_matrix()
 
 
 @dataclass

@@ -11,13 +11,13 @@ HELP = "shell and infill waypoints from field intersections (writes DIR/waypoint
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("plan", metavar="DIR", help="plan directory made by `inf3dp fields`")
     p.add_argument("--spacing", type=float, default=None, metavar="MM",
-                   help="waypoint spacing Δl along each curve in mm (default 1.0)")
+                   help="waypoint spacing Δl along each curve in mm (default: the printer's)")
     p.add_argument("--layer-height", type=float, default=None, metavar="MM",
-                   help="target layer height in mm (default 0.6)")
+                   help="target layer height in mm (default: the printer's)")
     p.add_argument("--bead-width", type=float, default=None, metavar="MM",
-                   help="bead width in mm: shell bead width and infill inset (default 1.0)")
+                   help="bead width in mm: shell bead width and infill inset (default: the printer's)")
     p.add_argument("--infill-spacing", type=float, default=None, metavar="MM",
-                   help="mean distance between infill lines in mm (default 4.0; <= 1.5 x bead width: solid)")
+                   help="mean distance between infill lines in mm (default: the printer's; <= 1.5 x bead width: solid)")
     p.add_argument("--infill", dest="infill", action="store_true", default=True,
                    help="also make infill curves (default)")
     p.add_argument("--no-infill", dest="infill", action="store_false", help="shell curves only")
@@ -35,9 +35,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:N]")
     p.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    from ..printer.profile import add_printer_argument
+
+    add_printer_argument(p)
 
 
-def build_config(args):
+def build_config(args, printer=None):
+    """The :class:`ToolpathConfig` the options give on ``printer``'s defaults (None: ``--printer``, else the
+    default profile), checked."""
+    from ..printer import get_profile
     from ..validation import check_options
     from .config import TOOLPATH_RANGES, ToolpathConfig
 
@@ -45,8 +51,9 @@ def build_config(args):
         ("spacing", "spacing_mm"), ("layer_height", "layer_height_mm"), ("bead_width", "bead_width_mm"),
         ("infill_spacing", "infill_spacing_mm"), ("max_waypoints", "max_waypoints"), ("grid", "grid_resolution"))},
         TOOLPATH_RANGES)
-    cfg = ToolpathConfig(infill=args.infill, csv=args.csv, pictures=not args.no_pictures, device=args.device,
-                         snap_to_mesh=args.snap)
+    printer = printer or get_profile(getattr(args, "printer", None))
+    cfg = ToolpathConfig.for_printer(printer, infill=args.infill, csv=args.csv, pictures=not args.no_pictures,
+                                     device=args.device, snap_to_mesh=args.snap)
     for opt, name in (("spacing", "spacing_mm"), ("layer_height", "layer_height_mm"),
                       ("bead_width", "bead_width_mm"), ("infill_spacing", "infill_spacing_mm"),
                       ("max_waypoints", "max_waypoints"),
@@ -61,14 +68,18 @@ def build_config(args):
 def run(args) -> int:
     from ..cli import install_sigint_cancel
     from ..plan import Plan
+    from ..printer import resolve_profile
     from ..progress import TqdmProgress
     from .pipeline import run_toolpath
 
-    cfg = build_config(args)
+    build_config(args)  # the options, checked before the plan is read
     plan = Plan.load(args.plan)
+    printer = resolve_profile(args.printer, plan.meta)
+    cfg = build_config(args, printer)
     progress = TqdmProgress(disable=args.quiet)
     install_sigint_cancel(progress)
     m = run_toolpath(plan, cfg, progress)
+    plan.record_printer("toolpath", printer.to_dict())
     progress.close_stage()
     keys = ("waypoints", "shell_waypoints", "infill_waypoints", "curves", "layers", "inserted_singular_levels",
             "residual_max_mm", "spacing_within_5pct_of_target", "snapped_to_mesh", "snap_move_mean_mm",

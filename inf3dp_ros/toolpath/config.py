@@ -86,6 +86,14 @@ class ToolpathConfig:
     csv: bool = False
     """Also write ``waypoints.csv`` (header row, one row per waypoint)."""
 
+    @classmethod
+    def for_printer(cls, printer, **overrides) -> ToolpathConfig:
+        """The config with the printer profile's bead width, layer height, waypoint spacing and infill line
+        distance as defaults (``overrides``: explicit settings, which win)."""
+        base = {"spacing_mm": printer.spacing_mm, "layer_height_mm": printer.layer_height_mm,
+                "bead_width_mm": printer.bead_width_mm, "infill_spacing_mm": printer.infill_spacing}
+        return cls(**{**base, **overrides})
+
     def validate(self) -> None:
         """Refuse (InputError, naming the option and its valid range) what the stage cannot run with."""
         from ..validation import check_choice, check_dataclass, check_device

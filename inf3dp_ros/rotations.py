@@ -1,0 +1,52 @@
+"""Rotations in numpy, on scipy's :class:`~scipy.spatial.transform.Rotation`: the one place for quaternion,
+matrix and roll-pitch-yaw conversions (the motion stage's differentiable torch versions live in
+:mod:`inf3dp_ros.motion.quat`).
+
+Two quaternion orders are in use: the plan files store ``(w, x, y, z)`` (scalar first), ROS messages carry
+``(x, y, z, w)`` (scalar last, as scipy). Quaternions returned here have ``w >= 0``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def _canonical(q_xyzw: np.ndarray) -> np.ndarray:
+    return q_xyzw * np.where(q_xyzw[:, 3:] < 0, -1.0, 1.0)
+
+
+def quat_to_rot(quat_wxyz: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` from quaternions ``(..., 4)`` (w, x, y, z); normalises them."""
+    q = np.asarray(quat_wxyz, dtype=np.float64)
+    flat = q.reshape(-1, 4)
+    if len(flat) == 0:
+        return np.empty(q.shape[:-1] + (3, 3))
+    return Rotation.from_quat(flat[:, [1, 2, 3, 0]]).as_matrix().reshape(q.shape[:-1] + (3, 3))
+
+
+def rot_to_quat(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions (w, x, y, z) ``(N, 4)`` with ``w >= 0`` from rotation matrices ``(N, 3, 3)``."""
+    q = rot_to_quat_xyzw(np.asarray(R, dtype=np.float64).reshape(-1, 3, 3))
+    return q[:, [3, 0, 1, 2]]
+
+
+def rot_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """Quaternions in ROS order (x, y, z, w), ``w >= 0``: ``(4,)`` for one matrix ``(3, 3)``, else ``(N, 4)``."""
+    R = np.asarray(R, dtype=np.float64)
+    flat = R.reshape(-1, 3, 3)
+    q = _canonical(Rotation.from_matrix(flat).as_quat()) if len(flat) else np.empty((0, 4))
+    return q[0] if R.ndim == 2 else q
+
+
+def quat_z_to(d: np.ndarray) -> np.ndarray:
+    """Quaternions (x, y, z, w) of the shortest rotations taking +z onto the directions ``d`` ``(N, 3)``."""
+    d = np.asarray(d, dtype=np.float64)
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    z = np.broadcast_to(np.array([0.0, 0.0, 1.0]), d.shape)
+    axis = np.cross(z, d)
+    s = np.linalg.norm(axis, axis=1)
+    ang = np.arctan2(s, d[:, 2])
+    # antiparallel (d = -z): any axis perpendicular to z; x as the ROS helpers always used
+    axis = np.where(s[:, None] > 1e-12, axis / np.maximum(s, 1e-300)[:, None], np.array([1.0, 0.0, 0.0]))
+    return _canonical(Rotation.from_rotvec(axis * ang[:, None]).as_quat())
