@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import signal
 import sys
 
 from .errors import Cancelled, Inf3dpError
+from .progress import install_sigint_cancel  # noqa: F401 - where the commands found it
 
 # name -> module implementing it
 SUBCOMMANDS: dict[str, str] = {
@@ -70,19 +70,6 @@ def main(argv: list[str] | None = None) -> int:
         where = f" ({e.filename})" if getattr(e, "filename", None) else ""
         print(f"inf3dp: error: {e.strerror or e}{where}; files already written are kept", file=sys.stderr)
         return 1
-
-
-def install_sigint_cancel(progress) -> None:
-    """Make Ctrl-C (and SIGTERM) cancel ``progress`` cooperatively; a second Ctrl-C aborts at once."""
-
-    def handler(signum, frame):
-        if progress.cancelled:
-            raise KeyboardInterrupt
-        progress.cancel()
-        print("\ninf3dp: stopping after the current step (Ctrl-C again to abort)", file=sys.stderr)
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
 
 
 if __name__ == "__main__":

@@ -66,10 +66,9 @@ def prepare(args):
 
 
 def run(args) -> int:
-    from .cli import install_sigint_cancel
     from .fields.pipeline import run_fields
     from .printer import get_profile
-    from .progress import TqdmProgress
+    from .progress import TqdmProgress, install_sigint_cancel
 
     fcfg, out, tcfg, mcfg, rcfg = prepare(args)
     progress = TqdmProgress(disable=args.quiet)

@@ -16,8 +16,6 @@ Coordinates: the *part frame* is in millimetres with the platform at z = 0; the 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from .errors import PlanError
+from .planfiles import atomic_savez, atomic_write_bytes  # noqa: F401 - the stages write through these
 
 PLAN_FILE = "plan.json"
 FORMAT_VERSION = 1
@@ -61,34 +60,6 @@ class PartTransform:
 
 PART_MESH_FILE = "fields/part_mesh.npz"
 """A mesh input's surface in the part frame (``vertices_mm``, ``faces``), written by the fields stage."""
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that a crash never leaves a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
-def atomic_savez(path: Path, **arrays: np.ndarray) -> None:
-    """``np.savez_compressed`` through a temporary file (atomic replace)."""
-    import io
-
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(Path(path), buf.getvalue())
 
 
 def _jsonable(o: Any) -> Any:

@@ -8,6 +8,8 @@ nodes' services call the same stages).
 
 from __future__ import annotations
 
+import os
+import tempfile
 import zipfile
 from pathlib import Path
 
@@ -23,6 +25,34 @@ WRITER = {
     "trajectory.npz": ("trajectory", "~/compute_trajectory"),
 }
 """File (or folder) of a plan -> (the ``inf3dp`` subcommand, the service) that writes it."""
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a crash never leaves a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def atomic_savez(path: Path, **arrays: np.ndarray) -> None:
+    """``np.savez_compressed`` through a temporary file (atomic replace)."""
+    import io
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(Path(path), buf.getvalue())
 
 
 def plan_root_of(path: Path) -> Path:

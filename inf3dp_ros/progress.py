@@ -90,3 +90,18 @@ def _fmt(v: Any) -> Any:
     if isinstance(v, float):
         return f"{v:.3g}"
     return v
+
+
+def install_sigint_cancel(progress) -> None:
+    """Make Ctrl-C (and SIGTERM) cancel ``progress`` cooperatively; a second Ctrl-C aborts at once."""
+    import signal
+    import sys
+
+    def handler(signum, frame):
+        if progress.cancelled:
+            raise KeyboardInterrupt
+        progress.cancel()
+        print("\ninf3dp: stopping after the current step (Ctrl-C again to abort)", file=sys.stderr)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)

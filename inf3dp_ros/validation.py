@@ -258,7 +258,7 @@ def max_part_height_mm(robot: str | None = None) -> float:
     tool axis points from the tip up into the head (the head comes from above), so the tip is never above
     the flange, which the reach bounds. A necessary condition only: a shorter part may still not be
     reachable everywhere (the trajectory stage's placement search says)."""
-    from .robot.description import ROBOTS, get_robot
+    from .printer.arm import ROBOTS, get_robot
 
     specs = [get_robot(robot)] if robot else list(ROBOTS.values())
     return max((s.d[0] + s.reach_m) * 1e3 for s in specs)
@@ -269,7 +269,7 @@ def max_nozzle_speed_mm_s(robot: str, joint_velocity_scale: float = 1.0) -> floa
     ``joint_velocity_scale``) times the largest distance of the tip from that joint's axis (the link lengths
     after it and the extruder's length, from the DH table). No commanded speed above it can be reached
     anywhere."""
-    from .robot.description import FLANGE_Z_MM, get_robot
+    from .printer.arm import FLANGE_Z_MM, get_robot
 
     s = get_robot(robot)
     tool_m = FLANGE_Z_MM * 1e-3

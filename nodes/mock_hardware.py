@@ -1,4 +1,4 @@
-"""Mock hardware node ``/inf3dp/mock_hardware``: a UR5e under the UR driver's
+"""Mock hardware node ``/inf3dp/mock_hardware``: a UR arm (``--robot``, default UR5e) under the UR driver's
 ``scaled_joint_trajectory_controller`` (ros2_control JointTrajectoryController, Jazzy semantics) with an extruder.
 
 Controller interface (as the real one; see ``inf3dp_ros.ros_io.jtc``):
@@ -49,7 +49,7 @@ from rclpy.node import Node
 from inf3dp_ros.errors import InputError
 from inf3dp_ros.ros_io.jtc import ExtrusionPlan, JtcConfig, TrajectoryCommand
 from inf3dp_ros.ros_io.mock import HOME_Q, MockController
-from inf3dp_ros.ros_io.stream import rot_to_quat, ur5e_fk
+from inf3dp_ros.ros_io.stream import Limits, rot_to_quat, tool0_pose
 from inf3dp_ros.ros_io.topics import (
     CONTROL_RATE_HZ,
     CONTROLLER_STATE_TOPIC,
@@ -77,6 +77,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--initial-q", type=float, nargs=6, default=HOME_Q, metavar="Q",
                    help="initial joint positions (rad), UR joint order")
     p.add_argument("--no-clock", action="store_true", help="do not publish /clock (parameter publish_clock)")
+    p.add_argument("--robot", default="ur5e", choices=["ur5e", "ur5", "ur10"],
+                   help="the arm simulated: its joint limits, kinematics and frames (default ur5e)")
 
 
 def _check_speed(v) -> str:
@@ -101,7 +103,7 @@ def _check_scaling(v) -> str:
 
 
 class MockHardwareNode(Node):
-    """The mock UR5e + controller + extruder (see the module docstring)."""
+    """The mock UR arm + controller + extruder (see the module docstring)."""
 
     def __init__(self, args):
         super().__init__("mock_hardware", namespace="/inf3dp")
@@ -138,7 +140,8 @@ class MockHardwareNode(Node):
             raise InputError(f"rate must be in [10, 2000] Hz, got {self.rate:g}")
         self.dt_ns = int(round(1e9 / self.rate))
         self.sim0_ns = time.time_ns()  # the simulated clock starts at the wall time of start-up
-        self.ctl = MockController(args.initial_q, self.dt_ns, self.sim0_ns,
+        self.robot = args.robot
+        self.ctl = MockController(args.initial_q, self.dt_ns, self.sim0_ns, limits=Limits.for_robot(self.robot),
                                   cfg=JtcConfig(allow_nonzero_velocity_at_trajectory_end=nonzero_end))
         self.ctl.set_scaling(scaling / 100.0)
         def q(topic):
@@ -156,7 +159,13 @@ class MockHardwareNode(Node):
         self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", q("/tf_static"))
         from inf3dp_ros.ros_io.tf import RobotFrames
 
-        self.frames = RobotFrames()
+        if self.robot == "ur5e":
+            self.frames = RobotFrames()  # the project's URDF (robot/ur5e_extruder.urdf)
+        else:
+            from inf3dp_ros.printer.arm import get_robot
+            from inf3dp_ros.robot.model import urdf_text
+
+            self.frames = RobotFrames(urdf_text(get_robot(self.robot)))
         self.pub_tf_static.publish(TFMessage(transforms=[
             _transform(p, c, T, self._stamp(self.sim0_ns)) for p, c, T in self.frames.fixed()]))
         grp = ReentrantCallbackGroup()
@@ -365,7 +374,7 @@ class MockHardwareNode(Node):
         s.header.stamp = stamp
         s.extruding, s.flow, s.feed_rate, s.filament_fed, s.volume_extruded = extruding, flow, feed, fed, vol
         self.pub_ext.publish(s)
-        T = ur5e_fk(np.array(q))
+        T = tool0_pose(np.array(q), self.robot)
         ps = M["PoseStamped"]()
         ps.header.stamp, ps.header.frame_id = stamp, "base_link"
         ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = (float(v) for v in T[:3, 3])

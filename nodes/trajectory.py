@@ -514,7 +514,11 @@ class TrajectoryNode(Node):
         def work(progress):
             metrics = compute(plan_dir, options, progress)
             d = load_trajectory(plan_dir)
-            s = sample(d["t"], d["q"], d.get("flow"))
+            from inf3dp_ros.plan import Plan
+            from inf3dp_ros.printer import resolve_profile
+
+            printer = resolve_profile(None, Plan.load(plan_dir).meta)  # the feed rate is for its filament
+            s = sample(d["t"], d["q"], d.get("flow"), filament_diameter_m=printer.filament_diameter_mm * 1e-3)
             cur = self.current_q()
             if cur is not None and float(np.max(np.abs(cur - s.q[0]))) > 1e-4:
                 s = concat(approach(cur, s.q[0], max_vel=float(self.get_parameter("approach_speed").value)), s)

@@ -152,11 +152,11 @@ def test_command_checks():
 
 
 def test_ur5e_fk_matches_dh_table():
-    T = stream.ur5e_fk(np.zeros(6))
+    T = stream.tool0_pose(np.zeros(6))
     # at q = 0: x = a2 + a3, y = -(d4 + d6), z = d1 - d5
     assert np.allclose(T[:3, 3], [-0.425 - 0.3922, -(0.1333 + 0.0996), 0.1625 - 0.0997], atol=1e-12)
     q = np.array([0.3, -1.2, 1.1, -0.4, 0.7, 0.2])
-    T = stream.ur5e_fk(q)
+    T = stream.tool0_pose(q)
     assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
     quat = stream.rot_to_quat(T[:3, :3])
     x, y, z, w = quat
@@ -164,7 +164,23 @@ def test_ur5e_fk_matches_dh_table():
                   [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
                   [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
     assert np.allclose(R, T[:3, :3], atol=1e-12)
-    assert "<robot" in stream.ur5e_urdf() and stream.ur5e_urdf().count("revolute") == 6
+
+
+def test_the_controller_helpers_use_the_selected_robot():
+    """Limits and flange poses come from the robot's description (one DH table), not a UR5e copy."""
+    from inf3dp_ros.robot.description import get_robot
+    from inf3dp_ros.robot.kinematics import fk
+
+    q = np.array([[0.3, -1.2, 1.1, -0.4, 0.7, 0.2], [0.0, -1.0, 0.5, 0.1, 0.2, 0.3]])
+    for robot in ("ur5e", "ur5", "ur10"):
+        assert np.allclose(stream.tool0_pose(q, robot), fk(get_robot(robot), q), atol=1e-12)
+    assert not np.allclose(stream.tool0_pose(q[0], "ur10"), stream.tool0_pose(q[0], "ur5e"))
+    ur10 = stream.Limits.for_robot("ur10")
+    assert np.allclose(ur10.velocity, get_robot("ur10").v_max) and ur10.velocity[0] < np.pi
+    step = np.zeros((1, 6))
+    step[0, 0] = 2.5 * 0.002  # 2.5 rad/s on the shoulder: within a UR5e's limit, beyond a UR10's
+    assert stream.check_points(np.zeros(6), step, np.array([0.002])) == ""
+    assert "discontinuous" in stream.check_points(np.zeros(6), step, np.array([0.002]), ur10)
 
 
 @dataclasses.dataclass
@@ -364,7 +380,7 @@ def test_robot_description_builds_in_pinocchio_with_the_nozzle_tip():
         qp[model.joints[model.getJointId(name)].idx_q] = q[i]
     pin.framesForwardKinematics(model, data, qp)
     tip = data.oMf[model.getFrameId("nozzle_tip")].homogeneous
-    T_tip = stream.ur5e_fk(q) @ np.diag([1.0, 1.0, 1.0, 1.0])
+    T_tip = stream.tool0_pose(q) @ np.diag([1.0, 1.0, 1.0, 1.0])
     M = MOUNT_MM.copy()
     M[:3, 3] *= 1e-3
     assert np.allclose(tip, T_tip @ M, atol=1e-9)  # nozzle tip = Tz(137 mm) Rx(pi) in tool0

@@ -86,8 +86,7 @@ def prepare(args, robot: str | None = None):
 
 
 def run(args) -> int:
-    from ..cli import install_sigint_cancel
-    from ..progress import TqdmProgress
+    from ..progress import TqdmProgress, install_sigint_cancel
     from .pipeline import run_fields
 
     cfg, out = prepare(args)

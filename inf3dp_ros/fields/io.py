@@ -12,7 +12,7 @@ from .siren import ScalarField, Siren, SirenConfig
 def save_field(path: str | Path, field: ScalarField, kind: str = "scalar", extra: dict | None = None) -> None:
     import io
 
-    from ..plan import atomic_write_bytes
+    from ..planfiles import atomic_write_bytes
 
     if not isinstance(field.net, Siren):
         raise TypeError("only SIREN-backed fields can be saved")

@@ -70,13 +70,13 @@ def build_config(args):
 def run(args) -> int:
     import json
 
-    from ..cli import install_sigint_cancel
     from ..plan import Plan
     from ..printer import resolve_profile
-    from ..progress import TqdmProgress
+    from ..progress import TqdmProgress, install_sigint_cancel
     from .pipeline import run_motion
 
     cfg = build_config(args)
+    resolve_profile(args.printer)  # checked before the plan is read
     plan = Plan.load(args.plan_dir)
     printer = resolve_profile(args.printer, plan.meta)
     progress = TqdmProgress(disable=args.quiet)

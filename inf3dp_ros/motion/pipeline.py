@@ -173,8 +173,8 @@ class MotionProblem:
     # -- the robot stage's material model (beads) ------------------------------------------------------
     def bead_setup(self, order: np.ndarray) -> None:
         """Prepare :meth:`bead_flags` for the print ``order``."""
+        from ..printer.arm import MOUNT_MM, get_robot
         from ..robot.clearance import ClearanceConfig
-        from ..robot.description import MOUNT_MM, get_robot
 
         wp = self.wp
         rank = np.empty(self.N, dtype=np.int64)
@@ -194,7 +194,7 @@ class MotionProblem:
         """(M,) the extruder at waypoint ``rows[i]`` with frame ``Q[i]`` touches a bead printed before it (the
         robot stage's check, :func:`inf3dp_ros.robot.clearance.check_clearance`, extruder only)."""
         from ..robot.clearance import check_clearance
-        from ..robot.ik import quat_to_rot
+        from ..rotations import quat_to_rot
 
         b = self._bead
         M = len(rows)

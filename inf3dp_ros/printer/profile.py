@@ -233,6 +233,8 @@ def load_profile(path: str | Path) -> PrinterProfile:
             raise InputError(f"printer profile {p}: 'base' = {base!r} is not a bundled profile; choose one of "
                              f"{sorted(PROFILES)}")
         start = asdict(PROFILES[base])
+        start.pop("name")  # a profile of its own: named after its file unless it says
+        start["description"] = f"{PROFILES[base].description} (changed in {p.name})"
         if any(k in data for k in ("nozzle_diameter_mm",)) and "layer_height_range_mm" not in data:
             start["layer_height_range_mm"] = None  # the range follows the new nozzle
         data = {**start, **data}

@@ -1,10 +1,11 @@
-"""Trajectories for the controller: sampling at 500 Hz, chunking for streaming, command checks, UR5e FK.
+"""Trajectories for the controller: sampling at 500 Hz, chunking for streaming, command checks, flange poses.
 
 The robot stage writes ``trajectory.npz`` (``t`` s, ``q`` (M, 6) rad, ``flow`` mm^3/s, ...). For streaming,
 :func:`sample` resamples it on the controller's 2 ms grid and :func:`make_chunks` cuts it into chunks whose
 ``time_from_start`` is relative to the chunk start: chunk k holds samples ``k*n .. k*n+n-1`` at
 ``dt, 2 dt, ..., n dt``, so consecutive chunks join seamlessly when appended. Extrusion (flow, feed rate, on/off)
-is carried per sample, in SI units (m^3/s, m/s).
+is carried per sample, in SI units (m^3/s, m/s). Joint limits and forward kinematics are the selected robot's
+(:mod:`inf3dp_ros.printer.arm`, :mod:`inf3dp_ros.robot.kinematics`); the filament is the printer profile's.
 """
 
 from __future__ import annotations
@@ -15,27 +16,35 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, PlanError
+from ..printer.arm import get_robot
+from ..printer.profile import DEFAULT_PROFILE, PROFILES
+from ..rotations import rot_to_quat_xyzw as rot_to_quat  # noqa: F401 - the nodes' pose messages
 from .topics import CONTROL_RATE_HZ, JOINT_NAMES
 
-# UR5e (robot-facts.md): DH parameters (m) and the limits of the UR ROS descriptions.
-UR5E_DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
-UR5E_DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
-UR5E_DH_ALPHA = (np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0)
-UR5E_POS_LIMIT = np.array([2 * np.pi, 2 * np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * np.pi])
-UR5E_VEL_LIMIT = np.full(6, np.pi)
-FILAMENT_DIAMETER_M = 1.75e-3
+FILAMENT_DIAMETER_M = PROFILES[DEFAULT_PROFILE].filament_diameter_mm * 1e-3
+"""Filament diameter (m) of the default printer profile (feed rate = flow / filament cross-section)."""
+
+
+def _position_limits(robot: str) -> np.ndarray:
+    spec = get_robot(robot)
+    return np.minimum(np.abs(spec.q_lower), np.abs(spec.q_upper))
 
 
 @dataclass
 class Limits:
-    """What the (mock) controller accepts."""
+    """What the (mock) controller accepts (default: the UR5e's limits; :meth:`for_robot` for another)."""
 
-    position: np.ndarray = field(default_factory=lambda: UR5E_POS_LIMIT.copy())
+    position: np.ndarray = field(default_factory=lambda: _position_limits("ur5e"))
     """|q_i| limit per joint (rad)."""
-    velocity: np.ndarray = field(default_factory=lambda: UR5E_VEL_LIMIT.copy())
+    velocity: np.ndarray = field(default_factory=lambda: np.asarray(get_robot("ur5e").v_max, dtype=float))
     """|qd_i| limit per joint (rad/s); a step between two points faster than this is a discontinuity."""
     velocity_tolerance: float = 0.05
     """Relative slack on the velocity limit (rounding of sampled trajectories)."""
+
+    @classmethod
+    def for_robot(cls, robot: str) -> Limits:
+        """The joint position and velocity limits of ``robot`` (``ur5e``, ``ur5``, ``ur10``)."""
+        return cls(position=_position_limits(robot), velocity=np.asarray(get_robot(robot).v_max, dtype=float))
 
 
 @dataclass
@@ -48,6 +57,7 @@ class Sampled:
     flow: np.ndarray  # (M,) m^3/s
     extruding: np.ndarray  # (M,) bool
     dt: float
+    filament_diameter_m: float = FILAMENT_DIAMETER_M
 
     @property
     def duration(self) -> float:
@@ -55,8 +65,8 @@ class Sampled:
 
     @property
     def feed_rate(self) -> np.ndarray:
-        """Filament feed rate (m/s) for a 1.75 mm filament."""
-        return self.flow / (np.pi * (FILAMENT_DIAMETER_M / 2) ** 2)
+        """Filament feed rate (m/s) for the filament of ``filament_diameter_m``."""
+        return self.flow / (np.pi * (self.filament_diameter_m / 2) ** 2)
 
 
 def load_trajectory(path: str | Path) -> dict[str, np.ndarray]:
@@ -83,7 +93,7 @@ def load_trajectory(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def sample(t: np.ndarray, q: np.ndarray, flow_mm3_s: np.ndarray | None = None,
-           rate_hz: float = CONTROL_RATE_HZ) -> Sampled:
+           rate_hz: float = CONTROL_RATE_HZ, filament_diameter_m: float = FILAMENT_DIAMETER_M) -> Sampled:
     """Resample (t, q, flow) on the grid ``0, dt, 2 dt, ...`` (linear interpolation; t starts at 0)."""
     t = np.asarray(t, float) - float(t[0])
     q = np.asarray(q, float)
@@ -110,7 +120,7 @@ def sample(t: np.ndarray, q: np.ndarray, flow_mm3_s: np.ndarray | None = None,
         idx = np.clip(np.searchsorted(tk, ts, side="right") - 1, 0, len(tk) - 1)
         fs = np.maximum(f[idx], 0.0)
     flow_si = fs * 1e-9
-    return Sampled(ts, qs, qd, flow_si, flow_si > 0, dt)
+    return Sampled(ts, qs, qd, flow_si, flow_si > 0, dt, filament_diameter_m)
 
 
 def approach(q_from: np.ndarray, q_to: np.ndarray, rate_hz: float = CONTROL_RATE_HZ,
@@ -133,7 +143,7 @@ def concat(a: Sampled, b: Sampled) -> Sampled:
     """``a`` then ``b`` (b's first sample follows a's last one by one dt)."""
     n = len(a.t) + len(b.t)
     return Sampled(np.arange(n) * a.dt, np.vstack([a.q, b.q]), np.vstack([a.qd, b.qd]),
-                   np.r_[a.flow, b.flow], np.r_[a.extruding, b.extruding], a.dt)
+                   np.r_[a.flow, b.flow], np.r_[a.extruding, b.extruding], a.dt, b.filament_diameter_m)
 
 
 @dataclass
@@ -198,62 +208,10 @@ def check_points(q_prev: np.ndarray, q: np.ndarray, dt: np.ndarray, limits: Limi
     return ""
 
 
-def ur5e_fk(q: np.ndarray) -> np.ndarray:
-    """Base -> tool0 transform (4, 4), metres, from the UR5e DH table. ``q`` (6,) or (N, 6) -> (..., 4, 4)."""
-    q = np.atleast_2d(np.asarray(q, float))
-    T = np.broadcast_to(np.eye(4), (len(q), 4, 4)).copy()
-    for i in range(6):
-        ct, st = np.cos(q[:, i]), np.sin(q[:, i])
-        ca, sa = np.cos(UR5E_DH_ALPHA[i]), np.sin(UR5E_DH_ALPHA[i])
-        A = np.zeros((len(q), 4, 4))
-        A[:, 0, 0], A[:, 0, 1], A[:, 0, 2], A[:, 0, 3] = ct, -st * ca, st * sa, UR5E_DH_A[i] * ct
-        A[:, 1, 0], A[:, 1, 1], A[:, 1, 2], A[:, 1, 3] = st, ct * ca, -ct * sa, UR5E_DH_A[i] * st
-        A[:, 2, 1], A[:, 2, 2], A[:, 2, 3] = sa, ca, UR5E_DH_D[i]
-        A[:, 3, 3] = 1.0
-        T = T @ A
-    return T[0] if T.shape[0] == 1 else T
+def tool0_pose(q: np.ndarray, robot: str = "ur5e") -> np.ndarray:
+    """Base -> tool0 (flange) transform (4, 4), metres, of ``robot`` at ``q`` (6,); ``(N, 4, 4)`` for ``(N, 6)``."""
+    from ..robot.kinematics import fk
 
-
-def rot_to_quat(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) -> quaternion (x, y, z, w) (ROS order)."""
-    m = np.asarray(R, float)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
-    elif m[1, 1] > m[2, 2]:
-        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
-    else:
-        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
-    return np.array([x, y, z, w])
-
-
-def ur5e_urdf() -> str:
-    """A UR5e URDF (kinematics and limits from the DH table; cylinder visuals) for ``/robot_description``.
-    Each joint origin is Tx(a_{i-1}) Rx(alpha_{i-1}) Tz(d_i) in DH order, axis z."""
-    names = JOINT_NAMES
-    eff = (150, 150, 150, 28, 28, 28)
-    links = ["base_link", "shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link",
-             "wrist_3_link"]
-    out = ['<?xml version="1.0"?>', '<robot name="ur5e">']
-    for ln in links + ["tool0"]:
-        out.append(f'  <link name="{ln}"><visual><geometry><cylinder radius="0.045" length="0.1"/></geometry>'
-                   f'</visual></link>' if ln != "tool0" else f'  <link name="{ln}"/>')
-    for i, jn in enumerate(names):
-        a = UR5E_DH_A[i - 1] if i > 0 else 0.0
-        al = UR5E_DH_ALPHA[i - 1] if i > 0 else 0.0
-        d = UR5E_DH_D[i]
-        out.append(
-            f'  <joint name="{jn}" type="revolute"><parent link="{links[i]}"/><child link="{links[i + 1]}"/>'
-            f'<origin xyz="{a} {-np.sin(al) * d:.10g} {np.cos(al) * d:.10g}" rpy="{al:.10g} 0 0"/>'
-            f'<axis xyz="0 0 1"/><limit lower="{-UR5E_POS_LIMIT[i]:.10g}" upper="{UR5E_POS_LIMIT[i]:.10g}" '
-            f'velocity="{UR5E_VEL_LIMIT[i]:.10g}" effort="{eff[i]}"/></joint>')
-    out.append(f'  <joint name="flange-tool0" type="fixed"><parent link="wrist_3_link"/><child link="tool0"/>'
-               f'<origin xyz="{UR5E_DH_A[5]} 0 0" rpy="{UR5E_DH_ALPHA[5]} 0 0"/></joint>')
-    out.append("</robot>")
-    return "\n".join(out) + "\n"
+    q = np.asarray(q, float)
+    T = fk(get_robot(robot), np.atleast_2d(q))
+    return T[0] if q.ndim == 1 else T

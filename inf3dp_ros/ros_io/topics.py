@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
+from ..printer.arm import JOINT_NAMES  # noqa: F401 - the UR driver's joint names, in the suite's table
 from .mcap_io import QosSpec
 
-JOINT_NAMES = (
-    "shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint",
-)
 CONTROL_RATE_HZ = 500.0
 """The UR controller's cycle (robot-facts.md)."""
 

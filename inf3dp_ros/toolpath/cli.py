@@ -66,10 +66,9 @@ def build_config(args, printer=None):
 
 
 def run(args) -> int:
-    from ..cli import install_sigint_cancel
     from ..plan import Plan
     from ..printer import resolve_profile
-    from ..progress import TqdmProgress
+    from ..progress import TqdmProgress, install_sigint_cancel
     from .pipeline import run_toolpath
 
     build_config(args)  # the options, checked before the plan is read
