@@ -173,8 +173,10 @@ def run(args) -> int:
     print(f"demo: ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} (localhost only); logs in {out / 'logs'}", flush=True)
     demo.start("recorder", "nodes.recorder", ["--out", str(mcap), "--stats", str(out / "recorder_stats.json")], env)
     time.sleep(0.5)
-    demo.start("mock", "nodes.mock_hardware", ["--speed", str(1.0 if args.speed == "auto" else args.speed)], env)
-    demo.start("trajectory", "nodes.trajectory", ["--plan-root", str(out), "--wait-subscribers", "2"], env)
+    arm = ["--robot", robot] if robot else []  # the printer's arm: its limits, kinematics and description
+    demo.start("mock", "nodes.mock_hardware", ["--speed", str(1.0 if args.speed == "auto" else args.speed), *arm],
+               env)
+    demo.start("trajectory", "nodes.trajectory", ["--plan-root", str(out), "--wait-subscribers", "2", *arm], env)
     demo.start("planner", "nodes.planner", ["--model-root", str(model.parent), "--plan-root", str(out)], env)
     interrupted = {"v": False}
     ok = False

@@ -140,7 +140,7 @@ class MockHardwareNode(Node):
             raise InputError(f"rate must be in [10, 2000] Hz, got {self.rate:g}")
         self.dt_ns = int(round(1e9 / self.rate))
         self.sim0_ns = time.time_ns()  # the simulated clock starts at the wall time of start-up
-        self.robot = args.robot
+        self.robot = getattr(args, "robot", "ur5e")
         self.ctl = MockController(args.initial_q, self.dt_ns, self.sim0_ns, limits=Limits.for_robot(self.robot),
                                   cfg=JtcConfig(allow_nonzero_velocity_at_trajectory_end=nonzero_end))
         self.ctl.set_scaling(scaling / 100.0)

@@ -23,7 +23,8 @@
 - ``~/get_status``, ``~/cancel`` (brakes a stream to rest along the path, or cancels the goal), progress on
   ``~/progress``.
 - ``/robot_description`` (``std_msgs/String``, transient local): ``robot/ur5e_extruder.urdf`` (UR5e, extruder,
-  ``nozzle_tip``), unless ``publish_robot_description`` is false (a real robot's driver publishes its own).
+  ``nozzle_tip``; ``--robot ur5``/``ur10``: the same description generated for that arm), unless
+  ``publish_robot_description`` is false (a real robot's driver publishes its own).
 - ``/tf_static``: ``base_frame`` -> ``part`` (the plan's part placement) when a trajectory is executed, and,
   with ``publish_nozzle_tf``, ``tool0`` -> ``nozzle_tip`` (for a driver whose description lacks the extruder).
 
@@ -59,11 +60,17 @@ from inf3dp_ros.ros_io.topics import (
 EXECUTE_MODES = ("stream", "action")
 
 
-def robot_description() -> str:
-    """The project's URDF (UR5e in the DH frames of ``inf3dp_ros.robot``, extruder, ``nozzle_tip``)."""
+def robot_description(robot: str = "ur5e") -> str:
+    """The project's URDF of ``robot`` (the arm in the DH frames of ``inf3dp_ros.printer.arm``, extruder,
+    ``nozzle_tip``): ``robot/ur5e_extruder.urdf`` for the UR5e, generated from the same description otherwise."""
     from inf3dp_ros.ros_io.tf import URDF_PATH
 
-    return URDF_PATH.read_text()
+    if robot == "ur5e":
+        return URDF_PATH.read_text()
+    from inf3dp_ros.printer.arm import get_robot
+    from inf3dp_ros.robot.model import urdf_text
+
+    return urdf_text(get_robot(robot))
 
 
 def compute(plan_dir: Path, options: dict, progress) -> dict:
@@ -181,7 +188,7 @@ class TrajectoryNode(Node):
         self._last_ext = None  # the ExtrusionTrajectory built with the latest JointTrajectory
         if self.get_parameter("publish_robot_description").value:
             self.pub_desc = self.create_publisher(String, "/robot_description", q("/robot_description"))
-            self.pub_desc.publish(String(data=robot_description()))
+            self.pub_desc.publish(String(data=robot_description(getattr(args, "robot", "ur5e"))))
         if self.get_parameter("publish_nozzle_tf").value:
             from inf3dp_ros.ros_io.tf import RobotFrames
 
@@ -612,6 +619,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--execute-mode", choices=EXECUTE_MODES, default="stream",
                     help="stream: receding-horizon JointTrajectory messages; action: one FollowJointTrajectory goal "
                          "(parameter execute_mode; default stream)")
+    ap.add_argument("--robot", default="ur5e", choices=["ur5e", "ur5", "ur10"],
+                    help="the arm whose description goes on /robot_description (default ur5e)")
     args = ap.parse_args(ours)
     return run_node(lambda: TrajectoryNode(args), ros, "inf3dp-trajectory", threads=4)
 

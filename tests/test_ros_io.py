@@ -272,7 +272,8 @@ def test_toolpath_arrays_in_metres_and_print_order(tmp_path):
     from ros_fixtures import make_tiny_plan
 
     from inf3dp_ros.plan import atomic_savez
-    from nodes.planner import _quat_z_to, toolpath_arrays
+    from inf3dp_ros.rotations import quat_z_to as _quat_z_to
+    from nodes.planner import toolpath_arrays
 
     d = make_tiny_plan(tmp_path)
     wp = np.load(d / "waypoints.npz")
