@@ -168,6 +168,22 @@ def test_plan_records_the_printer_and_later_stages_default_to_it(tmp_path):
         stage_request("generate_waypoints", "p", '{"printer": 3}', str(tmp_path))
 
 
+def test_toolpath_reports_bead_heights_outside_the_layer_range():
+    from inf3dp_ros.toolpath.pipeline import height_range_metrics
+
+    height = np.r_[np.full(95, 1.0), np.full(3, 0.3), np.full(2, 2.0)]
+    layer = np.r_[np.zeros(95, int), np.full(3, 7), np.full(2, 12)]
+    metrics, notes = {}, []
+    height_range_metrics(height, layer, (0.625, 1.625), metrics, notes)
+    assert metrics["height_in_range_fraction"] == pytest.approx(0.95)
+    assert (metrics["height_below_range"], metrics["height_above_range"]) == (3, 2)
+    assert len(notes) == 1 and "5.0 % of the waypoints" in notes[0]
+    assert "3 thinner (most in layers 7)" in notes[0] and "2 thicker (most in layers 12)" in notes[0]
+    metrics, notes = {}, []
+    height_range_metrics(np.full(100, 1.0), np.zeros(100, int), (0.625, 1.625), metrics, notes)
+    assert metrics["height_in_range_fraction"] == 1.0 and notes == []
+
+
 def test_flow_bound_lowers_only_the_runs_that_need_it():
     from inf3dp_ros.robot.pipeline import TrajectoryConfig, flow_limited_speeds
 

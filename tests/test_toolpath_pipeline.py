@@ -72,6 +72,11 @@ def test_cli_toolpath_end_to_end(plan_dir, capsys):
     assert st["metrics"]["precision"] == "float32"  # auto: networks are evaluated in float32
     assert st["metrics"]["residual_max_normalised"] < 1e-5  # float32 noise floor (paper: < 1e-5)
     assert st["metrics"]["projection_iterations_mean"] < 5
+    # the default printer profile: its layer-height range checked, the profile recorded
+    assert st["metrics"]["height_range_mm"] == [0.625, 1.625] and st["printer"] == "nozzle-2.5"
+    inside = ((wp["height"] >= 0.625) & (wp["height"] <= 1.625)).mean()
+    assert st["metrics"]["height_in_range_fraction"] == pytest.approx(inside)
+    assert plan.meta["printer"]["nozzle_diameter_mm"] == 2.5 and st["config"]["bead_width_mm"] == 3.0
     for f in ("toolpath_layers.png", "toolpath_height_hist.png", "toolpath_singular.png", "waypoints.csv"):
         assert (plan_dir / f).is_file() and f in st["files"]
     lines = (plan_dir / "waypoints.csv").read_text().splitlines()

@@ -82,7 +82,7 @@ def run(args) -> int:
     progress.close_stage()
     keys = ("waypoints", "shell_waypoints", "infill_waypoints", "curves", "layers", "inserted_singular_levels",
             "residual_max_mm", "spacing_within_5pct_of_target", "snapped_to_mesh", "snap_move_mean_mm",
-            "height_min_mm", "height_max_mm",
+            "height_min_mm", "height_max_mm", "height_in_range_fraction",
             "waypoints_per_s", "notes")
     print(json.dumps({"plan": str(plan.root), **{k: m[k] for k in keys if k in m}}, indent=2))
     return 0

@@ -20,6 +20,9 @@ class ToolpathConfig:
     """Target layer height (mm); the iso-value step of g is this times the median ‖∇g‖ on the part."""
     bead_width_mm: float = 1.0
     """Nominal bead width (mm): the width of shell beads, the default infill line distance and inset."""
+    layer_height_range_mm: tuple[float, float] | None = None
+    """Bead heights the nozzle prints (mm; the printer profile's [0.25 D, 0.65 D]); the stage reports the
+    fraction of waypoints within it and the layers of those outside (None: not checked)."""
     infill: bool = True
     """Also generate infill curves {g = u, ψ = v, φ < -inset} from the plan's infill fields."""
     infill_spacing_mm: float = 4.0
@@ -91,7 +94,8 @@ class ToolpathConfig:
         """The config with the printer profile's bead width, layer height, waypoint spacing and infill line
         distance as defaults (``overrides``: explicit settings, which win)."""
         base = {"spacing_mm": printer.spacing_mm, "layer_height_mm": printer.layer_height_mm,
-                "bead_width_mm": printer.bead_width_mm, "infill_spacing_mm": printer.infill_spacing}
+                "bead_width_mm": printer.bead_width_mm, "infill_spacing_mm": printer.infill_spacing,
+                "layer_height_range_mm": tuple(printer.layer_range)}
         return cls(**{**base, **overrides})
 
     def validate(self) -> None:
@@ -105,6 +109,11 @@ class ToolpathConfig:
 
             check_number("infill_grid_resolution", self.infill_grid_resolution, TOOLPATH_RANGES["grid_resolution"])
         self.device = check_device(self.device)
+        r = self.layer_height_range_mm
+        if r is not None and not (len(r) == 2 and 0 < r[0] < r[1]):
+            from ..errors import InputError
+
+            raise InputError(f"layer_height_range_mm = {list(r)} must be two numbers 0 < lo < hi (mm)")
 
     @property
     def infill_spacing(self) -> float:

@@ -94,7 +94,8 @@ def run_toolpath(plan: Plan, cfg: ToolpathConfig | None = None, progress=None) -
             notes.append(f"shell not snapped to the input mesh: {why}")
     tp = generate_toolpath(sdf, guidance, infills, plan.transform, cfg, progress, mesh=mesh)
     files = [WAYPOINTS_FILE]
-    atomic_savez(plan.path(WAYPOINTS_FILE), **tp.arrays())
+    arrays = tp.arrays()
+    atomic_savez(plan.path(WAYPOINTS_FILE), **arrays)
     if cfg.csv:
         write_csv(tp, plan.path(CSV_FILE))
         files.append(CSV_FILE)
@@ -108,10 +109,34 @@ def run_toolpath(plan: Plan, cfg: ToolpathConfig | None = None, progress=None) -
     timings["stage_total"] = time.perf_counter() - t0
     metrics = dict(tp.metrics)
     metrics["infill_fields"] = len(infills)
+    if cfg.layer_height_range_mm is not None:
+        height_range_metrics(arrays["height"], arrays["layer"], cfg.layer_height_range_mm, metrics, notes)
     if notes:
         metrics["notes"] = notes
     plan.record_stage("toolpath", config=asdict(cfg), metrics=metrics, timings=timings, files=files)
     return metrics
+
+
+def height_range_metrics(height: np.ndarray, layer: np.ndarray, rng: tuple[float, float], metrics: dict,
+                         notes: list[str]) -> None:
+    """Add to ``metrics`` the fraction of waypoints whose bead height lies in ``rng`` (mm), and to ``notes``
+    where the others are (the layers holding most of them) when fewer than 99 % do."""
+    lo, hi = float(rng[0]), float(rng[1])
+    n = len(height)
+    thin, thick = height < lo * (1 - 1e-9), height > hi * (1 + 1e-9)
+    frac = float(1.0 - (thin | thick).mean()) if n else 1.0
+    metrics.update(height_range_mm=[lo, hi], height_in_range_fraction=frac,
+                   height_below_range=int(thin.sum()), height_above_range=int(thick.sum()))
+    if n and frac < 0.99:
+        parts = []
+        for what, m in (("thinner", thin), ("thicker", thick)):
+            if m.any():
+                ls, cnt = np.unique(layer[m], return_counts=True)
+                top = ls[np.argsort(-cnt)[:5]]
+                parts.append(f"{int(m.sum())} {what} (most in layers {', '.join(str(int(v)) for v in sorted(top))})")
+        notes.append(f"{100 * (1 - frac):.1f} % of the waypoints have bead heights outside the printer's layer-height "
+                     f"range [{lo:g}, {hi:g}] mm: {'; '.join(parts)}; the guidance field's spacing of layers varies "
+                     "more than the nozzle prints there")
 
 
 def load_waypoints(plan: Plan) -> dict[str, np.ndarray]:
