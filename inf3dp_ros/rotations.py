@@ -34,9 +34,31 @@ def rot_to_quat(R: np.ndarray) -> np.ndarray:
 def rot_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     """Quaternions in ROS order (x, y, z, w), ``w >= 0``: ``(4,)`` for one matrix ``(3, 3)``, else ``(N, 4)``."""
     R = np.asarray(R, dtype=np.float64)
+    if R.ndim == 2:
+        return _one_quat_xyzw(R)
     flat = R.reshape(-1, 3, 3)
     q = _canonical(Rotation.from_matrix(flat).as_quat()) if len(flat) else np.empty((0, 4))
     return q[0] if R.ndim == 2 else q
+
+
+def _one_quat_xyzw(m: np.ndarray) -> np.ndarray:
+    """One matrix, without scipy's per-call set-up (the ROS nodes convert one pose per control cycle)."""
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = np.sqrt(tr + 1.0) * 2
+        q = (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s
+    elif m[1, 1] > m[2, 2]:
+        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s
+    else:
+        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
 
 
 def quat_z_to(d: np.ndarray) -> np.ndarray:
