@@ -1,5 +1,5 @@
-"""Rotations in numpy, on scipy's :class:`~scipy.spatial.transform.Rotation`: the one place for quaternion,
-matrix and roll-pitch-yaw conversions (the motion stage's differentiable torch versions live in
+"""Rotations in numpy, on scipy's :class:`~scipy.spatial.transform.Rotation` where it fits: the one place for
+quaternion and matrix conversions (the motion stage's differentiable torch versions live in
 :mod:`inf3dp_ros.motion.quat`).
 
 Two quaternion orders are in use: the plan files store ``(w, x, y, z)`` (scalar first), ROS messages carry
@@ -13,7 +13,9 @@ from scipy.spatial.transform import Rotation
 
 
 def _canonical(q_xyzw: np.ndarray) -> np.ndarray:
-    return q_xyzw * np.where(q_xyzw[:, 3:] < 0, -1.0, 1.0)
+    """``w >= 0`` and unit norm to the last bit (callers compare frames by |q1 · q2| = 1)."""
+    q = q_xyzw / np.linalg.norm(q_xyzw, axis=1, keepdims=True)
+    return q * np.where(q[:, 3:] < 0, -1.0, 1.0)
 
 
 def quat_to_rot(quat_wxyz: np.ndarray) -> np.ndarray:
@@ -26,9 +28,38 @@ def quat_to_rot(quat_wxyz: np.ndarray) -> np.ndarray:
 
 
 def rot_to_quat(R: np.ndarray) -> np.ndarray:
-    """Unit quaternions (w, x, y, z) ``(N, 4)`` with ``w >= 0`` from rotation matrices ``(N, 3, 3)``."""
-    q = rot_to_quat_xyzw(np.asarray(R, dtype=np.float64).reshape(-1, 3, 3))
-    return q[:, [3, 0, 1, 2]]
+    """Unit quaternions (w, x, y, z) ``(N, 4)`` with ``w >= 0`` from rotation matrices ``(N, 3, 3)`` (Shepperd's
+    method in numpy, not scipy: the motion stage tells frames apart by |q1 · q2| = 1, which needs this rounding)."""
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    n = R.shape[0]
+    q = np.empty((n, 4))
+    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
+    diag = np.stack([R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], 1)
+    case = np.where(tr > diag.max(1), 3, diag.argmax(1))
+    for c in range(4):
+        m = case == c
+        if not m.any():
+            continue
+        r = R[m]
+        if c == 3:
+            s = np.sqrt(1.0 + r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2]) * 2
+            q[m] = np.stack([0.25 * s, (r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s,
+                             (r[:, 1, 0] - r[:, 0, 1]) / s], 1)
+        elif c == 0:
+            s = np.sqrt(1.0 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2]) * 2
+            q[m] = np.stack([(r[:, 2, 1] - r[:, 1, 2]) / s, 0.25 * s, (r[:, 0, 1] + r[:, 1, 0]) / s,
+                             (r[:, 0, 2] + r[:, 2, 0]) / s], 1)
+        elif c == 1:
+            s = np.sqrt(1.0 + r[:, 1, 1] - r[:, 0, 0] - r[:, 2, 2]) * 2
+            q[m] = np.stack([(r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 0, 1] + r[:, 1, 0]) / s, 0.25 * s,
+                             (r[:, 1, 2] + r[:, 2, 1]) / s], 1)
+        else:
+            s = np.sqrt(1.0 + r[:, 2, 2] - r[:, 0, 0] - r[:, 1, 1]) * 2
+            q[m] = np.stack([(r[:, 1, 0] - r[:, 0, 1]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s,
+                             (r[:, 1, 2] + r[:, 2, 1]) / s, 0.25 * s], 1)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 0] < 0] *= -1
+    return q
 
 
 def rot_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
@@ -36,13 +67,11 @@ def rot_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64)
     if R.ndim == 2:
         return _one_quat_xyzw(R)
-    flat = R.reshape(-1, 3, 3)
-    q = _canonical(Rotation.from_matrix(flat).as_quat()) if len(flat) else np.empty((0, 4))
-    return q[0] if R.ndim == 2 else q
+    return rot_to_quat(R)[:, [1, 2, 3, 0]]
 
 
 def _one_quat_xyzw(m: np.ndarray) -> np.ndarray:
-    """One matrix, without scipy's per-call set-up (the ROS nodes convert one pose per control cycle)."""
+    """One matrix, without the batch path's masking (the ROS nodes convert one pose per control cycle)."""
     tr = m[0, 0] + m[1, 1] + m[2, 2]
     if tr > 0:
         s = np.sqrt(tr + 1.0) * 2
