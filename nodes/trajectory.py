@@ -25,7 +25,8 @@
 - ``~/get_status``, ``~/cancel`` (brakes a stream to rest along the path, or cancels the goal), progress on
   ``~/progress``.
 - ``/robot_description`` (``std_msgs/String``, transient local): ``robot/ur5e_extruder.urdf`` (UR5e, extruder,
-  ``nozzle_tip``), unless ``publish_robot_description`` is false (a real robot's driver publishes its own).
+  ``nozzle_tip``; ``--robot ur5``/``ur10``: the same description generated for that arm), unless
+  ``publish_robot_description`` is false (a real robot's driver publishes its own).
 - ``/tf_static``: ``base_frame`` -> ``part`` (the plan's part placement) when a trajectory is executed, and,
   with ``publish_nozzle_tf``, ``tool0`` -> ``nozzle_tip`` (for a driver whose description lacks the extruder).
 
@@ -61,11 +62,17 @@ from inf3dp_ros.ros_io.topics import (
 EXECUTE_MODES = ("stream", "action")
 
 
-def robot_description() -> str:
-    """The project's URDF (UR5e in the DH frames of ``inf3dp_ros.robot``, extruder, ``nozzle_tip``)."""
+def robot_description(robot: str = "ur5e") -> str:
+    """The project's URDF of ``robot`` (the arm in the DH frames of ``inf3dp_ros.printer.arm``, extruder,
+    ``nozzle_tip``): ``robot/ur5e_extruder.urdf`` for the UR5e, generated from the same description otherwise."""
     from inf3dp_ros.ros_io.tf import URDF_PATH
 
-    return URDF_PATH.read_text()
+    if robot == "ur5e":
+        return URDF_PATH.read_text()
+    from inf3dp_ros.printer.arm import get_robot
+    from inf3dp_ros.robot.model import urdf_text
+
+    return urdf_text(get_robot(robot))
 
 
 def compute(plan_dir: Path, options: dict, progress) -> dict:
@@ -80,10 +87,17 @@ def compute(plan_dir: Path, options: dict, progress) -> dict:
         if not (plan_dir / "trajectory.npz").is_file():
             raise PlanError(f"{plan_dir} has no trajectory.npz to reuse; compute it first")
         return dict(plan.meta.get("stages", {}).get("trajectory", {}).get("metrics", {}))
+    from inf3dp_ros.printer import resolve_profile
     from inf3dp_ros.robot import pipeline as rp
 
-    cfg = build_config(rp.TrajectoryConfig, options)
-    return rp.run_trajectory(plan, cfg, progress) or {}
+    name = options.pop("printer", None)
+    if name is not None and not isinstance(name, str):
+        raise InputError(f"option printer must be a string (a bundled profile or a .toml/.yaml file), got {name!r}")
+    printer = resolve_profile(name, plan.meta)
+    cfg = build_config(rp.TrajectoryConfig, options, base=rp.TrajectoryConfig.for_printer(printer))
+    metrics = rp.run_trajectory(plan, cfg, progress) or {}
+    plan.record_printer("trajectory", printer.to_dict())
+    return metrics
 
 
 class ControllerClock:
@@ -175,7 +189,7 @@ class TrajectoryNode(Node):
         self._last_ext = None  # the ExtrusionTrajectory built with the latest JointTrajectory
         if self.get_parameter("publish_robot_description").value:
             self.pub_desc = self.create_publisher(String, "/robot_description", q("/robot_description"))
-            self.pub_desc.publish(String(data=robot_description()))
+            self.pub_desc.publish(String(data=robot_description(getattr(args, "robot", "ur5e"))))
         if self.get_parameter("publish_nozzle_tf").value:
             from inf3dp_ros.ros_io.tf import RobotFrames
 
@@ -563,7 +577,11 @@ class TrajectoryNode(Node):
                 if why:
                     return {**metrics, "_message": why, "_failed": True}
             d = load_trajectory(plan_dir)
-            s = sample(d["t"], d["q"], d.get("flow"))
+            from inf3dp_ros.plan import Plan
+            from inf3dp_ros.printer import resolve_profile
+
+            printer = resolve_profile(None, Plan.load(plan_dir).meta)  # the feed rate is for its filament
+            s = sample(d["t"], d["q"], d.get("flow"), filament_diameter_m=printer.filament_diameter_mm * 1e-3)
             cur = self.current_q()
             if cur is not None and float(np.max(np.abs(cur - s.q[0]))) > 1e-4:
                 s = concat(approach(cur, s.q[0], max_vel=float(self.get_parameter("approach_speed").value)), s)
@@ -657,6 +675,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--execute-mode", choices=EXECUTE_MODES, default="stream",
                     help="stream: receding-horizon JointTrajectory messages; action: one FollowJointTrajectory goal "
                          "(parameter execute_mode; default stream)")
+    ap.add_argument("--robot", default="ur5e", choices=["ur5e", "ur5", "ur10"],
+                    help="the arm whose description goes on /robot_description (default ur5e)")
     args = ap.parse_args(ours)
     return run_node(lambda: TrajectoryNode(args), ros, "inf3dp-trajectory", threads=4)
 
