@@ -3,8 +3,8 @@
     printer / geometry / plan and the other base modules  <-  fields  <-  toolpath  <-  motion  <-  robot  <-  ros_io
 
 A module imports only from its own layer or a lower one, and no two modules import each other, directly or
-through others. The command line (``inf3dp_ros/cli.py``, ``pipeline_cli.py``) and the package's ``__init__`` sit
-above every layer.
+through others. The command line (``inf3dp_ros/cli.py``, ``pipeline_cli.py``), the failure report (``report.py``) and the
+package's ``__init__`` sit above every layer.
 """
 
 from __future__ import annotations
@@ -17,8 +17,9 @@ PKG = Path(__file__).resolve().parents[1] / "inf3dp_ros"
 
 LAYERS = {"fields": 1, "toolpath": 2, "motion": 3, "robot": 4, "ros_io": 5}
 """Stage subpackages in pipeline order; every other module of the package is in the base layer (0)."""
-TOP = {"inf3dp_ros", "inf3dp_ros.cli", "inf3dp_ros.pipeline_cli"}
-"""Above every layer: they may import any module, and no module of a layer imports them."""
+TOP = {"inf3dp_ros", "inf3dp_ros.cli", "inf3dp_ros.pipeline_cli", "inf3dp_ros.report"}
+"""Above every layer: they may import any module, and no module of a layer imports them (the failure report
+reads the results of every stage)."""
 
 KNOWN_EXCEPTIONS = {
     # issue 17's single extruder model and deposited-material model (a branch of its own) moves the motion
