@@ -30,6 +30,13 @@ class SDFConfig:
     """Surface points per step."""
     space_batch: int = 6000
     """Off-surface points per step (drawn from the pool: half near the surface, half uniform in the cube)."""
+    uniform_fraction: float = 0.5
+    """Fraction of the off-surface pool drawn uniformly in the cube (the rest: near the surface)."""
+    importance: float = 0.0
+    """Fraction of each batch drawn with probability proportional to the sample's last seen residual (|φ| on
+    the surface, |φ - d| off it), the rest uniformly from the pools: points go where the error is."""
+    grad_batch: int = 0
+    """Surface and off-surface points per step (each) that also carry the gradient terms; 0: all of them."""
     supervised: bool = True
     """For mesh inputs, supervise off-surface points with exact signed distances (winding-number sign)."""
     w_dist: float = 3000.0
@@ -215,7 +222,8 @@ FIELDS_RANGES: dict[str, Range] = {
         ("steps", COUNT), ("lr", POSITIVE), ("lr_min", POSITIVE), ("lr_warmup", FRACTION),
         ("surface_batch", COUNT), ("space_batch", COUNT), ("laplacian_until", FRACTION),
         ("laplacian_batch", COUNT), ("near_sigma", POSITIVE), ("pool_surface", COUNT), ("pool_space", COUNT),
-        ("gamma", POSITIVE))},
+        ("gamma", POSITIVE), ("uniform_fraction", FRACTION), ("importance", FRACTION),
+        ("grad_batch", NON_NEGATIVE_COUNT))},
     **_net_ranges("sdf.net"), **_net_ranges("sdf_scan.net"), **_net_ranges("guidance.net"),
     **_net_ranges("infill.net"),
     "guidance.height_steps": NON_NEGATIVE_COUNT, "guidance.warmup_steps": NON_NEGATIVE_COUNT,
