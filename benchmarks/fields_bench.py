@@ -1,11 +1,14 @@
 #!/usr/bin/env python3
 """Fields-stage benchmark: the Stanford bunny at 150 mm (mesh) and its scan (point cloud).
 
-Prints time per stage, SDF surface error (mean / p99 |φ| in mm at points sampled on the input mesh), sign
-agreement with the winding-number sign on a 64^3 grid (points > 1 mm from the surface), support-free ratio,
-singularity count, and for the scan the input points' distance to φ = 0. Each figure is printed next to
-its target; the baseline measured in the same run is the cost of one SDF training step of the default
-(cpu) network against the paper's 5x256 network. The figures go to ``benchmarks/results/fields.json``/``.md``.
+Prints time per stage and the training loops' per-phase profile (wall and CPU seconds of each phase's data,
+loss, backward and optimiser step), SDF surface error (mean / p99 |φ| in mm at points sampled on the input
+mesh), sign agreement with the winding-number sign on a 64^3 grid (points > 1 mm from the surface),
+support-free ratio, singularity count, and for the scan the input points' distance to φ = 0. Each figure is
+printed next to its target. Baselines measured in the same run: the CPU cost of the mesh SDF's training steps
+against the legacy setup (every point with the gradient terms, the early Laplacian, 3000 steps of 6000 + 6000
+points), as a ratio (``--profile-steps``), and the cost of one SDF step of the default (cpu) network against the
+paper's 5x256 network. The figures go to ``benchmarks/results/fields.json``/``.md``.
 
     .venv/bin/python benchmarks/fields_bench.py [--out out/bench_fields] [--skip-scan]
 """

@@ -82,6 +82,7 @@ class GuidanceConfig:
     """Size of the surface point pool (curvature directions are computed once on it)."""
     interior_points: int = 20_000
     batch: int = 2000
+    """Surface (and, in stage 2, interior) points per step; the base band gets a quarter of it."""
     support_free_angle_deg: float = 40.0
     """α: a printing direction is support-free when |d·n| <= sin α."""
     k_sf: float = 30.0

@@ -1,9 +1,12 @@
 """SDF φ of the part (paper §4.1): training data and the training loop.
 
 Mesh inputs: surface samples with face normals, plus off-surface samples whose exact signed distance comes
-from libigl with a fast-winding-number sign (so open meshes such as the Stanford bunny work); the paper's
-terms (surface distance, normal alignment, eikonal, Laplacian) are combined with that supervision.
+from libigl with a fast-winding-number sign (so open meshes such as the Stanford bunny work), computed once
+into the sample pool; the paper's terms (surface distance, normal alignment, eikonal, Laplacian) are combined
+with that supervision.
 Point clouds: the paper's unsupervised losses (surface, normal, off-surface exp(-γ|φ|), eikonal, Laplacian).
+Every point of a step's batch carries the value terms; the gradient terms (normal, eikonal: a double backward)
+only the first ``grad_batch`` surface and off-surface points (``SDFConfig``).
 """
 
 from __future__ import annotations
