@@ -29,6 +29,7 @@ from results import Recorder  # noqa: E402
 
 
 def step_time(width: int, depth: int, n: int = 12_000, reps: int = 5) -> float:
+    """CPU seconds (process time, all threads) of one training step with the gradient terms on ``n`` points."""
     import torch
 
     from inf3dp_ros.fields import diffops
@@ -39,7 +40,7 @@ def step_time(width: int, depth: int, n: int = 12_000, reps: int = 5) -> float:
     x = (torch.rand(n, 3) * 2 - 1)
     ts = []
     for _ in range(reps + 1):
-        t = time.perf_counter()
+        t = time.process_time()
         xg = x.clone().requires_grad_(True)
         y = f(xg)
         g = diffops.gradient(y, xg)
@@ -47,7 +48,7 @@ def step_time(width: int, depth: int, n: int = 12_000, reps: int = 5) -> float:
         opt.zero_grad()
         loss.backward()
         opt.step()
-        ts.append(time.perf_counter() - t)
+        ts.append(time.process_time() - t)
     return sorted(ts[1:])[len(ts[1:]) // 2]
 
 
@@ -131,7 +132,7 @@ def main() -> int:
 
     rec = Recorder("fields")
     t_cpu, t_paper = step_time(128, 4), step_time(256, 5)
-    print(f"baseline: one SDF step on 12k points: cpu preset 4x128 {t_cpu*1e3:.0f} ms, paper 5x256 "
+    print(f"baseline: one SDF step on 12k points (CPU time): cpu preset 4x128 {t_cpu*1e3:.0f} ms, paper 5x256 "
           f"{t_paper*1e3:.0f} ms (ratio {t_paper/t_cpu:.1f}x)")
     cost = sdf_cost_ratio(args.profile_steps) if args.profile_steps > 0 else {}
     if cost:

@@ -38,6 +38,17 @@ def test_plan_directory_contents(small_plan):
     assert 0.0 <= g["support_free_ratio"] <= 1.0 and g["grad_norm_p99"] >= g["grad_norm_p1"] > 0
 
 
+def test_stage_records_its_training_profile(small_plan):
+    prof = json.loads((small_plan / "plan.json").read_text())["stages"]["fields"]["metrics"]["profile"]
+    assert prof["sdf data"]["calls"] == 1
+    for phase in ("loss", "backward", "step"):
+        assert prof[f"sdf {phase}"]["calls"] == 150  # one per SDF step (--sdf-steps 150)
+        for g in ("warmup", "stage1", "stage2"):
+            assert prof[f"guidance {g} {phase}"]["calls"] == 20
+        assert prof[f"infill {phase}"]["calls"] == 2 * 20  # two fields of the cross pattern
+    assert all(v["wall_s"] >= 0 and v["cpu_s"] >= 0 for v in prof.values())
+
+
 def test_plan_reload_api(small_plan):
     plan = Plan.load(small_plan)
     inside = np.array([[0.0, 0.0, 10.0]])  # in the body, 10 mm above the platform
