@@ -58,7 +58,7 @@ def test_gradient_terms_on_a_subset_leave_the_value_terms_unchanged():
     torch.manual_seed(0)
     field = ScalarField(Siren(SirenConfig(width=32, depth=3)))
     data = _sphere_data()
-    base = dict(surface_batch=300, space_batch=300, w_laplacian=0.0)
+    base = dict(surface_batch=300, space_batch=300, w_laplacian=0.0, w_normal=10.0, w_eikonal=10.0)
     full = sdf_loss(field, data, SDFConfig(**base, grad_batch=0), 0.5, torch.Generator().manual_seed(1))
     sub = sdf_loss(field, data, SDFConfig(**base, grad_batch=50), 0.5, torch.Generator().manual_seed(1))
     for k in ("surface", "supervised"):  # the same points, every one of them, whether it carries a gradient
@@ -83,6 +83,19 @@ def test_importance_draws_follow_the_residuals():
     assert in_hard[500:].mean() > 0.95  # the importance half goes to the large residuals
     assert in_hard[:500].mean() < 0.05  # the uniform half covers the pool
     assert len(_draw(10_000, 1000, None, 0.5, gen, torch.device("cpu"))) == 1000  # no residuals: uniform
+
+
+def test_value_terms_only_without_gradient_weights():
+    torch.manual_seed(0)
+    field = ScalarField(Siren(SirenConfig(width=32, depth=3)))
+    data = _sphere_data()
+    cfg = SDFConfig(surface_batch=300, space_batch=300, w_laplacian=0.0, w_normal=0.0, w_eikonal=0.0)
+    terms = sdf_loss(field, data, cfg, 0.5, torch.Generator().manual_seed(1))
+    assert set(terms) == {"surface", "supervised"}
+    with_grad = sdf_loss(field, data, SDFConfig(surface_batch=300, space_batch=300, w_laplacian=0.0,
+                                                 w_normal=10.0, w_eikonal=10.0), 0.5, torch.Generator().manual_seed(1))
+    for k in ("surface", "supervised"):
+        assert torch.allclose(terms[k], with_grad[k], rtol=1e-5, atol=1e-6), k
 
 
 def test_loss_records_the_residuals_it_sees():

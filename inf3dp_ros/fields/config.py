@@ -17,7 +17,7 @@ class SDFConfig:
     net: SirenConfig = field(default_factory=lambda: SirenConfig(width=128, depth=4, omega0=60.0))
     """4x128 with a first-layer frequency of 60: a higher first-layer frequency than the paper's 30 lets the
     small network fit a part's fine detail; exact distances supervise the values, so it does not ring."""
-    steps: int = 3000
+    steps: int = 2000
     """Optimisation steps (the paper trains about 80k steps of a 5x256 network; the supervised 4x128 one
     needs a few thousand small ones: more steps of fewer points fit closer at the same cost)."""
     lr: float = 2e-3
@@ -37,23 +37,24 @@ class SDFConfig:
     """Fraction of each batch drawn with probability proportional to the sample's last seen residual (|φ| on
     the surface, |φ - d| or exp(-γ|φ|) off it), the rest uniformly from the pools: points go where the error
     is (0 disables)."""
-    grad_batch: int = 100
+    grad_batch: int = 0
     """Surface and off-surface points per step (each) that also carry the gradient terms (normal, eikonal:
     a second backward pass, about twice the cost of a point's value terms); the other points carry the value
-    terms only. 0: every point. With exact distances supervising the values, a few suffice."""
+    terms only. 0: every point. With both gradient weights 0 no gradient is computed."""
     supervised: bool = True
     """For mesh inputs, supervise off-surface points with exact signed distances (winding-number sign)."""
     w_dist: float = 3000.0
     """Weight of |φ| on the surface."""
-    w_normal: float = 10.0
-    """Weight of 1 - cos(∇φ, n) on the surface (the paper: 200; with exact distances supervising the values,
-    strong gradient terms only compete with them)."""
+    w_normal: float = 0.0
+    """Weight of 1 - cos(∇φ, n) on the surface (the paper: 200; for meshes 0: exact distances at points near
+    the surface fix the gradient, and gradient terms only compete with the values)."""
     w_offsurface: float = 100.0
     """Weight of exp(-γ|φ|) off the surface (unsupervised inputs only)."""
     gamma: float = 100.0
     w_supervised: float = 3000.0
     """Weight of |φ - d| at supervised off-surface points (mesh inputs)."""
-    w_eikonal: float = 10.0
+    w_eikonal: float = 0.0
+    """Weight of |‖∇φ‖ - 1| (0 for meshes, see ``w_normal``)."""
     w_laplacian: float = 0.0
     """Weight of (Δφ)^2, decayed linearly to zero over ``laplacian_until`` of training (0 disables: exact
     distances leave no ghost geometry for it to suppress; point clouds use it)."""
@@ -62,7 +63,7 @@ class SDFConfig:
     near_sigma: tuple[float, ...] = (0.002, 0.01, 0.05)
     """Std-devs (normalised units) of the Gaussian offsets that make near-surface samples."""
     pool_surface: int = 250_000
-    pool_space: int = 150_000
+    pool_space: int = 250_000
     """Off-surface pool size (for meshes each sample's exact signed distance is computed once)."""
 
 

@@ -93,24 +93,23 @@ def sdf_loss(field: ScalarField, data: SDFData, cfg: SDFConfig, frac: float, gen
     dev = data.surf_p.device
     i_s = _draw(len(data.surf_p), cfg.surface_batch, data.surf_err, cfg.importance, gen, dev)
     i_o = _draw(len(data.space_p), cfg.space_batch, data.space_err, cfg.importance, gen, dev)
-    gs_n = min(cfg.grad_batch, len(i_s)) if cfg.grad_batch > 0 else len(i_s)
-    go_n = min(cfg.grad_batch, len(i_o)) if cfg.grad_batch > 0 else len(i_o)
+    use_grad = cfg.w_normal > 0 or cfg.w_eikonal > 0
+    gs_n = (min(cfg.grad_batch, len(i_s)) if cfg.grad_batch > 0 else len(i_s)) if use_grad else 0
+    go_n = (min(cfg.grad_batch, len(i_o)) if cfg.grad_batch > 0 else len(i_o)) if use_grad else 0
     xs_g = data.surf_p[i_s[:gs_n]].requires_grad_(True)
     xo_g = data.space_p[i_o[:go_n]].requires_grad_(True)
     xg = torch.cat([xs_g, xo_g])
-    yg = field(xg)
-    g = diffops.gradient(yg, xg)
+    yg = field(xg) if use_grad else xg[:, 0]
+    g = diffops.gradient(yg, xg) if use_grad else None
     rest = torch.cat([data.surf_p[i_s[gs_n:]], data.space_p[i_o[go_n:]]])
     yr = field(rest) if len(rest) else yg[:0]
     ys = torch.cat([yg[:gs_n], yr[: len(i_s) - gs_n]])
     yo = torch.cat([yg[gs_n:], yr[len(i_s) - gs_n:]])
-    gs = g[:gs_n]
-    terms = {
-        "surface": cfg.w_dist * ys.abs().mean(),
-        "normal": cfg.w_normal * (1 - torch.nn.functional.cosine_similarity(gs, data.surf_n[i_s[:gs_n]],
-                                                                             dim=-1)).mean(),
-        "eikonal": cfg.w_eikonal * (g.norm(dim=-1) - 1).abs().mean(),
-    }
+    terms = {"surface": cfg.w_dist * ys.abs().mean()}
+    if use_grad:
+        cos = torch.nn.functional.cosine_similarity(g[:gs_n], data.surf_n[i_s[:gs_n]], dim=-1)
+        terms["normal"] = cfg.w_normal * (1 - cos).mean()
+        terms["eikonal"] = cfg.w_eikonal * (g.norm(dim=-1) - 1).abs().mean()
     if data.space_d is not None:
         res_o = (yo - data.space_d[i_o]).abs()
         terms["supervised"] = cfg.w_supervised * res_o.mean()
