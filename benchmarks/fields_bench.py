@@ -1,14 +1,11 @@
 #!/usr/bin/env python3
 """Fields-stage benchmark: the Stanford bunny at 150 mm (mesh) and its scan (point cloud).
 
-Prints time per stage and the training loops' per-phase profile (wall and CPU seconds of each phase's data,
-loss, backward and optimiser step), SDF surface error (mean / p99 |φ| in mm at points sampled on the input
-mesh), sign agreement with the winding-number sign on a 64^3 grid (points > 1 mm from the surface),
-support-free ratio, singularity count, and for the scan the input points' distance to φ = 0. Each figure is
-printed next to its target. Baselines measured in the same run: the CPU cost of the mesh SDF's training steps
-against the legacy setup (every point with the gradient terms, the early Laplacian, 3000 steps of 6000 + 6000
-points), as a ratio (``--profile-steps``), and the cost of one SDF step of the default (cpu) network against the
-paper's 5x256 network. The figures go to ``benchmarks/results/fields.json``/``.md``.
+Prints time per stage, SDF surface error (mean / p99 |φ| in mm at points sampled on the input mesh), sign
+agreement with the winding-number sign on a 64^3 grid (points > 1 mm from the surface), support-free ratio,
+singularity count, and for the scan the input points' distance to φ = 0. Each figure is printed next to
+its target; the baseline measured in the same run is the cost of one SDF training step of the default
+(cpu) network against the paper's 5x256 network. The figures go to ``benchmarks/results/fields.json``/``.md``.
 
     .venv/bin/python benchmarks/fields_bench.py [--out out/bench_fields] [--skip-scan]
 """
@@ -29,7 +26,6 @@ from results import Recorder  # noqa: E402
 
 
 def step_time(width: int, depth: int, n: int = 12_000, reps: int = 5) -> float:
-    """CPU seconds (process time, all threads) of one training step with the gradient terms on ``n`` points."""
     import torch
 
     from inf3dp_ros.fields import diffops
@@ -40,7 +36,7 @@ def step_time(width: int, depth: int, n: int = 12_000, reps: int = 5) -> float:
     x = (torch.rand(n, 3) * 2 - 1)
     ts = []
     for _ in range(reps + 1):
-        t = time.process_time()
+        t = time.perf_counter()
         xg = x.clone().requires_grad_(True)
         y = f(xg)
         g = diffops.gradient(y, xg)
@@ -48,83 +44,14 @@ def step_time(width: int, depth: int, n: int = 12_000, reps: int = 5) -> float:
         opt.zero_grad()
         loss.backward()
         opt.step()
-        ts.append(time.process_time() - t)
+        ts.append(time.perf_counter() - t)
     return sorted(ts[1:])[len(ts[1:]) // 2]
-
-
-def print_profile(profile: dict) -> None:
-    """The training phases' wall and CPU seconds, largest first."""
-    if not profile:
-        return
-    print("profile (training phases, wall s / CPU s):")
-    for k, v in sorted(profile.items(), key=lambda kv: -kv[1]["wall_s"]):
-        print(f"  {k:28s} {v['wall_s']:7.2f} / {v['cpu_s']:7.2f}  ({v['calls']} calls)")
-
-
-def legacy_sdf_config():
-    """The mesh SDF setup before the fields were made fast: every point carries the gradient terms (double
-    backward), the Laplacian for the first 30 % of 3000 steps of 6000 + 6000 points."""
-    from inf3dp_ros.fields.config import SDFConfig
-    from inf3dp_ros.fields.siren import SirenConfig
-
-    return SDFConfig(net=SirenConfig(width=128, depth=4, omega0=60.0), steps=3000, lr=2e-3, surface_batch=6000,
-                     space_batch=6000, uniform_fraction=0.5, importance=0.0, grad_batch=0, w_normal=10.0,
-                     w_eikonal=10.0, w_laplacian=0.1, laplacian_until=0.3)
-
-
-def sdf_step_cpu(cfg, steps: int, frac: float = 0.0) -> float:
-    """CPU seconds (process time, all threads) of one SDF training step with ``cfg`` on a sphere (median of
-    ``steps``), at training fraction ``frac`` (the Laplacian runs while frac < laplacian_until)."""
-    import numpy as np
-    import torch
-
-    from inf3dp_ros.fields.sdf import SDFData, sdf_loss
-    from inf3dp_ros.fields.siren import ScalarField, Siren
-
-    rng = np.random.default_rng(0)
-    n = 50_000
-    p = rng.normal(size=(n, 3))
-    p = 0.5 * p / np.linalg.norm(p, axis=1, keepdims=True)
-    q = rng.uniform(-1, 1, size=(n, 3))
-    t = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
-    data = SDFData(t(p), t(2 * p), t(q), t(np.linalg.norm(q, axis=1) - 0.5))
-    if cfg.importance > 0:
-        data.surf_err, data.space_err = torch.ones(n), torch.ones(n)
-    field = ScalarField(Siren(cfg.net))
-    opt = torch.optim.Adam(field.parameters(), lr=1e-4)
-    gen = torch.Generator().manual_seed(0)
-    ts = []
-    for _ in range(steps + 1):
-        c = time.process_time()
-        loss = sum(sdf_loss(field, data, cfg, frac, gen).values())
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        ts.append(time.process_time() - c)
-    return float(np.median(ts[1:]))
-
-
-def sdf_cost_ratio(steps: int) -> dict:
-    """Per-step and per-training CPU cost of the current mesh SDF setup against the legacy one, measured now."""
-    from inf3dp_ros.fields.config import preset
-
-    old, new = legacy_sdf_config(), preset("cpu").sdf
-    o_lap, o_rest = sdf_step_cpu(old, steps, 0.0), sdf_step_cpu(old, steps, 0.5)
-    n_lap, n_rest = sdf_step_cpu(new, steps, 0.0), sdf_step_cpu(new, steps, 0.5)
-    o_tot = old.steps * (old.laplacian_until * o_lap + (1 - old.laplacian_until) * o_rest)
-    lu = new.laplacian_until if new.w_laplacian > 0 else 0.0
-    n_tot = new.steps * (lu * n_lap + (1 - lu) * n_rest)
-    return {"legacy_step_cpu_s": {"with_laplacian": o_lap, "without": o_rest}, "legacy_steps": old.steps,
-            "step_cpu_s": {"with_laplacian": n_lap, "without": n_rest}, "steps": new.steps,
-            "legacy_training_cpu_s": o_tot, "training_cpu_s": n_tot, "ratio": o_tot / n_tot}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_fields"))
     ap.add_argument("--skip-scan", action="store_true")
-    ap.add_argument("--profile-steps", type=int, default=10,
-                    help="steps per setting of the SDF step-cost comparison against the legacy setup (0: skip)")
     args = ap.parse_args()
     from inf3dp_ros.fields.config import preset
     from inf3dp_ros.fields.pipeline import run_fields
@@ -132,13 +59,8 @@ def main() -> int:
 
     rec = Recorder("fields")
     t_cpu, t_paper = step_time(128, 4), step_time(256, 5)
-    print(f"baseline: one SDF step on 12k points (CPU time): cpu preset 4x128 {t_cpu*1e3:.0f} ms, paper 5x256 "
+    print(f"baseline: one SDF step on 12k points: cpu preset 4x128 {t_cpu*1e3:.0f} ms, paper 5x256 "
           f"{t_paper*1e3:.0f} ms (ratio {t_paper/t_cpu:.1f}x)")
-    cost = sdf_cost_ratio(args.profile_steps) if args.profile_steps > 0 else {}
-    if cost:
-        print(f"SDF training CPU cost (process time, this run): legacy {cost['legacy_training_cpu_s']:.0f} s "
-              f"({cost['legacy_steps']} steps), now {cost['training_cpu_s']:.0f} s ({cost['steps']} steps), "
-              f"ratio {cost['ratio']:.1f}x")
     models = ROOT / "examples" / "models"
     rows = {}
     t = time.perf_counter()
@@ -149,7 +71,6 @@ def main() -> int:
     m, tm = st["metrics"], st["timings_s"]
     print("\n== stanford-bunny.obj, 150 mm, preset cpu ==")
     print("time per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in tm.items()))
-    print_profile(m.get("profile", {}))
     print(f"wall time all fields (SDF + guidance + cross infill): {wall:.1f} s   target <= 90 s   "
           f"ratio {wall/90:.2f}")
     s = m["sdf"]
@@ -181,7 +102,6 @@ def main() -> int:
         s = st["metrics"]["sdf"]
         print("\n== bunny_scan.xyz (point cloud, unsupervised losses), 150 mm ==")
         print("time per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in st["timings_s"].items()))
-        print_profile(st["metrics"].get("profile", {}))
         print(f"input points' distance to phi=0: mean {s['input_points_distance_mean_mm']:.4f} mm, p99 "
               f"{s['input_points_distance_p99_mm']:.4f} mm, max {s['input_points_distance_max_mm']:.3f} mm")
         g = st["metrics"]["guidance"]
@@ -192,7 +112,7 @@ def main() -> int:
         rec.headline("bunny scan: input points' distance to the SDF's zero set, mean / p99",
                      f"{s['input_points_distance_mean_mm']:.3f} / {s['input_points_distance_p99_mm']:.3f}", "mm")
     (Path(args.out) / "fields_bench.json").write_text(json.dumps(rows, indent=2, default=str))
-    rec.write({"step_time_s": {"cpu_4x128": t_cpu, "paper_5x256": t_paper}, "sdf_cost": cost, **rows})
+    rec.write({"step_time_s": {"cpu_4x128": t_cpu, "paper_5x256": t_paper}, **rows})
     return 0
 
 

@@ -3,7 +3,7 @@
 Starts the recorder, the mock hardware, the trajectory node and the planner as separate processes (localhost
 discovery, a private ``ROS_DOMAIN_ID``), then calls ``~/train_fields``, ``~/generate_waypoints``,
 ``~/plan_motion`` and ``~/compute_trajectory`` (execute) on the bundled example (default
-``examples/models/cheburashka.obj``, up = y, 70 mm tall, the CPU preset, 2 mm beads and
+``examples/models/cheburashka.obj``, up = y, 70 mm tall, the CPU preset with 600 SDF steps, 2 mm beads and
 1 mm layers as for the paper's 2.5 mm nozzle), prints their progress, waits for the
 mock hardware to execute the print, shuts everything down (SIGINT, recorder last) and writes
 ``DIR/print/`` (a rosbag2 bag: ``metadata.yaml`` + ``print_0.mcap``), the plan in ``DIR/plan/``,
@@ -34,7 +34,9 @@ DEMO_MOTION_OPTIONS = {"time_limit_s": 100.0}
 DEMO_TRAJECTORY_OPTIONS = {"max_placements": 16, "search_samples": 250}
 DEMO_TOOLPATH_OPTIONS = {"spacing_mm": 2.0, "layer_height_mm": 1.0, "bead_width_mm": 2.0}
 AUTO_EXECUTE_S = 120.0  # --speed auto: aim at about this much wall time for the print
-DEMO_FIELDS_OPTIONS = {"preset": "cpu"}
+# The CPU preset with 600 instead of 3000 SDF steps (the demo's nodes share the 2 cores with the training);
+# guidance and infill as in the preset.
+DEMO_FIELDS_OPTIONS = {"preset": "cpu", "sdf": {"steps": 600}}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -47,7 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "keeps up with without loss); default auto: aims at about 2 min of wall time for the print "
                         "(1x to 10x; a longer print takes longer at 10x)")
     p.add_argument("--fields-options", default=json.dumps(DEMO_FIELDS_OPTIONS),
-                   help="JSON options for ~/train_fields (default: the CPU preset)")
+                   help="JSON options for ~/train_fields (default: the CPU preset, shortened so that the demo "
+                        "fits in minutes on a few CPU cores; pass '{\"preset\": \"cpu\"}' for the full CPU preset)")
     p.add_argument("--toolpath-options", default=None,
                    help="JSON options for ~/generate_waypoints (default: 2 mm beads and spacing, 1 mm layers; "
                         "with --printer: the printer's)")

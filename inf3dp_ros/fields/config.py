@@ -18,54 +18,40 @@ class SDFConfig:
     net: SirenConfig = field(default_factory=lambda: SirenConfig(width=128, depth=4, omega0=60.0))
     """4x128 with a first-layer frequency of 60: a higher first-layer frequency than the paper's 30 lets the
     small network fit a part's fine detail; exact distances supervise the values, so it does not ring."""
-    steps: int = 2000
+    steps: int = 3000
     """Optimisation steps (the paper trains about 80k steps of a 5x256 network; the supervised 4x128 one
-    needs a few thousand small ones: more steps of fewer points fit closer at the same cost)."""
+    needs a few thousand)."""
     lr: float = 2e-3
     """Initial Adam learning rate (cosine decay to ``lr_min``; higher than the paper's 1e-4, which suits the
     much longer schedule of its larger network)."""
     lr_min: float = 1e-5
     lr_warmup: float = 0.1
     """Fraction of the steps over which the learning rate ramps up linearly from ~0 to ``lr``."""
-    surface_batch: int = 1500
+    surface_batch: int = 6000
     """Surface points per step."""
-    space_batch: int = 1500
-    """Off-surface points per step (drawn from the off-surface pool, see ``uniform_fraction``)."""
-    uniform_fraction: float = 0.2
-    """Fraction of the off-surface pool drawn uniformly in the cube (the rest: near the surface, where the
-    fit matters; the uniform share keeps the sign right far from it)."""
-    importance: float = 0.0
-    """Fraction of each batch drawn with probability proportional to the sample's last seen residual (|φ| on
-    the surface, |φ - d| or exp(-γ|φ|) off it), the rest uniformly from the pools: points go where the error
-    is (0 disables)."""
-    grad_batch: int = 0
-    """Surface and off-surface points per step (each) that also carry the gradient terms (normal, eikonal:
-    a second backward pass, about twice the cost of a point's value terms); the other points carry the value
-    terms only. 0: every point. With both gradient weights 0 no gradient is computed."""
+    space_batch: int = 6000
+    """Off-surface points per step (drawn from the pool: half near the surface, half uniform in the cube)."""
     supervised: bool = True
     """For mesh inputs, supervise off-surface points with exact signed distances (winding-number sign)."""
     w_dist: float = 3000.0
     """Weight of |φ| on the surface."""
-    w_normal: float = 0.0
-    """Weight of 1 - cos(∇φ, n) on the surface (the paper: 200; for meshes 0: exact distances at points near
-    the surface fix the gradient, and gradient terms only compete with the values)."""
+    w_normal: float = 10.0
+    """Weight of 1 - cos(∇φ, n) on the surface (the paper: 200; with exact distances supervising the values,
+    strong gradient terms only compete with them)."""
     w_offsurface: float = 100.0
     """Weight of exp(-γ|φ|) off the surface (unsupervised inputs only)."""
     gamma: float = 100.0
     w_supervised: float = 3000.0
     """Weight of |φ - d| at supervised off-surface points (mesh inputs)."""
-    w_eikonal: float = 0.0
-    """Weight of |‖∇φ‖ - 1| (0 for meshes, see ``w_normal``)."""
-    w_laplacian: float = 0.0
-    """Weight of (Δφ)^2, decayed linearly to zero over ``laplacian_until`` of training (0 disables: exact
-    distances leave no ghost geometry for it to suppress; point clouds use it)."""
+    w_eikonal: float = 10.0
+    w_laplacian: float = 0.1
+    """Weight of (Δφ)^2, decayed linearly to zero over ``laplacian_until`` of training."""
     laplacian_until: float = 0.3
     laplacian_batch: int = 1000
     near_sigma: tuple[float, ...] = (0.002, 0.01, 0.05)
     """Std-devs (normalised units) of the Gaussian offsets that make near-surface samples."""
     pool_surface: int = 250_000
     pool_space: int = 250_000
-    """Off-surface pool size (for meshes each sample's exact signed distance is computed once)."""
 
 
 @dataclass
@@ -83,8 +69,7 @@ class GuidanceConfig:
     surface_points: int = 20_000
     """Size of the surface point pool (curvature directions are computed once on it)."""
     interior_points: int = 20_000
-    batch: int = 2000
-    """Surface (and, in stage 2, interior) points per step; the base band gets a quarter of it."""
+    batch: int = 3000
     support_free_angle_deg: float = 40.0
     """α: a printing direction is support-free when |d·n| <= sin α."""
     k_sf: float = 30.0
@@ -134,7 +119,7 @@ class InfillConfig:
     net: SirenConfig = field(default_factory=lambda: SirenConfig(width=64, depth=3, omega0=5.0, omega_hidden=30.0))
     steps: int = 300
     lr: float = 1e-4
-    batch: int = 2000
+    batch: int = 4000
     interior_points: int = 30_000
     d_ref: tuple[float, float, float] = (1.0, 0.0, 0.0)
     """Reference direction for the infill orientation."""
@@ -172,12 +157,10 @@ class FieldsConfig:
     sdf: SDFConfig = field(default_factory=SDFConfig)
     """SDF training for mesh inputs (supervised by exact signed distances)."""
     sdf_scan: SDFConfig = field(default_factory=lambda: SDFConfig(
-        net=SirenConfig(width=128, depth=4, omega0=30.0), steps=1000, lr=5e-4, surface_batch=3000, space_batch=3000,
-        uniform_fraction=0.5, grad_batch=0, w_normal=100.0, w_eikonal=50.0, w_laplacian=0.1, laplacian_batch=500,
-        pool_space=250_000))
+        net=SirenConfig(width=128, depth=4, omega0=30.0), steps=1500, lr=5e-4, w_normal=100.0, w_eikonal=50.0))
     """SDF training for point clouds (the paper's unsupervised terms): a lower first-layer frequency and
-    stronger normal and eikonal terms than for meshes on every point, and the early Laplacian, since nothing
-    else regularises the field between the (noisy) scan points."""
+    stronger normal and eikonal terms than for meshes, since nothing else regularises the field between the
+    (noisy) scan points."""
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     infill: InfillConfig = field(default_factory=InfillConfig)
     pictures: bool = True
@@ -215,11 +198,10 @@ def preset(name: Literal["cpu", "paper"], **overrides) -> FieldsConfig:
         cfg = FieldsConfig(
             preset="paper",
             sdf=SDFConfig(net=big(), steps=80_000, lr=1e-4, lr_min=1e-4, surface_batch=2000, space_batch=20_000,
-                          w_normal=100.0, w_eikonal=10.0, pool_surface=1_000_000, pool_space=1_000_000,
-                          uniform_fraction=0.5, grad_batch=0, w_laplacian=0.1),
+                          w_normal=100.0, w_eikonal=10.0, pool_surface=1_000_000, pool_space=1_000_000),
             sdf_scan=SDFConfig(net=big(), steps=80_000, lr=1e-4, lr_min=1e-4, surface_batch=2000,
                                space_batch=20_000, w_normal=100.0, w_eikonal=50.0, pool_surface=1_000_000,
-                               pool_space=1_000_000, uniform_fraction=0.5, grad_batch=0, w_laplacian=0.1),
+                               pool_space=1_000_000),
             guidance=GuidanceConfig(net=big(omega0=3.0), warmup_steps=500, stage1_steps=1000, stage2_steps=1000,
                                     surface_points=100_000, interior_points=100_000, batch=5000),
             infill=InfillConfig(net=big(omega0=5.0), steps=1000, batch=10_000, interior_points=100_000),
@@ -241,8 +223,7 @@ FIELDS_RANGES: dict[str, Range] = {
         ("steps", COUNT), ("lr", POSITIVE), ("lr_min", POSITIVE), ("lr_warmup", FRACTION),
         ("surface_batch", COUNT), ("space_batch", COUNT), ("laplacian_until", FRACTION),
         ("laplacian_batch", COUNT), ("near_sigma", POSITIVE), ("pool_surface", COUNT), ("pool_space", COUNT),
-        ("gamma", POSITIVE), ("uniform_fraction", FRACTION), ("importance", FRACTION),
-        ("grad_batch", NON_NEGATIVE_COUNT))},
+        ("gamma", POSITIVE))},
     **_net_ranges("sdf.net"), **_net_ranges("sdf_scan.net"), **_net_ranges("guidance.net"),
     **_net_ranges("infill.net"),
     "guidance.height_steps": NON_NEGATIVE_COUNT, "guidance.warmup_steps": NON_NEGATIVE_COUNT,

@@ -33,7 +33,6 @@ from ..progress import Progress
 from . import diffops
 from .config import GuidanceConfig
 from .siren import ScalarField, Siren
-from .timing import PhaseTimer
 
 
 @dataclass
@@ -131,11 +130,9 @@ def support_free_sigmoid(d: torch.Tensor, n: torch.Tensor, sin_a: float, k: floa
 
 
 def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, device, seed: int = 0,
-                   progress: Progress | None = None, timer: PhaseTimer | None = None):
-    """Train g through the pre-training and the three phases. Returns ``(field, history)``. ``timer``
-    (optional) accumulates the time of each phase's loss, backward and step ("guidance <phase> loss", ...)."""
+                   progress: Progress | None = None):
+    """Train g through the three phases. Returns ``(field, history)``."""
     progress = progress or Progress()
-    timer = timer or PhaseTimer()
     torch.manual_seed(seed)
     gen = torch.Generator(device=device).manual_seed(seed + 1)
     g_field = ScalarField(Siren(cfg.net)).to(device)
@@ -146,18 +143,15 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
         opt = torch.optim.Adam(params_field.parameters(), lr=cfg.lr)
         progress.stage(f"guidance:{name}", steps)
         for step in range(steps):
-            with timer(f"guidance {name} loss"):
-                terms = loss_fn()
-                loss = sum(terms.values())
-            with timer(f"guidance {name} backward"):
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-            with timer(f"guidance {name} step"):
-                torch.nn.utils.clip_grad_norm_(params_field.parameters(), 1.0)
-                opt.step()
-                history.setdefault(f"{name}/total", []).append(loss.item())
-                for k, v in terms.items():
-                    history.setdefault(f"{name}/{k}", []).append(v.item())
+            terms = loss_fn()
+            loss = sum(terms.values())
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params_field.parameters(), 1.0)
+            opt.step()
+            history.setdefault(f"{name}/total", []).append(loss.item())
+            for k, v in terms.items():
+                history.setdefault(f"{name}/{k}", []).append(v.item())
             if step % 10 == 0 or step == steps - 1:
                 progress.update(step + 1 - progress.done, loss=loss.item())
         progress.close_stage()

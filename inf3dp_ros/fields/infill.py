@@ -14,7 +14,6 @@ from ..progress import Progress
 from . import diffops
 from .config import InfillConfig
 from .siren import ScalarField, Siren
-from .timing import PhaseTimer
 
 
 def reference_direction(ghat: torch.Tensor, d_ref: torch.Tensor, beta_rad: float) -> torch.Tensor:
@@ -35,11 +34,9 @@ def density_target(cfg: InfillConfig, phi_interior: torch.Tensor) -> torch.Tenso
 
 def train_infill(guidance: ScalarField, interior: torch.Tensor, phi_interior: torch.Tensor, cfg: InfillConfig,
                  device, seed: int = 0, progress: Progress | None = None, sin_alpha: float = math.sin(math.radians(40)),
-                 k_sf: float = 30.0, timer: PhaseTimer | None = None):
-    """Train one field per β of the pattern. Returns ``(fields, histories, metrics)``. ``timer`` (optional)
-    accumulates the time of the phases "infill loss", "infill backward", "infill step"."""
+                 k_sf: float = 30.0):
+    """Train one field per β of the pattern. Returns ``(fields, histories, metrics)``."""
     progress = progress or Progress()
-    timer = timer or PhaseTimer()
     betas = cfg.betas()
     ghat = torch.cat([diffops.normalize(guidance.value_and_grad(interior[j:j + 20_000])[1])
                       for j in range(0, len(interior), 20_000)])
@@ -56,29 +53,25 @@ def train_infill(guidance: ScalarField, interior: torch.Tensor, phi_interior: to
         hist: dict[str, list[float]] = {}
         progress.stage(f"infill:{k} (beta={beta:g} deg)", cfg.steps)
         for step in range(cfg.steps):
-            with timer("infill loss"):
-                i = torch.randint(0, len(interior), (min(cfg.batch, len(interior)),), device=device, generator=gen)
-                x = interior[i].clone().requires_grad_(True)
-                gp = diffops.gradient(psi(x), x)
-                gpn = gp.norm(dim=-1)
-                phat = gp / gpn[:, None].clamp_min(1e-9)
-                terms = {
-                    "density": cfg.w_density * ((gpn - rho[i]) ** 2 / rho[i]).mean(),
-                    "support_free": cfg.w_sf * torch.sigmoid(
-                        k_sf * ((phat * ghat[i]).sum(-1).abs() - sin_alpha)).mean(),
-                    "reference": cfg.w_ref * (1 - (phat * dint[i]).sum(-1)).mean(),
-                }
-                if cfg.w_smooth > 0:
-                    m = min(500, len(i))
-                    xl = interior[i[:m]].clone().requires_grad_(True)
-                    terms["smooth"] = cfg.w_smooth * (diffops.laplacian(psi(xl), xl) ** 2).mean()
-                loss = sum(terms.values())
-            with timer("infill backward"):
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-            with timer("infill step"):
-                torch.nn.utils.clip_grad_norm_(psi.parameters(), 1.0)
-                opt.step()
+            i = torch.randint(0, len(interior), (min(cfg.batch, len(interior)),), device=device, generator=gen)
+            x = interior[i].clone().requires_grad_(True)
+            gp = diffops.gradient(psi(x), x)
+            gpn = gp.norm(dim=-1)
+            phat = gp / gpn[:, None].clamp_min(1e-9)
+            terms = {
+                "density": cfg.w_density * ((gpn - rho[i]) ** 2 / rho[i]).mean(),
+                "support_free": cfg.w_sf * torch.sigmoid(k_sf * ((phat * ghat[i]).sum(-1).abs() - sin_alpha)).mean(),
+                "reference": cfg.w_ref * (1 - (phat * dint[i]).sum(-1)).mean(),
+            }
+            if cfg.w_smooth > 0:
+                m = min(500, len(i))
+                xl = interior[i[:m]].clone().requires_grad_(True)
+                terms["smooth"] = cfg.w_smooth * (diffops.laplacian(psi(xl), xl) ** 2).mean()
+            loss = sum(terms.values())
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(psi.parameters(), 1.0)
+            opt.step()
             hist.setdefault("total", []).append(loss.item())
             for name, v in terms.items():
                 hist.setdefault(name, []).append(v.item())

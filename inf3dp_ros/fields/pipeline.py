@@ -27,7 +27,6 @@ from .guidance import GuidanceData, guidance_metrics, train_guidance
 from .infill import train_infill
 from .io import save_field
 from .sdf import evaluate, exact_signed_distance, train_sdf
-from .timing import PhaseTimer
 
 
 def sample_interior(sdf_field, n: int, rng: np.random.Generator, max_rounds: int = 50) -> tuple[np.ndarray, np.ndarray]:
@@ -117,9 +116,7 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
                      faces=part.faces.astype(np.int64))
 
     t = time.perf_counter()
-    timer = PhaseTimer()
-    sdf_field, sdf_hist = train_sdf(part, cfg.sdf if part.is_mesh else cfg.sdf_scan, device, cfg.seed, progress,
-                                    timer)
+    sdf_field, sdf_hist = train_sdf(part, cfg.sdf if part.is_mesh else cfg.sdf_scan, device, cfg.seed, progress)
     timings["sdf"] = time.perf_counter() - t
     save_field(fdir / "sdf.pt", sdf_field, kind="sdf")
     t = time.perf_counter()
@@ -139,7 +136,7 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
                                grow_res=gc.grow_grid_res if gc.w_grow > 0 else 0)
     timings["guidance_data"] = time.perf_counter() - t
     t = time.perf_counter()
-    g_field, g_hist = train_guidance(sdf_field, gdata, gc, device, cfg.seed, progress, timer)
+    g_field, g_hist = train_guidance(sdf_field, gdata, gc, device, cfg.seed, progress)
     timings["guidance"] = time.perf_counter() - t
     metrics["guidance"] = guidance_metrics(g_field, gdata, gc)
     save_field(fdir / "guidance.pt", g_field, kind="guidance",
@@ -156,7 +153,7 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
         pt = torch.as_tensor(phi_int, dtype=torch.float32, device=device)
         psis, i_hist, i_metrics = train_infill(
             g_field, it, pt, cfg.infill, device, cfg.seed, progress,
-            sin_alpha=math.sin(math.radians(gc.support_free_angle_deg)), k_sf=gc.k_sf, timer=timer)
+            sin_alpha=math.sin(math.radians(gc.support_free_angle_deg)), k_sf=gc.k_sf)
         timings["infill"] = time.perf_counter() - t
         for k, (psi, h) in enumerate(zip(psis, i_hist)):
             save_field(fdir / f"infill_{k}.pt", psi, kind="infill",
@@ -182,7 +179,6 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     metrics["loss_final"] = {name: {k: v[-1] for k, v in h.items() if v and not k.startswith("_")}
                              for name, h in histories.items()}
     timings["total"] = sum(v for k, v in timings.items())
-    metrics["profile"] = timer.as_dict()  # wall and CPU seconds per training phase
     rotation = list(tf.source_to_part_rotation)  # the pose used, so that the part can be loaded again alike
     plan.record_stage("fields", config={**asdict(cfg), "device": str(device), "rotation": rotation},
                       metrics=metrics, timings=timings,

@@ -1,12 +1,9 @@
 """SDF φ of the part (paper §4.1): training data and the training loop.
 
 Mesh inputs: surface samples with face normals, plus off-surface samples whose exact signed distance comes
-from libigl with a fast-winding-number sign (so open meshes such as the Stanford bunny work), computed once
-into the sample pool; the paper's terms (surface distance, normal alignment, eikonal, Laplacian) are combined
-with that supervision.
+from libigl with a fast-winding-number sign (so open meshes such as the Stanford bunny work); the paper's
+terms (surface distance, normal alignment, eikonal, Laplacian) are combined with that supervision.
 Point clouds: the paper's unsupervised losses (surface, normal, off-surface exp(-γ|φ|), eikonal, Laplacian).
-Every point of a step's batch carries the value terms; the gradient terms (normal, eikonal: a double backward)
-only the first ``grad_batch`` surface and off-surface points (``SDFConfig``).
 """
 
 from __future__ import annotations
@@ -23,7 +20,6 @@ from ..progress import Progress
 from . import diffops
 from .config import SDFConfig
 from .siren import ScalarField, Siren
-from .timing import PhaseTimer
 
 
 def exact_signed_distance(mesh_v: np.ndarray, mesh_f: np.ndarray, q: np.ndarray, chunk: int = 200_000) -> np.ndarray:
@@ -48,13 +44,11 @@ class SDFData:
     surf_n: torch.Tensor
     space_p: torch.Tensor
     space_d: torch.Tensor | None  # exact signed distances (supervised) or None
-    surf_err: torch.Tensor | None = None  # last seen residual per surface sample (importance sampling)
-    space_err: torch.Tensor | None = None  # the same per off-surface sample
 
     @classmethod
     def build(cls, part: Part, cfg: SDFConfig, rng: np.random.Generator, device) -> SDFData:
         sp, sn = part.sample_surface(cfg.pool_surface, rng)
-        n_uniform = int(round(cfg.pool_space * cfg.uniform_fraction))
+        n_uniform = cfg.pool_space // 2
         n_near = cfg.pool_space - n_uniform
         base, _ = part.sample_surface(n_near, rng)
         sig = np.asarray(cfg.near_sigma)[rng.integers(0, len(cfg.near_sigma), size=n_near)]
@@ -71,55 +65,30 @@ class SDFData:
             dist, _ = cKDTree(sp).query(space, k=1)
             space = space[dist > 0.02]
         t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
-        data = cls(t(sp), t(sn), t(space), None if d is None else t(d))
-        if cfg.importance > 0:  # unseen samples start with a large residual, so each is drawn early on
-            data.surf_err = torch.ones(len(data.surf_p), device=device)
-            data.space_err = torch.ones(len(data.space_p), device=device)
-        return data
-
-
-def _draw(n_pool: int, n: int, err: torch.Tensor | None, importance: float, gen: torch.Generator, device):
-    """``n`` pool indices: a fraction ``importance`` drawn with probability proportional to ``err``, the rest
-    uniformly."""
-    n_imp = int(round(n * importance)) if err is not None else 0
-    idx = torch.randint(0, n_pool, (n - n_imp,), device=device, generator=gen)
-    if n_imp > 0:
-        idx = torch.cat([idx, torch.multinomial(err + 1e-12, n_imp, replacement=True, generator=gen)])
-    return idx
+        return cls(t(sp), t(sn), t(space), None if d is None else t(d))
 
 
 def sdf_loss(field: ScalarField, data: SDFData, cfg: SDFConfig, frac: float, gen: torch.Generator):
     """One step's loss terms as a dict of named, weighted terms (their sum is the loss)."""
     dev = data.surf_p.device
-    i_s = _draw(len(data.surf_p), cfg.surface_batch, data.surf_err, cfg.importance, gen, dev)
-    i_o = _draw(len(data.space_p), cfg.space_batch, data.space_err, cfg.importance, gen, dev)
-    use_grad = cfg.w_normal > 0 or cfg.w_eikonal > 0
-    gs_n = (min(cfg.grad_batch, len(i_s)) if cfg.grad_batch > 0 else len(i_s)) if use_grad else 0
-    go_n = (min(cfg.grad_batch, len(i_o)) if cfg.grad_batch > 0 else len(i_o)) if use_grad else 0
-    xs_g = data.surf_p[i_s[:gs_n]].requires_grad_(True)
-    xo_g = data.space_p[i_o[:go_n]].requires_grad_(True)
-    xg = torch.cat([xs_g, xo_g])
-    yg = field(xg) if use_grad else xg[:, 0]
-    g = diffops.gradient(yg, xg) if use_grad else None
-    rest = torch.cat([data.surf_p[i_s[gs_n:]], data.space_p[i_o[go_n:]]])
-    yr = field(rest) if len(rest) else yg[:0]
-    ys = torch.cat([yg[:gs_n], yr[: len(i_s) - gs_n]])
-    yo = torch.cat([yg[gs_n:], yr[len(i_s) - gs_n:]])
-    terms = {"surface": cfg.w_dist * ys.abs().mean()}
-    if use_grad:
-        cos = torch.nn.functional.cosine_similarity(g[:gs_n], data.surf_n[i_s[:gs_n]], dim=-1)
-        terms["normal"] = cfg.w_normal * (1 - cos).mean()
-        terms["eikonal"] = cfg.w_eikonal * (g.norm(dim=-1) - 1).abs().mean()
+    i_s = torch.randint(0, len(data.surf_p), (cfg.surface_batch,), device=dev, generator=gen)
+    i_o = torch.randint(0, len(data.space_p), (cfg.space_batch,), device=dev, generator=gen)
+    xs = data.surf_p[i_s].requires_grad_(True)
+    xo = data.space_p[i_o].requires_grad_(True)
+    x = torch.cat([xs, xo])
+    y = field(x)
+    g = diffops.gradient(y, x)
+    ys, yo = y[: len(xs)], y[len(xs):]
+    gs = g[: len(xs)]
+    terms = {
+        "surface": cfg.w_dist * ys.abs().mean(),
+        "normal": cfg.w_normal * (1 - torch.nn.functional.cosine_similarity(gs, data.surf_n[i_s], dim=-1)).mean(),
+        "eikonal": cfg.w_eikonal * (g.norm(dim=-1) - 1).abs().mean(),
+    }
     if data.space_d is not None:
-        res_o = (yo - data.space_d[i_o]).abs()
-        terms["supervised"] = cfg.w_supervised * res_o.mean()
+        terms["supervised"] = cfg.w_supervised * (yo - data.space_d[i_o]).abs().mean()
     else:
-        res_o = torch.exp(-cfg.gamma * yo.abs())
-        terms["offsurface"] = cfg.w_offsurface * res_o.mean()
-    if data.surf_err is not None:
-        with torch.no_grad():
-            data.surf_err[i_s] = ys.detach().abs()
-            data.space_err[i_o] = res_o.detach()
+        terms["offsurface"] = cfg.w_offsurface * torch.exp(-cfg.gamma * yo.abs()).mean()
     if cfg.w_laplacian > 0 and frac < cfg.laplacian_until:
         m = min(cfg.laplacian_batch, len(i_o))
         xl = data.space_p[i_o[:m]].requires_grad_(True)
@@ -128,17 +97,13 @@ def sdf_loss(field: ScalarField, data: SDFData, cfg: SDFConfig, frac: float, gen
     return terms
 
 
-def train_sdf(part: Part, cfg: SDFConfig, device, seed: int = 0, progress: Progress | None = None,
-              timer: PhaseTimer | None = None):
-    """Train φ. Returns ``(field, history)`` where history maps term name -> list of values per step.
-    ``timer`` (optional) accumulates the time of the phases "sdf data", "sdf loss", "sdf backward", "sdf step"."""
+def train_sdf(part: Part, cfg: SDFConfig, device, seed: int = 0, progress: Progress | None = None):
+    """Train φ. Returns ``(field, history)`` where history maps term name -> list of values per step."""
     progress = progress or Progress()
-    timer = timer or PhaseTimer()
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     t0 = time.perf_counter()
-    with timer("sdf data"):
-        data = SDFData.build(part, cfg, rng, device)
+    data = SDFData.build(part, cfg, rng, device)
     t_data = time.perf_counter() - t0
     field = ScalarField(Siren(cfg.net)).to(device)
     opt = torch.optim.Adam(field.parameters(), lr=cfg.lr)
@@ -152,18 +117,15 @@ def train_sdf(part: Part, cfg: SDFConfig, device, seed: int = 0, progress: Progr
             lr *= (step + 1) / (cfg.lr_warmup * cfg.steps + 1)  # spurious far-field surfaces
         for pg in opt.param_groups:
             pg["lr"] = lr
-        with timer("sdf loss"):
-            terms = sdf_loss(field, data, cfg, frac, gen)
-            loss = sum(terms.values())
-        with timer("sdf backward"):
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-        with timer("sdf step"):
-            torch.nn.utils.clip_grad_norm_(field.parameters(), 1.0)
-            opt.step()
-            history["total"].append(loss.item())
-            for k, v in terms.items():
-                history.setdefault(k, []).append(v.item())
+        terms = sdf_loss(field, data, cfg, frac, gen)
+        loss = sum(terms.values())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(field.parameters(), 1.0)
+        opt.step()
+        history["total"].append(loss.item())
+        for k, v in terms.items():
+            history.setdefault(k, []).append(v.item())
         if step % 10 == 0 or step == cfg.steps - 1:
             progress.update(step + 1 - progress.done, loss=loss.item())
     progress.close_stage()
