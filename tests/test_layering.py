@@ -3,8 +3,8 @@
     printer / geometry / plan and the other base modules  <-  fields  <-  toolpath  <-  motion  <-  robot  <-  ros_io
 
 A module imports only from its own layer or a lower one, and no two modules import each other, directly or
-through others. The command line (``inf3dp_ros/cli.py``, ``pipeline_cli.py``), the failure report (``report.py``) and the
-package's ``__init__`` sit above every layer.
+through others. The command line (``inf3dp_ros/cli.py``, ``pipeline_cli.py``), the failure report
+(``report.py``) and the package's ``__init__`` sit above every layer.
 """
 
 from __future__ import annotations

@@ -426,16 +426,15 @@ class ExtrusionPlan:
 
 
 class ExtruderModel:
-    """The extruder driven by the controller's progress along the trajectory, as an extrusion axis is driven
-    with the motion: each cycle it extrudes what the plan extrudes over the plan time the controller advanced
-    in that cycle (beyond the furthest it had reached; :attr:`ExtrusionPlan.progress`), so under any speed
-    scaling, and when a new message moves the trajectory time slightly, the volume laid per length of path
-    stays as planned (at speed scaling ``c`` the flow is the planned flow times ``c``). Messages of one trajectory id share its time
-    axis (plan time); a new trajectory id starts afresh. When the motion is halted (pause, stop, fault) the
-    flow is 0 in that same cycle and the filament is retracted by ``retract_m`` at ``retract_speed`` m/s;
-    before the motion resumes it is primed back by the same length (:attr:`priming`: the controller keeps the
-    motion held meanwhile). Planned travel (flow 0 in the plan) is not retracted: the plan's flow says what
-    to extrude."""
+    """The extruder driven by the controller's progress along the trajectory, as an extrusion axis is driven with the
+    motion: each cycle it extrudes what the plan extrudes over the plan time the controller advanced in that cycle
+    (beyond the furthest it had reached; :attr:`ExtrusionPlan.progress`), so under any speed scaling, and when a new
+    message moves the trajectory time slightly, the volume laid per length of path stays as planned (at speed
+    scaling ``c`` the flow is the planned flow times ``c``). Messages of one trajectory id share its time axis (plan
+    time); a new trajectory id starts afresh. When the motion is halted (pause, stop, fault) the flow is 0 in that
+    same cycle and the filament is retracted by ``retract_m`` at ``retract_speed`` m/s; before the motion resumes it
+    is primed back by the same length (:attr:`priming`: the controller keeps the motion held meanwhile). Planned
+    travel (flow 0 in the plan) is not retracted: the plan's flow says what to extrude."""
 
     def __init__(self, retract_m: float = 1.0e-3, retract_speed: float = 0.04, dt: float = 0.002):
         self.plans: dict[int, ExtrusionPlan] = {}
