@@ -205,18 +205,12 @@ def main() -> int:
     res["plan"] = what
     print(json.dumps(res, indent=1, default=float))
     rp, pa, vo = res["replay"], res["path"], res["volume"]
-    recd.headline(f"{what}: replay through a JTC model, worst joint difference", f"{rp['max_error_rad']:.2e}",
-                  "rad", "<= 1e-3 rad")
-    recd.headline(f"{what}: nozzle tip to the planned path while extruding, worst",
-                  round(pa["max_tip_deviation_mm"], 4), "mm", "<= 0.1 mm")
-    recd.headline(f"{what}: volume per mm of path, worst deviation (100 -> 30 -> 100 % and a pause)",
-                  round(vo["max_abs_dev_pct"], 3), "%", "<= 1 %")
-    if res["pauses"]:
-        recd.headline(f"{what}: volume extruded while paused", res["pauses"][0]["volume_while_stopped_mm3"], "mm^3",
-                      "0")
-    js = res["joint_states"]
-    recd.headline(f"{what}: /joint_states rate / gaps > 10 ms / missing",
-                  f"{js['rate_hz']:.1f} / {js['gaps_over_10ms']} / {js['missing']}", "", ">= 495 / 0 / 0")
+    paused = res["pauses"][0]["volume_while_stopped_mm3"] if res["pauses"] else float("nan")
+    recd.headline(f"{what}, 100 -> 30 -> 100 % and a pause: replay through a JTC model (worst joint difference) / "
+                  "nozzle tip to the planned path while extruding / volume per mm of path (worst deviation) / "
+                  "volume extruded while paused",
+                  f"{rp['max_error_rad']:.1e} rad / {pa['max_tip_deviation_mm']:.3f} mm / "
+                  f"{vo['max_abs_dev_pct']:.3f} % / {paused:g} mm^3", "", "<= 1e-3 rad / <= 0.1 mm / <= 1 % / 0")
     res["wall_s"] = wall
     res["demo_rc"] = r.returncode
     recd.write(res)

@@ -453,8 +453,11 @@ class TrajectoryNode(Node):
                         # misprediction times (1 - scaling), along the path)
                         # under speed scaling the motion starts a lead beyond: larger than the delivery delays'
                         # spread (an arrival later than predicted must not make the robot jump)
-                        spread = (max(delays[-8:]) - min(delays[-8:])) if len(delays) >= 2 else 0
-                        lead = min(0.5, max(0.03, 3e-9 * spread + 0.02 * clk.rate))
+                        # (the interquartile range of the recent delays: a lead much longer than needed blends over
+                        # more of the path, which then deviates from it by more)
+                        recent = np.asarray(delays[-12:], float)
+                        spread = float(np.subtract(*np.percentile(recent, [75, 25]))) if len(recent) >= 4 else 0.0
+                        lead = min(0.15 * clk.rate, max(0.03 * clk.rate, 3e-9 * spread + 0.02 * clk.rate))
                         stamp, m = sched.take(anchor[0], anchor[1], scaling, t_arr, lead_s=lead)
                     predicted[stamp] = t_arr - latency_ns
                     jt = self._publish(m, stamp, traj_id)

@@ -114,11 +114,12 @@ def replay(rec: dict, dt_ns: int = 2_000_000) -> dict:
         # trajectory time: tu - stamp at the first sample, then per 50 Hz window the controller_state's rate
         cyc = js_t[sel]
         r0 = tu - stamp
-        keep = (cs_t >= tu) & (cs_t < t_end)
+        # (a state before the trajectory's start shows 0: time_from_start cannot be negative; not used)
+        keep = (cs_t >= tu) & (cs_t < t_end) & (cs_r > 0)
         bt, br = np.r_[tu, cs_t[keep]], np.r_[r0, cs_r[keep]]
         rel[sel] = np.interp(cyc, bt, br, right=np.nan)
         # after the last state of this message, up to the next message's first sample: still the window that
-        # the next message's first state ends (a window runs at one scaling), or the last rate seen
+        # the next message's first state ends (a window runs at one scaling)
         tail = sel & ~np.isfinite(rel)
         if np.any(tail):
             rate = None
@@ -127,8 +128,8 @@ def replay(rec: dict, dt_ns: int = 2_000_000) -> dict:
                 nxt = np.flatnonzero(cs_t >= tn)
                 if len(nxt) and cs_t[nxt[0]] - bt[-1] <= 20_000_000 and cs_t[nxt[0]] > tn:
                     rate = (cs_r[nxt[0]] - (tn - sn)) / (cs_t[nxt[0]] - tn)
-            if rate is None and len(bt) > 1:
-                rate = (br[-1] - br[-2]) / max(1, bt[-1] - bt[-2])
+            # otherwise the window's scaling is not in the recording (it may have changed at the window's start):
+            # those cycles are not compared
             if rate is not None:
                 rel[tail] = br[-1] + rate * (js_t[tail] - bt[-1])
         which[sel] = k
