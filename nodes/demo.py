@@ -39,6 +39,17 @@ AUTO_EXECUTE_S = 120.0  # --speed auto: aim at about this much wall time for the
 DEMO_FIELDS_OPTIONS = {"preset": "cpu", "sdf": {"steps": 600}}
 
 
+def _program_duration(plan_dir: Path) -> float:
+    """Duration (s) of the plan's ``trajectory.npz``, 0 when it cannot be read."""
+    try:
+        import numpy as np
+
+        with np.load(Path(plan_dir) / "trajectory.npz") as d:
+            return float(d["t"][-1] - d["t"][0])
+    except Exception:
+        return 0.0
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", nargs="?", default=str(DEFAULT_MODEL), help="part (default: the bundled cheburashka)")
     p.add_argument("--out", required=True, help="output directory (print/ bag, plan/, summary.json/.png)")
@@ -320,7 +331,10 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
             return False  # a computed program that is not clean is still shown on the mock hardware
         speed = args.speed
         if speed == "auto":
-            speed = float(min(10.0, max(1.0, math.ceil(2 * r.trajectory_duration / AUTO_EXECUTE_S) / 2)))
+            duration = float(r.trajectory_duration)
+            if duration <= 0:  # a program that is not clean: the answer carries no duration, the file has it
+                duration = _program_duration(plan_dir)
+            speed = float(min(10.0, max(1.0, math.ceil(2 * duration / AUTO_EXECUTE_S) / 2)))
         if not _set_speed(node, ex, speed):
             return False
         args.speed = speed
