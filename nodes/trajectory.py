@@ -282,7 +282,7 @@ class TrajectoryNode(Node):
         th = self.stream["thread"]
         return th is not None and th.is_alive()
 
-    def current_q(self, timeout: float = 2.0):
+    def current_q(self, timeout: float = 4.0):
         """The robot's joint positions: from the controller's state (50 Hz, followed for the request), else from
         one /joint_states message (None if none arrives in time; a permanent 500 Hz subscription would cost this
         node most of a core)."""
@@ -301,8 +301,8 @@ class TrajectoryNode(Node):
             sq = self.state_q
             if sq is not None and time.monotonic() - sq[1] < 0.5:
                 return sq[0].copy()
-            if sq is None and self.clock_est.t_ns is None and time.monotonic() > end - timeout + 0.5:
-                break  # no controller state at all: ask /joint_states
+            if sq is None and self.clock_est.t_ns is None and time.monotonic() > end - timeout / 2:
+                break  # no controller state at all (the subscription was just made: discovery takes a moment)
             time.sleep(0.02)
 
         got = threading.Event()
