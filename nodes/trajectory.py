@@ -384,6 +384,51 @@ class TrajectoryNode(Node):
         finally:
             self.follow_controller(False)
 
+    def _hold_until_acknowledged(self, q0: np.ndarray, hold_s: float = 60.0, timeout_s: float = 45.0) -> None:
+        """Before the first message of a stream: a trajectory that holds the robot where it stands (one point,
+        ``q0``, ``hold_s`` of the sender's clock ahead), sent until the controller's ``~/execution`` (the mock
+        hardware's) acknowledges it. Whenever it arrives it moves nothing, so a controller that has just
+        (re)started, whose subscription the middleware may match seconds later (dropping or holding back what
+        was sent before), gets the stream's stamped messages only once it is reachable. A controller without
+        ``~/execution`` (a real driver) is not asked."""
+        from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+        from nodes.common import ns_from_stamp, stamp_from_ns
+
+        def ex_now():
+            ex = self.exec_state["msg"]
+            return ex if ex is not None and time.monotonic() - self.exec_state["t"] < 2.0 else None
+
+        if ex_now() is None:
+            return
+        clk, st, log = self.clock_est, self.stream, self.get_logger()
+        stamp = clk.now_ns(early=False)
+        if stamp is None:
+            return
+        jt = JointTrajectory()
+        jt.header.stamp, jt.header.frame_id = stamp_from_ns(stamp), ""
+        jt.joint_names = list(JOINT_NAMES)
+        ns = int(hold_s * max(clk.rate, 1.0) * 1e9)
+        jt.points = [JointTrajectoryPoint(positions=[float(v) for v in q0], velocities=[0.0] * len(JOINT_NAMES))]
+        jt.points[0].time_from_start.sec, jt.points[0].time_from_start.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
+        end, sent, warned = time.monotonic() + timeout_s, 0.0, False
+        while not st["cancel"].is_set():
+            ex = ex_now()
+            if ex is not None and ns_from_stamp(ex.last_chunk_stamp) == stamp:
+                return
+            now = time.monotonic()
+            if now > end:
+                raise RuntimeError(f"the controller did not acknowledge a trajectory within {timeout_s:g} s "
+                                   "(its subscription is not matched): not streaming")
+            if now - sent > 0.5:  # a copy (same stamp, same point): one sent before the match may be lost
+                if sent and not warned:
+                    log.info("waiting for the controller to receive trajectories (a restarted controller's "
+                             "subscription can take seconds to be matched)")
+                    warned = True
+                self.pub_jt.publish(jt)
+                sent = now
+            time.sleep(0.02)
+
     def stream_trajectory(self, hs, traj_id: str, progress) -> None:
         """Receding-horizon streaming (see the module docstring)."""
         from inf3dp_ros.ros_io.horizon import StreamSchedule
@@ -392,6 +437,7 @@ class TrajectoryNode(Node):
         st["state"], st["message"] = "streaming", ""
         progress.stage("execute", hs.count)
         self._wait_subscribers()
+        self._hold_until_acknowledged(hs.s.q[0])
         sched = StreamSchedule(hs)
         refused0 = self._check_exec(None)
         latency_ns = int(0.002 * clk.rate * 1e9)  # message delivery to its first sample, learnt as it goes
@@ -446,7 +492,7 @@ class TrajectoryNode(Node):
                             latency_ns = int(np.clip(np.median(delays[-8:]), 0, 0.5e9 * clk.rate))
                     t_arr = (clk.now_ns(early=False) or now) + latency_ns
                     if k == 0 or anchor is None:
-                        stamp, m = sched.take(t_arr, 0.0)
+                        stamp, m = sched.take(t_arr, 0.0, rate=clk.rate)
                     else:
                         # stamped from the controller's latest state: the plan time it will have reached when it
                         # first samples the message (exact at full speed; under speed scaling off by the arrival

@@ -87,7 +87,9 @@ def test_kill_restart_and_crash_recovery(tmp_path):
                     options_json=opts, execute=True)
         assert r2.success, r2.message
         assert c.spin_until(lambda: any(e.trajectory_id == r2.trajectory_id and e.state == "idle"
-                                        and e.chunks_done == r2.chunk_count for e in execs), 60.0)
+                                        and e.chunks_done == r2.chunk_count for e in execs), 60.0), (
+            [(e.trajectory_id, e.state, e.chunks_done) for e in execs[-3:]], r2.chunk_count,
+            traj.text()[-3000:], mock2.text()[-3000:])
 
         # 3. the recorder is killed (SIGKILL: no chance to finalise); the bag is complete up to its last chunk
         c.spin_for(0.6)

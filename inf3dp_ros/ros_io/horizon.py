@@ -50,10 +50,12 @@ class HorizonConfig:
     """Plan time each message holds before its send point."""
     stop_s: float = 0.2
     """Duration of the braking tail (s)."""
-    start_delay_s: float = 0.5
+    start_delay_s: float = 1.0
     """The first message (and a whole-trajectory goal, :meth:`HorizonStream.whole`) starts this long after
-    it is sent (s of controller time): longer than any delivery delay, so that where it starts is set by
-    its stamp, not by when it arrives."""
+    it is sent (s of the sender's clock; :meth:`StreamSchedule.take` is given the controller clock's rate for
+    a simulated controller that runs faster): longer than any delivery delay, including the first message to
+    a controller that has just (re)started, whose subscription may take a few hundred milliseconds to be
+    matched, so that where it starts is set by its stamp, not by when it arrives."""
 
     def __post_init__(self) -> None:
         for k in ("period_s", "horizon_s", "back_s", "stop_s", "start_delay_s"):
@@ -193,12 +195,13 @@ class StreamSchedule:
         return not self.done and (self.next == 0 or s_now >= self.stream.send_point(self.next))
 
     def take(self, t_ns: int, s_at: float, scaling: float = 1.0, t_arrival_ns: int | None = None,
-             lead_s: float = 0.0) -> tuple[int, HorizonMessage]:
+             lead_s: float = 0.0, rate: float = 1.0) -> tuple[int, HorizonMessage]:
         """(header stamp, message) of the next message, given that the controller was at plan time ``s_at`` at
         controller time ``t_ns`` (its latest state), runs at speed scaling ``scaling`` and will first sample
         the message at about ``t_arrival_ns`` (default ``t_ns``). The first message starts ``start_delay_s``
-        after ``t_ns``, from where the robot stands at rest (the controller holds it there until then,
-        whatever the delivery delay). A later one is stamped so that at ``t_arrival_ns`` its plan time is
+        (times ``rate``, controller seconds per second of the sender's clock) after ``t_ns``, from where the
+        robot stands at rest (the controller holds it there until then, whatever the delivery delay).
+        A later one is stamped so that at ``t_arrival_ns`` its plan time is
         ``s_at + scaling * (t_arrival_ns - t_ns)``: the controller samples inside it at once (its first point
         lies ``back_s / 2`` or more in the past) and continues the path. Under speed scaling below 1 with
         ``lead_s`` > 0 the motion starts ``lead_s`` of plan time beyond that predicted plan time: the controller
@@ -208,7 +211,7 @@ class StreamSchedule:
         k = self.next
         s_from = None
         if k == 0:
-            self.stamp_ns = int(t_ns + round(self.stream.cfg.start_delay_s * 1e9))
+            self.stamp_ns = int(t_ns + round(self.stream.cfg.start_delay_s * max(float(rate), 1.0) * 1e9))
         else:
             ta = int(t_ns if t_arrival_ns is None else t_arrival_ns)
             s_pred = s_at + float(scaling) * (ta - int(t_ns)) * 1e-9

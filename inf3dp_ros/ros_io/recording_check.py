@@ -20,7 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PlanError
-from .topics import CONTROLLER_STATE_TOPIC, EXECUTION_TOPIC, JOINT_NAMES, JOINT_TRAJECTORY_TOPIC
+from .topics import (
+    CONTROLLER_STATE_TOPIC,
+    EXECUTION_TOPIC,
+    EXTRUSION_TRAJECTORY_TOPIC,
+    JOINT_NAMES,
+    JOINT_TRAJECTORY_TOPIC,
+)
 
 
 # -- reading the recording -------------------------------------------------------------------------------
@@ -34,6 +40,7 @@ def read_bag(bag: Path) -> dict:
     types = {"/joint_states": "sensor_msgs/msg/JointState",
              JOINT_TRAJECTORY_TOPIC: "trajectory_msgs/msg/JointTrajectory",
              EXECUTION_TOPIC: "inf3dp_msgs/msg/ExecutionState",
+             EXTRUSION_TRAJECTORY_TOPIC: "inf3dp_msgs/msg/ExtrusionTrajectory",
              CONTROLLER_STATE_TOPIC: "control_msgs/msg/JointTrajectoryControllerState",
              "/inf3dp/extruder/state": "inf3dp_msgs/msg/ExtruderState", "/robot_description": "std_msgs/msg/String"}
     cls = {k: get_message(v) for k, v in types.items()}
@@ -142,9 +149,17 @@ def replay(rec: dict, dt_ns: int = 2_000_000) -> dict:
         j = int(np.searchsorted(js_t, tu)) - 1  # the state the controller read at the first sample
         before = (tu - stamp, js_q[j], js_v[j]) if j >= 0 else None
         rep[sel] = msgs[k].sample(rel[sel], before)
+    # the messages of the print: those an extrusion trajectory goes with (same stamp, same last point time, as
+    # the controller pairs them); others (the hold the trajectory node sends until the controller acknowledges
+    # it) carry no plan time
+    keys = {(ns(e.header.stamp), dur_ns(e.time_from_start[-1])) for e in rec.get(EXTRUSION_TRAJECTORY_TOPIC, [])
+            if len(e.time_from_start)}
+    printing = np.array([(m.stamp, int(m.t[-1])) in keys for m in msgs], bool)
+    plan_rel = np.where((which >= 0) & printing[np.maximum(which, 0)], rel, np.nan) if len(msgs) else rel
+    last = [m for m, p in zip(msgs, printing) if p]
     # before the first activation the robot stands where it starts
-    return {"t": js_t, "q": js_q, "replay": rep, "rel": rel, "activations": len(acts), "compared": int(ok.sum()),
-            "act_t": act_t, "last_point_s": float(msgs[-1].t[-1]) * 1e-9 if msgs else 0.0}
+    return {"t": js_t, "q": js_q, "replay": rep, "rel": rel, "plan_rel": plan_rel, "activations": len(acts),
+            "compared": int(ok.sum()), "act_t": act_t, "last_point_s": float(last[-1].t[-1]) * 1e-9 if last else 0.0}
 
 
 # -- the checks ------------------------------------------------------------------------------------------
@@ -200,7 +215,7 @@ def check_recording(rec: dict, plan_dir: Path) -> dict:
                    "p99_tip_deviation_mm": float(np.percentile(dist, 99)) if dist.size else 0.0}
     # volume per mm: the plan time each extruder state was reached at (the replay's trajectory time, minus the
     # approach move the trajectory node puts before the plan: the last message ends where the plan ends)
-    rel_at = rp["rel"][jt_idx] * 1e-9
+    rel_at = rp["plan_rel"][jt_idx] * 1e-9
     valid = np.isfinite(rel_at)
     offset = rp["last_point_s"] - S.duration
     s_plan = np.clip(rel_at - offset, 0.0, S.duration)
