@@ -509,3 +509,28 @@ def test_knots_are_added_where_the_tip_speed_is_off_the_command(tmp_path):
     z = np.load(plan.path("trajectory.npz"))
     kept = z["waypoint"][z["waypoint"] >= 0]
     assert np.array_equal(np.unique(kept), np.arange(n))  # every waypoint is still a knot
+
+
+@pytest.mark.parametrize("mode", ["zones", "slow"])
+def test_joints_moving_over_almost_no_path_stay_within_the_limits(mode):
+    # the tool turns in place: the joints move 0.1 rad per micrometre of path; the timing crawls, but its
+    # ramps must not take a path acceleration or jerk the joint limits cannot follow
+    s = np.array([0.0, 0.001, 0.002, 0.003, 0.004])
+    q = np.zeros((5, 6))
+    q[:, 5] = [0.0, 0.1, 0.25, 0.3, 0.32]
+    q[:, 3] = [0.0, 0.05, 0.05, 0.12, 0.2]
+    lim = JointLimits(np.full(6, np.pi), np.full(6, 8.0), np.full(6, 200.0))
+    st = time_segment(s, q, 20.0, 500.0, 1e4, lim, mode)
+    assert st.duration > 0
+    assert np.all(st.peak_qd <= lim.v * 1.001)
+    assert np.all(st.peak_qdd <= lim.a * 1.001)
+    assert np.all(st.peak_qddd <= lim.j * 1.001)
+
+
+def test_a_waypoint_repeated_within_a_run_is_not_a_knot():
+    from inf3dp_ros.robot.pipeline import _distinct_waypoints
+
+    pos = np.array([[0, 0, 0], [0.5, 0, 0], [0.5, 0, 5e-6], [1.0, 0, 0], [1.5, 0, 0], [1.5, 0, 1e-4]], float)
+    assert _distinct_waypoints(pos, 0, 5).tolist() == [0, 1, 3, 5]  # the run still ends at its last waypoint
+    assert _distinct_waypoints(pos, 1, 2).tolist() == [1, 2]
+    assert _distinct_waypoints(pos, 0, 3).tolist() == [0, 1, 3]

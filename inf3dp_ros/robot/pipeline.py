@@ -554,7 +554,7 @@ def run_trajectory(plan: Plan, cfg: TrajectoryConfig | None = None, progress: Pr
     Mm = mount_m()
     T_pb = np.linalg.inv(T_bp)
     for r, (a, b) in enumerate(zip(starts, ends)):
-        idx = np.arange(a, b + 1)
+        idx = _distinct_waypoints(path.position, a, b)
         v_cmd = float(v_runs[r])  # this run's commanded speed (speed_mm_s, or lower where the flow binds)
         extra = np.ones(len(idx) - 1, dtype=np.int64)
         prev = None
@@ -834,6 +834,8 @@ def _knots_per_segment(wi: np.ndarray) -> np.ndarray:
 
 _DENSIFY_MIN_ANGLE = np.radians(0.2)  # rad
 _DENSIFY_CURVE_ANGLE = np.radians(10.0)  # rad
+_DENSIFY_MIN_GAP_MM = 0.01  # waypoints closer than this to the previous one are not spline knots
+_DENSIFY_MAX_KNOT_DEV_RAD = 0.2  # an inserted knot's largest joint difference to the joint interpolation
 
 
 def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0.0,
@@ -880,21 +882,25 @@ def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0
     if nsub.max() <= 1:
         return pos, q, wh, wpi
     s_w = np.r_[0.0, np.cumsum(np.maximum(Ls, 1e-9))]
+    # the splines go through the waypoints that are apart (a repeated waypoint, or one a hair from the last,
+    # would make them overshoot wildly between)
+    apart = np.r_[True, Ls > _DENSIFY_MIN_GAP_MM]
     # position between waypoints: a C2 cubic spline per smooth piece (pieces end at the sharp corners)
     cuts = np.r_[0, np.flatnonzero(sharp), n - 1]
     piece_of_seg = np.searchsorted(cuts, np.arange(n - 1), side="right") - 1
     psp = {}
     for k in range(len(cuts) - 1):
         a, b = cuts[k], cuts[k + 1]
-        if b - a >= 2 and corner_angle > 0:
-            psp[k] = CubicSpline(s_w[a:b + 1], pos[a:b + 1], axis=0, bc_type="natural")
+        use = np.arange(a, b + 1)[apart[a:b + 1] | (np.arange(a, b + 1) == a)]
+        if len(use) >= 3 and corner_angle > 0:
+            psp[k] = CubicSpline(s_w[use], pos[use], axis=0, bc_type="natural")
     # orientation between waypoints: a C2 cubic spline of the (sign-aligned) quaternions in arc length,
     # renormalised (slerp would make the angular velocity jump at every waypoint, i.e. joint jerk spikes)
     qa_ = quat.copy()
     for i in range(1, n):
         if np.dot(qa_[i], qa_[i - 1]) < 0:
             qa_[i] = -qa_[i]
-    qsp = CubicSpline(s_w, qa_, axis=0, bc_type="natural") if n >= 3 else None
+    qsp = CubicSpline(s_w[apart], qa_[apart], axis=0, bc_type="natural") if apart.sum() >= 3 else None
     P, Qt, WH, WI = [pos[:1]], [quat[:1]], [wh[:1]], [wpi[:1]]
     for i in range(n - 1):
         m = nsub[i]
@@ -920,15 +926,36 @@ def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0
     Qc, V = ik_closed_form(spec, Tf)
     if not V[:, branch].all():
         return pos, q, wh, wpi  # cannot densify with this branch: keep the waypoints only
+    # each inserted knot continues the waypoints' joint path: the branch's solution (its angles shifted by
+    # whole turns) nearest to the joint interpolation between the waypoints around it; a knot that lies far
+    # from it (the waypoints are not in this branch's solution set, or the tool turns through another
+    # configuration between them) keeps the run at its waypoints only
+    rows = np.arange(len(P))
+    qref = np.column_stack([np.interp(rows, rows[~ins], q[:, j]) for j in range(6)])[ins]
+    dq = np.angle(np.exp(1j * (Qc[:, branch] - qref)))
+    wp_step = np.abs(np.diff(q, axis=0)).max() if n > 1 else 0.0
+    if np.abs(dq).max() > max(_DENSIFY_MAX_KNOT_DEV_RAD, wp_step):
+        return pos, q, wh, wpi
     qa = np.empty((len(P), 6))
     qa[~ins] = q
-    qa[ins] = Qc[:, branch]
-    for j in (0, 1, 3, 5):  # continuous with the (already unwrapped) waypoint solutions
-        qa[:, j] = np.unwrap(qa[:, j])
-        qa[:, j] += np.round((q[0, j] - qa[0, j]) / (2 * np.pi)) * 2 * np.pi
-    if np.abs(qa[~ins] - q).max() > 1e-6:
-        return pos, q, wh, wpi
+    qa[ins] = qref + dq
     return P, qa, WH, WI
+
+
+def _distinct_waypoints(pos: np.ndarray, a: int, b: int, eps_mm: float = _DENSIFY_MIN_GAP_MM) -> np.ndarray:
+    """The waypoints ``a..b`` of one extrusion run that are the joint spline's knots: each at least ``eps_mm``
+    from the one before (a waypoint repeated, or a hair from the last, with a slightly different tool
+    orientation would make the joints move by that difference over no path length: the timing would crawl
+    there). The run's first and last waypoints are always knots."""
+    keep = [a]
+    for i in range(a + 1, b + 1):
+        if np.linalg.norm(pos[i] - pos[keep[-1]]) >= eps_mm:
+            keep.append(i)
+        elif i == b and len(keep) > 1:
+            keep[-1] = i  # the run ends at its last waypoint
+    if keep[-1] != b:
+        keep.append(b)
+    return np.asarray(keep, dtype=np.int64)
 
 
 def _pop_last(rows: dict) -> None:

@@ -111,11 +111,16 @@ def time_segment(s: np.ndarray, q: np.ndarray, v_cmd: float, a_path: float, j_pa
             return _toppra_segment(s0, q, sp, v_cmd, a_path, lim, dense_dt, safety)
         except Exception:  # noqa: BLE001 - TOPP-RA can fail numerically: fall back to the slow constant speed
             mode = "ruckig"
-    # path acceleration / jerk allowed at this cruise speed (joint limits during the ramps)
+    # path acceleration / jerk allowed at this cruise speed (joint limits during the ramps): the acceleration
+    # takes the joint acceleration's room left after d2 sd^2, and half the jerk's room left after d3 sd^3 goes
+    # to the 3 d2 sd sdd term; the path jerk takes the rest (all positive: v_run keeps the terms of sd alone
+    # within 0.8^2 and 0.8^3 of the limits)
     a_j = (lim.a - d2 * v_run**2) / np.maximum(d1, tiny)
-    a_run = max(min(a_path, float(a_j.min()) * safety), 1e-3 * a_path)
+    j_room = np.maximum(lim.j - d3 * v_run**3, 0.0)
+    a_jk = 0.5 * j_room / np.maximum(3 * d2 * v_run, tiny)
+    a_run = max(min(a_path, float(a_j.min()) * safety, float(a_jk.min())), tiny)
     j_j = (lim.j - d3 * v_run**3 - 3 * d2 * v_run * a_run) / np.maximum(d1, tiny)
-    j_run = max(min(j_path, float(j_j.min()) * safety), 1e-3 * j_path)
+    j_run = max(min(j_path, float(j_j.min()) * safety), tiny)
     traj = _ruckig_1dof(L, v_run, a_run, j_run)
     T = float(traj.duration)
     # knot times: first time the profile reaches each s

@@ -75,8 +75,11 @@ class ReplayMessage:
         t = self.t.astype(float) * 1e-9
         xr = np.asarray(rel_ns, float) * 1e-9
         x = np.clip(xr, t[0], t[-1])
-        i = np.clip(np.searchsorted(t, x, side="right") - 1, 0, len(t) - 2)
-        out = _hermite(t[i], self.q[i], self.qd[i], t[i + 1], self.q[i + 1], self.qd[i + 1], x)
+        if len(t) == 1:  # one point: held from its time on
+            out = np.tile(self.q[0], (len(x), 1))
+        else:
+            i = np.clip(np.searchsorted(t, x, side="right") - 1, 0, len(t) - 2)
+            out = _hermite(t[i], self.q[i], self.qd[i], t[i + 1], self.q[i + 1], self.qd[i + 1], x)
         early = xr < t[0]
         if before is not None and np.any(early):
             tb, qb, vb = before
