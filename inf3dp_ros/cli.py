@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, str] = {
     "demo": "nodes.demo",
     "replay": "nodes.replay",
     "recover": "nodes.replay",
+    "check": "nodes.replay",
     "call": "nodes.shell",
     "echo": "nodes.shell",
     "topics": "nodes.shell",

@@ -34,6 +34,10 @@ DEMO_MOTION_OPTIONS = {"time_limit_s": 100.0}
 DEMO_TRAJECTORY_OPTIONS = {"max_placements": 16, "search_samples": 250}
 DEMO_TOOLPATH_OPTIONS = {"spacing_mm": 2.0, "layer_height_mm": 1.0, "bead_width_mm": 2.0}
 AUTO_EXECUTE_S = 120.0  # --speed auto: aim at about this much wall time for the print
+# --speed auto goes no faster: the simulated 500 Hz controller, the recorder and the 500 Hz stream of joint
+# trajectory points need about a core each at 3x; faster, a 2-core machine starves them (the mock's clock slows,
+# the stream falls behind the robot, which brakes to rest in a message's tail and faults on the next one)
+AUTO_MAX_SPEED = 3.0
 # The CPU preset with 600 instead of 3000 SDF steps (the demo's nodes share the 2 cores with the training);
 # guidance and infill as in the preset.
 DEMO_FIELDS_OPTIONS = {"preset": "cpu", "sdf": {"steps": 600}}
@@ -57,8 +61,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=float, default=70.0, help="part height in mm (default 70)")
     p.add_argument("--speed", default="auto",
                    help="simulated seconds per wall second of the mock hardware, at most 10 (the fastest the recorder "
-                        "keeps up with without loss); default auto: aims at about 2 min of wall time for the print "
-                        "(1x to 10x; a longer print takes longer at 10x)")
+                        "keeps up with without loss, on enough cores); default auto: aims at about 2 min of wall time "
+                        f"for the print, from 1x to {AUTO_MAX_SPEED:g}x (what 2 CPU cores sustain; a longer print "
+                        "takes longer)")
     p.add_argument("--fields-options", default=json.dumps(DEMO_FIELDS_OPTIONS),
                    help="JSON options for ~/train_fields (default: the CPU preset, shortened so that the demo "
                         "fits in minutes on a few CPU cores; pass '{\"preset\": \"cpu\"}' for the full CPU preset)")
@@ -334,7 +339,7 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
             duration = float(r.trajectory_duration)
             if duration <= 0:  # a program that is not clean: the answer carries no duration, the file has it
                 duration = _program_duration(plan_dir)
-            speed = float(min(10.0, max(1.0, math.ceil(2 * duration / AUTO_EXECUTE_S) / 2)))
+            speed = float(min(AUTO_MAX_SPEED, max(1.0, math.ceil(2 * duration / AUTO_EXECUTE_S) / 2)))
         if not _set_speed(node, ex, speed):
             return False
         args.speed = speed

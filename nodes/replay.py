@@ -1,5 +1,6 @@
 """``inf3dp replay BAG``: republish a recording with its original timing (like ``ros2 bag play``);
-``inf3dp recover BAG OUT``: rewrite what a cut-short recording holds into a new, complete one.
+``inf3dp recover BAG OUT``: rewrite what a cut-short recording holds into a new, complete one;
+``inf3dp check BAG PLAN``: check a recorded print against its plan (``inf3dp_ros.ros_io.recording_check``).
 
 A recording is a rosbag2 bag directory (``metadata.yaml`` + MCAP files, as ``ros2 bag record -s mcap``
 writes it) or one ``.mcap`` file. Messages are published in file order as their recorded CDR bytes, spaced by
@@ -15,6 +16,54 @@ import time
 
 HELP = "republish a recording (rosbag2 bag directory or .mcap file) with its original timing"
 HELP_RECOVER = "rewrite the complete messages of a cut-short recording into a new bag (or .mcap file)"
+HELP_CHECK = ("check a recorded print against its plan: replay through a controller model, nozzle tip on the "
+              "path, volume per mm, pauses, /joint_states gaps (exit 1 if a check fails)")
+
+
+def add_check_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", help="the recording: a rosbag2 bag directory or an .mcap file")
+    p.add_argument("plan", help="the plan directory whose trajectory.npz was executed")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the figures to FILE (JSON)")
+
+
+def run_check(args) -> int:
+    import json
+    from pathlib import Path
+
+    from inf3dp_ros.errors import InputError
+    from inf3dp_ros.ros_io.mcap_io import scan
+    from inf3dp_ros.ros_io.recording_check import check_recording, read_bag, verdict
+
+    plan = Path(args.plan)
+    if not (plan / "trajectory.npz").is_file():
+        raise InputError(f"{plan} holds no trajectory.npz: give the plan directory that was executed")
+    summary = scan(args.file)  # a clear error for a missing path or a file that is no recording
+    need = ("/joint_states", "/inf3dp/mock_hardware/execution", "/inf3dp/extruder/state", "/robot_description")
+    missing = [t for t in need if t not in summary.topics]
+    if missing:
+        raise InputError(f"{args.file} lacks {', '.join(missing)}: the check needs a recording of the whole "
+                         "suite (inf3dp demo, or the recorder with the mock hardware)")
+    res = check_recording(read_bag(Path(args.file)), plan)
+    bad = verdict(res)
+    res["failed_checks"] = bad
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1, default=float))
+    rp, pa, vo, js = res["replay"], res["path"], res["volume"], res["joint_states"]
+    print(f"replay: {rp['max_error_rad']:.2e} rad worst over {rp['cycles_compared']} of {rp['cycles']} cycles "
+          f"({rp['messages_activated']} messages)")
+    print(f"nozzle tip to the planned path while extruding: {pa['max_tip_deviation_mm']:.4f} mm worst "
+          f"(p99 {pa['p99_tip_deviation_mm']:.4f})")
+    print(f"volume per mm of path: {vo['max_abs_dev_pct']:.3f} % worst over {vo['bins_1mm']} bins"
+          + (f", {vo['max_abs_dev_pct_at_30pct']:.3f} % where the controller ran at 30 %"
+             if vo.get("max_abs_dev_pct_at_30pct") is not None else ""))
+    for p in res.get("pauses", []):
+        print(f"pause at {p['stopped_at_s']:.1f} s for {p['held_s']:.1f} s: {p['volume_while_stopped_mm3']:g} mm^3 "
+              "extruded while stopped")
+    print(f"/joint_states: {js['rate_hz']:.1f} Hz, largest gap {js['max_gap_ms']:.1f} ms, {js['missing']} missing")
+    for b in bad:
+        print(f"FAILED: {b}", file=sys.stderr)
+    print("all checks pass" if not bad else f"{len(bad)} check(s) failed", file=sys.stderr)
+    return 1 if bad else 0
 
 
 def add_recover_arguments(p: argparse.ArgumentParser) -> None:

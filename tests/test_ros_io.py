@@ -388,3 +388,35 @@ def test_robot_description_builds_in_pinocchio_with_the_nozzle_tip():
     frames = RobotFrames(urdf)
     assert np.allclose(frames.pose("nozzle_tip", dict(zip(JOINT_NAMES, q))), tip, atol=1e-9)
     assert ("tool0", "nozzle_tip") in [(p, c) for p, c, _ in frames.fixed()]
+
+
+def test_messages_are_counted_in_their_trajectory_whichever_topic_arrives_first():
+    # the JointTrajectory and its ExtrusionTrajectory come on two topics; ~/execution's chunks_received counts
+    # the accepted messages of the trajectory in either order, and a message without extrusion counts in none
+    from inf3dp_ros.ros_io.jtc import ExtrusionPlan, TrajectoryCommand
+    from inf3dp_ros.ros_io.mock import HOME_Q, MockController
+
+    t0 = 1_000 * 10**9
+    ctl = MockController(HOME_Q, time_ns=t0)
+    q0 = np.array(HOME_Q)
+    stamp = t0 + 10 * 2_000_000
+    hold = TrajectoryCommand.from_arrays(stamp - 5_000_000, np.array([60.0]), q0[None])
+    assert ctl.receive(hold) == "" and ctl.received == 0 and ctl.traj_id == ""
+
+    def msg(k):
+        tfs = np.arange(1, 101) * 0.002 + 0.1 * k
+        path = np.array([q0 + np.r_[1e-4 * (j + 50 * k), 0, 0, 0, 0, 0] for j in range(100)])
+        plan = ExtrusionPlan(stamp, np.round(tfs * 1e9).astype(np.int64), np.full(100, 1e-9), np.full(100, 1e-4),
+                             np.ones(100, bool), "t1", k, 4)
+        return TrajectoryCommand.from_arrays(stamp, tfs, path), plan
+
+    for k, jt_first in enumerate([False, True, True, False]):
+        jt, plan = msg(k)
+        if jt_first:
+            assert ctl.receive(jt) == ""
+            ctl.add_extrusion(plan)
+        else:
+            ctl.add_extrusion(plan)
+            assert ctl.receive(jt) == ""
+        assert ctl.traj_id == "t1" and ctl.received == k + 1 and ctl.count == 4
+        ctl.step()

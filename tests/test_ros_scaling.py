@@ -27,7 +27,7 @@ def test_scaling_and_pause_keep_the_path_and_the_volume(tmp_path):
     from inf3dp_msgs.srv import ComputeTrajectory
     from std_srvs.srv import Trigger
 
-    from inf3dp_ros.ros_io.recording_check import check_recording, read_bag
+    from inf3dp_ros.ros_io.recording_check import check_recording, read_bag, verdict
 
     env = private_ros_env()
     plan = make_tiny_plan(tmp_path, duration_s=8.0)
@@ -76,3 +76,23 @@ def test_scaling_and_pause_keep_the_path_and_the_volume(tmp_path):
     assert abs(res["volume"]["total_dev_pct"]) < 1.0
     assert len(res["pauses"]) == 1 and res["pauses"][0]["volume_while_stopped_mm3"] == 0.0
     assert res["joint_states"]["gaps_over_10ms"] == 0
+    assert res["joint_states"]["missing"] == 0
+    assert verdict(res) == []
+    # the same checks from the command line: exit 0, the figures printed; a doctored result fails them
+    import subprocess
+    import sys
+
+    from ros_fixtures import REPO
+
+    r = subprocess.run([sys.executable, "-m", "inf3dp_ros.cli", "check", str(mcap), str(plan), "--json",
+                        str(tmp_path / "check.json")], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "all checks pass" in r.stderr and "replay:" in r.stdout
+    assert json.loads((tmp_path / "check.json").read_text())["failed_checks"] == []
+    bad = json.loads(json.dumps(res, default=float))
+    bad["path"]["max_tip_deviation_mm"] = 0.5
+    bad["pauses"][0]["volume_while_stopped_mm3"] = 0.2
+    assert [b.split()[0] for b in verdict(bad)] == ["the", "0.2"]
+    r = subprocess.run([sys.executable, "-m", "inf3dp_ros.cli", "check", str(mcap), str(tmp_path)], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "trajectory.npz" in r.stderr

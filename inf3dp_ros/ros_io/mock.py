@@ -55,6 +55,7 @@ class MockController:
         self.traj_id = ""
         self.received = 0
         self.count = 0
+        self._awaiting: tuple[int, int] | None = None  # key of an accepted message whose extrusion has not come
         self.last_stamp = 0
         self.scaling = 1.0  # effective speed scaling of the latest cycle
         self.lock = threading.RLock()
@@ -71,10 +72,17 @@ class MockController:
     def add_extrusion(self, plan: ExtrusionPlan) -> None:
         with self.lock:
             self.ext.add(plan)
-            tr = self.jtc.active if self.jtc.pending is None else self.jtc.pending
-            if tr is not None and tr.tag == plan.key and plan.trajectory_id != self.traj_id:
-                # the trajectory came first (two topics: either may arrive first)
-                self.traj_id, self.received, self.count = plan.trajectory_id, 1, plan.count
+            if self._awaiting is not None and self._awaiting == plan.key:
+                # its trajectory came first (two topics: either may arrive first): counted now
+                self._awaiting = None
+                self._count_chunk(plan)
+
+    def _count_chunk(self, plan: ExtrusionPlan) -> None:
+        """One more accepted message of ``plan``'s trajectory (``received`` restarts with a new trajectory)."""
+        if plan.trajectory_id != self.traj_id or not plan.trajectory_id:
+            self.traj_id, self.received = plan.trajectory_id, 0
+        self.received += 1
+        self.count = plan.count
 
     def check(self, cmd: TrajectoryCommand) -> tuple[str, str]:
         """(controller refusal, safety refusal) of ``cmd`` now (each "" when none)."""
@@ -100,11 +108,13 @@ class MockController:
             key = (int(cmd.stamp_ns), int(cmd.tfs_ns[-1]))
             self.jtc.receive(cmd, self.time_ns, tag=key)
             plan = self.ext.plan_for(key)
-            tid = plan.trajectory_id if plan is not None else ""
-            if tid != self.traj_id or not tid:
-                self.traj_id, self.received = tid, 0
-            self.received += 1
-            self.count = plan.count if plan is not None else 0
+            # counted in its trajectory once its extrusion trajectory is known (a message without one, such as
+            # the trajectory node's hold before a stream, belongs to none)
+            self._awaiting = None
+            if plan is not None:
+                self._count_chunk(plan)
+            else:
+                self._awaiting = key
             self.last_stamp = cmd.stamp_ns
             if self.state in ("idle", "stopped", "fault"):
                 self.state, self.message = "executing", ""

@@ -11,10 +11,12 @@
   while extruding; the extruded volume (``/inf3dp/extruder/state``) against the plan's per millimetre of
   planned path (overall and where the controller ran at 30 %); the volume extruded while the motion stood
   paused; ``/joint_states`` rate and gaps.
+- :func:`verdict`: which of them miss the targets (:class:`RecordingTargets`); ``inf3dp check BAG PLAN``.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -96,18 +98,58 @@ def _hermite(t0, q0, v0, t1, q1, v1, x):
     return h00 * q0 + h10 * h * v0 + h01 * q1 + h11 * h * v1
 
 
+def _activations(rec: dict) -> tuple[list, list, list, int]:
+    """The messages the controller executed, paired with when it first sampled each: ``(acts, msgs, gaps,
+    unpaired)``, ``acts[k]`` = (first sample time, stamp) of ``msgs[k]`` in time order; ``gaps``: (from, to)
+    controller times where a message ran that ``~/execution`` did not report (two arrived within one of its
+    50 Hz windows: the later one's activation is reported), whose cycles are not compared; ``unpaired``: how
+    many reported activations match no recorded message.
+
+    ``~/execution`` gives each activation's trajectory id and ``chunks_received`` (messages of that trajectory
+    accepted so far: the activated one is number ``chunks_received``); the extrusion trajectory that goes with
+    each JointTrajectory (same stamp and last point time) gives its trajectory id and index. A message without
+    one (the hold before a stream; its copies are identical) is found by its stamp."""
+    jts = [ReplayMessage(jt) for jt in rec[JOINT_TRAJECTORY_TOPIC]]
+    twin = {}
+    for e in rec.get(EXTRUSION_TRAJECTORY_TOPIC, []):
+        if len(e.time_from_start):
+            twin[(ns(e.header.stamp), dur_ns(e.time_from_start[-1]))] = (e.trajectory_id, int(e.chunk_index))
+    by_id, by_stamp = {}, {}
+    for m in jts:
+        key = twin.get((m.stamp, int(m.t[-1])))
+        if key is not None:
+            by_id[key] = m
+        else:
+            by_stamp.setdefault(m.stamp, m)
+    acts, msgs, gaps, unpaired = [], [], [], 0
+    seen = set()
+    prev_t, prev = None, None  # the previous ~/execution message's time, and the last paired activation
+    for e in rec[EXECUTION_TOPIC]:
+        t_e, since, stamp = ns(e.header.stamp), ns(e.executing_since), ns(e.executing_chunk_stamp)
+        if since > 0 and (since, stamp) not in seen:
+            seen.add((since, stamp))
+            tid, r = e.trajectory_id, int(e.chunks_received)
+            m = by_id.get((tid, r - 1)) if tid else None
+            if m is None or m.stamp != stamp:
+                m = by_stamp.get(stamp)  # a message without an extrusion trajectory (the hold)
+            if m is None:
+                unpaired += 1
+            else:
+                if prev is not None and tid and prev[0] == tid and r - prev[1] > 1 and prev_t is not None:
+                    gaps.append((prev_t, since))  # another message of the trajectory ran in this window
+                acts.append((since, stamp))
+                msgs.append(m)
+                prev = (tid, r)
+        prev_t = t_e
+    order = np.argsort([a[0] for a in acts], kind="stable")
+    return [acts[i] for i in order], [msgs[i] for i in order], gaps, unpaired
+
+
 def replay(rec: dict, dt_ns: int = 2_000_000) -> dict:
     """Replays the recorded messages; returns the recorded and replayed joint positions per cycle."""
-    # activations (first sample time, stamp) from ~/execution, in order; the messages in the order they were
-    # recorded: the k-th activation is the k-th message (stamps repeat: at full speed every message of a stream
-    # has the same start)
-    acts = sorted({(ns(e.executing_since), ns(e.executing_chunk_stamp)) for e in rec[EXECUTION_TOPIC]
-                   if ns(e.executing_since) > 0})
-    jts = [ReplayMessage(jt) for jt in rec[JOINT_TRAJECTORY_TOPIC]]
-    if len(jts) != len(acts) or any(a[1] != m.stamp for a, m in zip(acts, jts)):
-        raise PlanError(f"cannot pair the {len(jts)} recorded messages with the {len(acts)} activations the "
-                         f"controller reported")
-    msgs = list(jts)
+    acts, msgs, gaps, unpaired = _activations(rec)
+    if not acts:
+        raise PlanError("the recording holds no trajectory message that the controller reported executing")
     js_t = np.array([ns(m.header.stamp) for m in rec["/joint_states"]], np.int64)
     js_q = np.array([np.asarray(m.position) for m in rec["/joint_states"]])
     # controller_state: trajectory time reached at 50 Hz boundaries
@@ -143,6 +185,10 @@ def replay(rec: dict, dt_ns: int = 2_000_000) -> dict:
             if rate is not None:
                 rel[tail] = br[-1] + rate * (js_t[tail] - bt[-1])
         which[sel] = k
+    in_gap = np.zeros(len(js_t), bool)
+    for a, b in gaps:  # a message ran there whose activation ~/execution did not report: not compared
+        in_gap |= (js_t >= a) & (js_t < b)
+    rel[in_gap] = np.nan
     ok = np.isfinite(rel) & (which >= 0)
     rep = np.full_like(js_q, np.nan)
     js_v = np.array([np.asarray(m.velocity) for m in rec["/joint_states"]])
@@ -162,7 +208,8 @@ def replay(rec: dict, dt_ns: int = 2_000_000) -> dict:
     last = [m for m, p in zip(msgs, printing) if p]
     # before the first activation the robot stands where it starts
     return {"t": js_t, "q": js_q, "replay": rep, "rel": rel, "plan_rel": plan_rel, "activations": len(acts),
-            "compared": int(ok.sum()), "act_t": act_t, "last_point_s": float(last[-1].t[-1]) * 1e-9 if last else 0.0}
+            "unpaired": unpaired, "gap_cycles": int(in_gap.sum()), "compared": int(ok.sum()), "act_t": act_t,
+            "last_point_s": float(last[-1].t[-1]) * 1e-9 if last else 0.0}
 
 
 # -- the checks ------------------------------------------------------------------------------------------
@@ -183,6 +230,7 @@ def check_recording(rec: dict, plan_dir: Path) -> dict:
     ok = np.isfinite(rp["replay"][:, 0])
     err = np.abs(rp["replay"][ok] - rp["q"][ok])
     res["replay"] = {"cycles_compared": int(ok.sum()), "cycles": len(rp["t"]), "messages_activated": rp["activations"],
+                     "activations_unpaired": rp["unpaired"], "cycles_in_unreported_activations": rp["gap_cycles"],
                      "max_error_rad": float(err.max()) if err.size else float("nan"),
                      "p99_error_rad": float(np.percentile(err.max(axis=1), 99)) if err.size else float("nan")}
     js_t = rp["t"]
@@ -270,3 +318,39 @@ def check_recording(rec: dict, plan_dir: Path) -> dict:
                        "max_flow_while_stopped": float(np.max(np.abs(eflow[inside]))) if inside.any() else 0.0})
     res["pauses"] = pauses
     return res
+
+
+@dataclass
+class RecordingTargets:
+    """What an execution must meet (the bars of :func:`verdict`)."""
+
+    max_replay_error_rad: float = 1e-3
+    max_tip_deviation_mm: float = 0.1
+    max_volume_dev_pct: float = 1.0
+    max_pause_volume_mm3: float = 0.0
+    max_joint_state_gap_ms: float = 10.0
+
+
+def verdict(res: dict, targets: RecordingTargets | None = None) -> list[str]:
+    """The checks of :func:`check_recording`'s result ``res`` that miss ``targets``, each as a sentence
+    (empty: every check passes)."""
+    tg = targets or RecordingTargets()
+    bad = []
+    rp, pa, vo, js = res["replay"], res["path"], res["volume"], res["joint_states"]
+    if not (rp["cycles_compared"] > 0 and rp["max_error_rad"] <= tg.max_replay_error_rad):
+        bad.append(f"the replay through the controller model differs from /joint_states by up to "
+                   f"{rp['max_error_rad']:.2e} rad over {rp['cycles_compared']} cycles (at most "
+                   f"{tg.max_replay_error_rad:g})")
+    if pa["max_tip_deviation_mm"] > tg.max_tip_deviation_mm:
+        bad.append(f"the nozzle tip leaves the planned path by up to {pa['max_tip_deviation_mm']:.3f} mm while "
+                   f"extruding (at most {tg.max_tip_deviation_mm:g})")
+    if vo["max_abs_dev_pct"] > tg.max_volume_dev_pct:
+        bad.append(f"the volume per mm of path deviates from the plan by up to {vo['max_abs_dev_pct']:.2f} % "
+                   f"(at most {tg.max_volume_dev_pct:g} %)")
+    for p in res.get("pauses", []):
+        if p["volume_while_stopped_mm3"] > tg.max_pause_volume_mm3 + 1e-12:
+            bad.append(f"{p['volume_while_stopped_mm3']:.3g} mm^3 extruded while the motion stood paused at "
+                       f"{p['stopped_at_s']:.1f} s")
+    if js["max_gap_ms"] > tg.max_joint_state_gap_ms or js["missing"] > 0:
+        bad.append(f"/joint_states has gaps up to {js['max_gap_ms']:.1f} ms, {js['missing']} messages missing")
+    return bad
