@@ -98,6 +98,9 @@ def _hermite(t0, q0, v0, t1, q1, v1, x):
     return h00 * q0 + h10 * h * v0 + h01 * q1 + h11 * h * v1
 
 
+_ACTIVATION_TOLERANCE_NS = 250_000_000
+
+
 def _activations(rec: dict) -> tuple[list, list, list, int]:
     """The messages the controller executed, paired with when it first sampled each: ``(acts, msgs, gaps,
     unpaired)``, ``acts[k]`` = (first sample time, stamp) of ``msgs[k]`` in time order; ``gaps``: (from, to)
@@ -106,7 +109,8 @@ def _activations(rec: dict) -> tuple[list, list, list, int]:
     many reported activations match no recorded message.
 
     ``~/execution`` gives each activation's trajectory id and ``chunks_received`` (messages of that trajectory
-    accepted so far: the activated one is number ``chunks_received``); the extrusion trajectory that goes with
+    accepted so far: the activated one is number ``chunks_received``, or the next when its extrusion trajectory
+    had not arrived yet); the extrusion trajectory that goes with
     each JointTrajectory (same stamp and last point time) gives its trajectory id and index. A message without
     one (the hold before a stream; its copies are identical) is found by its stamp."""
     jts = [ReplayMessage(jt) for jt in rec[JOINT_TRAJECTORY_TOPIC]]
@@ -129,17 +133,27 @@ def _activations(rec: dict) -> tuple[list, list, list, int]:
         if since > 0 and (since, stamp) not in seen:
             seen.add((since, stamp))
             tid, r = e.trajectory_id, int(e.chunks_received)
-            m = by_id.get((tid, r - 1)) if tid else None
-            if m is None or m.stamp != stamp:
+            # number r (index r - 1), or the next one if it was activated before its extrusion trajectory
+            # arrived (counted then): the latest of them whose first point lies before the trajectory time of
+            # its first sample (consecutive messages start half a period apart; under speed scaling the first
+            # point may lie a lead of at most 0.15 s beyond)
+            m, idx = None, None
+            for i in (r, r - 1, r - 2):
+                c = by_id.get((tid, i)) if tid else None
+                if c is not None and c.stamp == stamp and (
+                        i < r or c.t[0] <= since - stamp + _ACTIVATION_TOLERANCE_NS):
+                    m, idx = c, i
+                    break
+            if m is None:
                 m = by_stamp.get(stamp)  # a message without an extrusion trajectory (the hold)
             if m is None:
                 unpaired += 1
             else:
-                if prev is not None and tid and prev[0] == tid and r - prev[1] > 1 and prev_t is not None:
+                if prev is not None and idx is not None and prev[0] == tid and idx - prev[1] > 1 and prev_t is not None:
                     gaps.append((prev_t, since))  # another message of the trajectory ran in this window
                 acts.append((since, stamp))
                 msgs.append(m)
-                prev = (tid, r)
+                prev = (tid, idx if idx is not None else -1)
         prev_t = t_e
     order = np.argsort([a[0] for a in acts], kind="stable")
     return [acts[i] for i in order], [msgs[i] for i in order], gaps, unpaired
