@@ -437,7 +437,12 @@ class TrajectoryNode(Node):
         st["state"], st["message"] = "streaming", ""
         progress.stage("execute", hs.count)
         self._wait_subscribers()
-        self._hold_until_acknowledged(hs.s.q[0])
+        try:
+            self._hold_until_acknowledged(hs.s.q[0])
+        except RuntimeError as exc:
+            st["state"], st["message"] = "failed", str(exc)
+            log.error(f"streaming {traj_id} not started: {exc}")
+            return
         sched = StreamSchedule(hs)
         refused0 = self._check_exec(None)
         latency_ns = int(0.002 * clk.rate * 1e9)  # message delivery to its first sample, learnt as it goes
