@@ -5,7 +5,7 @@
 topic (``/tf``, ``/tf_static``, ``/robot_description`` included; ``--all``: also to any other topic that appears)
 with raw (serialised) subscriptions and writes the CDR bytes as received, with ``ros2msg`` schemas, chunked and
 compressed (``inf3dp_ros.ros_io.mcap_io.BagWriter``). Chunks are closed every ``--flush-interval`` s, and after
-each the file is a complete MCAP and ``metadata.yaml`` current: a SIGKILL loses at most that much, and the
+each the file is a complete MCAP, then ``metadata.yaml`` current: a SIGKILL loses at most that much, and the
 standard readers open what is left. SIGINT/SIGTERM close the last chunk. ``--stats FILE`` writes a JSON summary on
 exit: per-topic counts and, for ``/joint_states``, gaps between consecutive header stamps and messages lost
 (gaps in the publisher's sequence numbers). As rosbag2 does, the log time of a message is its reception time

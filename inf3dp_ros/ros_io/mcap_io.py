@@ -9,9 +9,10 @@ bytes exactly as received; a ``rosbag2`` metadata record with ``serialized_metad
 
 Crash tolerance: the open chunk is closed when it reaches ``chunk_size`` bytes or ``flush_interval_s`` seconds
 after its first message; after each close the MCAP is complete (summary and footer rewritten,
-:mod:`~inf3dp_ros.ros_io.mcap_write`) and ``metadata.yaml`` is current, so after a ``kill -9`` every standard
-reader reads everything up to the last closed chunk. Files cut short otherwise (a power loss, another writer)
-are read by :func:`read_messages` up to their last complete record, and :func:`recover` rewrites them.
+:mod:`~inf3dp_ros.ros_io.mcap_write`) and then ``metadata.yaml`` rewritten (a kill between the two leaves it one chunk
+behind, never ahead), so after a ``kill -9`` every standard reader reads everything up to the last closed chunk.
+Files cut short otherwise (a power loss, another writer) are read by :func:`read_messages` up to their last
+complete record, and :func:`recover` rewrites them.
 """
 
 from __future__ import annotations
@@ -153,8 +154,8 @@ class BagWriter:
 
     Crash tolerance: the open chunk is closed when it reaches ``chunk_size`` bytes or ``flush_interval_s``
     seconds after its first message; after each close the file is a complete MCAP (summary, footer) and
-    ``metadata.yaml`` is up to date (:mod:`~inf3dp_ros.ros_io.mcap_write`), so a SIGKILL loses only the open
-    chunk. ``compression`` is ``"zstd"``, ``"lz4"`` or ``"none"``.
+    ``metadata.yaml`` is rewritten after it (:mod:`~inf3dp_ros.ros_io.mcap_write`), so a SIGKILL loses only the
+    open chunk. ``compression`` is ``"zstd"``, ``"lz4"`` or ``"none"``.
     """
 
     def __init__(self, path: str | Path, *, chunk_size: int = 256 * 1024,
@@ -233,9 +234,14 @@ class BagWriter:
         """The bag's ``rosbag2_bagfile_information`` (as of now)."""
         return rosbag2_metadata([(self.path.name, self.stats)], self._qos)
 
-    def _write_metadata(self) -> None:
+    def _write_metadata(self, flush=None) -> None:
+        """The metadata record in the MCAP's tail, then ``metadata.yaml``: after ``flush`` (the MCAP's), so
+        that the YAML never counts messages the file does not hold yet (a SIGKILL between the two leaves it
+        one chunk behind)."""
         meta = self.metadata()
         self._w.set_metadata("rosbag2", {"serialized_metadata": dump_yaml(meta)})
+        if flush is not None:
+            flush()
         if self.bag_dir is not None:
             tmp = self.bag_dir / ".metadata.yaml.part"
             tmp.write_text(dump_yaml({"rosbag2_bagfile_information": meta}))
@@ -245,8 +251,7 @@ class BagWriter:
         """Close the open chunk: the file (and metadata.yaml) then hold everything written so far."""
         if self._closed:
             return
-        self._write_metadata()
-        self._w.flush()
+        self._write_metadata(self._w.flush)
         self._chunk_opened = None
 
     def maybe_flush(self) -> None:
@@ -259,8 +264,7 @@ class BagWriter:
         if self._closed:
             return
         try:
-            self._write_metadata()
-            self._w.close()
+            self._write_metadata(self._w.close)
         finally:
             self._closed = True
 
