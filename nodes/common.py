@@ -130,8 +130,16 @@ def run_node(make_node, ros: list[str], prog: str, threads: int = 1) -> int:
             return 2
         ex = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
         ex.add_node(node)
+        from rclpy._rclpy_pybind11 import InvalidHandle
+
         try:
-            ex.spin()
+            while rclpy.ok():
+                try:
+                    ex.spin()
+                except InvalidHandle:
+                    # rclpy's executor can meet a subscription that another thread is destroying (the trajectory
+                    # node follows the controller only on demand) while it builds its wait set: spin on
+                    continue
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         return 0

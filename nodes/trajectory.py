@@ -265,14 +265,18 @@ class TrajectoryNode(Node):
         """Subscribe to (or drop) the controller's state, the mock's ~/execution and the speed scaling."""
         with self._feedback_lock:
             if on and not self._feedback_subs:
+                from rclpy.event_handler import SubscriptionEventCallbacks
+
                 ExecutionState, State, Float64 = self._feedback_types
                 self.clock_est = ControllerClock()
                 self.state_q = None
-                g = self.grp
+                # no QoS event handlers: rclpy's executor fails on one destroyed while it builds its wait set
+                kw = dict(callback_group=self.grp,
+                          event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
                 self._feedback_subs = [
-                    self.create_subscription(ExecutionState, EXECUTION_TOPIC, self.on_exec, 10, callback_group=g),
-                    self.create_subscription(State, CONTROLLER_STATE_TOPIC, self.on_state, 10, callback_group=g),
-                    self.create_subscription(Float64, SPEED_SCALING_TOPIC, self.on_scaling, 10, callback_group=g)]
+                    self.create_subscription(ExecutionState, EXECUTION_TOPIC, self.on_exec, 10, **kw),
+                    self.create_subscription(State, CONTROLLER_STATE_TOPIC, self.on_state, 10, **kw),
+                    self.create_subscription(Float64, SPEED_SCALING_TOPIC, self.on_scaling, 10, **kw)]
             elif not on and self._feedback_subs:
                 for sub in self._feedback_subs:
                     self.destroy_subscription(sub)
@@ -313,7 +317,10 @@ class TrajectoryNode(Node):
                 box["q"] = np.array([msg.position[list(msg.name).index(j)] for j in JOINT_NAMES], float)
                 got.set()
 
-        sub = self.create_subscription(JointState, "/joint_states", on_js, 10, callback_group=self.grp)
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        sub = self.create_subscription(JointState, "/joint_states", on_js, 10, callback_group=self.grp,
+                                       event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
         try:
             got.wait(timeout)
         finally:
