@@ -404,6 +404,9 @@ class MockHardwareNode(Node):
             tr = ctl.jtc.active
             e.executing_chunk_stamp = self._stamp(tr.tag[0] if tr is not None and isinstance(tr.tag, tuple) else 0)
             e.executing_since = self._stamp(tr.before_t if tr is not None and tr.sampled else 0)
+            end = int(tr.tag[1]) if tr is not None and isinstance(tr.tag, tuple) else 0
+            e.executing_chunk_end.sec, e.executing_chunk_end.nanosec = divmod(end, 10**9)
+            e.activations = ctl.jtc.activations
             e.progress = ctl.progress
         c = M["ExtruderCommand"]()
         c.header.stamp = stamp

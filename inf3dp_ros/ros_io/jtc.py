@@ -242,6 +242,7 @@ class ScaledJointTrajectoryController:
         self.pending: _Trajectory | None = None
         self.traj_time_ns = 0
         self.finished = True  # past the active trajectory's last point (or none)
+        self.activations = 0  # trajectories whose first sample has been taken
 
     # -- commands -----------------------------------------------------------------------------
     def receive(self, cmd: TrajectoryCommand, now_ns: int, tag: object = None) -> str:
@@ -278,6 +279,7 @@ class ScaledJointTrajectoryController:
             self.traj_time_ns = time_ns
             tr.start_ns = tr.stamp_ns if tr.stamp_ns != 0 else time_ns
             tr.sampled = True
+            self.activations += 1
         else:
             self.traj_time_ns += int(round(self.dt_ns * self.scaling))
         ok, q, qd, past_end = self.sample(tr, self.traj_time_ns)

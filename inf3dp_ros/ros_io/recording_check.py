@@ -98,63 +98,40 @@ def _hermite(t0, q0, v0, t1, q1, v1, x):
     return h00 * q0 + h10 * h * v0 + h01 * q1 + h11 * h * v1
 
 
-_ACTIVATION_TOLERANCE_NS = 250_000_000
-
-
 def _activations(rec: dict) -> tuple[list, list, list, int]:
     """The messages the controller executed, paired with when it first sampled each: ``(acts, msgs, gaps,
-    unpaired)``, ``acts[k]`` = (first sample time, stamp) of ``msgs[k]`` in time order; ``gaps``: (from, to)
-    controller times where a message ran that ``~/execution`` did not report (two arrived within one of its
-    50 Hz windows: the later one's activation is reported), whose cycles are not compared; ``unpaired``: how
-    many reported activations match no recorded message.
+    unpaired)``, ``acts[k]`` = (first sample time, stamp) of ``msgs[k]`` in time order (``None``: the hold at
+    the current position that a stop, a fault or a cancelled goal commands); ``gaps``: (from, to) controller
+    times where a message ran that ``~/execution`` did not report (two started within one of its 50 Hz
+    windows: its ``activations`` count jumps by more than one), whose cycles are not compared; ``unpaired``:
+    how many reported activations match no recorded message.
 
-    ``~/execution`` gives each activation's trajectory id and ``chunks_received`` (messages of that trajectory
-    accepted so far: the activated one is number ``chunks_received``, or the next when its extrusion trajectory
-    had not arrived yet); the extrusion trajectory that goes with
-    each JointTrajectory (same stamp and last point time) gives its trajectory id and index. A message without
-    one (the hold before a stream; its copies are identical) is found by its stamp."""
-    jts = [ReplayMessage(jt) for jt in rec[JOINT_TRAJECTORY_TOPIC]]
-    twin = {}
-    for e in rec.get(EXTRUSION_TRAJECTORY_TOPIC, []):
-        if len(e.time_from_start):
-            twin[(ns(e.header.stamp), dur_ns(e.time_from_start[-1]))] = (e.trajectory_id, int(e.chunk_index))
-    by_id, by_stamp = {}, {}
-    for m in jts:
-        key = twin.get((m.stamp, int(m.t[-1])))
-        if key is not None:
-            by_id[key] = m
-        else:
-            by_stamp.setdefault(m.stamp, m)
+    ``~/execution`` names the executing message by its stamp and the ``time_from_start`` of its last point
+    (``executing_chunk_stamp``, ``executing_chunk_end``); copies of one message are identical."""
+    by_key = {}
+    for jt in rec[JOINT_TRAJECTORY_TOPIC]:
+        m = ReplayMessage(jt)
+        by_key.setdefault((m.stamp, int(m.t[-1])), m)
     acts, msgs, gaps, unpaired = [], [], [], 0
     seen = set()
-    prev_t, prev = None, None  # the previous ~/execution message's time, and the last paired activation
+    prev_t, prev_n = None, None  # the previous ~/execution message's time and activation count
     for e in rec[EXECUTION_TOPIC]:
         t_e, since, stamp = ns(e.header.stamp), ns(e.executing_since), ns(e.executing_chunk_stamp)
-        if since > 0 and (since, stamp) not in seen:
-            seen.add((since, stamp))
-            tid, r = e.trajectory_id, int(e.chunks_received)
-            # number r (index r - 1), or the next one if it was activated before its extrusion trajectory
-            # arrived (counted then): the latest of them whose first point lies before the trajectory time of
-            # its first sample (consecutive messages start half a period apart; under speed scaling the first
-            # point may lie a lead of at most 0.15 s beyond)
-            m, idx = None, None
-            for i in (r, r - 1, r - 2):
-                c = by_id.get((tid, i)) if tid else None
-                if c is not None and c.stamp == stamp and (
-                        i < r or c.t[0] <= since - stamp + _ACTIVATION_TOLERANCE_NS):
-                    m, idx = c, i
-                    break
-            if m is None:
-                m = by_stamp.get(stamp)  # a message without an extrusion trajectory (the hold)
-            if m is None:
-                unpaired += 1
+        end, n = dur_ns(e.executing_chunk_end), int(e.activations)
+        if since > 0 and (since, stamp, end) not in seen:
+            seen.add((since, stamp, end))
+            if stamp == 0 and end == 0:
+                m = None  # the controller's hold
             else:
-                if prev is not None and idx is not None and prev[0] == tid and idx - prev[1] > 1 and prev_t is not None:
-                    gaps.append((prev_t, since))  # another message of the trajectory ran in this window
+                m = by_key.get((stamp, end))
+                if m is None:
+                    unpaired += 1
+            if m is not None or stamp == 0 and end == 0:
                 acts.append((since, stamp))
                 msgs.append(m)
-                prev = (tid, idx if idx is not None else -1)
-        prev_t = t_e
+            if prev_n is not None and n - prev_n > 1 and prev_t is not None:
+                gaps.append((prev_t, since))  # another message ran in this window
+        prev_t, prev_n = t_e, n
     order = np.argsort([a[0] for a in acts], kind="stable")
     return [acts[i] for i in order], [msgs[i] for i in order], gaps, unpaired
 
@@ -179,7 +156,7 @@ def replay(rec: dict, dt_ns: int = 2_000_000) -> dict:
             continue
         # trajectory time: tu - stamp at the first sample, then per 50 Hz window the controller_state's rate
         cyc = js_t[sel]
-        r0 = tu - stamp
+        r0 = tu - stamp if stamp else 0  # a zero stamp starts the trajectory at its first sample
         # (a state before the trajectory's start shows 0: time_from_start cannot be negative; not used)
         keep = (cs_t >= tu) & (cs_t < t_end) & (cs_r > 0)
         bt, br = np.r_[tu, cs_t[keep]], np.r_[r0, cs_r[keep]]
@@ -193,7 +170,7 @@ def replay(rec: dict, dt_ns: int = 2_000_000) -> dict:
                 tn, sn = acts[k + 1]
                 nxt = np.flatnonzero(cs_t >= tn)
                 if len(nxt) and cs_t[nxt[0]] - bt[-1] <= 20_000_000 and cs_t[nxt[0]] > tn:
-                    rate = (cs_r[nxt[0]] - (tn - sn)) / (cs_t[nxt[0]] - tn)
+                    rate = (cs_r[nxt[0]] - (tn - sn if sn else 0)) / (cs_t[nxt[0]] - tn)
             # otherwise the window's scaling is not in the recording (it may have changed at the window's start):
             # those cycles are not compared
             if rate is not None:
@@ -210,14 +187,17 @@ def replay(rec: dict, dt_ns: int = 2_000_000) -> dict:
         sel = ok & (which == k)
         tu, stamp = acts[k]
         j = int(np.searchsorted(js_t, tu)) - 1  # the state the controller read at the first sample
-        before = (tu - stamp, js_q[j], js_v[j]) if j >= 0 else None
+        if msgs[k] is None:  # the hold: where the controller stood at its first sample
+            rep[sel] = js_q[max(j, 0)]
+            continue
+        before = (tu - stamp if stamp else 0, js_q[j], js_v[j]) if j >= 0 else None
         rep[sel] = msgs[k].sample(rel[sel], before)
     # the messages of the print: those an extrusion trajectory goes with (same stamp, same last point time, as
     # the controller pairs them); others (the hold the trajectory node sends until the controller acknowledges
     # it) carry no plan time
     keys = {(ns(e.header.stamp), dur_ns(e.time_from_start[-1])) for e in rec.get(EXTRUSION_TRAJECTORY_TOPIC, [])
             if len(e.time_from_start)}
-    printing = np.array([(m.stamp, int(m.t[-1])) in keys for m in msgs], bool)
+    printing = np.array([m is not None and (m.stamp, int(m.t[-1])) in keys for m in msgs], bool)
     plan_rel = np.where((which >= 0) & printing[np.maximum(which, 0)], rel, np.nan) if len(msgs) else rel
     last = [m for m, p in zip(msgs, printing) if p]
     # before the first activation the robot stands where it starts

@@ -8,6 +8,9 @@ uint32 chunk_count              # chunks the trajectory has in total (0 if unkno
 builtin_interfaces/Time last_chunk_stamp       # header stamp of the most recently accepted chunk (acknowledgement)
 builtin_interfaces/Time executing_chunk_stamp  # header stamp of the chunk executing now (or executed last)
 builtin_interfaces/Time executing_since        # controller time of that chunk's first sample (its trajectory time starts there)
+builtin_interfaces/Duration executing_chunk_end  # time_from_start of that chunk's last point (with its stamp: which message it is)
+uint64 activations              # trajectories that have started executing since start-up (a jump > 1 between two
+                                # states: one ran in between that no state reports)
 float64 progress                # executed fraction of the received trajectory time [0, 1]
 float64 sim_time                # simulated time since start-up (s)
 float64 speed                   # simulated seconds per wall-clock second
