@@ -161,10 +161,11 @@ def _plan(duration=3.0):
     return concat(approach(HOME, s.q[0], max_vel=0.5), s) if np.max(np.abs(s.q[0] - HOME)) > 1e-9 else s
 
 
-def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0, lead_s=0.0, late=None):
+def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0, lead_s=0.0, late=None, ext_delay=0):
     """The controller fed by the stream as the trajectory node feeds it (messages due by the controller's
     reference time, stamped on its clock from its latest state, arriving ``latency_cycles`` later; the
-    arrival is predicted ``error_cycles`` off; ``late`` = (k, cycles): message k arrives that much later)."""
+    arrival is predicted ``error_cycles`` off; ``late`` = (k, cycles): message k arrives that much later;
+    each message's extrusion trajectory arrives ``ext_delay`` cycles after its JointTrajectory)."""
     hs = HorizonStream(s, cfg or HorizonConfig())
     sched = StreamSchedule(hs)
     ctl = ScaledJointTrajectoryController(s.q[0])
@@ -172,6 +173,7 @@ def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0, lead_
     t = 1_700_000_000 * 10**9
     dt = 2 * MS
     inflight = []
+    ext_inflight = []
     log = []
     stamps = {}
     for k in range(200_000):
@@ -191,8 +193,10 @@ def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0, lead_
             plan = ExtrusionPlan(stamp, et, m.flow, m.feed_rate, m.extruding, "x", m.index, m.count,
                                  np.round(m.progress * 1e9).astype(np.int64))
             assert ctl.receive(c, now, tag=plan.key) == "", validate(c, now)
-            ext.add(plan)
+            ext_inflight.append((now + ext_delay * dt, plan))
             stamps[stamp] = m
+        while ext_inflight and ext_inflight[0][0] <= now:
+            ext.add(ext_inflight.pop(0)[1])
         ctl.update(now)
         tag = ctl.active.tag if ctl.active is not None else None
         ext.step(tag, ctl.reference_time_ns, ctl.scaling, not ctl.finished)
@@ -301,3 +305,28 @@ def test_extruder_stops_in_the_same_cycle_and_retracts():
     assert n == 13 and ext.filament_fed == pytest.approx(fed, abs=1e-12)  # 1 mm at 40 mm/s: 25 ms
     ext.step(7, 24 * MS, 1.0, True)
     assert ext.extruding
+
+
+@pytest.mark.parametrize("scaled", [False, True])
+def test_extrusion_arriving_after_its_motion_keeps_the_volume_per_length(scaled):
+    # each ExtrusionTrajectory comes 40 ms after its JointTrajectory (two topics): the extruder goes on with
+    # the previous message's (same plan-time axis) meanwhile; no gap in the flow, no catch-up blob
+    s = _plan()
+
+    def sc(t):
+        return 1.0 if not scaled or t < 1.2e9 else (0.3 if t < 3.0e9 else 1.0)
+
+    runs = {d: _run_stream(s, sc, HorizonConfig(period_s=0.25, horizon_s=1.0), ext_delay=d, lead_s=0.03)[0]
+            for d in (0, 20)}
+    ref_plan = {d: np.array([r[0] for r in log]) for d, log in runs.items()}
+    for d, log in runs.items():
+        ref = ref_plan[d]
+        flow = np.array([r[2] for r in log])
+        vol = np.array([r[4] for r in log])
+        assert vol[-1] == pytest.approx(np.sum(s.flow[:-1]) * s.dt, rel=1e-3)
+        # the volume laid against the plan time reached: the plan's, at every cycle after the start
+        planned = np.interp(ref, s.t, np.r_[0.0, np.cumsum(s.flow[:-1] * s.dt)])
+        started = ref > 0.05
+        assert np.max(np.abs(vol[started] - planned[started])) < 0.01 * np.max(s.flow) * 0.25, d
+        # the flow never exceeds the planned flow (times the scaling) by more than one sample's rounding
+        assert np.max(flow) <= 1.01 * np.max(s.flow)

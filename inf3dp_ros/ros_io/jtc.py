@@ -465,6 +465,16 @@ class ExtruderModel:
             return None
         return self.plans.get(key) if isinstance(key, tuple) else self._by_stamp.get(key)
 
+    def _carried_on(self, rel_ns: int) -> ExtrusionPlan | None:
+        """While a message's extrusion trajectory has not arrived yet (it comes on its own topic and may follow
+        its JointTrajectory by a few cycles): the previous message's, if trajectory time ``rel_ns`` lies in its
+        part that runs at plan time (not in its braking tail). A stream's messages share one time axis
+        (``time_from_start`` = plan time), so the extruder goes on as planned."""
+        old = self.current
+        if old is None or len(old.tfs_ns) < 2 or not int(old.tfs_ns[0]) <= rel_ns <= int(old.tfs_ns[-1]):
+            return None
+        return old if abs(old.progress_at(float(rel_ns)) - float(rel_ns)) < 1e3 else None
+
     @property
     def priming(self) -> bool:
         """Filament is still retracted: the motion must wait."""
@@ -475,6 +485,8 @@ class ExtruderModel:
         trajectory time reached in this cycle, ``scaling`` the speed scaling, ``moving`` False past the
         trajectory's end, ``halted`` True while paused, stopped or faulted."""
         plan = self.plan_for(key)
+        if plan is None and isinstance(key, tuple) and moving and not halted:
+            plan = self._carried_on(rel_ns)
         self.current = plan
         step = self.retract_speed * self.dt
         self.flow, self.extruding, self.feed = 0.0, False, 0.0
