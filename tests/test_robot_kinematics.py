@@ -276,3 +276,32 @@ def test_unwrap_and_fit_of_many_branches_match_one_branch_at_a_time():
     k = (fit - q) / (2 * np.pi)
     assert np.abs(k[fin] - np.rint(k[fin])).max() < 1e-9
     assert (RB[~V] & 1).all() and not (RB[V] & 1).any()
+
+
+@pytest.mark.parametrize("case", ["reachable", "partly unreachable", "near the wrist singularity"])
+def test_long_path_branch_choice_on_a_sample_equals_solving_every_branch(monkeypatch, case):
+    # a path above the sampling threshold: the branch, joints and reasons are those of solving all 8 branches
+    # along the whole path; branches not solved are marked estimated
+    import inf3dp_ros.robot.ik as ik_mod
+
+    spec = get_robot("ur5e")
+    pos, quat = _helix(n=30_000, turns=12.0)
+    P = Placement(0.45, 0, 0)
+    T = flange_targets(pos, quat, P.matrix())
+    if case == "partly unreachable":  # a block out of reach for every branch
+        T[12_000:12_500] = flange_targets(pos[:500] + np.array([900.0, 0, 0]), quat[:500], P.matrix())
+    elif case == "near the wrist singularity":  # tilt the tool so that wrist 2 passes near zero on some branches
+        _, quat2 = _helix(n=30_000, turns=12.0, tilt_deg=60.0)
+        T = flange_targets(pos, quat2, P.matrix())
+    fast = solve_path(spec, T)
+    monkeypatch.setattr(ik_mod, "_SAMPLE_ABOVE", 10**9)
+    full = solve_path(spec, T)
+    assert fast.branch == full.branch
+    assert np.array_equal(fast.reason, full.reason)
+    assert np.allclose(fast.q, full.q, equal_nan=True)
+    solved = [d for d in fast.branch_scores if not d.get("estimated")]
+    assert any(d["branch"] == fast.branch for d in solved) and len(fast.branch_scores) == 8
+    for d in solved:
+        ref = next(e for e in full.branch_scores if e["branch"] == d["branch"])
+        assert d["bad"] == ref["bad"] and d["elbow_z_m"] == ref["elbow_z_m"]
+    assert len(solved) < 8  # some branches were bounded away

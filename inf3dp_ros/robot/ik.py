@@ -22,7 +22,7 @@ import numpy as np
 
 from ..rotations import quat_to_rot, rot_to_quat  # noqa: F401 - also used from here
 from .description import MOUNT_MM, RobotSpec
-from .kinematics import dh_frames, dls_polish, ik_closed_form
+from .kinematics import dls_polish, ik_closed_form
 
 WRAP_JOINTS = (0, 1, 3, 5)  # joints whose closed-form angle can jump by 2 pi along a path
 
@@ -296,10 +296,11 @@ def evaluate_branch(spec: RobotSpec, Qb: np.ndarray, Vb: np.ndarray, cfg: IKConf
                                                 "shoulder": m["shoulder"]}
 
 
-def flange_pose(spec: RobotSpec, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def flange_pose(spec: RobotSpec, q: np.ndarray, upto: int = 6) -> tuple[np.ndarray, np.ndarray]:
     """Flange rotation ``(N, 3, 3)`` and position ``(N, 3)`` of joint vectors ``q (N, 6)``: the DH chain
-    composed column by column (the same pose as ``dh_frames(spec, q)[:, 6]``, without batched 4x4 products)."""
-    q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+    composed column by column (the same pose as ``dh_frames(spec, q)[:, 6]``, without batched 4x4 products);
+    ``upto`` < 6: the frame after that many joints (``dh_frames(spec, q)[:, upto]``)."""
+    q = np.atleast_2d(np.asarray(q, dtype=np.float64))[:, :upto]
     ct, st = np.cos(q), np.sin(q)
     n = len(q)
     x = np.zeros((n, 3))
@@ -307,7 +308,7 @@ def flange_pose(spec: RobotSpec, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     z = np.zeros((n, 3))
     p = np.zeros((n, 3))
     x[:, 0] = y[:, 1] = z[:, 2] = 1.0
-    for i in range(6):
+    for i in range(upto):
         ca, sa = float(np.cos(spec.alpha_arr[i])), float(np.sin(spec.alpha_arr[i]))
         a, d = float(spec.a_arr[i]), float(spec.d_arr[i])
         c, s = ct[:, i:i + 1], st[:, i:i + 1]
@@ -335,7 +336,7 @@ class _SubPoses:
     and their closed-form IK (every branch), shared by the branches' continuity tests."""
 
     def __init__(self, spec: RobotSpec, T_flange: np.ndarray, rows: np.ndarray, max_sub_deg: float = 1.0,
-                 max_sub_mm: float = 0.5):
+                 max_sub_mm: float = 0.5, branches=None):
         self.rows = np.asarray(rows, dtype=np.int64)
         R = len(self.rows)
         q0 = rot_to_quat(T_flange[self.rows - 1, :3, :3])
@@ -358,7 +359,8 @@ class _SubPoses:
         T = np.repeat(np.eye(4)[None], len(u), 0)
         T[:, :3, :3] = quat_to_rot(qs)
         T[:, :3, 3] = p0[self.seg] + u[:, None] * (p1 - p0)[self.seg]
-        self.Q, self.V = ik_closed_form(spec, T)  # (M, 8, 6), (M, 8)
+        self.branches = list(range(8)) if branches is None else [int(b) for b in branches]
+        self.Q, self.V = ik_closed_form(spec, T, self.branches)  # (M, B, 6), (M, B)
         self.nsub = nsub
 
     def continuous(self, q: np.ndarray, branch: int, max_step: float, rows: np.ndarray) -> np.ndarray:
@@ -370,9 +372,10 @@ class _SubPoses:
         if not pm.any():
             return out[np.searchsorted(self.rows, rows)]
         seg = self.seg[pm]
-        X = self.Q[pm, branch]
+        col = self.branches.index(branch)
+        X = self.Q[pm, col]
         valid = np.ones(len(self.rows), dtype=bool)
-        np.logical_and.at(valid, seg, self.V[pm, branch])
+        np.logical_and.at(valid, seg, self.V[pm, col])
         # per segment: [q[row - 1], the intermediate solutions...]; unwrap the wrap joints from q[row - 1]
         prev = q[self.rows - 1]
         dq = np.diff(np.concatenate([prev[seg[:1]], X]), axis=0)
@@ -392,29 +395,34 @@ class _SubPoses:
         return out[np.searchsorted(self.rows, rows)]
 
 
-def solve_path(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig | None = None,
-               breaks: np.ndarray | None = None, home: np.ndarray | None = None, polish: bool = True) -> PathIK:
-    """IK for flange poses ``T_flange (N, 4, 4)`` (base frame, m) along a path.
+def _elbow_z(spec: RobotSpec, q: np.ndarray) -> np.ndarray:
+    """Height of the elbow (the frame after joint 2) above the base, ``q (N, 6)`` -> ``(N,)`` (NaN rows: NaN)."""
+    return flange_pose(spec, q, upto=2)[1][:, 2]
 
-    The branch is chosen by (fewest bad waypoints, highest elbow, largest singularity margin);
-    ``branch_scores`` lists every branch so a caller can try the next one (e.g. when it collides).
 
-    ``breaks[i]`` true means a travel move precedes waypoint ``i`` (its joint step is not limited).
-    """
-    cfg = IKConfig() if cfg is None else cfg
-    T_flange = np.asarray(T_flange, dtype=np.float64)
-    n = len(T_flange)
-    Q, V = ik_closed_form(spec, T_flange)
-    branches = list(range(8)) if cfg.branch is None else [int(cfg.branch)]
-    best = None
-    scores = []
-    sh = shoulder_margin(spec, T_flange)
-    # every branch at once (vectorised over rows and branches)
-    QB, RB, SB, MB = evaluate_branches(spec, Q[:, branches], V[:, branches], cfg, breaks, home, sh)
+def _branch_score(spec: RobotSpec, q: np.ndarray, reason: np.ndarray, m: dict) -> tuple[tuple, dict]:
+    """``((-bad waypoints, elbow height rounded to cm, singularity margin), branch_scores entry)`` of one
+    branch's solution: the path's branch is the one with the highest score (elbow up keeps the upper arm and
+    forearm away from the part and the platform)."""
+    n_bad = int(np.count_nonzero(reason))
+    fin = np.isfinite(q).all(1)
+    margin = min(float(m["wrist"][fin].min()), float(m["elbow"][fin].min()) * 2) if fin.any() else -1.0
+    elbow_z = float(_elbow_z(spec, q[fin]).min()) if fin.any() else -9.0
+    return (-n_bad, round(elbow_z, 2), margin), {"bad": n_bad, "margin": margin, "elbow_z_m": elbow_z}
+
+
+def _solve_branches(spec: RobotSpec, T_flange: np.ndarray, branches: list[int], cfg: IKConfig, breaks, home,
+                    sh: np.ndarray, Q: np.ndarray | None = None, V: np.ndarray | None = None) -> list:
+    """Every one of ``branches`` along the whole path: ``[(score, b, q, reason, step, margins, entry)]``
+    (``Q``, ``V``: their closed-form solutions if already computed, ``(N, len(branches), 6)``)."""
+    if Q is None:
+        Q, V = ik_closed_form(spec, T_flange, branches)
+    QB, RB, SB, MB = evaluate_branches(spec, Q, V, cfg, breaks, home, sh)
     # large joint steps where the plan's tool frame turns fast: a reorientation the branch performs
     # continuously (the trajectory stage inserts knots there) is not a branch flip
     big_all = np.flatnonzero(((RB & 8) != 0).any(axis=1))
-    sub = _SubPoses(spec, T_flange, big_all) if len(big_all) else None
+    sub = _SubPoses(spec, T_flange, big_all, branches=branches) if len(big_all) else None
+    out = []
     for i, b in enumerate(branches):
         q, reason, step = QB[:, i], RB[:, i], SB[:, i]
         m = {"wrist": MB["wrist"][:, i], "elbow": MB["elbow"][:, i], "shoulder": MB["shoulder"]}
@@ -425,16 +433,88 @@ def solve_path(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig | None = Non
             reason[big[cont]] &= np.uint8(0xFF ^ 8)
             reo[big[cont]] = True
         m["reoriented"] = reo
-        n_bad = int(np.count_nonzero(reason))
-        fin = np.isfinite(q).all(1)
-        margin = min(float(m["wrist"][fin].min()), float(m["elbow"][fin].min()) * 2) if fin.any() else -1.0
-        # elbow height: an elbow-up arm keeps the upper arm and forearm away from the part and the platform
-        elbow_z = float(dh_frames(spec, q[fin][:: max(1, fin.sum() // 512)])[:, 2, 2, 3].min()) if fin.any() else -9.0
-        score = (-n_bad, round(elbow_z, 2), margin)
-        scores.append({"branch": b, "bad": n_bad, "margin": margin, "elbow_z_m": elbow_z})
-        if best is None or score > best[0]:
-            best = (score, b, q, reason, step, m)
-    _, b, q, reason, step, m = best
+        score, entry = _branch_score(spec, q, reason, m)
+        out.append((score, b, q, reason, step, m, {"branch": b, **entry}))
+    return out
+
+
+_SAMPLE_ABOVE = 20_000  # paths with more waypoints bound every branch's score on a sample first
+_SAMPLE_ROWS = 4096
+
+
+def _sample_bounds(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig, sh: np.ndarray,
+                   extra: np.ndarray | None = None) -> dict[int, tuple]:
+    """Per branch, an upper bound of its score on the whole path from a sample of waypoints (evenly spread,
+    plus the rows ``extra``): the unreachable or singular ones among them (bad on the whole path too: those
+    tests are per waypoint), their lowest elbow height and smallest margin (the whole path's are at most
+    these); with the branch's entry for ``branch_scores`` estimated from the even sample."""
+    n = len(T_flange)
+    even = np.unique(np.linspace(0, n - 1, _SAMPLE_ROWS).astype(np.int64))
+    rows = even if extra is None or not len(extra) else np.union1d(even, extra)
+    in_even = np.isin(rows, even)
+    Q, V = ik_closed_form(spec, T_flange[rows])
+    out = {}
+    for b in range(8):
+        q, v = Q[:, b], V[:, b]
+        wrist, elbow = np.abs(np.sin(q[:, 4])), np.abs(np.sin(q[:, 2]))
+        with np.errstate(invalid="ignore"):
+            sing = v & ((wrist < cfg.min_wrist_margin) | (elbow < cfg.min_elbow_margin)
+                        | (sh[rows] < cfg.min_shoulder_margin))
+        bad = ~v | sing
+        lb = int(np.count_nonzero(bad))
+        if v.any():
+            margin = min(float(wrist[v].min()), float(elbow[v].min()) * 2)
+            elbow_z = float(_elbow_z(spec, q[v]).min())
+            bound = (-lb, round(elbow_z, 2), margin)
+        else:  # no sampled solution: nothing bounds its height and margin
+            margin, elbow_z = -1.0, -9.0
+            bound = (-lb, np.inf, np.inf)
+        est = int(round(np.count_nonzero(bad[in_even]) * n / len(even)))
+        out[b] = (bound, {"branch": b, "bad": est, "margin": margin, "elbow_z_m": elbow_z, "estimated": True})
+    return out
+
+
+def solve_path(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig | None = None,
+               breaks: np.ndarray | None = None, home: np.ndarray | None = None, polish: bool = True) -> PathIK:
+    """IK for flange poses ``T_flange (N, 4, 4)`` (base frame, m) along a path.
+
+    The branch is chosen by (fewest bad waypoints, highest elbow, largest singularity margin; on a tie the
+    lower branch number); ``branch_scores`` lists every branch so a caller can try the next one (e.g. when
+    it collides). On a long path every branch's score is first bounded on a sample of waypoints; a branch
+    whose bound cannot beat the best one solved along the whole path is not solved (its entry in
+    ``branch_scores`` is the sample's estimate, marked ``estimated``): the choice is the same as solving all.
+
+    ``breaks[i]`` true means a travel move precedes waypoint ``i`` (its joint step is not limited).
+    """
+    cfg = IKConfig() if cfg is None else cfg
+    T_flange = np.asarray(T_flange, dtype=np.float64)
+    n = len(T_flange)
+    sh = shoulder_margin(spec, T_flange)
+    if cfg.branch is not None:
+        results = _solve_branches(spec, T_flange, [int(cfg.branch)], cfg, breaks, home, sh)
+        scores = [results[0][6]]
+    elif n <= _SAMPLE_ABOVE:
+        Q, V = ik_closed_form(spec, T_flange)
+        results = _solve_branches(spec, T_flange, list(range(8)), cfg, breaks, home, sh, Q, V)
+        scores = [r[6] for r in results]
+    else:
+        bounds = _sample_bounds(spec, T_flange, cfg, sh)
+        b0 = max(range(8), key=lambda b: (bounds[b][0], -b))
+        results = [_solve_branches(spec, T_flange, [b0], cfg, breaks, home, sh)[0]]
+        entries = {b0: results[0][6]}
+        bad0 = np.flatnonzero(results[0][3])
+        if len(bad0):  # the bounds count the other branches at the waypoints where this one is bad, too
+            bounds = _sample_bounds(spec, T_flange, cfg, sh, extra=bad0)
+        for b in sorted((b for b in range(8) if b != b0), key=lambda b: (bounds[b][0], -b), reverse=True):
+            top = max(results, key=lambda r: (r[0], -r[1]))
+            if (bounds[b][0], -b) < (top[0], -top[1]):
+                entries[b] = bounds[b][1]  # cannot win: not solved
+                continue
+            r = _solve_branches(spec, T_flange, [b], cfg, breaks, home, sh)[0]
+            results.append(r)
+            entries[b] = r[6]
+        scores = [entries[b] for b in range(8)]
+    _, b, q, reason, step, m, _ = max(results, key=lambda r: (r[0], -r[1]))
     q, reason, step = q.copy(), reason.copy(), step.copy()
     m = {k: np.array(v, copy=True) for k, v in m.items()}
     pos_err = np.full(n, np.inf)

@@ -85,12 +85,14 @@ def pose_error(T_target: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndar
     return dp, dr
 
 
-def ik_closed_form(spec: RobotSpec, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """All 8 closed-form solutions for flange poses ``T (N, 4, 4)``.
+def ik_closed_form(spec: RobotSpec, T: np.ndarray, branches=None) -> tuple[np.ndarray, np.ndarray]:
+    """The 8 closed-form solutions for flange poses ``T (N, 4, 4)``.
 
     Returns ``(q (N, 8, 6), valid (N, 8))``. Branch ``b = 4*s + 2*w + e`` picks the shoulder (``s``),
     wrist (``w``: sign of wrist_2) and elbow (``e``: sign of the elbow angle) solution. Angles are in
     (-pi, pi]; invalid branches (out of reach, wrist singular) are NaN with ``valid`` False.
+    ``branches``: only these (a sequence of branch numbers), returned in that order as ``(N, B, 6)``,
+    ``(N, B)`` (the others are not computed).
     """
     T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
     n = T.shape[0]
@@ -104,15 +106,21 @@ def ik_closed_form(spec: RobotSpec, T: np.ndarray) -> tuple[np.ndarray, np.ndarr
     ok1 = np.abs(c1) <= 1.0
     phi1 = np.arctan2(p05[:, 1], p05[:, 0])
     psi1 = np.arccos(np.clip(c1, -1.0, 1.0))
-    Q = np.full((n, 2, 2, 2, 6), np.nan)
-    V = np.zeros((n, 2, 2, 2), dtype=bool)
+    order = list(range(8)) if branches is None else [int(b) for b in branches]
+    want = set(order)
+    Q = np.full((n, len(order), 6), np.nan)
+    V = np.zeros((n, len(order)), dtype=bool)
     for i1, sg1 in enumerate((1.0, -1.0)):
+        if not any(b // 4 == i1 for b in want):
+            continue
         t1 = phi1 + sg1 * psi1 + np.pi / 2
         s1, co1 = np.sin(t1), np.cos(t1)
         c5 = (p[:, 0] * s1 - p[:, 1] * co1 - d4) / d6
         ok5 = ok1 & (np.abs(c5) <= 1.0 + 1e-12)
         a5 = np.arccos(np.clip(c5, -1.0, 1.0))
         for i5, sg5 in enumerate((1.0, -1.0)):
+            if not any(b // 2 == 2 * i1 + i5 for b in want):
+                continue
             t5 = sg5 * a5
             s5 = np.sin(t5)
             okw = ok5 & (np.abs(s5) > 1e-9)
@@ -137,14 +145,18 @@ def ik_closed_form(spec: RobotSpec, T: np.ndarray) -> tuple[np.ndarray, np.ndarr
             ok3 = okw & (np.abs(c3) <= 1.0 + 1e-12)
             a3c = np.arccos(np.clip(c3, -1.0, 1.0))
             for i3, sg3 in enumerate((1.0, -1.0)):
+                if 4 * i1 + 2 * i5 + i3 not in want:
+                    continue
                 t3 = sg3 * a3c
                 t2 = np.arctan2(p14[:, 1], p14[:, 0]) - np.arctan2(a3 * np.sin(t3), a2 + a3 * np.cos(t3))
                 t4 = _theta4(x14, t2, t3)
                 q = np.stack([t1, t2, t3, t4, t5, t6], axis=-1)
                 q = (q + np.pi) % (2 * np.pi) - np.pi
-                Q[:, i1, i5, i3] = np.where(ok3[:, None], q, np.nan)
-                V[:, i1, i5, i3] = ok3
-    return Q.reshape(n, 8, 6), V.reshape(n, 8)
+                b = 4 * i1 + 2 * i5 + i3
+                for k in (k for k, ob in enumerate(order) if ob == b):
+                    Q[:, k] = np.where(ok3[:, None], q, np.nan)
+                    V[:, k] = ok3
+    return Q, V
 
 
 def _theta4(x, t2, t3):

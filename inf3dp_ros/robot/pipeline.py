@@ -468,9 +468,9 @@ def choose_placement(spec, path: PrintPath, cfg: TrajectoryConfig, progress: Pro
 
 def _ik_branch_along(spec, T: np.ndarray, branch: int, q_ref: np.ndarray) -> np.ndarray:
     """Closed-form IK of one branch along a short path, unwrapped continuously from ``q_ref``."""
-    Q, V = ik_closed_form(spec, T)
-    q = Q[:, branch].copy()
-    if not V[:, branch].all():
+    Q, V = ik_closed_form(spec, T, [branch])
+    q = Q[:, 0].copy()
+    if not V[:, 0].all():
         return np.full_like(q, np.nan)
     seq = np.vstack([q_ref[None], q])
     for j in (0, 1, 3, 5):
@@ -923,8 +923,8 @@ def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0
     P, Qt, WH, WI = np.concatenate(P), np.concatenate(Qt), np.concatenate(WH), np.concatenate(WI)
     ins = WI == -2
     Tf = flange_targets(P[ins], Qt[ins], T_bp)
-    Qc, V = ik_closed_form(spec, Tf)
-    if not V[:, branch].all():
+    Qc, V = ik_closed_form(spec, Tf, [branch])
+    if not V[:, 0].all():
         return pos, q, wh, wpi  # cannot densify with this branch: keep the waypoints only
     # each inserted knot continues the waypoints' joint path: the branch's solution (its angles shifted by
     # whole turns) nearest to the joint interpolation between the waypoints around it; a knot that lies far
@@ -932,7 +932,7 @@ def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0
     # configuration between them) keeps the run at its waypoints only
     rows = np.arange(len(P))
     qref = np.column_stack([np.interp(rows, rows[~ins], q[:, j]) for j in range(6)])[ins]
-    dq = np.angle(np.exp(1j * (Qc[:, branch] - qref)))
+    dq = np.angle(np.exp(1j * (Qc[:, 0] - qref)))
     wp_step = np.abs(np.diff(q, axis=0)).max() if n > 1 else 0.0
     if np.abs(dq).max() > max(_DENSIFY_MAX_KNOT_DEV_RAD, wp_step):
         return pos, q, wh, wpi
