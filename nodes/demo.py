@@ -246,8 +246,25 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
     node.create_subscription(Progress, "/inf3dp/planner/progress", on_progress, 100)
     node.create_subscription(Progress, "/inf3dp/trajectory/progress", on_progress, 100)
 
-    def follow_execution():  # the mock's 50 Hz state, followed only while it matters (waiting costs nearly nothing)
-        return node.create_subscription(ExecutionState, "/inf3dp/mock_hardware/execution", execs.append, 100)
+    # the mock's state (50 Hz of its clock), followed only while it matters, on a node that no executor spins:
+    # its queue is drained when the demo looks (an executor would wake up for each message)
+    poll_node = rclpy.create_node("inf3dp_demo_execution")
+
+    def follow_execution():
+        return poll_node.create_subscription(ExecutionState, "/inf3dp/mock_hardware/execution", lambda m: None, 100)
+
+    def drain_execution() -> None:
+        sub = exec_sub
+        if sub is None:
+            return
+        while True:
+            with sub.handle:
+                r = sub.handle.take_message(sub.msg_type, False)
+            if r is None:
+                break
+            execs.append(r[0])
+        if len(execs) > 2000:
+            del execs[:-100]
 
     exec_sub = follow_execution()
     deadline = demo.t0 + args.timeout
@@ -259,11 +276,13 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
                           ("/inf3dp/planner/plan_motion", PlanMotion),
                           ("/inf3dp/trajectory/compute_trajectory", ComputeTrajectory)):
             clients[name] = (node.create_client(srv, name), srv)
-        if not spin_until(ex, lambda: all(c.service_is_ready() for c, _ in clients.values()) and execs, 60.0):
+        if not spin_until(ex, lambda: all(c.service_is_ready() for c, _ in clients.values())
+                          and (drain_execution() or execs), 60.0):
             print("demo: the nodes did not come up within 60 s (see logs/)", file=sys.stderr)
             return False
 
-        node.destroy_subscription(exec_sub)
+        poll_node.destroy_subscription(exec_sub)
+        exec_sub = None
         mcap_path = demo.out / "print"
 
         def recorder_has_joint_states() -> bool:
@@ -363,6 +382,7 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
         last = {"p": -1.0}
 
         def done():
+            drain_execution()
             mine = [e for e in execs[-5:] if e.trajectory_id == tid]
             if mine and mine[-1].progress - last["p"] >= 0.1:
                 last["p"] = mine[-1].progress
@@ -373,6 +393,7 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
 
         spin_until(ex, done, max(1.0, deadline - time.monotonic()), 0.05)
         demo.timings["execute"] = time.monotonic() - t
+        drain_execution()
         if not execs:
             print("demo: execution FAILED: no state from the mock hardware", flush=True)
             return False
@@ -385,6 +406,7 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
         print(f"demo: execution {'finished' if ok else 'FAILED: ' + fin.state + ' ' + fin.message}", flush=True)
         return ok
     finally:
+        poll_node.destroy_node()
         node.destroy_node()
         rclpy.try_shutdown()
 

@@ -175,10 +175,11 @@ def run_node(args, ros: list[str]) -> int:
         return n
 
     def drain_loop() -> None:
+        # polled (raw takes): 5 ms between empty polls (the queues hold 2 s of /joint_states at 500 Hz)
         while not stop.is_set():
             try:
                 if drain_once() == 0:
-                    time.sleep(0.001)
+                    time.sleep(0.005)
             except Exception as e:  # never lose the file because of one message
                 log.error(f"recorder: {type(e).__name__}: {e}")
                 time.sleep(0.01)
@@ -199,10 +200,14 @@ def run_node(args, ros: list[str]) -> int:
             subscribe(topic, types[0], QosSpec(durability="transient_local" if durable else "volatile",
                                                depth=1 if durable else 100))
 
+    ticks = [0]
+
     def tick() -> None:
         with lock:
             writer.maybe_flush()
-        discover()
+        ticks[0] += 1
+        if ticks[0] % 5 == 1:  # the graph every second
+            discover()
 
     node.create_timer(0.2, tick)
     install_shutdown_signals(stop.set)

@@ -145,10 +145,13 @@ class HorizonStream:
             T = nt * dt
             rate = 1.0 - tau / T
             sp = path_end + tau - tau**2 / (2 * T)
-            qt = np.stack([np.interp(sp, s.t, s.q[:, j]) for j in range(s.q.shape[1])], axis=1)
-            vt = np.stack([np.interp(sp, s.t, self.qd[:, j]) for j in range(s.q.shape[1])], axis=1) * rate[:, None]
+            # the tail lies within stop_s / 2 beyond path_end: interpolate on that stretch of the plan only
+            w = slice(j1, min(m, j1 + nt + 2))
+            tw = s.t[w]
+            qt = np.stack([np.interp(sp, tw, s.q[w, j]) for j in range(s.q.shape[1])], axis=1)
+            vt = np.stack([np.interp(sp, tw, self.qd[w, j]) for j in range(s.q.shape[1])], axis=1) * rate[:, None]
             vt[-1] = 0.0
-            ii = np.clip(np.searchsorted(s.t, sp, side="right") - 1, 0, m - 1)
+            ii = np.clip(j1 + np.searchsorted(tw, sp, side="right") - 1, 0, m - 1)
             tfs = np.r_[tfs, path_end + tau]
             prog = np.r_[prog, sp]
             q, qd = np.vstack([q, qt]), np.vstack([qd, vt])

@@ -389,9 +389,16 @@ class ExtrusionPlan:
     def progress(self) -> np.ndarray:
         return self.tfs_ns if self.progress_ns is None else self.progress_ns
 
+    def _floats(self) -> tuple[np.ndarray, np.ndarray]:
+        f = getattr(self, "_f", None)
+        if f is None:
+            f = self._f = (self.tfs_ns.astype(float), self.progress.astype(float))
+        return f
+
     def progress_at(self, rel_ns: float) -> float:
         """Plan time reached at trajectory time ``rel_ns`` (clamped to the plan's points)."""
-        return float(np.interp(rel_ns, self.tfs_ns.astype(float), self.progress.astype(float)))
+        t, p = self._floats()
+        return float(np.interp(rel_ns, t, p))
 
     @property
     def key(self) -> tuple[int, int]:
@@ -423,7 +430,7 @@ class ExtrusionPlan:
         if len(self.tfs_ns) < 2:
             return 0.0, 0.0
         vol, fil = self._cumulative()
-        p = self.progress.astype(float)
+        p = self._floats()[1]
         return float(np.interp(progress_ns, p, vol)), float(np.interp(progress_ns, p, fil))
 
 

@@ -17,6 +17,7 @@ complete record, and :func:`recover` rewrites them.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -95,7 +96,6 @@ def rosbag2_metadata(files: list[tuple[str, dict[str, TopicStats]]], qos: dict[s
     """The ``rosbag2_bagfile_information`` of a bag as rosbag2 (Jazzy, version 9) writes it: per topic name,
     type, ``cdr``, the offered QoS (a list, version 9), the RIHS01 type hash and the count; per file its path,
     start, duration and count."""
-    import yaml
 
     def span(stats):
         firsts = [t.first_ns for t in stats.values() if t.count]
@@ -122,7 +122,7 @@ def rosbag2_metadata(files: list[tuple[str, dict[str, TopicStats]]], qos: dict[s
         "message_count": int(sum(t.count for t in topics.values())),
         "topics_with_message_count": [
             {"topic_metadata": {"name": name, "type": t.type_name, "serialization_format": "cdr",
-                                "offered_qos_profiles": yaml.safe_load((qos.get(name) or QosSpec()).to_yaml()),
+                                "offered_qos_profiles": _qos_profiles((qos.get(name) or QosSpec()).to_yaml()),
                                 "type_description_hash": type_hash(t.type_name)},
              "message_count": int(t.count)}
             for name, t in topics.items()
@@ -138,10 +138,20 @@ def rosbag2_metadata(files: list[tuple[str, dict[str, TopicStats]]], qos: dict[s
     }
 
 
-def dump_yaml(d: dict) -> str:
+@functools.lru_cache(maxsize=256)
+def _qos_profiles(text: str) -> list:
     import yaml
 
-    return yaml.safe_dump(d, sort_keys=False, default_flow_style=False)
+    return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+
+
+def dump_yaml(d: dict) -> str:
+    """YAML as rosbag2 writes its metadata (block style, keys in order); libyaml's emitter where PyYAML has it
+    (the recorder rewrites the metadata after every chunk)."""
+    import yaml
+
+    return yaml.dump(d, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper), sort_keys=False,
+                     default_flow_style=False)
 
 
 class BagWriter:
