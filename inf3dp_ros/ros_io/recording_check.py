@@ -195,10 +195,21 @@ def replay(rec: dict, dt_ns: int = 2_000_000) -> dict:
     # the messages of the print: those an extrusion trajectory goes with (same stamp, same last point time, as
     # the controller pairs them); others (the hold the trajectory node sends until the controller acknowledges
     # it) carry no plan time
-    keys = {(ns(e.header.stamp), dur_ns(e.time_from_start[-1])) for e in rec.get(EXTRUSION_TRAJECTORY_TOPIC, [])
-            if len(e.time_from_start)}
-    printing = np.array([m is not None and (m.stamp, int(m.t[-1])) in keys for m in msgs], bool)
-    plan_rel = np.where((which >= 0) & printing[np.maximum(which, 0)], rel, np.nan) if len(msgs) else rel
+    # plan time: the trajectory time, except in a message's braking tail (a stream that came late), where the
+    # extrusion trajectory's ``progress`` says how far along the plan the slowing motion has come
+    twins = {}
+    for e in rec.get(EXTRUSION_TRAJECTORY_TOPIC, []):
+        if len(e.time_from_start):
+            et_ns = np.array([dur_ns(d) for d in e.time_from_start], np.int64)
+            pr = np.round(np.asarray(e.progress, float) * 1e9) if len(e.progress) == len(et_ns) else et_ns
+            twins[(ns(e.header.stamp), int(et_ns[-1]))] = (et_ns.astype(float), np.asarray(pr, float))
+    printing = np.array([m is not None and (m.stamp, int(m.t[-1])) in twins for m in msgs], bool)
+    plan_rel = np.full(len(js_t), np.nan)
+    for k in np.flatnonzero(printing):
+        sel = (which == k) & np.isfinite(rel)
+        if np.any(sel):
+            et_f, pr = twins[(msgs[k].stamp, int(msgs[k].t[-1]))]
+            plan_rel[sel] = np.interp(rel[sel], et_f, pr)
     last = [m for m, p in zip(msgs, printing) if p]
     # before the first activation the robot stands where it starts
     return {"t": js_t, "q": js_q, "replay": rep, "rel": rel, "plan_rel": plan_rel, "activations": len(acts),
@@ -261,7 +272,8 @@ def check_recording(rec: dict, plan_dir: Path) -> dict:
     # volume per mm: the plan time each extruder state was reached at (the replay's trajectory time, minus the
     # approach move the trajectory node puts before the plan: the last message ends where the plan ends)
     rel_at = rp["plan_rel"][jt_idx] * 1e-9
-    valid = np.isfinite(rel_at)
+    # a state whose cycle's /joint_states is not in the recording (lost) has no plan time: not mapped
+    valid = np.isfinite(rel_at) & (js_t[jt_idx] == et)
     offset = rp["last_point_s"] - S.duration
     s_plan = np.clip(rel_at - offset, 0.0, S.duration)
     s_run = np.maximum.accumulate(np.where(valid, s_plan, 0.0))  # furthest plan time reached
