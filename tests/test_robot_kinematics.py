@@ -219,6 +219,17 @@ def test_branch_flip_detected_by_joint_step():
     assert sub.continuous(res.q, res.branch, 0.25, np.array([100]))[0]
 
 
+@pytest.mark.parametrize("robot", ["ur5e", "ur10"])
+def test_elbow_height_matches_dh_frames(robot):
+    from inf3dp_ros.robot.ik import _elbow_z
+
+    spec = get_robot(robot)
+    q = np.random.default_rng(4).uniform(-np.pi, np.pi, (200, 6))
+    assert np.allclose(_elbow_z(spec, q), dh_frames(spec, q)[:, 2, 2, 3], atol=1e-12)
+    R, p = flange_pose(spec, q, upto=3)
+    assert np.allclose(p, dh_frames(spec, q)[:, 3, :3, 3], atol=1e-12)
+
+
 def test_flange_pose_matches_dh_frames():
     spec = get_robot("ur5e")
     q = np.random.default_rng(3).uniform(-np.pi, np.pi, (500, 6))

@@ -396,8 +396,12 @@ class _SubPoses:
 
 
 def _elbow_z(spec: RobotSpec, q: np.ndarray) -> np.ndarray:
-    """Height of the elbow (the frame after joint 2) above the base, ``q (N, 6)`` -> ``(N,)`` (NaN rows: NaN)."""
-    return flange_pose(spec, q, upto=2)[1][:, 2]
+    """Height of the elbow (the frame after joint 2) above the base, ``q (N, 6)`` -> ``(N,)`` (NaN rows: NaN):
+    ``d1 + sin(alpha1) a2 sin(q2) + cos(alpha1) d2`` (the z row of ``Rz(q1) Rx(alpha1)`` does not depend on q1)."""
+    q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+    a1 = float(spec.alpha_arr[0])
+    d1, d2, a2 = float(spec.d_arr[0]), float(spec.d_arr[1]), float(spec.a_arr[1])
+    return d1 + np.sin(a1) * a2 * np.sin(q[:, 1]) + np.cos(a1) * d2
 
 
 def _branch_score(spec: RobotSpec, q: np.ndarray, reason: np.ndarray, m: dict) -> tuple[tuple, dict]:
