@@ -308,6 +308,7 @@ def test_bag_directory_and_serialized_metadata_as_rosbag2_reads_them(tmp_path):
     w = mcap_io.BagWriter(tmp_path / "bag", flush_interval_s=3600.0)
     w.add_topic("/chatter", "std_msgs/msg/String", mcap_io.QosSpec(depth=100))
     w.add_topic("/latched", "std_msgs/msg/String", mcap_io.QosSpec(durability="transient_local", depth=1))
+    w.add_topic("/other", "std_msgs/msg/String", mcap_io.QosSpec(depth=100))  # the same QoS as /chatter
     for i in range(30):
         w.write("/chatter", ts.serialize_cdr(String(data=f"m{i}"), "std_msgs/msg/String"), 10**18 + i * 10**7)
     w.flush()
@@ -317,13 +318,16 @@ def test_bag_directory_and_serialized_metadata_as_rosbag2_reads_them(tmp_path):
     w.close()
     assert w.path == tmp_path / "bag" / "bag_0.mcap"
     with Reader(tmp_path / "bag") as r:
-        assert r.message_count == 31 and {c.topic for c in r.connections} == {"/chatter", "/latched"}
+        assert r.message_count == 31 and {c.topic for c in r.connections} == {"/chatter", "/latched", "/other"}
         assert r.duration == 10**9 + 1
     with AnyReader([w.path]) as r:
         assert sum(1 for _ in r.messages()) == 31
     with open(w.path, "rb") as f:
         (md,) = [m for m in make_reader(f).iter_metadata() if m.name == "rosbag2"]
     d = yaml.safe_load(md.metadata["serialized_metadata"])
+    # plain YAML as rosbag2 writes it: topics with the same QoS share no anchor/alias
+    assert "&id" not in md.metadata["serialized_metadata"] and "*id" not in md.metadata["serialized_metadata"]
+    assert "*id" not in (tmp_path / "bag" / "metadata.yaml").read_text()
     # the fields rosbag2's YAML decoder reads (version 9), at the root
     assert d["version"] == 9 and d["storage_identifier"] == "mcap" and d["relative_file_paths"] == ["bag_0.mcap"]
     assert d["duration"]["nanoseconds"] == 10**9 and d["starting_time"]["nanoseconds_since_epoch"] == 10**18

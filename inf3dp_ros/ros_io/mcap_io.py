@@ -17,6 +17,7 @@ complete record, and :func:`recover` rewrites them.
 
 from __future__ import annotations
 
+import copy
 import functools
 import time
 from collections.abc import Iterator
@@ -122,7 +123,8 @@ def rosbag2_metadata(files: list[tuple[str, dict[str, TopicStats]]], qos: dict[s
         "message_count": int(sum(t.count for t in topics.values())),
         "topics_with_message_count": [
             {"topic_metadata": {"name": name, "type": t.type_name, "serialization_format": "cdr",
-                                "offered_qos_profiles": _qos_profiles((qos.get(name) or QosSpec()).to_yaml()),
+                                "offered_qos_profiles": copy.deepcopy(
+                                    _qos_profiles((qos.get(name) or QosSpec()).to_yaml())),  # no YAML aliases
                                 "type_description_hash": type_hash(t.type_name)},
              "message_count": int(t.count)}
             for name, t in topics.items()
