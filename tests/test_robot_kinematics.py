@@ -226,8 +226,6 @@ def test_elbow_height_matches_dh_frames(robot):
     spec = get_robot(robot)
     q = np.random.default_rng(4).uniform(-np.pi, np.pi, (200, 6))
     assert np.allclose(_elbow_z(spec, q), dh_frames(spec, q)[:, 2, 2, 3], atol=1e-12)
-    R, p = flange_pose(spec, q, upto=3)
-    assert np.allclose(p, dh_frames(spec, q)[:, 3, :3, 3], atol=1e-12)
 
 
 def test_flange_pose_matches_dh_frames():

@@ -265,6 +265,13 @@ def shoulder_margin(spec: RobotSpec, T_flange: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(r2 - spec.d[3] ** 2, 0.0)) / spec.reach_m
 
 
+def _near_singular(wrist: np.ndarray, elbow: np.ndarray, shoulder: np.ndarray, cfg: IKConfig) -> np.ndarray:
+    """Waypoints within a singularity margin (per waypoint: the sampled bounds of :func:`solve_path` rely on
+    it); ``shoulder`` broadcasts against ``wrist``/``elbow``."""
+    with np.errstate(invalid="ignore"):
+        return (wrist < cfg.min_wrist_margin) | (elbow < cfg.min_elbow_margin) | (shoulder < cfg.min_shoulder_margin)
+
+
 def evaluate_branches(spec: RobotSpec, Q: np.ndarray, V: np.ndarray, cfg: IKConfig, breaks=None, home=None,
                       shoulder: np.ndarray | None = None):
     """:func:`evaluate_branch` for several branches at once: ``Q (N, B, 6)``, ``V (N, B)``; returns
@@ -280,8 +287,7 @@ def evaluate_branches(spec: RobotSpec, Q: np.ndarray, V: np.ndarray, cfg: IKConf
     reason[lim] |= 2
     sh = np.full(len(q), np.inf) if shoulder is None else np.asarray(shoulder)
     m = {"wrist": np.abs(np.sin(q[..., 4])), "elbow": np.abs(np.sin(q[..., 2])), "shoulder": sh}
-    sing = fin & ((m["wrist"] < cfg.min_wrist_margin) | (m["elbow"] < cfg.min_elbow_margin)
-                  | (sh < cfg.min_shoulder_margin)[:, None])
+    sing = fin & _near_singular(m["wrist"], m["elbow"], sh[:, None], cfg)
     reason[sing] |= 4
     step = _steps(q, breaks)
     reason[step > cfg.max_joint_step_rad] |= 8
@@ -296,11 +302,10 @@ def evaluate_branch(spec: RobotSpec, Qb: np.ndarray, Vb: np.ndarray, cfg: IKConf
                                                 "shoulder": m["shoulder"]}
 
 
-def flange_pose(spec: RobotSpec, q: np.ndarray, upto: int = 6) -> tuple[np.ndarray, np.ndarray]:
+def flange_pose(spec: RobotSpec, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Flange rotation ``(N, 3, 3)`` and position ``(N, 3)`` of joint vectors ``q (N, 6)``: the DH chain
-    composed column by column (the same pose as ``dh_frames(spec, q)[:, 6]``, without batched 4x4 products);
-    ``upto`` < 6: the frame after that many joints (``dh_frames(spec, q)[:, upto]``)."""
-    q = np.atleast_2d(np.asarray(q, dtype=np.float64))[:, :upto]
+    composed column by column (the same pose as ``dh_frames(spec, q)[:, 6]``, without batched 4x4 products)."""
+    q = np.atleast_2d(np.asarray(q, dtype=np.float64))
     ct, st = np.cos(q), np.sin(q)
     n = len(q)
     x = np.zeros((n, 3))
@@ -308,7 +313,7 @@ def flange_pose(spec: RobotSpec, q: np.ndarray, upto: int = 6) -> tuple[np.ndarr
     z = np.zeros((n, 3))
     p = np.zeros((n, 3))
     x[:, 0] = y[:, 1] = z[:, 2] = 1.0
-    for i in range(upto):
+    for i in range(6):
         ca, sa = float(np.cos(spec.alpha_arr[i])), float(np.sin(spec.alpha_arr[i]))
         a, d = float(spec.a_arr[i]), float(spec.d_arr[i])
         c, s = ct[:, i:i + 1], st[:, i:i + 1]
@@ -461,9 +466,7 @@ def _sample_bounds(spec: RobotSpec, T_flange: np.ndarray, cfg: IKConfig, sh: np.
     for b in range(8):
         q, v = Q[:, b], V[:, b]
         wrist, elbow = np.abs(np.sin(q[:, 4])), np.abs(np.sin(q[:, 2]))
-        with np.errstate(invalid="ignore"):
-            sing = v & ((wrist < cfg.min_wrist_margin) | (elbow < cfg.min_elbow_margin)
-                        | (sh[rows] < cfg.min_shoulder_margin))
+        sing = v & _near_singular(wrist, elbow, sh[rows], cfg)
         bad = ~v | sing
         lb = int(np.count_nonzero(bad))
         if v.any():
