@@ -45,6 +45,18 @@ def qos_profile(spec: QosSpec):
     )
 
 
+def take_all(sub, raw: bool = False) -> list:
+    """Everything waiting in subscription ``sub``'s queue, as ``(message, info)`` pairs (raw: CDR bytes), taken
+    without an executor (a node polled instead of woken up for each message)."""
+    out = []
+    while True:
+        with sub.handle:
+            r = sub.handle.take_message(sub.msg_type, raw)
+        if r is None:
+            return out
+        out.append(r)
+
+
 def spin_until(executor, predicate: Callable[[], bool], timeout: float, step: float = 0.02) -> bool:
     """Spin ``executor`` with spin_once until ``predicate()`` or ``timeout`` s (faster than
     spin_until_future_complete in rclpy 7)."""

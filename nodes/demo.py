@@ -225,7 +225,7 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    from nodes.common import spin_until
+    from nodes.common import spin_until, take_all
 
     args = demo.args
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)  # Ctrl-C / SIGTERM handled by run()
@@ -254,15 +254,9 @@ def _drive(demo: Demo, model: Path, plan_dir: Path, interrupted) -> bool:
         return poll_node.create_subscription(ExecutionState, "/inf3dp/mock_hardware/execution", lambda m: None, 100)
 
     def drain_execution() -> None:
-        sub = exec_sub
-        if sub is None:
+        if exec_sub is None:
             return
-        while True:
-            with sub.handle:
-                r = sub.handle.take_message(sub.msg_type, False)
-            if r is None:
-                break
-            execs.append(r[0])
+        execs.extend(m for m, _ in take_all(exec_sub))
         if len(execs) > 2000:
             del execs[:-100]
 

@@ -104,7 +104,7 @@ def run_node(args, ros: list[str]) -> int:
     from rclpy.qos import DurabilityPolicy
     from rclpy.signals import SignalHandlerOptions
 
-    from nodes.common import check_ros_env, import_type, install_shutdown_signals, qos_profile
+    from nodes.common import check_ros_env, import_type, install_shutdown_signals, qos_profile, take_all
 
     check_ros_env()
     rclpy.init(args=["--ros-args", *ros[1:]] if ros else None, signal_handler_options=SignalHandlerOptions.NO)
@@ -164,12 +164,7 @@ def run_node(args, ros: list[str]) -> int:
     def drain_once() -> int:
         n = 0
         for sub, cb in list(polled):
-            while True:
-                with sub.handle:
-                    r = sub.handle.take_message(sub.msg_type, True)
-                if r is None:
-                    break
-                data, info = r
+            for data, info in take_all(sub, raw=True):
                 cb(data, info)
                 n += 1
         return n
