@@ -161,11 +161,14 @@ def _plan(duration=3.0):
     return concat(approach(HOME, s.q[0], max_vel=0.5), s) if np.max(np.abs(s.q[0] - HOME)) > 1e-9 else s
 
 
-def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0, lead_s=0.0, late=None, ext_delay=0):
+def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0, lead_s=0.0, late=None, ext_delay=0,
+                overestimate=None):
     """The controller fed by the stream as the trajectory node feeds it (messages due by the controller's
     reference time, stamped on its clock from its latest state, arriving ``latency_cycles`` later; the
     arrival is predicted ``error_cycles`` off; ``late`` = (k, cycles): message k arrives that much later;
-    each message's extrusion trajectory arrives ``ext_delay`` cycles after its JointTrajectory)."""
+    each message's extrusion trajectory arrives ``ext_delay`` cycles after its JointTrajectory;
+    ``overestimate(s)``: how far ahead of the reported plan time ``s`` the sender believes the controller is
+    when it decides which message is due, as when it extrapolates the clock of a simulator that stalled)."""
     hs = HorizonStream(s, cfg or HorizonConfig())
     sched = StreamSchedule(hs)
     ctl = ScaledJointTrajectoryController(s.q[0])
@@ -180,7 +183,7 @@ def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0, lead_
         now = t + k * dt
         ctl.set_scaling(scaling_at(now - t))
         s_now = ctl.reference_time_ns * 1e-9  # the latest state: plan time s_now at the previous cycle
-        if sched.due(s_now):
+        if sched.due(s_now + (overestimate(s_now) if overestimate is not None else 0.0)):
             arrive = now + latency_cycles * dt
             if late is not None and sched.next == late[0]:
                 arrive += late[1] * dt
@@ -264,6 +267,25 @@ def test_speed_scaling_keeps_the_path_and_the_volume_per_length(error_cycles, le
     assert np.max(np.abs(vol - vplan)) < 0.01 * planned_cum[-1]
     # the print took longer on the clock than its plan
     assert len(log) * s.dt > s.duration + 1.0
+
+
+def test_messages_sent_early_still_hold_where_the_robot_is():
+    """The sender overestimates the controller's progress by 0.6 s for a while (a stalled simulator's clock,
+    extrapolated): three messages go out at once, each before its send point. Each one still starts before the
+    plan time the controller reported, so the controller samples inside it (no blend off the path) and the
+    path and the volume per length are executed exactly."""
+    s = _plan()
+    cfg = HorizonConfig(period_s=0.25, horizon_s=1.0)
+    log, hs = _run_stream(s, lambda t: 1.0, cfg, overestimate=lambda s_now: 0.6 if 1.0 < s_now < 1.3 else 0.0)
+    ref = np.array([r[0] for r in log])
+    q = np.array([r[1] for r in log])
+    vol = np.array([r[4] for r in log])
+    j = np.clip(np.round(ref / s.dt).astype(int), 0, len(s.t) - 1)
+    on_grid = (ref >= 0) & (np.abs(ref - j * s.dt) < 1e-8)
+    assert on_grid[ref >= 0].mean() > 0.99
+    assert np.max(np.abs(q[on_grid] - s.q[j[on_grid]])) < 1e-9
+    planned = np.interp(ref, s.t, np.r_[0.0, np.cumsum(s.flow[:-1] * s.dt)])
+    assert np.max(np.abs(vol - planned)) < 1e-3 * planned[-1]
 
 
 def test_a_late_message_after_a_braking_tail_keeps_the_volume():

@@ -110,13 +110,20 @@ class HorizonStream:
         """Plan time once past which message ``k`` is sent (0 for the first)."""
         return 0.0 if k == 0 else max(0.0, k * self.cfg.period_s - self.cfg.back_s / 2)
 
-    def message(self, k: int, s_from: float | None = None) -> HorizonMessage:
+    def message(self, k: int, s_from: float | None = None, reached: float | None = None) -> HorizonMessage:
         """Message ``k``; ``s_from``: its motion starts there instead (the controller blends from where the
-        robot is to that first point; the extrusion keeps the earlier points, ``etfs``)."""
+        robot is to that first point; the extrusion keeps the earlier points, ``etfs``); ``reached``: a plan
+        time the controller has reported reaching (the robot is there or beyond): the message starts
+        ``back_s`` before it if that is earlier than its own start, so that it holds where the robot is when
+        it arrives even if it is sent early (a sender that overestimates the controller's progress, as when a
+        simulated controller's clock stalls)."""
         if not 0 <= k < self.count:
             raise IndexError(k)
         sk = k * self.cfg.period_s
-        m = self._segment(sk - self.cfg.back_s, sk + self.cfg.horizon_s, k, self.send_point(k))
+        start = sk - self.cfg.back_s
+        if reached is not None and math.isfinite(reached):
+            start = min(start, reached - self.cfg.back_s)
+        m = self._segment(start, sk + self.cfg.horizon_s, k, self.send_point(k))
         if s_from is None or s_from <= m.tfs[0]:
             return m
         keep = m.tfs >= min(s_from, m.path_end_s - self.dt) - 1e-9
@@ -206,20 +213,22 @@ class StreamSchedule:
         robot stands at rest (the controller holds it there until then, whatever the delivery delay).
         A later one is stamped so that at ``t_arrival_ns`` its plan time is
         ``s_at + scaling * (t_arrival_ns - t_ns)``: the controller samples inside it at once (its first point
-        lies ``back_s / 2`` or more in the past) and continues the path. Under speed scaling below 1 with
+        lies ``back_s / 2`` or more in the past, and ``back_s`` or more before ``s_at``, even when the message is
+        sent before its send point is reached) and continues the path. Under speed scaling below 1 with
         ``lead_s`` > 0 the motion starts ``lead_s`` of plan time beyond that predicted plan time: the controller
         blends from wherever the robot is to that first point, so an arrival up to ``lead_s`` of controller
         time later than predicted never makes the robot jump (at full speed the stamp is exact whatever the
         arrival, and the message is sampled inside)."""
         k = self.next
-        s_from = None
+        s_from, reached = None, None
         if k == 0:
             self.stamp_ns = int(t_ns + round(self.stream.cfg.start_delay_s * max(float(rate), 1.0) * 1e9))
         else:
             ta = int(t_ns if t_arrival_ns is None else t_arrival_ns)
             s_pred = s_at + float(scaling) * (ta - int(t_ns)) * 1e-9
             self.stamp_ns = anchor(ta, s_pred)
+            reached = s_at
             if scaling < 1.0 and lead_s > 0:
                 s_from = s_pred + lead_s
         self.next += 1
-        return self.stamp_ns, self.stream.message(k, s_from)
+        return self.stamp_ns, self.stream.message(k, s_from, reached)
