@@ -1,11 +1,12 @@
 """Execution through the ROS suite checked against the plan and against a model of the controller.
 
-  .venv/bin/python benchmarks/execution_bench.py [--plan DIR] [--start S] [--window S] [--speed 1]
+  .venv/bin/python benchmarks/execution_bench.py [--plan DIR] [--start S] [--window S] [--speed 1] [--slow A:B]
 
 Executes a plan's ``trajectory.npz`` (default: a synthetic 30 s print; ``--plan``: a window of ``--window`` s
 of a real plan from ``--start`` s, eased in and out to rest so that it is a trajectory of its own) with
 ``inf3dp demo --from-plan`` (recorder, mock hardware, trajectory node in their own processes) while this
-process changes the mock's speed scaling 100 -> 30 -> 100 % and pauses the print once. Then, from the
+process changes the mock's speed scaling 100 -> 30 -> 100 % (at 30 % from fraction A to fraction B of the
+print's messages, ``--slow``, default 0.25:0.55) and pauses the print once (at fraction 0.75). Then, from the
 recording alone (``DIR/print/``, a rosbag2 bag):
 
 1. **Replay**: the recorded ``JointTrajectory`` messages through a model of Jazzy's JointTrajectoryController
@@ -49,7 +50,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from inf3dp_ros.ros_io.recording_check import check_recording, read_bag  # noqa: E402
 from inf3dp_ros.ros_io.topics import EXECUTION_TOPIC, JOINT_NAMES, MOCK_HARDWARE_NODE  # noqa: E402
 
-SCALING_STEPS = ((0.25, 30.0), (0.55, 100.0))  # (fraction of the print's messages executed, speed scaling %)
+SLOW = (0.25, 0.55)  # fractions of the print's messages executed between which the speed scaling is 30 %
 PAUSE_AT = 0.75  # fraction at which the print is paused
 PAUSE_S = 1.5
 
@@ -92,7 +93,7 @@ def window_plan(plan: Path, start: float, window: float, out: Path, ease: float 
 class Driver:
     """Changes the mock's speed scaling and pauses it as the print progresses (its own rclpy node)."""
 
-    def __init__(self):
+    def __init__(self, slow: tuple[float, float] = SLOW):
         import rclpy
         from inf3dp_msgs.msg import ExecutionState
         from rclpy.executors import SingleThreadedExecutor
@@ -106,6 +107,7 @@ class Driver:
         self.node.create_subscription(ExecutionState, EXECUTION_TOPIC, self._on_exec, 100)
         self.events: list[tuple[float, str]] = []
         self.stop = threading.Event()
+        self.steps = [(slow[0], 30.0), (slow[1], 100.0)]  # (fraction of the messages executed, speed scaling %)
 
     def _on_exec(self, m) -> None:
         self.state = m
@@ -128,7 +130,7 @@ class Driver:
         call_service(self.node, self.ex, Trigger, f"{MOCK_HARDWARE_NODE}/{what}", Trigger.Request(), 10.0, 10.0)
 
     def run(self) -> None:
-        steps = list(SCALING_STEPS)
+        steps = list(self.steps)
         paused = False
         while not self.stop.is_set():
             self.ex.spin_once(timeout_sec=0.05)
@@ -162,7 +164,15 @@ def main() -> int:
     ap.add_argument("--speed", type=float, default=1.0, help="mock hardware speed (simulated s per wall s)")
     ap.add_argument("--name", default="execution", help="results file name")
     ap.add_argument("--keep", default=None, help="keep the run's files in this directory")
+    ap.add_argument("--slow", default=f"{SLOW[0]}:{SLOW[1]}",
+                    help="fractions A:B of the print's messages between which the speed scaling is 30 %%")
     args = ap.parse_args()
+    try:
+        slow = tuple(float(v) for v in args.slow.split(":"))
+        if len(slow) != 2 or not 0 <= slow[0] < slow[1] < PAUSE_AT:
+            raise ValueError
+    except ValueError:
+        raise SystemExit(f"--slow must be A:B with 0 <= A < B < {PAUSE_AT}, got {args.slow!r}") from None
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     dom = str(random.randint(40, 200))
     os.environ["ROS_DOMAIN_ID"] = dom
@@ -186,7 +196,7 @@ def main() -> int:
     cmd = [sys.executable, "-m", "inf3dp_ros.cli", "demo", "--from-plan", str(plan), "--out", str(out),
            "--speed", str(args.speed), "--domain-id", dom]
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    drv = Driver()
+    drv = Driver(slow)
     th = threading.Thread(target=drv.run, daemon=True)
     th.start()
     t0 = time.monotonic()
