@@ -1,12 +1,14 @@
 """Execution through the ROS suite checked against the plan and against a model of the controller.
 
-  .venv/bin/python benchmarks/execution_bench.py [--plan DIR] [--start S] [--window S] [--speed 1] [--slow A:B]
+  .venv/bin/python benchmarks/execution_bench.py [--plan DIR] [--start S] [--window S] [--speed 1]
+      [--slow A:B] [--plain]
 
 Executes a plan's ``trajectory.npz`` (default: a synthetic 30 s print; ``--plan``: a window of ``--window`` s
 of a real plan from ``--start`` s, eased in and out to rest so that it is a trajectory of its own) with
 ``inf3dp demo --from-plan`` (recorder, mock hardware, trajectory node in their own processes) while this
 process changes the mock's speed scaling 100 -> 30 -> 100 % (at 30 % from fraction A to fraction B of the
-print's messages, ``--slow``, default 0.25:0.55) and pauses the print once (at fraction 0.75). Then, from the
+print's messages, ``--slow``, default 0.25:0.55) and pauses the print once (at fraction 0.75; ``--plain``:
+neither, the print runs at full speed). Then, from the
 recording alone (``DIR/print/``, a rosbag2 bag):
 
 1. **Replay**: the recorded ``JointTrajectory`` messages through a model of Jazzy's JointTrajectoryController
@@ -93,7 +95,7 @@ def window_plan(plan: Path, start: float, window: float, out: Path, ease: float 
 class Driver:
     """Changes the mock's speed scaling and pauses it as the print progresses (its own rclpy node)."""
 
-    def __init__(self, slow: tuple[float, float] = SLOW):
+    def __init__(self, slow: tuple[float, float] = SLOW, plain: bool = False):
         import rclpy
         from inf3dp_msgs.msg import ExecutionState
         from rclpy.executors import SingleThreadedExecutor
@@ -108,6 +110,7 @@ class Driver:
         self.events: list[tuple[float, str]] = []
         self.stop = threading.Event()
         self.steps = [(slow[0], 30.0), (slow[1], 100.0)]  # (fraction of the messages executed, speed scaling %)
+        self.plain = plain
 
     def _on_exec(self, m) -> None:
         self.state = m
@@ -134,6 +137,8 @@ class Driver:
         paused = False
         while not self.stop.is_set():
             self.ex.spin_once(timeout_sec=0.05)
+            if self.plain:
+                continue
             m = self.state
             if m is None or m.state not in ("executing", "paused") or m.chunk_count < 4:
                 continue
@@ -166,6 +171,7 @@ def main() -> int:
     ap.add_argument("--keep", default=None, help="keep the run's files in this directory")
     ap.add_argument("--slow", default=f"{SLOW[0]}:{SLOW[1]}",
                     help="fractions A:B of the print's messages between which the speed scaling is 30 %%")
+    ap.add_argument("--plain", action="store_true", help="no speed scaling change and no pause")
     args = ap.parse_args()
     try:
         slow = tuple(float(v) for v in args.slow.split(":"))
@@ -196,7 +202,7 @@ def main() -> int:
     cmd = [sys.executable, "-m", "inf3dp_ros.cli", "demo", "--from-plan", str(plan), "--out", str(out),
            "--speed", str(args.speed), "--domain-id", dom]
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    drv = Driver(slow)
+    drv = Driver(slow, args.plain)
     th = threading.Thread(target=drv.run, daemon=True)
     th.start()
     t0 = time.monotonic()
@@ -216,11 +222,20 @@ def main() -> int:
     print(json.dumps(res, indent=1, default=float))
     rp, pa, vo = res["replay"], res["path"], res["volume"]
     paused = res["pauses"][0]["volume_while_stopped_mm3"] if res["pauses"] else float("nan")
-    recd.headline(f"{what}, 100 -> 30 -> 100 % and a pause: replay through a JTC model (worst joint difference) / "
-                  "nozzle tip to the planned path while extruding / volume per mm of path (worst deviation) / "
-                  "volume extruded while paused",
-                  f"{rp['max_error_rad']:.1e} rad / {pa['max_tip_deviation_mm']:.3f} mm / "
-                  f"{vo['max_abs_dev_pct']:.3f} % / {paused:g} mm^3", "", "<= 1e-3 rad / <= 0.1 mm / <= 1 % / 0")
+    events = "full speed" if args.plain else f"100 -> 30 -> 100 % (30 % from {slow[0]:g} to {slow[1]:g}) and a pause"
+    js = res["joint_states"]
+    figures = (f"{rp['max_error_rad']:.1e} rad / {pa['max_tip_deviation_mm']:.3f} mm / {vo['max_abs_dev_pct']:.3f} % / "
+               f"{js['max_gap_ms']:g} ms, {js['missing']} lost")
+    what_fig = ("replay through a JTC model (worst joint difference) / nozzle tip to the planned path while "
+                "extruding / volume per mm of path (worst deviation) / /joint_states largest gap, messages lost")
+    target = "<= 1e-3 rad / <= 0.1 mm / <= 1 % / <= 10 ms, 0"
+    if not args.plain:
+        what_fig += " / volume extruded while paused"
+        figures += f" / {paused:g} mm^3"
+        target += " / 0"
+    if r.returncode != 0:
+        figures = f"execution FAILED (demo rc {r.returncode}; figures up to the failure: {figures})"
+    recd.headline(f"{what}, {events}: {what_fig}", figures, "", target)
     res["wall_s"] = wall
     res["demo_rc"] = r.returncode
     recd.write(res)

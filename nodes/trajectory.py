@@ -438,7 +438,7 @@ class TrajectoryNode(Node):
 
     def stream_trajectory(self, hs, traj_id: str, progress) -> None:
         """Receding-horizon streaming (see the module docstring)."""
-        from inf3dp_ros.ros_io.horizon import StreamSchedule
+        from inf3dp_ros.ros_io.horizon import StreamSchedule, blend_lead
 
         st, clk, log = self.stream, self.clock_est, self.get_logger()
         st["state"], st["message"] = "streaming", ""
@@ -509,13 +509,9 @@ class TrajectoryNode(Node):
                         # stamped from the controller's latest state: the plan time it will have reached when it
                         # first samples the message (exact at full speed; under speed scaling off by the arrival
                         # misprediction times (1 - scaling), along the path)
-                        # under speed scaling the motion starts a lead beyond: larger than the delivery delays'
-                        # spread (an arrival later than predicted must not make the robot jump)
-                        # (the interquartile range of the recent delays: a lead much longer than needed blends over
-                        # more of the path, which then deviates from it by more)
-                        recent = np.asarray(delays[-12:], float)
-                        spread = float(np.subtract(*np.percentile(recent, [75, 25]))) if len(recent) >= 4 else 0.0
-                        lead = min(0.15 * clk.rate, max(0.03 * clk.rate, 3e-9 * spread + 0.02 * clk.rate))
+                        # under speed scaling the motion starts a lead beyond, longer than the latest arrivals
+                        # seen (an arrival later than predicted must not make the robot jump)
+                        lead = blend_lead(np.asarray(delays, float) * 1e-9, clk.rate)
                         stamp, m = sched.take(anchor[0], anchor[1], scaling, t_arr, lead_s=lead)
                     predicted[stamp] = t_arr - latency_ns
                     jt = self._publish(m, stamp, traj_id)

@@ -352,3 +352,15 @@ def test_extrusion_arriving_after_its_motion_keeps_the_volume_per_length(scaled)
         assert np.max(np.abs(vol[started] - planned[started])) < 0.01 * np.max(s.flow) * 0.25, d
         # the flow never exceeds the planned flow (times the scaling) by more than one sample's rounding
         assert np.max(flow) <= 1.01 * np.max(s.flow)
+
+
+def test_blend_lead_covers_the_latest_arrivals_seen():
+    from inf3dp_ros.ros_io.horizon import blend_lead
+
+    assert blend_lead([0.02, 0.021], 1.0) == pytest.approx(0.1)  # too few delays seen: a safe default
+    steady = [0.020] * 12
+    assert blend_lead(steady, 1.0) == pytest.approx(0.04)  # the floor
+    late = steady + [0.070]  # one message 50 ms later than the median
+    assert blend_lead(late, 1.0) == pytest.approx(1.5 * 0.050 + 0.02)
+    assert blend_lead(late, 3.0) == pytest.approx(1.5 * 0.050 + 0.06)  # a faster simulated clock: more margin
+    assert blend_lead(steady + [5.0], 1.0) == pytest.approx(0.3)  # capped: a blend over longer would leave the path

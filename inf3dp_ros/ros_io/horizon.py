@@ -182,6 +182,22 @@ class HorizonStream:
                               float(s.t[-1]), progress=s.t[idx] + d)
 
 
+def blend_lead(delays_s, rate: float = 1.0, recent: int = 20) -> float:
+    """The lead (s of plan time) by which a message re-stamped under speed scaling starts its motion beyond the
+    plan time predicted for its arrival, from the delivery delays seen so far (``delays_s``: controller
+    seconds from sending to the first sample, oldest first; ``rate``: controller seconds per second of the
+    sender's clock). The arrival is predicted with the median of the latest delays; one later than that by
+    more than the lead would be sampled inside the message, ahead of the robot (a jump, which the controller
+    or the robot refuses), while an earlier one only lengthens the blend. So the lead is 1.5 times the largest
+    recent delay beyond their median, plus 20 ms, within [40, 300] ms (times ``rate``): longer leads blend
+    over more of the path, which the blend then approximates less closely."""
+    d = np.asarray(list(delays_s)[-recent:], float)
+    lo, hi = 0.04 * rate, 0.3 * rate
+    if len(d) < 4:
+        return 0.1 * rate
+    return float(np.clip(1.5 * (d.max() - np.median(d[-8:])) + 0.02 * rate, lo, hi))
+
+
 def anchor(t_arrival_ns: int, s_at_arrival: float) -> int:
     """Header stamp (ns) that makes a message with ``time_from_start`` = plan time sample plan time
     ``s_at_arrival`` when the controller first samples it at ``t_arrival_ns``."""
