@@ -93,12 +93,12 @@ def main() -> int:
         print(f"{k + ' alone':>16}: {v:5.1f} % of a core")
     for k, v in sorted(use.items()):
         print(f"{k:>16}: {v:5.1f} % of a core")
-    for k, v in sorted(alone.items()):
-        rec.headline(f"started alone, waiting for a request: {k}", round(v, 1), "% of a core", "<= 2 %")
-    targets = {"demo driver": "<= 2 %", "trajectory": "<= 2 %", "planner": "- (training)", "mock_hardware": "-",
-               "recorder": "-"}
-    for k, v in sorted(use.items()):
-        rec.headline(f"in the demo while the planner trains: {k}", round(v, 1), "% of a core", targets.get(k, "-"))
+    rec.headline("started alone, waiting for a request: planner / trajectory node",
+                 f"{alone['planner']:.1f} / {alone['trajectory']:.1f}", "% of a core", "<= 2 % each")
+    names = ("demo driver", "trajectory", "mock_hardware", "recorder", "planner")
+    rec.headline("in the demo while the planner trains: demo driver / trajectory node / mock hardware / recorder / "
+                 "planner (training)", " / ".join(f"{use.get(k, float('nan')):.1f}" for k in names), "% of a core",
+                 "<= 2 % / <= 2 % / - / - / -")
     rec.write({"cpu_percent_alone": alone, "cpu_percent": use, "seconds": args.seconds, "after_s": args.wait,
                "settle_s": args.settle})
     return 0
