@@ -290,7 +290,10 @@ def test_messages_sent_early_still_hold_where_the_robot_is():
 
 def test_a_late_message_after_a_braking_tail_keeps_the_volume():
     """The stream is late: the robot brakes along the path in a message's tail, then the next message takes
-    over; the extruder follows the plan time reached (slower in the tail), so nothing is skipped or doubled."""
+    over; the extruder follows the plan time reached (slower in the tail), so the total volume is the plan's and
+    the robot never jumps beyond 0.01 rad. What this does not hold: the late message, stamped before the robot
+    braked, is sampled ahead of it (a skip along the path of up to ``stop_s / 2`` of plan time, a per-cycle
+    step a few times the plan's, the skipped volume laid within a few cycles)."""
     s = _plan()
     cfg = HorizonConfig(period_s=0.25, horizon_s=1.0, stop_s=0.2)
     log, hs = _run_stream(s, lambda t: 1.0, cfg, late=(3, 450))  # 0.9 s late: past the horizon, into the tail
