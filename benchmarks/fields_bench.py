@@ -1,13 +1,15 @@
 #!/usr/bin/env python3
 """Fields-stage benchmark: the Stanford bunny at 150 mm (mesh) and its scan (point cloud).
 
-Prints time per stage, SDF surface error (mean / p99 |φ| in mm at points sampled on the input mesh), sign
-agreement with the winding-number sign on a 64^3 grid (points > 1 mm from the surface), support-free ratio,
-singularity count, and for the scan the input points' distance to φ = 0. Each figure is printed next to
-its target; the baseline measured in the same run is the cost of one SDF training step of the default
-(cpu) network against the paper's 5x256 network. The figures go to ``benchmarks/results/fields.json``/``.md``.
+Prints time per stage (the bunny is run ``--repeat`` times: the slowest run counts, and the spread of the
+wall times shows whether the figure is stable), SDF surface error (mean / p99 |φ| in mm at points sampled on
+the input mesh), sign agreement with the winding-number sign on a 64^3 grid (points > 1 mm from the
+surface), support-free ratio, singularity count, and for the scan the input points' distance to φ = 0. Each
+figure is printed next to its target; the baseline measured in the same run is the cost of one SDF training
+step of the default (cpu) network, values only and with an eikonal term, against the paper's 5x256 network.
+The figures go to ``benchmarks/results/fields.json``/``.md``.
 
-    .venv/bin/python benchmarks/fields_bench.py [--out out/bench_fields] [--skip-scan]
+    .venv/bin/python benchmarks/fields_bench.py [--out out/bench_fields] [--skip-scan] [--repeat 2]
 """
 
 from __future__ import annotations
@@ -25,7 +27,9 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from results import Recorder  # noqa: E402
 
 
-def step_time(width: int, depth: int, n: int = 12_000, reps: int = 5) -> float:
+def step_time(width: int, depth: int, gradient_terms: bool, n: int = 12_000, reps: int = 5) -> float:
+    """Median time of one Adam step on ``n`` points: values only (the supervised mesh recipe) or with an
+    eikonal term (a double backward, as the unsupervised terms and the paper's recipe need)."""
     import torch
 
     from inf3dp_ros.fields import diffops
@@ -37,10 +41,11 @@ def step_time(width: int, depth: int, n: int = 12_000, reps: int = 5) -> float:
     ts = []
     for _ in range(reps + 1):
         t = time.perf_counter()
-        xg = x.clone().requires_grad_(True)
+        xg = x.clone().requires_grad_(gradient_terms)
         y = f(xg)
-        g = diffops.gradient(y, xg)
-        loss = y.abs().mean() + (g.norm(dim=-1) - 1).abs().mean()
+        loss = y.abs().mean()
+        if gradient_terms:
+            loss = loss + (diffops.gradient(y, xg).norm(dim=-1) - 1).abs().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -52,27 +57,35 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_fields"))
     ap.add_argument("--skip-scan", action="store_true")
+    ap.add_argument("--repeat", type=int, default=2,
+                    help="run the bunny this many times and report the spread of its wall time (default 2)")
     args = ap.parse_args()
     from inf3dp_ros.fields.config import preset
     from inf3dp_ros.fields.pipeline import run_fields
     from inf3dp_ros.progress import TqdmProgress
 
     rec = Recorder("fields")
-    t_cpu, t_paper = step_time(128, 4), step_time(256, 5)
-    print(f"baseline: one SDF step on 12k points: cpu preset 4x128 {t_cpu*1e3:.0f} ms, paper 5x256 "
+    t_cpu, t_cpu_eik, t_paper = step_time(128, 4, False), step_time(128, 4, True), step_time(256, 5, True)
+    print(f"baseline: one SDF step on 12k points: cpu preset 4x128 values only {t_cpu*1e3:.0f} ms, with an eikonal "
+          f"term {t_cpu_eik*1e3:.0f} ms (ratio {t_cpu_eik/t_cpu:.1f}x); paper 5x256 with an eikonal term "
           f"{t_paper*1e3:.0f} ms (ratio {t_paper/t_cpu:.1f}x)")
     models = ROOT / "examples" / "models"
     rows = {}
-    t = time.perf_counter()
-    plan = run_fields(models / "stanford-bunny.obj", Path(args.out) / "bunny150",
-                      preset("cpu", height_mm=150.0, up="y"), TqdmProgress())
-    wall = time.perf_counter() - t
+    walls = []
+    for r in range(max(1, args.repeat)):
+        t = time.perf_counter()
+        out = Path(args.out) / ("bunny150" if r == 0 else f"bunny150_{r}")
+        plan = run_fields(models / "stanford-bunny.obj", out, preset("cpu", height_mm=150.0, up="y"), TqdmProgress())
+        walls.append(time.perf_counter() - t)
+    wall = max(walls)
+    spread = (max(walls) - min(walls)) / min(walls)
     st = plan.stage("fields")
     m, tm = st["metrics"], st["timings_s"]
     print("\n== stanford-bunny.obj, 150 mm, preset cpu ==")
     print("time per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in tm.items()))
-    print(f"wall time all fields (SDF + guidance + cross infill): {wall:.1f} s   target <= 90 s   "
-          f"ratio {wall/90:.2f}")
+    print(f"wall time all fields (SDF + guidance + cross infill), slowest of {len(walls)} runs: {wall:.1f} s   "
+          f"target <= 90 s   ratio {wall/90:.2f}")
+    print("runs: " + ", ".join(f"{w:.1f} s" for w in walls) + f"; spread {100*spread:.1f} %  target <= 10 %")
     s = m["sdf"]
     print(f"SDF surface error mean {s['surface_error_mean_mm']:.4f} mm  target <= 0.05  ratio "
           f"{s['surface_error_mean_mm']/0.05:.2f}")
@@ -85,8 +98,12 @@ def main() -> int:
     for k, im in enumerate(m.get("infill", [])):
         print(f"infill {k}: beta {im['beta_deg']:g} deg, support-free {100*im['support_free_ratio']:.2f} %, "
               f"density rel. error {im['density_rel_error_mean']:.3f}")
-    rows["bunny"] = {"wall_s": wall, **st}
-    rec.headline("bunny mesh 150 mm: fields (SDF + guidance + infill)", round(wall, 1), "s", "<= 90 s")
+    rows["bunny"] = {"wall_s": wall, "walls_s": walls, "spread": spread, **st}
+    rec.headline(f"bunny mesh 150 mm: fields (SDF + guidance + infill), slowest of {len(walls)} runs",
+                 round(wall, 1), "s", "<= 90 s")
+    if len(walls) > 1:
+        rec.headline("bunny mesh: spread of the runs' wall times ((max - min) / min)", round(100 * spread, 1), "%",
+                     "<= 10 %")
     rec.headline("bunny mesh: SDF error on the input surface, mean / p99",
                  f"{s['surface_error_mean_mm']:.3f} / {s['surface_error_p99_mm']:.3f}", "mm", "<= 0.05 / 0.2 mm")
     rec.headline("bunny mesh: SDF sign right (grid points > 1 mm away)", round(100 * s["sign_agreement"], 4), "%",
@@ -112,7 +129,8 @@ def main() -> int:
         rec.headline("bunny scan: input points' distance to the SDF's zero set, mean / p99",
                      f"{s['input_points_distance_mean_mm']:.3f} / {s['input_points_distance_p99_mm']:.3f}", "mm")
     (Path(args.out) / "fields_bench.json").write_text(json.dumps(rows, indent=2, default=str))
-    rec.write({"step_time_s": {"cpu_4x128": t_cpu, "paper_5x256": t_paper}, **rows})
+    rec.write({"step_time_s": {"cpu_4x128_values": t_cpu, "cpu_4x128_eikonal": t_cpu_eik,
+                               "paper_5x256_eikonal": t_paper}, **rows})
     return 0
 
 

@@ -3,7 +3,7 @@
 Starts the recorder, the mock hardware, the trajectory node and the planner as separate processes (localhost
 discovery, a private ``ROS_DOMAIN_ID``), then calls ``~/train_fields``, ``~/generate_waypoints``,
 ``~/plan_motion`` and ``~/compute_trajectory`` (execute) on the bundled example (default
-``examples/models/cheburashka.obj``, up = y, 70 mm tall, the CPU preset with 600 SDF steps, 2 mm beads and
+``examples/models/cheburashka.obj``, up = y, 70 mm tall, the CPU preset, 2 mm beads and
 1 mm layers as for the paper's 2.5 mm nozzle), prints their progress, waits for the
 mock hardware to execute the print, shuts everything down (SIGINT, recorder last) and writes
 ``DIR/print/`` (a rosbag2 bag: ``metadata.yaml`` + ``print_0.mcap``), the plan in ``DIR/plan/``,
@@ -38,9 +38,8 @@ AUTO_EXECUTE_S = 120.0  # --speed auto: aim at about this much wall time for the
 # trajectory points need about a core each at 3x; faster, a 2-core machine starves them (the mock's clock slows,
 # the stream falls behind the robot, which brakes to rest in a message's tail and faults on the next one)
 AUTO_MAX_SPEED = 3.0
-# The CPU preset with 600 instead of 3000 SDF steps (the demo's nodes share the 2 cores with the training);
-# guidance and infill as in the preset.
-DEMO_FIELDS_OPTIONS = {"preset": "cpu", "sdf": {"steps": 600}}
+# The CPU preset, as `inf3dp plan` uses it.
+DEMO_FIELDS_OPTIONS = {"preset": "cpu"}
 
 
 def _program_duration(plan_dir: Path) -> float:
@@ -65,8 +64,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         f"for the print, from 1x to {AUTO_MAX_SPEED:g}x (what 2 CPU cores sustain; a longer print "
                         "takes longer)")
     p.add_argument("--fields-options", default=json.dumps(DEMO_FIELDS_OPTIONS),
-                   help="JSON options for ~/train_fields (default: the CPU preset, shortened so that the demo "
-                        "fits in minutes on a few CPU cores; pass '{\"preset\": \"cpu\"}' for the full CPU preset)")
+                   help="JSON options for ~/train_fields (default: the CPU preset; for example "
+                        "'{\"sdf\": {\"steps\": 600}}' trains the SDF for fewer steps)")
     p.add_argument("--toolpath-options", default=None,
                    help="JSON options for ~/generate_waypoints (default: 2 mm beads and spacing, 1 mm layers; "
                         "with --printer: the printer's)")

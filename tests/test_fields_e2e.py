@@ -18,7 +18,7 @@ def small_plan(tmp_path_factory, models_dir=None):
     models = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples", "models")
     out = tmp_path_factory.mktemp("plan") / "cheb"
     rc = main(["fields", f"{models}/cheburashka.obj", "--up", "y", "--height", "40", "--out", str(out),
-               "--sdf-steps", "150", "--guidance-steps", "20", "--infill-steps", "20", "--quiet"])
+               "--sdf-steps", "300", "--guidance-steps", "20", "--infill-steps", "20", "--quiet"])
     assert rc == 0
     return out
 

@@ -94,6 +94,6 @@ def test_growth_term_makes_the_layers_grow_from_the_base_through_the_part():
     inter = x[phi < -0.02][:3000]
     data = GuidanceData.build(sdf, surf, inter, base_z_n=-0.9, device="cpu", grow_res=64)
     off, on = _without_and_with(sdf, data, "w_grow", "stage2/grow", height_steps=60, warmup_steps=60,
-                                stage1_steps=100, stage2_steps=100)
+                                stage1_steps=100, stage2_steps=200)
     on, off = on["against_growth_fraction"], off["against_growth_fraction"]
     assert on < 0.05 and on < 0.5 * off, (on, off)

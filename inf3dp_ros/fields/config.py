@@ -18,48 +18,60 @@ class SDFConfig:
     net: SirenConfig = field(default_factory=lambda: SirenConfig(width=128, depth=4, omega0=60.0))
     """4x128 with a first-layer frequency of 60: a higher first-layer frequency than the paper's 30 lets the
     small network fit a part's fine detail; exact distances supervise the values, so it does not ring."""
-    steps: int = 3000
+    steps: int = 1400
     """Optimisation steps (the paper trains about 80k steps of a 5x256 network; the supervised 4x128 one
-    needs a few thousand)."""
+    needs under two thousand)."""
     lr: float = 2e-3
     """Initial Adam learning rate (cosine decay to ``lr_min``; higher than the paper's 1e-4, which suits the
     much longer schedule of its larger network)."""
     lr_min: float = 1e-5
     lr_warmup: float = 0.1
     """Fraction of the steps over which the learning rate ramps up linearly from ~0 to ``lr``."""
+    adam_beta2: float = 0.99
+    """Adam's second-moment decay (0.999 in the paper's code): a shorter memory follows the cosine-decayed
+    rate of a short schedule more closely."""
     surface_batch: int = 6000
     """Surface points per step."""
-    space_batch: int = 6000
-    """Off-surface points per step (drawn from the pool: half near the surface, half uniform in the cube)."""
+    space_batch: int = 4000
+    """Off-surface points per step, drawn from the pool (``uniform_fraction`` of it uniform in the cube, the
+    rest near the surface)."""
+    uniform_fraction: float = 0.25
+    """Share of the off-surface pool drawn uniformly in the cube (they keep the far field's sign right); the
+    rest lies near the surface, where the fit error counts."""
     supervised: bool = True
     """For mesh inputs, supervise off-surface points with exact signed distances (winding-number sign)."""
     w_dist: float = 3000.0
     """Weight of |φ| on the surface."""
-    w_normal: float = 10.0
-    """Weight of 1 - cos(∇φ, n) on the surface (the paper: 200; with exact distances supervising the values,
-    strong gradient terms only compete with them)."""
+    w_normal: float = 0.0
+    """Weight of 1 - cos(∇φ, n) on the surface (the paper: 200). 0 for supervised meshes: the exact distances
+    already fix the gradient (the unit normal at the surface, |∇φ| = 1 off it), and without gradient terms a
+    step needs one backward pass instead of a double backward (about 2.5x cheaper)."""
     w_offsurface: float = 100.0
     """Weight of exp(-γ|φ|) off the surface (unsupervised inputs only)."""
     gamma: float = 100.0
     w_supervised: float = 3000.0
     """Weight of |φ - d| at supervised off-surface points (mesh inputs)."""
-    w_eikonal: float = 10.0
-    w_laplacian: float = 0.1
-    """Weight of (Δφ)^2, decayed linearly to zero over ``laplacian_until`` of training."""
+    w_eikonal: float = 0.0
+    """Weight of ||∇φ| - 1| on all points of a step (0 for supervised meshes, see ``w_normal``)."""
+    w_laplacian: float = 0.0
+    """Weight of (Δφ)^2, decayed linearly to zero over ``laplacian_until`` of training (0 disables)."""
     laplacian_until: float = 0.3
     laplacian_batch: int = 1000
-    near_sigma: tuple[float, ...] = (0.002, 0.01, 0.05)
-    """Std-devs (normalised units) of the Gaussian offsets that make near-surface samples."""
-    pool_surface: int = 250_000
-    pool_space: int = 250_000
+    near_sigma: tuple[float, ...] = (0.002, 0.01, 0.05, 0.15)
+    """Std-devs (normalised units) of the Gaussian offsets that make near-surface samples (the widest one
+    reaches into a slender part's interior, which few uniform samples hit)."""
+    pool_surface: int = 1_000_000
+    """Surface samples drawn once (a large pool: the fit does not learn the samples instead of the surface)."""
+    pool_space: int = 500_000
 
 
 @dataclass
 class GuidanceConfig:
     """Two-stage guidance field g (paper §4.2)."""
 
-    net: SirenConfig = field(default_factory=lambda: SirenConfig(width=128, depth=4, omega0=3.0, omega_hidden=30.0))
-    """A low first-layer frequency: g is meant to be smooth."""
+    net: SirenConfig = field(default_factory=lambda: SirenConfig(width=64, depth=4, omega0=3.0, omega_hidden=30.0))
+    """A low first-layer frequency: g is meant to be smooth (which 64 units per layer represent as well as 128,
+    at a quarter of the cost per step)."""
     height_steps: int = 100
     """Pre-training steps fitting g to the height z."""
     warmup_steps: int = 200
@@ -133,6 +145,7 @@ class InfillConfig:
     w_sf: float = 1.0
     w_ref: float = 20.0
     w_smooth: float = 1e-3
+    """Weight of the paper's smoothness term ∫|∇ψ|^2 (at this weight it shrinks |∇ψ| below ρ by about 1e-4)."""
 
     def betas(self) -> list[float]:
         base = self.beta_deg
@@ -157,7 +170,9 @@ class FieldsConfig:
     sdf: SDFConfig = field(default_factory=SDFConfig)
     """SDF training for mesh inputs (supervised by exact signed distances)."""
     sdf_scan: SDFConfig = field(default_factory=lambda: SDFConfig(
-        net=SirenConfig(width=128, depth=4, omega0=30.0), steps=1500, lr=5e-4, w_normal=100.0, w_eikonal=50.0))
+        net=SirenConfig(width=128, depth=4, omega0=30.0), steps=1500, lr=5e-4, adam_beta2=0.999,
+        uniform_fraction=0.5, w_normal=100.0, w_eikonal=50.0, w_laplacian=0.1, near_sigma=(0.002, 0.01, 0.05),
+        pool_surface=250_000, pool_space=250_000))
     """SDF training for point clouds (the paper's unsupervised terms): a lower first-layer frequency and
     stronger normal and eikonal terms than for meshes, since nothing else regularises the field between the
     (noisy) scan points."""
@@ -197,11 +212,12 @@ def preset(name: Literal["cpu", "paper"], **overrides) -> FieldsConfig:
         big = lambda **kw: SirenConfig(width=256, depth=5, **kw)  # noqa: E731
         cfg = FieldsConfig(
             preset="paper",
-            sdf=SDFConfig(net=big(), steps=80_000, lr=1e-4, lr_min=1e-4, surface_batch=2000, space_batch=20_000,
-                          w_normal=100.0, w_eikonal=10.0, pool_surface=1_000_000, pool_space=1_000_000),
-            sdf_scan=SDFConfig(net=big(), steps=80_000, lr=1e-4, lr_min=1e-4, surface_batch=2000,
-                               space_batch=20_000, w_normal=100.0, w_eikonal=50.0, pool_surface=1_000_000,
-                               pool_space=1_000_000),
+            sdf=SDFConfig(net=big(), steps=80_000, lr=1e-4, lr_min=1e-4, adam_beta2=0.999, surface_batch=2000,
+                          space_batch=20_000, uniform_fraction=0.5, w_normal=100.0, w_eikonal=10.0,
+                          w_laplacian=0.1, pool_space=1_000_000),
+            sdf_scan=SDFConfig(net=big(), steps=80_000, lr=1e-4, lr_min=1e-4, adam_beta2=0.999, surface_batch=2000,
+                               space_batch=20_000, uniform_fraction=0.5, w_normal=100.0, w_eikonal=50.0,
+                               w_laplacian=0.1, pool_surface=1_000_000, pool_space=1_000_000),
             guidance=GuidanceConfig(net=big(omega0=3.0), warmup_steps=500, stage1_steps=1000, stage2_steps=1000,
                                     surface_points=100_000, interior_points=100_000, batch=5000),
             infill=InfillConfig(net=big(omega0=5.0), steps=1000, batch=10_000, interior_points=100_000),
@@ -223,7 +239,8 @@ FIELDS_RANGES: dict[str, Range] = {
         ("steps", COUNT), ("lr", POSITIVE), ("lr_min", POSITIVE), ("lr_warmup", FRACTION),
         ("surface_batch", COUNT), ("space_batch", COUNT), ("laplacian_until", FRACTION),
         ("laplacian_batch", COUNT), ("near_sigma", POSITIVE), ("pool_surface", COUNT), ("pool_space", COUNT),
-        ("gamma", POSITIVE))},
+        ("gamma", POSITIVE), ("adam_beta2", Range(0.0, 1.0, hi_open=True)),
+        ("uniform_fraction", FRACTION))},
     **_net_ranges("sdf.net"), **_net_ranges("sdf_scan.net"), **_net_ranges("guidance.net"),
     **_net_ranges("infill.net"),
     "guidance.height_steps": NON_NEGATIVE_COUNT, "guidance.warmup_steps": NON_NEGATIVE_COUNT,

@@ -47,11 +47,16 @@ class GuidanceData:
     base: torch.Tensor  # (B, 3) points of Ω_b (surface and interior, z below the band height)
     grow_surf: torch.Tensor | None = None  # (S, 3) unit ∇d_b at the surface points (0: undefined), see .growth
     grow_int: torch.Tensor | None = None  # (I, 3) the same at the interior points
+    fd_x: torch.Tensor | None = None  # (S, K, 3) points a step fd_eps along K random tangents of each surface point
+    fd_n: torch.Tensor | None = None  # (S, K, 3) unit SDF normals there (the surface Dirichlet energy's stencil)
 
     @classmethod
     def build(cls, sdf: ScalarField, surface_pts: np.ndarray, interior_pts: np.ndarray, base_z_n: float,
-              device, chunk: int = 20_000, grow_res: int = 0) -> GuidanceData:
-        """``grow_res`` > 0: also the growth directions (:mod:`.growth`) on a grow_res^3 grid."""
+              device, chunk: int = 20_000, grow_res: int = 0, fd_eps: float = 0.0, fd_dirs: int = 4,
+              seed: int = 0) -> GuidanceData:
+        """``grow_res`` > 0: also the growth directions (:mod:`.growth`) on a grow_res^3 grid. ``fd_eps`` > 0:
+        also the finite-difference stencil of :func:`surface_dirichlet_energy` (``fd_dirs`` random tangent
+        directions per surface point, drawn with ``seed``), so that training does not evaluate the SDF."""
         ns, dms, confs = [], [], []
         for i in range(0, len(surface_pts), chunk):
             x = torch.as_tensor(surface_pts[i:i + chunk], dtype=torch.float32, device=device)
@@ -75,42 +80,50 @@ class GuidanceData:
             bd = base_distance(lambda x: evaluate(sdf, x), base_z_n, res=grow_res)
             gs = torch.as_tensor(bd.direction(surface_pts), dtype=torch.float32, device=device)
             gi = torch.as_tensor(bd.direction(interior_pts), dtype=torch.float32, device=device)
-        return cls(surf, torch.cat(ns), torch.cat(dms), torch.cat(confs).clamp(0, 1), interior, base, gs, gi)
+        n = torch.cat(ns)
+        fx = fn = None
+        if fd_eps > 0:
+            fx, fn = fd_stencil(sdf, surf, n, fd_eps, fd_dirs, torch.Generator(device=device).manual_seed(seed),
+                                chunk)
+        return cls(surf, n, torch.cat(dms), torch.cat(confs).clamp(0, 1), interior, base, gs, gi, fx, fn)
+
+
+def fd_stencil(sdf: ScalarField, x: torch.Tensor, n: torch.Tensor, eps: float, k: int, gen: torch.Generator,
+               chunk: int = 20_000) -> tuple[torch.Tensor, torch.Tensor]:
+    """Points ``x + eps t`` for ``k`` random unit tangents t of each point (``n``: unit normals) and the unit
+    SDF normals there: (N, k, 3) each."""
+    r = torch.randn((len(x), k, 3), device=x.device, dtype=x.dtype, generator=gen)
+    nk = n[:, None, :].expand(-1, k, -1)
+    x2 = (x[:, None, :] + eps * diffops.normalize(diffops.tangent_projection(r, nk))).reshape(-1, 3)
+    n2 = torch.cat([diffops.normalize(sdf.value_and_grad(x2[j:j + chunk])[1]) for j in range(0, len(x2), chunk)])
+    return x2.reshape(len(x), k, 3), n2.reshape(len(x), k, 3)
 
 
 def _sample(n_total: int, batch: int, gen: torch.Generator, device) -> torch.Tensor:
     return torch.randint(0, n_total, (min(batch, n_total),), device=device, generator=gen)
 
 
-def projected_gradient(g_field: ScalarField, x: torch.Tensor, n: torch.Tensor):
-    """∇g and v_T = P∇g at ``x`` for unit normals ``n``, differentiable w.r.t. the weights."""
-    x = x.requires_grad_(True)
-    gr = diffops.gradient(g_field(x), x)
-    return gr, gr - (gr * n).sum(-1, keepdim=True) * n
+def gradients(g_field: ScalarField, *xs: torch.Tensor) -> list[torch.Tensor]:
+    """∇g at each of the point sets ``xs``, differentiable w.r.t. the weights, from one forward and backward
+    pass over all of them (cheaper than one per set)."""
+    x = torch.cat(xs).detach().requires_grad_(True)
+    return list(diffops.gradient(g_field(x), x).split([len(a) for a in xs]))
 
 
-def surface_dirichlet_fd(g_field: ScalarField, sdf: ScalarField, x: torch.Tensor, n: torch.Tensor,
-                         eps: float, gen: torch.Generator):
-    """Dirichlet energy |∇_S v_T|^2 of the projected gradient, by a finite difference along a random
-    tangent direction t: |v_T(x + eps t) - v_T(x)|^2 / eps^2, times 2 (the mean over unit tangent
-    directions of |D_t v|^2 is half the squared Frobenius norm on a 2-D tangent plane). Needs only first
-    derivatives of g, which is several times cheaper on the CPU than the Hessian. Returns (∇g, v_T, energy)."""
-    r = torch.randn(x.shape, device=x.device, dtype=x.dtype, generator=gen)
-    t = diffops.normalize(diffops.tangent_projection(r, n))
-    x2 = x + eps * t
-    with torch.no_grad():
-        _, g2 = sdf.value_and_grad(x2)
-        n2 = diffops.normalize(g2)
-    gr, v = projected_gradient(g_field, x.clone(), n)
-    _, v2 = projected_gradient(g_field, x2.clone(), n2)
-    return gr, v, 2.0 * ((v2 - v) ** 2).sum(-1) / eps ** 2
+def surface_dirichlet_energy(gr: torch.Tensor, g2: torch.Tensor, n: torch.Tensor, n2: torch.Tensor, eps: float):
+    """Dirichlet energy |∇_S v_T|^2 of the projected gradient v_T = P∇g, by a finite difference along a random
+    tangent direction t: |v_T(x + eps t) - v_T(x)|^2 / eps^2, times 2 (the mean over unit tangent directions of
+    |D_t v|^2 is half the squared Frobenius norm on a 2-D tangent plane). ``gr``/``n``: ∇g and the unit normal
+    at x; ``g2``/``n2`` the same at x + eps t (:func:`fd_stencil`). Needs only first derivatives of g, which is
+    several times cheaper on the CPU than the Hessian. Returns (v_T, energy)."""
+    v = gr - (gr * n).sum(-1, keepdim=True) * n
+    v2 = g2 - (g2 * n2).sum(-1, keepdim=True) * n2
+    return v, 2.0 * ((v2 - v) ** 2).sum(-1) / eps ** 2
 
 
-def base_term(g_field: ScalarField, xb: torch.Tensor) -> torch.Tensor:
-    """Neumann base condition: mean (1 - <ĝ, z>) over Ω_b."""
-    xb = xb.requires_grad_(True)
-    gr = diffops.gradient(g_field(xb), xb)
-    return (1 - diffops.normalize(gr)[:, 2]).mean()
+def base_term(gr_base: torch.Tensor) -> torch.Tensor:
+    """Neumann base condition: mean (1 - <ĝ, z>) over Ω_b, from ∇g at points of Ω_b."""
+    return (1 - diffops.normalize(gr_base)[:, 2]).mean()
 
 
 def upward_term(gr: torch.Tensor) -> torch.Tensor:
@@ -172,11 +185,10 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
 
     def warmup_loss():
         i = _sample(len(data.surf), cfg.batch, gen, device)
-        xs = data.surf[i].clone().requires_grad_(True)
-        gr = diffops.gradient(g_field(xs), xs)
+        xb = data.base[_sample(len(data.base), cfg.batch // 4, gen, device)]
+        gr, gb = gradients(g_field, data.surf[i], xb)
         align = data.dconf[i] * (1 - (diffops.normalize(gr) * data.dmin[i]).sum(-1) ** 2)
-        xb = data.base[_sample(len(data.base), cfg.batch // 4, gen, device)].clone()
-        terms = {"base": cfg.w_base * base_term(g_field, xb), "curvature": cfg.w_curvature * align.mean()}
+        terms = {"base": cfg.w_base * base_term(gb), "curvature": cfg.w_curvature * align.mean()}
         if use_grow:
             terms["grow"] = cfg.w_grow * grow_term(gr, data.grow_surf[i]).mean()
         return terms
@@ -185,7 +197,10 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
 
     def stage1_loss():
         i = _sample(len(data.surf), cfg.batch, gen, device)
-        gr, v, energy = surface_dirichlet_fd(g_field, sdf, data.surf[i], data.n[i], cfg.fd_eps, gen)
+        kk = torch.randint(0, data.fd_x.shape[1], (len(i),), device=device, generator=gen)
+        xb = data.base[_sample(len(data.base), cfg.batch // 4, gen, device)]
+        gr, g2, gb = gradients(g_field, data.surf[i], data.fd_x[i, kk], xb)
+        v, energy = surface_dirichlet_energy(gr, g2, data.n[i], data.fd_n[i, kk], cfg.fd_eps)
         vnorm = v.norm(dim=-1)
         terms = {
             "smooth": cfg.w_smooth_surface * energy.mean(),
@@ -195,14 +210,16 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
         if cfg.w_keep_curvature > 0:
             terms["curvature"] = cfg.w_keep_curvature * (
                 data.dconf[i] * (1 - (diffops.normalize(gr) * data.dmin[i]).sum(-1) ** 2)).mean()
-        xb = data.base[_sample(len(data.base), cfg.batch // 4, gen, device)].clone()
-        terms["base"] = cfg.w_base * base_term(g_field, xb)
+        terms["base"] = cfg.w_base * base_term(gb)
         if cfg.w_upward > 0:
             terms["upward"] = cfg.w_upward * upward_term(gr).mean()
         if use_grow:
             terms["grow"] = cfg.w_grow * grow_term(gr, data.grow_surf[i]).mean()
         return terms
 
+    if cfg.stage1_steps > 0 and data.fd_x is None:  # data built without the stencil
+        data.fd_x, data.fd_n = fd_stencil(sdf, data.surf, data.n, cfg.fd_eps, 4,
+                                          torch.Generator(device=device).manual_seed(seed + 2))
     run("stage1", cfg.stage1_steps, stage1_loss, g_field)
 
     # targets for stage 2: the stage-1 tangent field on the surface
@@ -216,16 +233,13 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
 
     def stage2_loss():
         i = _sample(len(data.surf), cfg.batch, gen, device)
-        xs = data.surf[i].clone().requires_grad_(True)
-        gs = diffops.gradient(g_field(xs), xs)
         k = _sample(len(data.interior), cfg.batch, gen, device)
-        xi = data.interior[k].clone().requires_grad_(True)
-        gi = diffops.gradient(g_field(xi), xi)
-        xb = data.base[_sample(len(data.base), cfg.batch // 4, gen, device)].clone()
+        xb = data.base[_sample(len(data.base), cfg.batch // 4, gen, device)]
+        gs, gi, gb = gradients(g_field, data.surf[i], data.interior[k], xb)
         terms = {
             "smooth": cfg.w_smooth_interior * (gi ** 2).sum(-1).mean(),
             "align": cfg.w_align * (1 - (gs * vt1[i]).sum(-1)).mean(),
-            "base": cfg.w_base * base_term(g_field, xb),
+            "base": cfg.w_base * base_term(gb),
         }
         if cfg.w_length > 0:
             terms["length"] = cfg.w_length * 0.5 * (((gs.norm(dim=-1) - 1) ** 2).mean()

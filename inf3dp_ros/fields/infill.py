@@ -63,10 +63,8 @@ def train_infill(guidance: ScalarField, interior: torch.Tensor, phi_interior: to
                 "support_free": cfg.w_sf * torch.sigmoid(k_sf * ((phat * ghat[i]).sum(-1).abs() - sin_alpha)).mean(),
                 "reference": cfg.w_ref * (1 - (phat * dint[i]).sum(-1)).mean(),
             }
-            if cfg.w_smooth > 0:
-                m = min(500, len(i))
-                xl = interior[i[:m]].clone().requires_grad_(True)
-                terms["smooth"] = cfg.w_smooth * (diffops.laplacian(psi(xl), xl) ** 2).mean()
+            if cfg.w_smooth > 0:  # the paper's Dirichlet energy ∫|∇ψ|^2 (Eq. 19)
+                terms["smooth"] = cfg.w_smooth * (gpn ** 2).mean()
             loss = sum(terms.values())
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -49,15 +49,21 @@ def sample_interior(sdf_field, n: int, rng: np.random.Generator, max_rounds: int
 
 
 def sdf_metrics(part: Part, sdf_field, rng: np.random.Generator, grid_res: int = 64) -> dict:
-    """Fit error in mm: mean / p99 |φ| on the input surface; sign agreement with the winding-number sign on a
+    """Fit error in mm: mean / p99 |φ| on the input surface, and there the cosine between ∇φ and the mesh's
+    face normal and |∇φ| (1 for an exact SDF); sign agreement with the winding-number sign on a
     grid (mesh inputs, points farther than 1 mm from the surface)."""
     s = part.transform.scale_mm
     m: dict = {}
     if part.is_mesh:
-        sp, _ = part.sample_surface(50_000, rng)
-        e = np.abs(evaluate(sdf_field, sp)) * s
+        sp, sn = part.sample_surface(50_000, rng)
+        phi, g = evaluate(sdf_field, sp, grad=True)
+        e = np.abs(phi) * s
+        gn = np.linalg.norm(g, axis=1)
+        cos = np.einsum("ij,ij->i", g, sn) / np.maximum(gn, 1e-12)
         m.update(surface_error_mean_mm=float(e.mean()), surface_error_p99_mm=float(np.percentile(e, 99)),
-                 surface_error_max_mm=float(e.max()))
+                 surface_error_max_mm=float(e.max()), normal_cos_mean=float(cos.mean()),
+                 normal_cos_p1=float(np.percentile(cos, 1)), grad_norm_p1=float(np.percentile(gn, 1)),
+                 grad_norm_p99=float(np.percentile(gn, 99)))
         ax = np.linspace(-1, 1, grid_res)
         G = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
         d = exact_signed_distance(part.vertices_n(), part.faces, G)
@@ -133,7 +139,7 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     interior, phi_int = sample_interior(sdf_field, max(gc.interior_points, cfg.infill.interior_points), rng)
     base_z_n = (gc.base_height_mm - tf.center_mm[2]) / tf.scale_mm
     gdata = GuidanceData.build(sdf_field, surf, interior[: gc.interior_points], base_z_n, device,
-                               grow_res=gc.grow_grid_res if gc.w_grow > 0 else 0)
+                               grow_res=gc.grow_grid_res if gc.w_grow > 0 else 0, fd_eps=gc.fd_eps, seed=cfg.seed)
     timings["guidance_data"] = time.perf_counter() - t
     t = time.perf_counter()
     g_field, g_hist = train_guidance(sdf_field, gdata, gc, device, cfg.seed, progress)

@@ -36,6 +36,31 @@ def exact_signed_distance(mesh_v: np.ndarray, mesh_f: np.ndarray, q: np.ndarray,
     return out
 
 
+def point_cloud_signed_distance(points: np.ndarray, normals: np.ndarray, q: np.ndarray, k: int = 8) -> np.ndarray:
+    """Approximate signed distance (negative inside) from query points to the surface an oriented point cloud
+    samples. Magnitude: with p the nearest point, n its normal, r = q - p and h the local point spacing,
+    sqrt(max(|r_t| - h, 0)^2 + (r.n)^2) (r_t: the tangential part of r), i.e. the distance to the tangent disc of
+    radius h at p: the distance to the tangent plane near the surface, to the point far away. Sign: the fast
+    winding number of the oriented points (Barill et al. 2018), inside where it exceeds 1/2."""
+    import igl
+    from scipy.spatial import cKDTree
+
+    P = np.ascontiguousarray(points, dtype=np.float64)
+    N = np.ascontiguousarray(normals, dtype=np.float64)
+    tree = cKDTree(P)
+    dk, _ = tree.query(P, k=k + 1)
+    area = np.pi * dk[:, -1] ** 2 / k  # a disc through the k-th neighbour holds about k points
+    h = np.sqrt(area / np.pi)  # radius of each point's share of the surface
+    Q = np.ascontiguousarray(q, dtype=np.float64)
+    _, j = tree.query(Q, k=1)
+    r = Q - P[j]
+    rn = np.einsum("ij,ij->i", r, N[j])
+    rt = np.linalg.norm(r - rn[:, None] * N[j], axis=1)
+    d = np.sqrt(np.maximum(rt - h[j], 0.0) ** 2 + rn ** 2)
+    w = igl.fast_winding_number(P, N, area, Q)
+    return np.where(w > 0.5, -d, d)
+
+
 @dataclass
 class SDFData:
     """Fixed pools of training samples (normalised coordinates), mini-batched during training."""
@@ -48,7 +73,7 @@ class SDFData:
     @classmethod
     def build(cls, part: Part, cfg: SDFConfig, rng: np.random.Generator, device) -> SDFData:
         sp, sn = part.sample_surface(cfg.pool_surface, rng)
-        n_uniform = cfg.pool_space // 2
+        n_uniform = int(round(cfg.pool_space * cfg.uniform_fraction))
         n_near = cfg.pool_space - n_uniform
         base, _ = part.sample_surface(n_near, rng)
         sig = np.asarray(cfg.near_sigma)[rng.integers(0, len(cfg.near_sigma), size=n_near)]
@@ -73,18 +98,21 @@ def sdf_loss(field: ScalarField, data: SDFData, cfg: SDFConfig, frac: float, gen
     dev = data.surf_p.device
     i_s = torch.randint(0, len(data.surf_p), (cfg.surface_batch,), device=dev, generator=gen)
     i_o = torch.randint(0, len(data.space_p), (cfg.space_batch,), device=dev, generator=gen)
-    xs = data.surf_p[i_s].requires_grad_(True)
-    xo = data.space_p[i_o].requires_grad_(True)
+    grad_terms = cfg.w_normal > 0 or cfg.w_eikonal > 0
+    xs = data.surf_p[i_s].requires_grad_(grad_terms)
+    xo = data.space_p[i_o].requires_grad_(grad_terms)
     x = torch.cat([xs, xo])
     y = field(x)
-    g = diffops.gradient(y, x)
     ys, yo = y[: len(xs)], y[len(xs):]
-    gs = g[: len(xs)]
-    terms = {
-        "surface": cfg.w_dist * ys.abs().mean(),
-        "normal": cfg.w_normal * (1 - torch.nn.functional.cosine_similarity(gs, data.surf_n[i_s], dim=-1)).mean(),
-        "eikonal": cfg.w_eikonal * (g.norm(dim=-1) - 1).abs().mean(),
-    }
+    terms = {"surface": cfg.w_dist * ys.abs().mean()}
+    if grad_terms:  # a double backward
+        g = diffops.gradient(y, x)
+        gs = g[: len(xs)]
+        if cfg.w_normal > 0:
+            terms["normal"] = cfg.w_normal * (1 - torch.nn.functional.cosine_similarity(
+                gs, data.surf_n[i_s], dim=-1)).mean()
+        if cfg.w_eikonal > 0:
+            terms["eikonal"] = cfg.w_eikonal * (g.norm(dim=-1) - 1).abs().mean()
     if data.space_d is not None:
         terms["supervised"] = cfg.w_supervised * (yo - data.space_d[i_o]).abs().mean()
     else:
@@ -106,7 +134,7 @@ def train_sdf(part: Part, cfg: SDFConfig, device, seed: int = 0, progress: Progr
     data = SDFData.build(part, cfg, rng, device)
     t_data = time.perf_counter() - t0
     field = ScalarField(Siren(cfg.net)).to(device)
-    opt = torch.optim.Adam(field.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(field.parameters(), lr=cfg.lr, betas=(0.9, cfg.adam_beta2))
     gen = torch.Generator(device=device).manual_seed(seed)
     history: dict[str, list[float]] = {"total": []}
     progress.stage("sdf", cfg.steps)
