@@ -117,7 +117,7 @@ def main() -> int:
         wall = time.perf_counter() - t
         st = plan.stage("fields")
         s = st["metrics"]["sdf"]
-        print("\n== bunny_scan.xyz (point cloud, unsupervised losses), 150 mm ==")
+        print("\n== bunny_scan.xyz (point cloud, supervised by its tangent discs), 150 mm ==")
         print("time per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in st["timings_s"].items()))
         print(f"input points' distance to phi=0: mean {s['input_points_distance_mean_mm']:.4f} mm, p99 "
               f"{s['input_points_distance_p99_mm']:.4f} mm, max {s['input_points_distance_max_mm']:.3f} mm")

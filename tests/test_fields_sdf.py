@@ -7,7 +7,7 @@ import trimesh
 
 from inf3dp_ros.errors import InputError
 from inf3dp_ros.fields.config import SDFConfig
-from inf3dp_ros.fields.sdf import evaluate, exact_signed_distance, train_sdf
+from inf3dp_ros.fields.sdf import evaluate, exact_signed_distance, point_cloud_signed_distance, train_sdf
 from inf3dp_ros.fields.siren import SirenConfig
 from inf3dp_ros.geometry import PartConfig, load_part
 
@@ -50,6 +50,46 @@ def test_sdf_training_recovers_torus(tmp_path):
         return np.linalg.norm(q, axis=1) - 50.0
 
     _fit_and_compare(tmp_path, torus, sd, "torus")
+
+
+def test_point_cloud_signed_distance_of_a_sphere_scan():
+    """Oriented points on a unit sphere: near it the distance to the tangent discs is the distance to the
+    sphere within a small fraction of the point spacing (about 0.03 here); the winding number gives the sign."""
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(20_000, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    q = rng.uniform(-1.5, 1.5, (20_000, 3))
+    d = point_cloud_signed_distance(p, p.copy(), q)
+    exact = np.linalg.norm(q, axis=1) - 1.0
+    near = np.abs(exact) < 0.05
+    assert np.abs(d - exact)[near].mean() < 2e-3 and np.abs(d - exact).max() < 0.03
+    assert np.all(np.sign(d[np.abs(exact) > 0.02]) == np.sign(exact[np.abs(exact) > 0.02]))
+    flipped = point_cloud_signed_distance(p, -p, q)  # consistently inward normals: the same inside
+    assert np.all(np.sign(flipped[np.abs(exact) > 0.02]) == np.sign(exact[np.abs(exact) > 0.02]))
+
+
+def test_scan_supervised_sdf_training_recovers_a_sphere(tmp_path):
+    """A point cloud with normals trains through the scan recipe (tangent-disc distances, winding-number
+    sign): the points lie on φ = 0 and the centre is inside."""
+    from dataclasses import replace
+
+    from inf3dp_ros.fields.config import FieldsConfig
+
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(8000, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    f = tmp_path / "sphere.xyz"
+    np.savetxt(f, np.hstack([p, p]))
+    part = load_part(f, PartConfig(height_mm=100.0))
+    cfg = replace(FieldsConfig().sdf_scan, net=SirenConfig(width=64, depth=3), steps=400, surface_batch=2000,
+                  space_batch=2000, pool_surface=20_000, pool_space=20_000)
+    field, _ = train_sdf(part, cfg, torch.device("cpu"))
+    s = part.transform.scale_mm
+    on = np.abs(evaluate(field, part.transform.to_normalized(part.points_mm))) * s
+    assert on.mean() < 0.5, on.mean()  # mm, on a 100 mm sphere
+    c = part.transform.to_normalized(np.array([[0.0, 0.0, 50.0], [0.0, 0.0, 80.0], [0.0, 0.0, 110.0]]))
+    phi = evaluate(field, c) * s
+    assert phi[0] < -30.0 and phi[1] == pytest.approx(-20.0, abs=2.0) and phi[2] > 5.0  # deep inside: coarser
 
 
 def test_exact_signed_distance_open_mesh_sign(models_dir):

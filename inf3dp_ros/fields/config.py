@@ -39,7 +39,9 @@ class SDFConfig:
     """Share of the off-surface pool drawn uniformly in the cube (they keep the far field's sign right); the
     rest lies near the surface, where the fit error counts."""
     supervised: bool = True
-    """For mesh inputs, supervise off-surface points with exact signed distances (winding-number sign)."""
+    """Supervise off-surface points with signed distances: exact ones for meshes (winding-number sign), for
+    point clouds the distance to the points' tangent discs with the points' winding-number sign; otherwise
+    (point clouds only) the paper's unsupervised off-surface term."""
     w_dist: float = 3000.0
     """Weight of |φ| on the surface."""
     w_normal: float = 0.0
@@ -169,13 +171,11 @@ class FieldsConfig:
     seed: int = 0
     sdf: SDFConfig = field(default_factory=SDFConfig)
     """SDF training for mesh inputs (supervised by exact signed distances)."""
-    sdf_scan: SDFConfig = field(default_factory=lambda: SDFConfig(
-        net=SirenConfig(width=128, depth=4, omega0=30.0), steps=1500, lr=5e-4, adam_beta2=0.999,
-        uniform_fraction=0.5, w_normal=100.0, w_eikonal=50.0, w_laplacian=0.1, near_sigma=(0.002, 0.01, 0.05),
-        pool_surface=250_000, pool_space=250_000))
-    """SDF training for point clouds (the paper's unsupervised terms): a lower first-layer frequency and
-    stronger normal and eikonal terms than for meshes, since nothing else regularises the field between the
-    (noisy) scan points."""
+    sdf_scan: SDFConfig = field(default_factory=lambda: SDFConfig(pool_surface=250_000))
+    """SDF training for point clouds: the mesh recipe, supervised by the distances to the scan points' tangent
+    discs with the points' winding-number sign (``supervised = False``: the paper's unsupervised terms, for
+    which ``w_normal``, ``w_eikonal`` and ``w_laplacian`` must be set, e.g. 100, 50 and 0.1, with a first-layer
+    frequency of 30 and a rate of 5e-4)."""
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     infill: InfillConfig = field(default_factory=InfillConfig)
     pictures: bool = True
@@ -214,10 +214,11 @@ def preset(name: Literal["cpu", "paper"], **overrides) -> FieldsConfig:
             preset="paper",
             sdf=SDFConfig(net=big(), steps=80_000, lr=1e-4, lr_min=1e-4, adam_beta2=0.999, surface_batch=2000,
                           space_batch=20_000, uniform_fraction=0.5, w_normal=100.0, w_eikonal=10.0,
-                          w_laplacian=0.1, pool_space=1_000_000),
-            sdf_scan=SDFConfig(net=big(), steps=80_000, lr=1e-4, lr_min=1e-4, adam_beta2=0.999, surface_batch=2000,
-                               space_batch=20_000, uniform_fraction=0.5, w_normal=100.0, w_eikonal=50.0,
-                               w_laplacian=0.1, pool_surface=1_000_000, pool_space=1_000_000),
+                          w_laplacian=0.1, near_sigma=(0.002, 0.01, 0.05), pool_space=1_000_000),
+            sdf_scan=SDFConfig(net=big(), steps=80_000, lr=1e-4, lr_min=1e-4, adam_beta2=0.999, supervised=False,
+                               surface_batch=2000, space_batch=20_000, uniform_fraction=0.5, w_normal=100.0,
+                               w_eikonal=50.0, w_laplacian=0.1, near_sigma=(0.002, 0.01, 0.05),
+                               pool_surface=1_000_000, pool_space=1_000_000),
             guidance=GuidanceConfig(net=big(omega0=3.0), warmup_steps=500, stage1_steps=1000, stage2_steps=1000,
                                     surface_points=100_000, interior_points=100_000, batch=5000),
             infill=InfillConfig(net=big(omega0=5.0), steps=1000, batch=10_000, interior_points=100_000),

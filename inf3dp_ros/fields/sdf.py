@@ -3,7 +3,8 @@
 Mesh inputs: surface samples with face normals, plus off-surface samples whose exact signed distance comes
 from libigl with a fast-winding-number sign (so open meshes such as the Stanford bunny work); the paper's
 terms (surface distance, normal alignment, eikonal, Laplacian) are combined with that supervision.
-Point clouds: the paper's unsupervised losses (surface, normal, off-surface exp(-γ|φ|), eikonal, Laplacian).
+Point clouds: the paper's unsupervised losses (surface, normal, off-surface exp(-γ|φ|), eikonal, Laplacian), or
+(``supervised``) approximate signed distances from the oriented points (:func:`point_cloud_signed_distance`).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def point_cloud_signed_distance(points: np.ndarray, normals: np.ndarray, q: np.n
     samples. Magnitude: with p the nearest point, n its normal, r = q - p and h the local point spacing,
     sqrt(max(|r_t| - h, 0)^2 + (r.n)^2) (r_t: the tangential part of r), i.e. the distance to the tangent disc of
     radius h at p: the distance to the tangent plane near the surface, to the point far away. Sign: the fast
-    winding number of the oriented points (Barill et al. 2018), inside where it exceeds 1/2."""
+    winding number of the oriented points (Barill et al. 2018), inside where its magnitude exceeds 1/2."""
     import igl
     from scipy.spatial import cKDTree
 
@@ -58,7 +59,7 @@ def point_cloud_signed_distance(points: np.ndarray, normals: np.ndarray, q: np.n
     rt = np.linalg.norm(r - rn[:, None] * N[j], axis=1)
     d = np.sqrt(np.maximum(rt - h[j], 0.0) ** 2 + rn ** 2)
     w = igl.fast_winding_number(P, N, area, Q)
-    return np.where(w > 0.5, -d, d)
+    return np.where(np.abs(w) > 0.5, -d, d)  # |w|: consistently inward normals give w = -1 inside
 
 
 @dataclass
@@ -83,7 +84,9 @@ class SDFData:
         d = None
         if part.is_mesh and cfg.supervised:
             d = exact_signed_distance(part.vertices_n(), part.faces, space)
-        elif not part.is_mesh:
+        elif cfg.supervised:  # a scan: distances to its tangent discs, winding-number sign
+            d = point_cloud_signed_distance(part.transform.to_normalized(part.points_mm), part.normals, space)
+        else:
             # unsupervised: keep off-surface points that are not too close to the scan (reference: > 0.02)
             from scipy.spatial import cKDTree
 
