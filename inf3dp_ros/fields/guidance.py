@@ -34,6 +34,9 @@ from . import diffops
 from .config import GuidanceConfig
 from .siren import ScalarField, Siren
 
+FD_DIRS = 4
+"""Random tangent directions per surface point in the surface Dirichlet energy's stencil."""
+
 
 @dataclass
 class GuidanceData:
@@ -52,7 +55,7 @@ class GuidanceData:
 
     @classmethod
     def build(cls, sdf: ScalarField, surface_pts: np.ndarray, interior_pts: np.ndarray, base_z_n: float,
-              device, chunk: int = 20_000, grow_res: int = 0, fd_eps: float = 0.0, fd_dirs: int = 4,
+              device, chunk: int = 20_000, grow_res: int = 0, fd_eps: float = 0.0, fd_dirs: int = FD_DIRS,
               seed: int = 0) -> GuidanceData:
         """``grow_res`` > 0: also the growth directions (:mod:`.growth`) on a grow_res^3 grid. ``fd_eps`` > 0:
         also the finite-difference stencil of :func:`surface_dirichlet_energy` (``fd_dirs`` random tangent
@@ -218,7 +221,7 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
         return terms
 
     if cfg.stage1_steps > 0 and data.fd_x is None:  # data built without the stencil
-        data.fd_x, data.fd_n = fd_stencil(sdf, data.surf, data.n, cfg.fd_eps, 4,
+        data.fd_x, data.fd_n = fd_stencil(sdf, data.surf, data.n, cfg.fd_eps, FD_DIRS,
                                           torch.Generator(device=device).manual_seed(seed + 2))
     run("stage1", cfg.stage1_steps, stage1_loss, g_field)
 

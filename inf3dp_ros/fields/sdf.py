@@ -2,7 +2,8 @@
 
 Mesh inputs: surface samples with face normals, plus off-surface samples whose exact signed distance comes
 from libigl with a fast-winding-number sign (so open meshes such as the Stanford bunny work); the paper's
-terms (surface distance, normal alignment, eikonal, Laplacian) are combined with that supervision.
+gradient terms (normal alignment, eikonal, Laplacian) join that supervision where their weights are non-zero
+(the default mesh recipe fits the values only: one backward pass per step).
 Point clouds: the paper's unsupervised losses (surface, normal, off-surface exp(-γ|φ|), eikonal, Laplacian), or
 (``supervised``) approximate signed distances from the oriented points (:func:`point_cloud_signed_distance`).
 """
