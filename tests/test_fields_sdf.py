@@ -92,6 +92,22 @@ def test_scan_supervised_sdf_training_recovers_a_sphere(tmp_path):
     assert phi[0] < -30.0 and phi[1] == pytest.approx(-20.0, abs=2.0) and phi[2] > 5.0  # deep inside: coarser
 
 
+def test_unsupervised_sdf_without_gradient_terms_is_refused():
+    from dataclasses import replace
+
+    from inf3dp_ros.fields.config import FieldsConfig
+
+    cfg = FieldsConfig()
+    cfg.sdf_scan = replace(cfg.sdf_scan, supervised=False)
+    with pytest.raises(InputError, match="sdf_scan.supervised = false needs a gradient term"):
+        cfg.validate()
+    cfg.sdf_scan = replace(cfg.sdf_scan, w_normal=100.0, w_eikonal=50.0)
+    cfg.validate()
+    from inf3dp_ros.fields.config import preset
+
+    preset("paper").validate()
+
+
 def test_exact_signed_distance_open_mesh_sign(models_dir):
     part = load_part(f"{models_dir}/stanford-bunny.obj", PartConfig(150, "y"))
     c = part.transform.to_normalized(np.array([[0.0, 0.0, 40.0], [0.0, 0.0, 400.0]]))

@@ -197,6 +197,11 @@ class FieldsConfig:
         check_choice("infill.density", self.infill.density, ("constant", "feature"))
         check_number("height_mm", self.height_mm, height_range(None))
         check_dataclass(self, FIELDS_RANGES)
+        for name, sc in (("sdf", self.sdf), ("sdf_scan", self.sdf_scan)):
+            if not sc.supervised and sc.w_normal <= 0 and sc.w_eikonal <= 0:
+                raise InputError(f"{name}.supervised = false needs a gradient term ({name}.w_normal or "
+                                 f"{name}.w_eikonal > 0, e.g. 100 and 50): without distances or gradient terms "
+                                 "nothing shapes the SDF off the surface")
         d = [float(v) for v in self.infill.d_ref]
         if len(d) != 3 or sum(v * v for v in d) < 1e-12:
             raise InputError(f"infill.d_ref = {list(self.infill.d_ref)} must be a non-zero 3-vector")
