@@ -76,3 +76,11 @@ def test_cli_bad_input_exits_nonzero(tmp_path, models_dir, args, msg):
                         "--quiet"], capture_output=True, text=True)
     assert r.returncode == 2, r.stderr
     assert msg in r.stderr and "Traceback" not in r.stderr
+
+
+def test_sdf_warnings_name_a_wrong_sign():
+    from inf3dp_ros.fields.pipeline import sdf_warnings
+
+    assert sdf_warnings({"sign_agreement": 1.0}) == [] and sdf_warnings({}) == []
+    (w,) = sdf_warnings({"sign_agreement": 0.9886})
+    assert "1.14 %" in w and "--sdf-steps" in w

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from ..validation import Range
@@ -106,4 +107,6 @@ def run(args) -> int:
         if m.get(k):
             summary[k] = m[k]
     print(json.dumps(summary, indent=2))
+    for w in m.get("warnings", ()):
+        print(f"inf3dp fields: warning: {w}", file=sys.stderr)
     return 0

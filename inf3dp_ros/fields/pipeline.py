@@ -79,6 +79,17 @@ def sdf_metrics(part: Part, sdf_field, rng: np.random.Generator, grid_res: int =
     return m
 
 
+def sdf_warnings(m: dict) -> list[str]:
+    """What a user should know about the SDF's fit (from :func:`sdf_metrics`): a sign that disagrees with the
+    input away from the surface (spurious surfaces or bubbles: too few training steps for the part)."""
+    out = []
+    if "sign_agreement" in m and m["sign_agreement"] < 0.999:
+        out.append(f"the SDF's sign disagrees with the input at {100 * (1 - m['sign_agreement']):.2f} % of the grid "
+                   "points more than 1 mm from the surface (spurious surfaces or bubbles): train the SDF longer "
+                   "(--sdf-steps)")
+    return out
+
+
 def record_pose(plan: Plan, part: Part, pictures: bool = True) -> list[str]:
     """A searched pose (``up = auto``) into ``plan.json`` (``pose``: every candidate's score, the chosen one and
     its rotation) and ``pose_ranking.png``; returns the files written."""
@@ -127,6 +138,8 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     save_field(fdir / "sdf.pt", sdf_field, kind="sdf")
     t = time.perf_counter()
     metrics = {"sdf": sdf_metrics(part, sdf_field, rng), "input_repairs": list(part.notes)}
+    if sdf_warnings(metrics["sdf"]):
+        metrics["warnings"] = sdf_warnings(metrics["sdf"])
     if part.pose is not None:
         c = part.pose.chosen
         metrics["pose"] = {"up": list(c.up), "turn_deg": c.turn_deg, "score": c.score,
