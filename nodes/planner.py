@@ -159,6 +159,8 @@ def run_node(args, ros) -> int:
         resp.metrics_json = metrics_json(res)
         resp.duration = time.monotonic() - t0
         (log.info if ok else log.warning)(f"{request} on {plan_dir}: {msg}")
+        for w in (res.get("warnings", ()) if isinstance(res, dict) else ()):  # also in metrics_json
+            log.warning(f"{request} on {plan_dir}: {w}")
         return res if ok else None
 
     def handle_train(req, resp):
