@@ -118,14 +118,11 @@ def run(args) -> int:
             timings["trajectory_again"] = time.perf_counter() - t
             plan.record_printer("motion", printer)
             plan.record_printer("trajectory", printer)
-    if last >= 2:
-        for w in plan.stage("trajectory")["metrics"].get("warnings", ()):
-            print(f"inf3dp plan: warning: {w}", file=sys.stderr)
+    fm = plan.meta.get("stages", {}).get("fields", {}).get("metrics", {})
+    for w in [*fm.get("warnings", ()), *(plan.stage("trajectory")["metrics"].get("warnings", ()) if last >= 2 else ())]:
+        print(f"inf3dp plan: warning: {w}", file=sys.stderr)
     summary = {"plan": str(out), "timings_s": {k: round(v, 1) for k, v in timings.items()},
                "stages": list(plan.meta.get("stages", {}))}
-    fm = plan.meta.get("stages", {}).get("fields", {}).get("metrics", {})
-    for w in fm.get("warnings", ()):
-        print(f"inf3dp plan: warning: {w}", file=sys.stderr)
     for k in ("input_repairs", "pose"):  # what the loader changed, the pose `--up auto` chose
         if fm.get(k):
             summary[k] = fm[k]

@@ -112,4 +112,3 @@ def test_scalar_field_helpers_match_diffops():
     H = f.hessian(x)
     assert torch.allclose(H, diffops.hessian(f(xr), xr), atol=1e-10)
     assert torch.allclose(H, H.transpose(1, 2), atol=1e-10)
-

@@ -138,8 +138,9 @@ def run_fields(model: str | Path, out_dir: str | Path, cfg: FieldsConfig | None 
     save_field(fdir / "sdf.pt", sdf_field, kind="sdf")
     t = time.perf_counter()
     metrics = {"sdf": sdf_metrics(part, sdf_field, rng), "input_repairs": list(part.notes)}
-    if sdf_warnings(metrics["sdf"]):
-        metrics["warnings"] = sdf_warnings(metrics["sdf"])
+    warnings = sdf_warnings(metrics["sdf"])
+    if warnings:
+        metrics["warnings"] = warnings
     if part.pose is not None:
         c = part.pose.chosen
         metrics["pose"] = {"up": list(c.up), "turn_deg": c.turn_deg, "score": c.score,
