@@ -107,10 +107,10 @@ def _sample(n_total: int, batch: int, gen: torch.Generator, device) -> torch.Ten
 
 
 def gradients(g_field: ScalarField, *xs: torch.Tensor) -> list[torch.Tensor]:
-    """∇g at each of the point sets ``xs``, differentiable w.r.t. the weights, from one forward and backward
-    pass over all of them (cheaper than one per set)."""
-    x = torch.cat(xs).detach().requires_grad_(True)
-    return list(diffops.gradient(g_field(x), x).split([len(a) for a in xs]))
+    """∇g at each of the point sets ``xs``, differentiable w.r.t. the weights, from one pass over all of them
+    (cheaper than one per set; analytic for a SIREN: :meth:`.siren.Siren.value_and_input_grad`)."""
+    _, g = g_field.value_and_grad(torch.cat(xs).detach(), create_graph=True)
+    return list(g.split([len(a) for a in xs]))
 
 
 def surface_dirichlet_energy(gr: torch.Tensor, g2: torch.Tensor, n: torch.Tensor, n2: torch.Tensor, eps: float):
@@ -177,9 +177,8 @@ def train_guidance(sdf: ScalarField, data: GuidanceData, cfg: GuidanceConfig, de
 
     def height_loss():
         i = _sample(len(allp), cfg.batch, gen, device)
-        x = allp[i].clone().requires_grad_(True)
-        y = g_field(x)
-        gr = diffops.gradient(y, x)
+        x = allp[i]
+        y, gr = g_field.value_and_grad(x, create_graph=True)
         ez = torch.zeros_like(gr)
         ez[:, 2] = 1.0
         return {"value": ((y - x[:, 2]) ** 2).mean(), "gradient": ((gr - ez) ** 2).sum(-1).mean()}

@@ -54,8 +54,7 @@ def train_infill(guidance: ScalarField, interior: torch.Tensor, phi_interior: to
         progress.stage(f"infill:{k} (beta={beta:g} deg)", cfg.steps)
         for step in range(cfg.steps):
             i = torch.randint(0, len(interior), (min(cfg.batch, len(interior)),), device=device, generator=gen)
-            x = interior[i].clone().requires_grad_(True)
-            gp = diffops.gradient(psi(x), x)
+            _, gp = psi.value_and_grad(interior[i], create_graph=True)
             gpn = gp.norm(dim=-1)
             phat = gp / gpn[:, None].clamp_min(1e-9)
             terms = {

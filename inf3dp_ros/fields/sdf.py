@@ -50,16 +50,18 @@ def point_cloud_signed_distance(points: np.ndarray, normals: np.ndarray, q: np.n
     P = np.ascontiguousarray(points, dtype=np.float64)
     N = np.ascontiguousarray(normals, dtype=np.float64)
     tree = cKDTree(P)
-    dk, _ = tree.query(P, k=k + 1)
+    dk, _ = tree.query(P, k=k + 1, workers=-1)
     area = np.pi * dk[:, -1] ** 2 / k  # a disc through the k-th neighbour holds about k points
     h = np.sqrt(area / np.pi)  # radius of each point's share of the surface
     Q = np.ascontiguousarray(q, dtype=np.float64)
-    _, j = tree.query(Q, k=1)
+    _, j = tree.query(Q, k=1, workers=-1)
     r = Q - P[j]
     rn = np.einsum("ij,ij->i", r, N[j])
     rt = np.linalg.norm(r - rn[:, None] * N[j], axis=1)
     d = np.sqrt(np.maximum(rt - h[j], 0.0) ** 2 + rn ** 2)
-    w = igl.fast_winding_number(P, N, area, Q)
+    # first-order expansion: a third of the second order's cost; the sign differs only where |w| ~ 1/2, i.e. at
+    # the surface (where the distance is ~0) or at a scan's holes (where either sign is a guess)
+    w = igl.fast_winding_number(P, N, area, Q, expansion_order=1)
     return np.where(np.abs(w) > 0.5, -d, d)  # |w|: consistently inward normals give w = -1 inside
 
 
@@ -103,15 +105,16 @@ def sdf_loss(field: ScalarField, data: SDFData, cfg: SDFConfig, frac: float, gen
     i_s = torch.randint(0, len(data.surf_p), (cfg.surface_batch,), device=dev, generator=gen)
     i_o = torch.randint(0, len(data.space_p), (cfg.space_batch,), device=dev, generator=gen)
     grad_terms = cfg.w_normal > 0 or cfg.w_eikonal > 0
-    xs = data.surf_p[i_s].requires_grad_(grad_terms)
-    xo = data.space_p[i_o].requires_grad_(grad_terms)
+    xs, xo = data.surf_p[i_s], data.space_p[i_o]
     x = torch.cat([xs, xo])
-    y = field(x)
+    if grad_terms:  # ∇φ as part of the graph (analytic for a SIREN)
+        y, g = field.value_and_grad(x, create_graph=True)
+        gs = g[: len(xs)]
+    else:
+        y = field(x)
     ys, yo = y[: len(xs)], y[len(xs):]
     terms = {"surface": cfg.w_dist * ys.abs().mean()}
-    if grad_terms:  # a double backward
-        g = diffops.gradient(y, x)
-        gs = g[: len(xs)]
+    if grad_terms:
         if cfg.w_normal > 0:
             terms["normal"] = cfg.w_normal * (1 - torch.nn.functional.cosine_similarity(
                 gs, data.surf_n[i_s], dim=-1)).mean()
