@@ -120,14 +120,16 @@ def main() -> int:
         print("\n== bunny_scan.xyz (point cloud, supervised by its tangent discs), 150 mm ==")
         print("time per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in st["timings_s"].items()))
         print(f"input points' distance to phi=0: mean {s['input_points_distance_mean_mm']:.4f} mm, p99 "
-              f"{s['input_points_distance_p99_mm']:.4f} mm, max {s['input_points_distance_max_mm']:.3f} mm")
+              f"{s['input_points_distance_p99_mm']:.4f} mm, max {s['input_points_distance_max_mm']:.3f} mm  "
+              "target <= 0.05 / 0.2 (the mesh's)")
         g = st["metrics"]["guidance"]
         print(f"guidance: support-free ratio {100*g['support_free_ratio']:.2f} %, "
               f"singular points {g['singular_points']}")
         rows["scan"] = {"wall_s": wall, **st}
         rec.headline("bunny scan 150 mm: fields", round(wall, 1), "s", "<= 60 s")
         rec.headline("bunny scan: input points' distance to the SDF's zero set, mean / p99",
-                     f"{s['input_points_distance_mean_mm']:.3f} / {s['input_points_distance_p99_mm']:.3f}", "mm")
+                     f"{s['input_points_distance_mean_mm']:.3f} / {s['input_points_distance_p99_mm']:.3f}", "mm",
+                     "<= 0.05 / 0.2 mm (the mesh's)")
     (Path(args.out) / "fields_bench.json").write_text(json.dumps(rows, indent=2, default=str))
     rec.write({"step_time_s": {"cpu_4x128_values": t_cpu, "cpu_4x128_eikonal": t_cpu_eik,
                                "paper_5x256_eikonal": t_paper}, **rows})

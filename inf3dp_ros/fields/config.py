@@ -171,11 +171,14 @@ class FieldsConfig:
     seed: int = 0
     sdf: SDFConfig = field(default_factory=SDFConfig)
     """SDF training for mesh inputs (supervised by exact signed distances)."""
-    sdf_scan: SDFConfig = field(default_factory=lambda: SDFConfig(pool_surface=250_000))
+    sdf_scan: SDFConfig = field(default_factory=lambda: SDFConfig(pool_surface=250_000, surface_batch=3000,
+                                                                  space_batch=2000))
     """SDF training for point clouds: the mesh recipe, supervised by the distances to the scan points' tangent
-    discs with the points' winding-number sign (``supervised = False``: the paper's unsupervised terms, for
-    which ``w_normal``, ``w_eikonal`` and ``w_laplacian`` must be set, e.g. 100, 50 and 0.1, with a first-layer
-    frequency of 30 and a rate of 5e-4)."""
+    discs with the points' winding-number sign, at half the points per step (a scan's surface is known only
+    at its points, and a scan of a few ten thousand points fits within the mesh recipe's accuracy targets at
+    half the cost; ``benchmarks/fields_bench.py`` measures it). ``supervised = False``: the paper's
+    unsupervised terms, for which ``w_normal``, ``w_eikonal`` and ``w_laplacian`` must be set, e.g. 100, 50
+    and 0.1, with a first-layer frequency of 30 and a rate of 5e-4)."""
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     infill: InfillConfig = field(default_factory=InfillConfig)
     pictures: bool = True
