@@ -16,8 +16,8 @@ def tune_host_allocator(mmap_threshold: int = 64 << 20, trim_threshold: int = 25
     """Keep glibc's heap from handing the training steps' activations back to the OS after every step.
 
     With glibc's defaults a freed block of a few MB at the top of the heap is returned to the kernel (trimmed),
-    and the next step's allocation of the same size faults its pages in again, zeroed: about 1,500 page faults
-    per step of the SDF training, a tenth of its time on the CPU. Allocations below ``mmap_threshold`` come
+    and the next step's allocation of the same size faults its pages in again, zeroed, at every step of a
+    training loop (``tests/test_fields_siren.py`` counts the faults). Allocations below ``mmap_threshold`` come
     from the heap and up to ``trim_threshold`` of free memory stays mapped. Applied once per process, on Linux
     with glibc only, and not when the user set ``MALLOC_MMAP_THRESHOLD_`` or ``MALLOC_TRIM_THRESHOLD_``.
     Returns whether the setting is in effect."""

@@ -55,7 +55,7 @@ def test_tuned_allocator_keeps_training_steps_from_page_faulting():
                                  env=dict(os.environ)).stdout)
     untuned = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                                    env={**os.environ, **env_off}).stdout)
-    # pages of a step's ~20 MB of activations stay mapped (glibc's defaults: over a thousand faults per step)
+    # the pages of a step's activations stay mapped (with glibc's defaults they fault in again every step)
     assert untuned > 5 * max(tuned, 10), (tuned, untuned)
 
 
