@@ -117,9 +117,19 @@ class ControllerClock:
         self.hist: deque = deque(maxlen=50)
         self.scaling = 1.0
 
+    RESTART_TOLERANCE_NS = 500_000_000
+    """A state this far off the clock extrapolated from the previous one comes from another controller (one that
+    restarted: a simulated clock starts again at the wall time of its start): the history starts afresh."""
+
     def on_state(self, t_ns: int, rel: float, sent_ns: int) -> None:
         with self.lock:
-            self.t_ns, self.rel, self.sent_ns = t_ns, rel, sent_ns or time.time_ns()
+            sent_ns = sent_ns or time.time_ns()
+            if self.t_ns is not None:
+                expected = self.t_ns + (sent_ns - self.sent_ns) * self.rate
+                if t_ns < self.t_ns or abs(t_ns - expected) > self.RESTART_TOLERANCE_NS * max(self.rate, 1.0):
+                    self.hist.clear()
+                    self.measured = None
+            self.t_ns, self.rel, self.sent_ns = t_ns, rel, sent_ns
             self.hist.append((self.sent_ns, t_ns))
             s0, t0 = self.hist[0]
             if self.sent_ns - s0 > 200_000_000:

@@ -424,3 +424,26 @@ def test_messages_are_counted_in_their_trajectory_whichever_topic_arrives_first(
             assert ctl.receive(jt) == ""
         assert ctl.traj_id == "t1" and ctl.received == k + 1 and ctl.count == 4
         ctl.step()
+
+
+def test_controller_clock_starts_afresh_when_the_controller_restarts():
+    """A restarted (simulated) controller's clock starts again at the wall time of its start, behind the old
+    one's: the rate learnt from the old controller's states must not be mixed with the new one's."""
+    from nodes.trajectory import ControllerClock
+
+    clk = ControllerClock()
+    clk.nominal = 2.0
+    wall0, sim0 = 10**18, 10**18 + 30 * 10**9  # the old controller ran 2x for a while: ahead of the wall clock
+    for k in range(40):  # 50 Hz states of a 2x controller
+        clk.on_state(sim0 + k * 40_000_000, 0.0, wall0 + k * 20_000_000)
+    assert clk.rate == pytest.approx(2.0)
+    # killed; restarted 2 s later at 4x, its clock starting at the wall time of its start
+    wall1 = wall0 + 40 * 20_000_000 + 2 * 10**9
+    clk.nominal = 4.0
+    for k in range(5):
+        clk.on_state(wall1 + k * 80_000_000, 0.0, wall1 + k * 20_000_000)
+    assert clk.measured is None or clk.measured == pytest.approx(4.0)  # nothing of the old controller left
+    assert len(clk.hist) == 5 and clk.rate == pytest.approx(4.0)
+    for k in range(5, 20):
+        clk.on_state(wall1 + k * 80_000_000, 0.0, wall1 + k * 20_000_000)
+    assert clk.measured == pytest.approx(4.0)
