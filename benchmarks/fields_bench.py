@@ -6,7 +6,8 @@ wall times shows whether the figure is stable), SDF surface error (mean / p99 |Ï
 the input mesh), sign agreement with the winding-number sign on a 64^3 grid (points > 1 mm from the
 surface), support-free ratio, singularity count, and for the scan the input points' distance to Ï† = 0. Each
 figure is printed next to its target; the baseline measured in the same run is the cost of one SDF training
-step of the default (cpu) network, values only and with an eikonal term, against the paper's 5x256 network.
+step of the default (cpu) network, values only and with an eikonal term (its gradient analytic, as the stages
+compute it, and by autograd's double backward), against the paper's 5x256 network.
 The figures go to ``benchmarks/results/fields.json``/``.md``.
 
     .venv/bin/python benchmarks/fields_bench.py [--out out/bench_fields] [--skip-scan] [--repeat 2]
@@ -27,9 +28,10 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from results import Recorder  # noqa: E402
 
 
-def step_time(width: int, depth: int, gradient_terms: bool, n: int = 12_000, reps: int = 5) -> float:
-    """Median time of one Adam step on ``n`` points: values only (the supervised mesh recipe) or with an
-    eikonal term (a double backward, as the unsupervised terms and the paper's recipe need)."""
+def step_time(width: int, depth: int, gradient: str = "", n: int = 12_000, reps: int = 5) -> float:
+    """Median time of one Adam step on ``n`` points: values only (``gradient`` "", the supervised mesh recipe) or
+    with an eikonal term (as the unsupervised terms and the paper's recipe need), its gradient ``"analytic"``
+    (``ScalarField.value_and_grad``, what the stages use) or ``"autograd"`` (a double backward)."""
     import torch
 
     from inf3dp_ros.fields import diffops
@@ -41,11 +43,17 @@ def step_time(width: int, depth: int, gradient_terms: bool, n: int = 12_000, rep
     ts = []
     for _ in range(reps + 1):
         t = time.perf_counter()
-        xg = x.clone().requires_grad_(gradient_terms)
-        y = f(xg)
+        if gradient == "analytic":
+            y, g = f.value_and_grad(x, create_graph=True)
+        elif gradient == "autograd":
+            xg = x.clone().requires_grad_(True)
+            y = f(xg)
+            g = diffops.gradient(y, xg)
+        else:
+            y, g = f(x), None
         loss = y.abs().mean()
-        if gradient_terms:
-            loss = loss + (diffops.gradient(y, xg).norm(dim=-1) - 1).abs().mean()
+        if g is not None:
+            loss = loss + (g.norm(dim=-1) - 1).abs().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -65,10 +73,12 @@ def main() -> int:
     from inf3dp_ros.progress import TqdmProgress
 
     rec = Recorder("fields")
-    t_cpu, t_cpu_eik, t_paper = step_time(128, 4, False), step_time(128, 4, True), step_time(256, 5, True)
-    print(f"baseline: one SDF step on 12k points: cpu preset 4x128 values only {t_cpu*1e3:.0f} ms, with an eikonal "
-          f"term {t_cpu_eik*1e3:.0f} ms (ratio {t_cpu_eik/t_cpu:.1f}x); paper 5x256 with an eikonal term "
-          f"{t_paper*1e3:.0f} ms (ratio {t_paper/t_cpu:.1f}x)")
+    t_cpu, t_eik, t_eik_ag = step_time(128, 4), step_time(128, 4, "analytic"), step_time(128, 4, "autograd")
+    t_paper, t_paper_ag = step_time(256, 5, "analytic"), step_time(256, 5, "autograd")
+    print(f"baseline: one SDF step on 12k points: cpu preset 4x128 values only {t_cpu*1e3:.0f} ms; with an eikonal "
+          f"term, analytic gradient {t_eik*1e3:.0f} ms vs autograd's double backward {t_eik_ag*1e3:.0f} ms (ratio "
+          f"{t_eik_ag/t_eik:.2f}x); paper 5x256 with an eikonal term, analytic {t_paper*1e3:.0f} ms vs double "
+          f"backward {t_paper_ag*1e3:.0f} ms (ratio {t_paper_ag/t_paper:.2f}x)")
     models = ROOT / "examples" / "models"
     rows = {}
     walls = []
@@ -131,8 +141,9 @@ def main() -> int:
                      f"{s['input_points_distance_mean_mm']:.3f} / {s['input_points_distance_p99_mm']:.3f}", "mm",
                      "<= 0.05 / 0.2 mm (the mesh's)")
     (Path(args.out) / "fields_bench.json").write_text(json.dumps(rows, indent=2, default=str))
-    rec.write({"step_time_s": {"cpu_4x128_values": t_cpu, "cpu_4x128_eikonal": t_cpu_eik,
-                               "paper_5x256_eikonal": t_paper}, **rows})
+    rec.write({"step_time_s": {"cpu_4x128_values": t_cpu, "cpu_4x128_eikonal_analytic": t_eik,
+                               "cpu_4x128_eikonal_double_backward": t_eik_ag, "paper_5x256_eikonal_analytic": t_paper,
+                               "paper_5x256_eikonal_double_backward": t_paper_ag}, **rows})
     return 0
 
 
