@@ -175,8 +175,8 @@ class FieldsConfig:
                                                                   space_batch=2000))
     """SDF training for point clouds: the mesh recipe, supervised by the distances to the scan points' tangent
     discs with the points' winding-number sign, at half the points per step (a scan's surface is known only
-    at its points, and a scan of a few ten thousand points fits within the mesh recipe's accuracy targets at
-    half the cost; ``benchmarks/fields_bench.py`` measures it). ``supervised = False``: the paper's
+    at its points; the bundled 16k-point scan fits within the mesh recipe's accuracy targets at half the cost,
+    as ``benchmarks/fields_bench.py`` measures). ``supervised = False``: the paper's
     unsupervised terms, for which ``w_normal``, ``w_eikonal`` and ``w_laplacian`` must be set, e.g. 100, 50
     and 0.1, with a first-layer frequency of 30 and a rate of 5e-4)."""
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)

@@ -59,8 +59,8 @@ def point_cloud_signed_distance(points: np.ndarray, normals: np.ndarray, q: np.n
     rn = np.einsum("ij,ij->i", r, N[j])
     rt = np.linalg.norm(r - rn[:, None] * N[j], axis=1)
     d = np.sqrt(np.maximum(rt - h[j], 0.0) ** 2 + rn ** 2)
-    # first-order expansion: a third of the second order's cost; the sign differs only where |w| ~ 1/2, i.e. at
-    # the surface (where the distance is ~0) or at a scan's holes (where either sign is a guess)
+    # first-order expansion, cheaper than the second order: its small error can flip the sign only where |w| is
+    # near 1/2, i.e. at the surface (where the distance is ~0) or at a scan's holes (where either sign is a guess)
     w = igl.fast_winding_number(P, N, area, Q, expansion_order=1)
     return np.where(np.abs(w) > 0.5, -d, d)  # |w|: consistently inward normals give w = -1 inside
 
