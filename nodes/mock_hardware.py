@@ -174,10 +174,12 @@ class MockHardwareNode(Node):
         self.pub_tf_static.publish(TFMessage(transforms=[
             _transform(p, c, T, self._stamp(self.sim0_ns)) for p, c, T in self.frames.fixed()]))
         grp = ReentrantCallbackGroup()
-        self.create_subscription(JointTrajectory, JOINT_TRAJECTORY_TOPIC, self.on_trajectory,
-                                 q(JOINT_TRAJECTORY_TOPIC))
+        # the extrusion first: when a message's two parts are ready together, its extrusion is taken before its
+        # motion (the executor serves ready subscriptions in the order they were created)
         self.create_subscription(ExtrusionTrajectory, EXTRUSION_TRAJECTORY_TOPIC, self.on_extrusion,
                                  q(EXTRUSION_TRAJECTORY_TOPIC))
+        self.create_subscription(JointTrajectory, JOINT_TRAJECTORY_TOPIC, self.on_trajectory,
+                                 q(JOINT_TRAJECTORY_TOPIC))
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
         self.window = max(1, int(round(self.rate / 50)))  # cycles between ~/execution and controller_state
         self.create_service(Trigger, "~/pause", self._trigger(self.ctl.pause, "paused"))

@@ -355,7 +355,7 @@ class TrajectoryNode(Node):
         e = ExtrusionTrajectory()
         e.header.stamp, e.header.frame_id = stamp, self.get_parameter("base_frame").value
         e.trajectory_id, e.chunk_index, e.chunk_count = traj_id, m.index, m.count
-        e.time_from_start = durs if m.etfs is None else durations(m.etfs)
+        e.time_from_start = durs
         e.flow, e.feed_rate = m.flow.tolist(), m.feed_rate.tolist()
         e.progress = [] if m.progress is None else m.progress.tolist()
         e.extruding = [bool(v) for v in m.extruding]
@@ -448,7 +448,7 @@ class TrajectoryNode(Node):
 
     def stream_trajectory(self, hs, traj_id: str, progress) -> None:
         """Receding-horizon streaming (see the module docstring)."""
-        from inf3dp_ros.ros_io.horizon import StreamSchedule, blend_lead
+        from inf3dp_ros.ros_io.horizon import ControllerProgress, StreamSchedule, arrival_window
 
         st, clk, log = self.stream, self.clock_est, self.get_logger()
         st["state"], st["message"] = "streaming", ""
@@ -461,14 +461,12 @@ class TrajectoryNode(Node):
             log.error(f"streaming {traj_id} not started: {exc}")
             return
         sched = StreamSchedule(hs)
+        where = ControllerProgress(sched)
         refused0 = self._check_exec(None)
         latency_ns = int(0.002 * clk.rate * 1e9)  # message delivery to its first sample, learnt as it goes
         predicted: dict[int, int] = {}  # stamp -> controller time it was sent at, until its first sample is known
         delays: list[int] = []
-        anchor = None  # (controller time, plan time) of the latest progress known to refer to our messages
-        valid_after = None
         late = 0
-        last = None  # the latest message sent
         had_state = clk.t_ns is not None
         try:
             while not st["cancel"].is_set():
@@ -481,24 +479,12 @@ class TrajectoryNode(Node):
                 with clk.lock:
                     t_fb, rel_fb = clk.t_ns, clk.rel
                 had_state = had_state or t_fb is not None
-                if t_fb is not None and valid_after is not None and t_fb >= valid_after:
-                    # the state of our latest message (sampled by now); a state far from where our plan time
-                    # must be belongs to another trajectory (sent before ours arrived): ignored
-                    pred = None if anchor is None else anchor[1] + clk.scaling * (t_fb - anchor[0]) * 1e-9
-                    if pred is not None and (abs(rel_fb - pred) >= 0.3 or (pred < -0.02 and rel_fb >= 0.0)):
-                        # not our trajectory's state (an earlier one's, or none yet: sent before ours arrived;
-                        # while ours waits for its start its trajectory time is negative)
-                        pass
-                    elif last is not None and rel_fb > last.path_end_s + 1e-6:
-                        # late: the robot is braking in our latest message's tail; where it is on the path
-                        tau = min(rel_fb - last.path_end_s, hs.cfg.stop_s)
-                        anchor = (t_fb, last.path_end_s + tau - tau**2 / (2 * hs.cfg.stop_s))
-                    else:
-                        anchor = (t_fb, rel_fb)
                 scaling = clk.scaling
-                s_now = -1.0 if anchor is None else anchor[1] + scaling * (now - anchor[0]) * 1e-9
+                if t_fb is not None:
+                    where.observe(t_fb, rel_fb, scaling)
+                s_now = where.plan_time(now, scaling)
                 if sched.done:
-                    if anchor is not None and anchor[1] >= hs.duration - 1e-6:
+                    if where.reached is not None and where.reached >= hs.duration - 1e-6:
                         ex = self.exec_state["msg"]
                         if ex is None or time.monotonic() - self.exec_state["t"] > 1.0 or ex.state != "executing":
                             break
@@ -512,32 +498,24 @@ class TrajectoryNode(Node):
                             delays.append(min(since) - sent)
                             del predicted[st_ns]
                             latency_ns = int(np.clip(np.median(delays[-8:]), 0, 0.5e9 * clk.rate))
-                    t_arr = (clk.now_ns(early=False) or now) + latency_ns
-                    if k == 0 or anchor is None:
-                        stamp, m = sched.take(t_arr, 0.0, rate=clk.rate)
-                    else:
-                        # stamped from the controller's latest state: the plan time it will have reached when it
-                        # first samples the message (exact at full speed; under speed scaling off by the arrival
-                        # misprediction times (1 - scaling), along the path)
-                        # under speed scaling the motion starts a lead beyond, longer than the latest arrivals
-                        # seen (an arrival later than predicted must not make the robot jump)
-                        lead = blend_lead(np.asarray(delays, float) * 1e-9, clk.rate)
-                        stamp, m = sched.take(anchor[0], anchor[1], scaling, t_arr, lead_s=lead)
+                    t_sent = clk.now_ns(early=False) or now
+                    t_arr = t_sent + latency_ns
+                    # stamped for the plan time the controller will have reached when it first samples the
+                    # message (exact at full speed; under speed scaling the message's warp covers arrivals
+                    # later than predicted by up to the window, from the delays seen)
+                    window = arrival_window(np.asarray(delays, float) * 1e-9, clk.rate)
+                    stamp, m = where.take(t_arr, scaling, window, rate=clk.rate, sent_ns=t_sent)
                     predicted[stamp] = t_arr - latency_ns
                     jt = self._publish(m, stamp, traj_id)
                     e = self._last_ext
                     self.pub_ext.publish(e)
                     self.pub_jt.publish(jt)
-                    last = m
                     log.debug(f"message {k}: plan time {s_now:.3f} s, stamp {stamp}, scaling {scaling:g}")
-                    valid_after = t_arr + int(0.01 * 1e9)
-                    if k == 0:
-                        anchor = (t_arr, -(stamp - t_arr) * 1e-9)  # plan time 0 start_delay_s later
                     progress.update(1, chunk=k)
                 time.sleep(0.01)
             if st["cancel"].is_set():
                 now = clk.now_ns() or self.get_clock().now().nanoseconds
-                s_now = 0.0 if anchor is None else anchor[1] + clk.scaling * (now - anchor[0]) * 1e-9
+                s_now = max(0.0, where.plan_time(now, clk.scaling))
                 if sched.next > 0:
                     m = hs.stop_message(max(0.0, s_now), ahead_s=0.02 * clk.rate)
                     t_arr = now + latency_ns

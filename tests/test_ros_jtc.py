@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from inf3dp_ros.ros_io.horizon import HorizonConfig, HorizonStream, StreamSchedule
+from inf3dp_ros.ros_io.horizon import ControllerProgress, HorizonConfig, HorizonStream, StreamSchedule
 from inf3dp_ros.ros_io.jtc import (
     ExtruderModel,
     ExtrusionPlan,
@@ -15,6 +15,7 @@ from inf3dp_ros.ros_io.jtc import (
     safety_check,
     validate,
 )
+from inf3dp_ros.ros_io.mock import MockController
 from inf3dp_ros.ros_io.stream import approach, concat, sample
 from inf3dp_ros.ros_io.topics import JOINT_NAMES
 
@@ -161,49 +162,55 @@ def _plan(duration=3.0):
     return concat(approach(HOME, s.q[0], max_vel=0.5), s) if np.max(np.abs(s.q[0] - HOME)) > 1e-9 else s
 
 
-def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0, lead_s=0.0, late=None, ext_delay=0,
+def _run_stream(s, scaling_at, cfg=None, latency_cycles=1, error_cycles=0, window_s=0.0, late=None, ext_delay=0,
                 overestimate=None):
-    """The controller fed by the stream as the trajectory node feeds it (messages due by the controller's
-    reference time, stamped on its clock from its latest state, arriving ``latency_cycles`` later; the
-    arrival is predicted ``error_cycles`` off; ``late`` = (k, cycles): message k arrives that much later;
-    each message's extrusion trajectory arrives ``ext_delay`` cycles after its JointTrajectory;
-    ``overestimate(s)``: how far ahead of the reported plan time ``s`` the sender believes the controller is
-    when it decides which message is due, as when it extrapolates the clock of a simulator that stalled)."""
+    """The controller fed by the stream as the trajectory node feeds it (messages due by the plan time predicted
+    from the controller's latest state, stamped on its clock, arriving ``latency_cycles`` later; the arrival is
+    predicted ``error_cycles`` off; under speed scaling each message's warp covers arrivals up to ``window_s``
+    late; ``late`` = (k, cycles): message k arrives that much later; each message's extrusion trajectory
+    arrives ``ext_delay`` cycles after its JointTrajectory (the mock hardware's controller, which runs the
+    stream here, waits for it); ``overestimate(s)``: how far ahead of the reported
+    plan time ``s`` the sender believes the controller is when it decides which message is due, as when it
+    extrapolates the clock of a simulator that stalled). The log holds, per cycle, the plan time reached (from
+    the active message's progress), the positions, the flow, the scaling and the volume laid."""
     hs = HorizonStream(s, cfg or HorizonConfig())
     sched = StreamSchedule(hs)
-    ctl = ScaledJointTrajectoryController(s.q[0])
-    ext = ExtruderModel()
     t = 1_700_000_000 * 10**9
     dt = 2 * MS
+    mock = MockController(s.q[0], time_ns=t - dt)
+    ctl, ext = mock.jtc, mock.ext
     inflight = []
     ext_inflight = []
     log = []
-    stamps = {}
+    where = ControllerProgress(sched)
     for k in range(200_000):
         now = t + k * dt
-        ctl.set_scaling(scaling_at(now - t))
-        s_now = ctl.reference_time_ns * 1e-9  # the latest state: plan time s_now at the previous cycle
+        mock.set_scaling(scaling_at(now - t))
+        c = mock.user_scaling
+        where.observe(now - dt, ctl.reference_time_ns * 1e-9, c)  # the latest state: the previous cycle's
+        s_now = where.plan_time(now, c)
         if sched.due(s_now + (overestimate(s_now) if overestimate is not None else 0.0)):
             arrive = now + latency_cycles * dt
             if late is not None and sched.next == late[0]:
                 arrive += late[1] * dt
-            stamp, m = sched.take(now - dt, s_now, ctl.scaling, arrive + error_cycles * dt, lead_s=lead_s)
+            stamp, m = where.take(arrive + error_cycles * dt, c, window_s, sent_ns=now)
             inflight.append((arrive, stamp, m))
         while inflight and inflight[0][0] <= now:
             _, stamp, m = inflight.pop(0)
             c = TrajectoryCommand.from_arrays(stamp, m.tfs, m.q, m.qd)
-            et = np.round(m.extrusion_times * 1e9).astype(np.int64)
+            et = np.round(m.tfs * 1e9).astype(np.int64)
             plan = ExtrusionPlan(stamp, et, m.flow, m.feed_rate, m.extruding, "x", m.index, m.count,
                                  np.round(m.progress * 1e9).astype(np.int64))
-            assert ctl.receive(c, now, tag=plan.key) == "", validate(c, now)
+            assert mock.receive(c) == "", validate(c, now)
             ext_inflight.append((now + ext_delay * dt, plan))
-            stamps[stamp] = m
         while ext_inflight and ext_inflight[0][0] <= now:
-            ext.add(ext_inflight.pop(0)[1])
-        ctl.update(now)
+            mock.add_extrusion(ext_inflight.pop(0)[1])
+        mock.step()
         tag = ctl.active.tag if ctl.active is not None else None
-        ext.step(tag, ctl.reference_time_ns, ctl.scaling, not ctl.finished)
-        log.append((ctl.reference_time_ns * 1e-9, ctl.q.copy(), ext.flow, ctl.scaling, ext.volume))
+        active = ext.plan_for(tag)
+        rel_ns = ctl.reference_time_ns
+        p_now = rel_ns * 1e-9 if active is None or rel_ns < active.tfs_ns[0] else active.progress_at(rel_ns) * 1e-9
+        log.append((p_now, ctl.q.copy(), ext.flow, mock.scaling, ext.volume))
         if sched.done and ctl.finished:
             break
     return log, hs
@@ -227,32 +234,40 @@ def test_receding_horizon_executes_the_plan_exactly():
     assert vol == pytest.approx(np.sum(s.flow[:-1]) * s.dt, rel=1e-3)
 
 
-@pytest.mark.parametrize("error_cycles,lead_s", [(0, 0.0), (2, 0.0), (-2, 0.0), (0, 0.03), (12, 0.03), (-12, 0.03)])
-def test_speed_scaling_keeps_the_path_and_the_volume_per_length(error_cycles, lead_s):
+@pytest.mark.parametrize("error_cycles,window_s", [(0, 0.0), (2, 0.0), (-2, 0.0), (0, 0.03), (-12, 0.03), (-15, 0.03),
+                                                   (12, 0.03), (60, 0.03), (-100, 0.3), (100, 0.3)])
+def test_speed_scaling_keeps_the_path_and_the_volume_per_length(error_cycles, window_s):
     s = _plan()
 
     def sc(t):
         return 1.0 if t < 1.2e9 else (0.3 if t < 3.0e9 else 1.0)
 
-    log, _hs = _run_stream(s, sc, HorizonConfig(period_s=0.25, horizon_s=1.0), error_cycles=error_cycles,
-                           lead_s=lead_s)
+    log, hs = _run_stream(s, sc, HorizonConfig(period_s=0.25, horizon_s=1.0), error_cycles=error_cycles,
+                          window_s=window_s)
     ref = np.array([r[0] for r in log])
     q = np.array([r[1] for r in log])
     vol = np.array([r[4] for r in log])
     # on the path: each message re-stamped for the slowed-down controller is sampled inside at once, at the plan
-    # time predicted for its arrival (a misprediction moves the robot along the path), or with a lead the
-    # controller blends from the robot's state to the message's first point (an arrival up to the lead late)
+    # time predicted for its arrival: a misprediction moves the robot along the path, unless the message's warp
+    # covers it (an arrival earlier than predicted, or later by up to the window)
     from scipy.spatial import cKDTree
 
     dense = np.stack([np.interp(np.arange(0, s.duration, s.dt / 20), s.t, s.q[:, i]) for i in range(6)], axis=1)
     dist, _ = cKDTree(dense).query(q)
     assert np.max(dist) < 5e-5, np.max(dist)  # rad: under 0.05 mm at the UR5e's 0.85 m reach
-    assert np.max(np.abs(np.diff(q, axis=0))) < 0.01  # no jump
-    if error_cycles == 0 and lead_s == 0:
-        started = ref >= 0
-        j = np.clip(np.round(ref / s.dt).astype(int), 0, len(s.t) - 1)
-        on_grid = started & (np.abs(ref - j * s.dt) < 1e-8)
-        assert np.max(np.abs(q[on_grid] - s.q[j[on_grid]])) < 1e-9  # exactly the plan at its plan time
+    step = np.max(np.abs(np.diff(q, axis=0)), axis=1)
+    assert np.max(step) < 0.01  # no jump
+    started = ref >= 0
+    if error_cycles == 0 and window_s == 0 or window_s > 0 and -error_cycles * 0.002 <= window_s:  # covered
+        # the plan's cubic at the plan time reached (as the extruder reads it: linear between the message's
+        # points, so to within 1e-5 rad in a warp's ramp), and no cycle moves further than the plan's fastest
+        # (except within 0.5 s of a change of the scaling: a message in flight then skips along the path)
+        qp, _ = hs._hermite(np.clip(ref[started], 0.0, s.duration))
+        assert np.max(np.abs(q[started] - qp)) < 1e-5
+        scal = np.array([r[3] for r in log])
+        changed = np.r_[False, np.diff(scal) != 0]
+        near = np.convolve(changed.astype(float), np.ones(250), mode="full")[:len(scal)] > 0
+        assert np.max(step[~near[1:]]) <= 1.001 * np.max(np.abs(np.diff(s.q, axis=0)))
     # the extruder follows the plan time reached: the volume laid up to each plan time is the plan's, so the
     # volume per length of path is as planned everywhere (bins of 50 ms of plan time)
     planned_cum = np.r_[0.0, np.cumsum(s.flow[:-1] * s.dt)]
@@ -332,17 +347,19 @@ def test_extruder_stops_in_the_same_cycle_and_retracts():
     assert ext.extruding
 
 
-@pytest.mark.parametrize("scaled", [False, True])
-def test_extrusion_arriving_after_its_motion_keeps_the_volume_per_length(scaled):
-    # each ExtrusionTrajectory comes 40 ms after its JointTrajectory (two topics): the extruder goes on with
-    # the previous message's (same plan-time axis) meanwhile; no gap in the flow, no catch-up blob
+@pytest.mark.parametrize("scaled,delays", [(False, (0, 20, 40)), (True, (0, 20))])
+def test_extrusion_arriving_after_its_motion_keeps_the_volume_per_length(scaled, delays):
+    # each ExtrusionTrajectory comes 40 or 80 ms after its JointTrajectory (two topics): the mock's controller
+    # waits up to 50 ms for it (the pair runs as one command, later: the warp of a message sent under speed
+    # scaling covers that, its window learnt from the delays); beyond, the extruder goes on with the previous
+    # message's (same plan-time axis at full speed) meanwhile; no gap in the flow, no catch-up blob
     s = _plan()
 
     def sc(t):
         return 1.0 if not scaled or t < 1.2e9 else (0.3 if t < 3.0e9 else 1.0)
 
-    runs = {d: _run_stream(s, sc, HorizonConfig(period_s=0.25, horizon_s=1.0), ext_delay=d, lead_s=0.03)[0]
-            for d in (0, 20)}
+    runs = {d: _run_stream(s, sc, HorizonConfig(period_s=0.25, horizon_s=1.0), ext_delay=d, window_s=0.1)[0]
+            for d in delays}
     ref_plan = {d: np.array([r[0] for r in log]) for d, log in runs.items()}
     for d, log in runs.items():
         ref = ref_plan[d]
@@ -357,13 +374,103 @@ def test_extrusion_arriving_after_its_motion_keeps_the_volume_per_length(scaled)
         assert np.max(flow) <= 1.01 * np.max(s.flow)
 
 
-def test_blend_lead_covers_the_latest_arrivals_seen():
-    from inf3dp_ros.ros_io.horizon import blend_lead
+def test_arrival_window_covers_the_latest_arrivals_seen():
+    from inf3dp_ros.ros_io.horizon import arrival_window
 
-    assert blend_lead([0.02, 0.021], 1.0) == pytest.approx(0.1)  # too few delays seen: a safe default
+    assert arrival_window([0.02, 0.021], 1.0) == pytest.approx(0.1)  # too few delays seen: a safe default
     steady = [0.020] * 12
-    assert blend_lead(steady, 1.0) == pytest.approx(0.04)  # the floor
+    assert arrival_window(steady, 1.0) == pytest.approx(0.04)  # the floor
     late = steady + [0.070]  # one message 50 ms later than the median
-    assert blend_lead(late, 1.0) == pytest.approx(1.5 * 0.050 + 0.02)
-    assert blend_lead(late, 3.0) == pytest.approx(1.5 * 0.050 + 0.06)  # a faster simulated clock: more margin
-    assert blend_lead(steady + [5.0], 1.0) == pytest.approx(0.3)  # capped: a blend over longer would leave the path
+    assert arrival_window(late, 1.0) == pytest.approx(1.5 * 0.050 + 0.02)
+    assert arrival_window(late, 3.0) == pytest.approx(1.5 * 0.050 + 0.06)  # a faster simulated clock: more margin
+    assert arrival_window(steady + [5.0], 1.0) == pytest.approx(0.3)  # capped
+
+
+
+
+def test_warp_follows_the_robot_through_the_arrival_window():
+    from inf3dp_ros.ros_io.horizon import Warp
+
+    c, window, ramp = 0.3, 0.08, 0.05
+    w = Warp.for_arrival(2.0, c, window, ramp)
+    assert float(w.plan_time(w.u)) == pytest.approx(2.0)  # at the predicted arrival: the predicted plan time
+    # over the window the message's plan time grows at c per second of its own time, as the robot's plan time
+    # grows per second of the clock while the message is in flight: any arrival in it lands where the robot is
+    late = np.linspace(0.0, window, 9)
+    assert np.allclose(w.plan_time(w.u + late), 2.0 + c * late, atol=1e-12)
+    early = np.linspace(-0.5, 0.0, 6)
+    assert np.allclose(w.plan_time(w.u + early), 2.0 + c * early, atol=1e-12)
+    # then the rate rises smoothly to 1 and the message's time is plan time again
+    tau = np.linspace(w.u - 0.2, w.t2 + 0.2, 20001)
+    f, r = w.plan_time(tau), w.rate(tau)
+    assert np.allclose(f[tau >= w.t2], tau[tau >= w.t2])
+    assert np.allclose(np.gradient(f, tau)[1:-1], r[1:-1], atol=1e-6)  # rate is df/dtau, continuous
+    assert np.max(np.abs(np.diff(r))) < 1e-3 and r.min() == pytest.approx(c) and r.max() == pytest.approx(1.0)
+    for p in (1.5, 2.0, float(w.plan_time(w.t1 + 0.02)), w.t2 + 0.1):
+        assert float(w.plan_time(w.message_time(p))) == pytest.approx(p, abs=1e-9)
+
+
+def test_warped_message_lies_on_the_plan_and_keeps_its_volume():
+    s = _plan()
+    hs = HorizonStream(s, HorizonConfig(period_s=0.25, horizon_s=1.0))
+    from inf3dp_ros.ros_io.horizon import Warp
+
+    k = 4
+    w = Warp.for_arrival(k * 0.25 - 0.02, 0.3, 0.06, 0.05)
+    m = hs.warped_message(k, w, reached=k * 0.25 - 0.05)
+    plain = hs.message(k, reached=k * 0.25 - 0.05)
+    assert m.warp is w and m.plan_time_from == w.t2
+    assert np.all(np.diff(m.tfs) > 0) and m.tfs[0] >= 0
+    assert np.allclose(np.diff(m.tfs), s.dt)  # every dt of message time
+    assert m.progress[0] <= plain.progress[0] + 1e-9  # it holds where the robot may be on arrival
+    # the positions on the plan's cubic at their plan times, the velocities the plan's times the warp's rate
+    qp, dqp = hs._hermite(m.progress)
+    on_path = m.progress <= m.path_end_s + 1e-9
+    assert np.max(np.abs(m.q[on_path] - qp[on_path])) < 1e-12
+    warped = m.tfs < w.t2
+    assert np.allclose(m.qd[warped], dqp[warped] * w.rate(m.tfs[warped])[:, None], atol=1e-12)
+    # from t2 on, the plain message's own points
+    same = np.isin(np.round(plain.tfs, 9), np.round(m.tfs[~warped], 9))
+    assert np.array_equal(m.q[~warped], plain.q[same])
+    # each point's volume is the plan's between its plan time and the next one's: the path part's volume
+    cum = np.r_[0.0, np.cumsum(s.flow[:-1] * s.dt)]
+    j = int(np.searchsorted(m.tfs, m.path_end_s - 1e-9))  # the last point of the path part (the tail follows)
+    vol = np.sum((m.flow * np.r_[np.diff(m.tfs), 0.0] * m.extruding)[:j])
+    assert vol == pytest.approx(np.interp(m.progress[j], s.t, cum) - np.interp(m.progress[0], s.t, cum), rel=1e-9)
+
+
+def test_mock_controller_runs_a_message_with_its_extrusion():
+    """While a stream runs, a trajectory that comes before its extrusion trajectory waits for it (up to
+    ``pair_wait_ns``), so the extruder never runs a message's motion on the previous message's time axis."""
+    s = _plan()
+    hs = HorizonStream(s, HorizonConfig(period_s=0.25, horizon_s=1.0))
+    t0 = 10**12
+    mock = MockController(s.q[0], time_ns=t0)
+
+    def pair(k, stamp):
+        m = hs.message(k)
+        cmd_k = TrajectoryCommand.from_arrays(stamp, m.tfs, m.q, m.qd)
+        plan = ExtrusionPlan(stamp, np.round(m.tfs * 1e9).astype(np.int64), m.flow, m.feed_rate, m.extruding, "x",
+                             k, hs.count, np.round(m.progress * 1e9).astype(np.int64))
+        return cmd_k, plan
+
+    c0, p0 = pair(0, t0 + 100 * MS)
+    mock.add_extrusion(p0)
+    assert mock.receive(c0) == "" and mock.jtc.pending is not None
+    for _ in range(200):
+        mock.step()
+    c1, p1 = pair(1, t0 + 100 * MS)
+    assert mock.receive(c1) == ""
+    held = mock.jtc.pending
+    mock.step()
+    assert mock.jtc.pending is held  # not applied: its extrusion has not come
+    mock.add_extrusion(p1)
+    assert mock.jtc.pending is not held  # applied with it
+    c2, _p2 = pair(2, t0 + 100 * MS)
+    mock.receive(c2)
+    key2 = (c2.stamp_ns, int(c2.tfs_ns[-1]))
+    n = 0
+    while all(tr is None or tr.tag != key2 for tr in (mock.jtc.pending, mock.jtc.active)):
+        mock.step()
+        n += 1
+    assert n * 2 * MS >= mock.pair_wait_ns  # its extrusion never came: it runs after the wait

@@ -11,7 +11,10 @@ extruder, one :meth:`MockController.step` per control cycle.
   The effective scaling changes only at *boundary* cycles (``step(boundary=True)``; the node makes every
   cycle that publishes ``~/execution`` and ``controller_state`` one, and applies the commands it receives
   right after such a cycle), so the recorded states say exactly what scaling every cycle ran at.
-- The extruder follows the controller's trajectory time (:class:`~inf3dp_ros.ros_io.jtc.ExtruderModel`).
+- The extruder follows the controller's trajectory time (:class:`~inf3dp_ros.ros_io.jtc.ExtruderModel`). A
+  message's extrusion trajectory comes on its own topic; while a stream is running (its latest message announced
+  more), a trajectory that arrives before its extrusion waits for it, up to ``pair_wait_ns`` of controller
+  time (then it runs with the extruder going on as before): the pair is applied together, as one command.
 - Counters for ``inf3dp_msgs/ExecutionState``: the trajectory id, messages of it accepted, refused messages,
   underruns (cycles spent at the end of a message while the stream announced more).
 """
@@ -40,8 +43,10 @@ class MockController:
     """See the module docstring. Thread-safe: commands may come from other threads than :meth:`step`."""
 
     def __init__(self, q0=HOME_Q, dt_ns: int = 2_000_000, time_ns: int = 0, limits: Limits | None = None,
-                 cfg: JtcConfig | None = None):
+                 cfg: JtcConfig | None = None, pair_wait_ns: int = 50_000_000):
         self.dt_ns = int(dt_ns)
+        self.pair_wait_ns = int(pair_wait_ns)
+        self._unpaired: tuple[TrajectoryCommand, int] | None = None  # (trajectory, arrival) awaiting its extrusion
         self.time_ns = int(time_ns)
         self.jtc = ScaledJointTrajectoryController(q0, self.dt_ns, cfg)
         self.ext = ExtruderModel(dt=self.dt_ns * 1e-9)
@@ -72,6 +77,10 @@ class MockController:
     def add_extrusion(self, plan: ExtrusionPlan) -> None:
         with self.lock:
             self.ext.add(plan)
+            if self._unpaired is not None and (int(self._unpaired[0].stamp_ns),
+                                               int(self._unpaired[0].tfs_ns[-1])) == plan.key:
+                cmd, self._unpaired = self._unpaired[0], None
+                self._apply(cmd)
             if self._awaiting is not None and self._awaiting == plan.key:
                 # its trajectory came first (two topics: either may arrive first): counted now
                 self._awaiting = None
@@ -93,7 +102,20 @@ class MockController:
             return "", safety_check(self.jtc.q, cmd, self.time_ns, self.jtc.cfg.joints, self.limits)
 
     def receive(self, cmd: TrajectoryCommand) -> str:
-        """A trajectory arrives; returns "" if accepted, else why not (also in :attr:`message`)."""
+        """A trajectory arrives; returns "" if accepted (or waiting for its extrusion, see the module
+        docstring), else why not (also in :attr:`message`)."""
+        with self.lock:
+            if self._unpaired is not None:  # replaced before its extrusion came: the older one is dropped
+                self._unpaired = None
+            running = self.active_plan
+            if (self.state == "executing" and running is not None and running.index + 1 < running.count
+                    and len(cmd.tfs_ns) and self.ext.plan_for((int(cmd.stamp_ns), int(cmd.tfs_ns[-1]))) is None
+                    and not validate(cmd, self.time_ns, self.jtc.cfg)):
+                self._unpaired = (cmd, self.time_ns)
+                return ""
+            return self._apply(cmd)
+
+    def _apply(self, cmd: TrajectoryCommand) -> str:
         with self.lock:
             why, unsafe = self.check(cmd)
             if why:
@@ -161,6 +183,9 @@ class MockController:
         waits for the next boundary."""
         with self.lock:
             self.time_ns += self.dt_ns
+            if self._unpaired is not None and self.time_ns - self._unpaired[1] >= self.pair_wait_ns:
+                cmd, self._unpaired = self._unpaired[0], None
+                self._apply(cmd)  # its extrusion did not come: it runs without (the extruder goes on as before)
             halted = self.state in ("paused", "stopped", "fault")
             want = 0.0 if (self.state == "paused" or self.ext.priming) else self.user_scaling
             if boundary or want == 0.0 and self.state == "paused":

@@ -1,7 +1,7 @@
 # The extrusion plan of one JointTrajectory message of a streamed trajectory (or of a whole goal).
 # Published on /inf3dp/extruder/trajectory right before the JointTrajectory with the same header stamp; it ends
-# at the same last time_from_start (it may start earlier: the motion of a message stamped under speed scaling
-# starts a little later). Point i's values apply from its time_from_start to the next point's.
+# at the same last time_from_start (the trajectory node sends the same points; another sender may start it
+# earlier). Point i's values apply from its time_from_start to the next point's.
 std_msgs/Header header                      # stamp: same as the matching JointTrajectory header stamp
 string trajectory_id                        # identifies one streamed trajectory (all its messages)
 uint32 chunk_index                          # 0-based index of the message
@@ -11,4 +11,5 @@ float64[] flow                              # volumetric flow at the nozzle (m^3
 float64[] feed_rate                         # filament feed rate (m/s), >= 0
 bool[] extruding                            # extrusion on (false during travel moves)
 float64[] progress                          # plan time reached at each point (s; a braking tail slows down along
-                                            # the path); empty: the time_from_start
+                                            # the path, a message sent under speed scaling is warped at its
+                                            # start); empty: the time_from_start
