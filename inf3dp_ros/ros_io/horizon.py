@@ -22,7 +22,7 @@ message's time at its first sample grows with the arrival at rate 1 while the ro
 ``c``, so a message whose time were plan time would put an arrival ``e`` later than predicted ``(1 - c) e``
 ahead along the path, in one control cycle. So a message sent under scaling carries a *time warp*
 (:class:`Warp`): over the window of arrivals it may see (``window_s`` of controller time beyond the predicted
-one, and any earlier one) its plan time advances at ``c`` per second of its own time, exactly as the robot's
+one, and any earlier one back to its send time) its plan time advances at ``c`` per second of its own time, exactly as the robot's
 plan time advances per second of the clock while it waits for the message; whenever the message arrives in that
 window its first sample is where the robot is, on the path, at the robot's speed. Then the warp's rate rises
 smoothly to 1 (``warp_ramp_s``), and from there on its time is plan time again, as in every other message.
