@@ -419,7 +419,7 @@ def test_warped_message_lies_on_the_plan_and_keeps_its_volume():
     w = Warp.for_arrival(k * 0.25 - 0.02, 0.3, 0.06, 0.05)
     m = hs.warped_message(k, w, reached=k * 0.25 - 0.05)
     plain = hs.message(k, reached=k * 0.25 - 0.05)
-    assert m.warp is w and m.plan_time_from == w.t2
+    assert m.warp is w
     assert np.all(np.diff(m.tfs) > 0) and m.tfs[0] >= 0
     assert np.allclose(np.diff(m.tfs), s.dt)  # every dt of message time
     assert m.progress[0] <= plain.progress[0] + 1e-9  # it holds where the robot may be on arrival

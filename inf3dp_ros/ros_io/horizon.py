@@ -22,13 +22,14 @@ message's time at its first sample grows with the arrival at rate 1 while the ro
 ``c``, so a message whose time were plan time would put an arrival ``e`` later than predicted ``(1 - c) e``
 ahead along the path, in one control cycle. So a message sent under scaling carries a *time warp*
 (:class:`Warp`): over the window of arrivals it may see (``window_s`` of controller time beyond the predicted
-one, and any earlier one back to its send time) its plan time advances at ``c`` per second of its own time, exactly as the robot's
-plan time advances per second of the clock while it waits for the message; whenever the message arrives in that
-window its first sample is where the robot is, on the path, at the robot's speed. Then the warp's rate rises
-smoothly to 1 (``warp_ramp_s``), and from there on its time is plan time again, as in every other message.
+one, and any earlier one back to its send time) its plan time advances at ``c`` per second of its own time,
+exactly as the robot's plan time advances per second of the clock while it waits for the message; whenever the
+message arrives in that window its first sample is where the robot is, on the path, at the robot's speed. Then
+the warp's rate rises smoothly to 1 (``warp_ramp_s``), and from there on its time is plan time again, as in
+every other message.
 The points of the warped stretch lie on the plan's own cubic between its samples (positions, and velocities
-times the warp's rate), so the path is the plan's; the robot runs slower for the window's length (it loses
-``(1 - c)`` times the lateness it did not have). Each point's extrusion is the plan's volume between its plan
+times the warp's rate), so the path is the plan's; the robot runs slower for the window's length (an arrival
+earlier than the latest one covered loses ``(1 - c)`` times the difference of plan time). Each point's extrusion is the plan's volume between its plan
 times (:attr:`HorizonMessage.progress`), so the extruder, which follows the plan time the controller reaches
 (:class:`~inf3dp_ros.ros_io.jtc.ExtruderModel`), lays the planned volume per millimetre. What the warp does not
 cover: a change of the speed scaling while a message is in flight moves the robot along the path by the
@@ -96,12 +97,6 @@ class HorizonMessage:
     path_end_s: float  # plan time where the path part ends (the tail follows)
     progress: np.ndarray | None = None  # plan time reached at each point (None: tfs)
     warp: Warp | None = None  # message time -> plan time before ``warp.t2`` (None: time_from_start = plan time)
-
-    @property
-    def plan_time_from(self) -> float:
-        """Message time from which ``time_from_start`` is plan time (controller states reporting an earlier
-        trajectory time of this message lie in its warp)."""
-        return -math.inf if self.warp is None else self.warp.t2
 
 
 @dataclass(frozen=True)
