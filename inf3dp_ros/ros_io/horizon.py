@@ -29,11 +29,12 @@ the warp's rate rises smoothly to 1 (``warp_ramp_s``), and from there on its tim
 every other message.
 The points of the warped stretch lie on the plan's own cubic between its samples (positions, and velocities
 times the warp's rate), so the path is the plan's; the robot runs slower for the window's length (an arrival
-earlier than the latest one covered loses ``(1 - c)`` times the difference of plan time). Each point's extrusion is the plan's volume between its plan
-times (:attr:`HorizonMessage.progress`), so the extruder, which follows the plan time the controller reaches
-(:class:`~inf3dp_ros.ros_io.jtc.ExtruderModel`), lays the planned volume per millimetre. What the warp does not
-cover: a change of the speed scaling while a message is in flight moves the robot along the path by the
-change times the time in flight (a skip on the path, as at full speed).
+earlier than the latest one covered loses ``(1 - c)`` times the difference of plan time). Each point's
+extrusion is the plan's volume between its plan times (:attr:`HorizonMessage.progress`), so the extruder, which
+follows the plan time the controller reaches (:class:`~inf3dp_ros.ros_io.jtc.ExtruderModel`), lays the planned
+volume per millimetre. What the warp does not cover: a change of the speed scaling while a message is in
+flight moves the robot along the path by the change times the time in flight (a skip on the path, as at full
+speed).
 """
 
 from __future__ import annotations
