@@ -24,10 +24,14 @@ jumps faster than the velocity limits stop the robot (hold, extruder off and ret
 reason on ``~/execution`` and in the log; a safe trajectory clears the fault.
 
 The extruder follows the controller's trajectory time: ``inf3dp_msgs/ExtrusionTrajectory`` on
-``/inf3dp/extruder/trajectory`` with the same header stamp and times as a JointTrajectory gives the planned flow;
-each cycle the extruder lays what the plan lays over the trajectory time the controller advanced (at speed
-scaling c: the planned flow times c), so the volume per length of path is the plan's. A pause, stop or fault
-sets the flow to 0 in the same control cycle and retracts the filament; it is primed back before motion resumes.
+``/inf3dp/extruder/trajectory`` with the same header stamp and times as a JointTrajectory gives the planned flow
+and the plan time of each point (``progress``); each cycle the extruder lays what the plan lays over the plan
+time the controller advanced (at speed scaling c: the planned flow times c), so the volume per length of path is
+the plan's. While a stream runs (its latest message announced more), a JointTrajectory that comes before its
+extrusion trajectory waits for it, up to 50 ms of controller time, and the two are applied together (a real
+controller applies a message on arrival; the extruder here needs the pair, see ``inf3dp_ros.ros_io.mock``). A
+pause, stop or fault sets the flow to 0 in the same control cycle and retracts the filament; it is primed back
+before motion resumes.
 
 Publishes ``/joint_states`` at 500 Hz of simulated time (one message per control cycle, stamped on the
 simulated clock, never skipped), ``/clock`` (100 Hz), ``/tf`` (the UR5e joints, 25 Hz) and ``/tf_static`` (the

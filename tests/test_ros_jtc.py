@@ -386,8 +386,6 @@ def test_arrival_window_covers_the_latest_arrivals_seen():
     assert arrival_window(steady + [5.0], 1.0) == pytest.approx(0.3)  # capped
 
 
-
-
 def test_warp_follows_the_robot_through_the_arrival_window():
     from inf3dp_ros.ros_io.horizon import Warp
 
