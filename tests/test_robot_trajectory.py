@@ -390,17 +390,20 @@ def test_extruder_clearance_from_flange_poses_equals_the_fk_check():
         check_clearance(spec, q, T_bp, beads, d, w, h, cfg, k_of=k_of, flange_part_mm=F_mm)
 
 
-@pytest.mark.parametrize("report_mm,prefix_block", [(5.0, 8192), (0.01, 8192), (0.01, 256)])
-def test_extruder_clearance_equals_brute_force(report_mm, prefix_block, monkeypatch):
+@pytest.mark.parametrize("report_mm,prefix_block,mid_block", [(5.0, 8192, 1024), (0.01, 8192, 1024),
+                                                               (0.01, 256, 64), (5.0, 512, 32)])
+def test_extruder_clearance_equals_brute_force(report_mm, prefix_block, mid_block, monkeypatch):
     """The culled, KD-tree clearance of the extruder to the beads printed before each waypoint equals the
     brute-force minimum over every (head sample, earlier bead) pair, capped at the reporting distance --
     with beads of very different sizes (a few wide ones among many narrow ones), with and without the fine
-    point grid, with all beads in one block tree and split between cached prefix trees and block trees."""
+    point grid, with all beads in one block tree and split between cached prefix trees, unfiltered trees of the
+    block's earlier beads and filtered trees of its last ones."""
     import inf3dp_ros.robot.clearance as clearance
     from inf3dp_ros.robot.description import MOUNT_MM
     from inf3dp_ros.robot.head import HeadConfig, head_parts
 
     monkeypatch.setattr(clearance, "PREFIX_BLOCK", prefix_block)  # 256: beads before a block in cached trees
+    monkeypatch.setattr(clearance, "MID_BLOCK", mid_block)
     spec = get_robot("ur5e")
     rng = np.random.default_rng(5)
     m = 10

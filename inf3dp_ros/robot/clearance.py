@@ -15,12 +15,18 @@ Model (part frame, mm):
 
 The nozzle's own tip zone (tool z < ``tip_exclude_mm``) touches the bead it deposits and the layer below by
 design and is left out. Checking ~10^4 points at ~10^5 waypoints point by point would be slow, so points are
-grouped in clusters (per rigid body, ~``cluster_mm`` cells); a voxel grid stores for every cell the *first*
-print index whose material lies within ``cull_mm`` of it (a box minimum filter of the deposit-time grid), and a
-cluster is checked point by point only when material deposited before ``k`` may be within its radius plus the
-reporting distance; then each surface sample of it is culled alike on a finer grid (``point_grid_mm``, the
-bead spheres grown by the reporting distance). Surviving points get exact distances to the earlier beads (KD-trees,
-nearest 8 filtered by print index, more
+grouped in clusters (per rigid body, ~``cluster_mm`` cells), culled in three levels:
+
+1. voxel grids store for every cell the *first* print index of a bead within reach of it (box minimum filters of
+   the deposit-time grid), one grid per class of cluster radius (powers of two), so the extruder's small
+   clusters are culled at their own reach, not the shoulder's;
+2. a cluster that passes is kept when a bead printed before ``k`` may lie within its radius plus the reporting
+   distance of its centre (the nearest bead centre of KD-trees over the earlier beads; only the last beads
+   before the rows are filtered by print index);
+3. each surface sample of a kept cluster is culled on a finer grid (``point_grid_mm``: the cells that a bead's
+   sphere grown by the reporting distance reaches, by the exact sphere-cube test).
+
+Surviving points get exact distances to the earlier beads (KD-trees, nearest 8 filtered by print index, more
 where that does not decide; never larger than the true clearance).
 """
 
@@ -183,6 +189,12 @@ beads before that multiple is built once and kept (so many small calls at scatte
 motion stage's repair makes, do not rebuild it), the beads from there on are a small tree per group."""
 
 
+MID_BLOCK = 1024
+"""Within a prefix block, rows are grouped by this multiple of print indices below them as well: the beads
+from the block's start up to it are a small unfiltered tree, and only the last few (fewer than 2 x this) are
+filtered by each row's print index (filtering costs more neighbours per query)."""
+
+
 def _cached_tree(key, make, keep_points: int = 12_000_000):
     """The KD-tree ``make()`` under ``key``; the oldest trees are dropped beyond ``keep_points`` points."""
     if key not in _TREES:
@@ -203,7 +215,7 @@ def _digest(a: np.ndarray) -> str:
 def _cached(key, make):
     """A tiny cache (the placement search checks the same beads many times)."""
     if key not in _CACHE:
-        if len(_CACHE) > 6:
+        if len(_CACHE) > 15:
             _CACHE.pop(next(iter(_CACHE)))
         _CACHE[key] = make()
     return _CACHE[key]
@@ -217,14 +229,18 @@ class _BeadSet:
     least ``d_last - rmax`` away, so the result is a lower bound that is exact wherever it is below the
     reach that was asked for (a conservative check: never a clearance larger than the true one)."""
 
-    def __init__(self, centers, rad, idx, s, e, K=8, key=None):
-        self.rad = rad
-        a, b = np.searchsorted(idx, [s, e])
-        self.pre_idx, self.blk_idx = idx[:a], idx[a:b]
+    def __init__(self, centers, rad, idx, s, e, K=8, key=None, m=None):
+        self.rad, self.centers = rad, centers
+        m = s if m is None else m
+        a, c, b = np.searchsorted(idx, [s, m, e])
+        self.pre_idx, self.mid_idx, self.blk_idx = idx[:a], idx[a:c], idx[c:b]
         # the tree over everything before s is the expensive one: kept for the next call (key: the beads)
         make = (lambda: cKDTree(centers[self.pre_idx])) if a > 0 else (lambda: None)
         self.pre = make() if key is None else _cached_tree((key, s), make)
-        self.blk = cKDTree(centers[self.blk_idx]) if b > a else None
+        # the beads in [s, m) are all earlier than every row too (a small tree); only those in [m, e) are
+        # filtered by each row's print index
+        self.mid = cKDTree(centers[self.mid_idx]) if c > a else None
+        self.blk = cKDTree(centers[self.blk_idx]) if b > c else None
         self.K = K
         self.rmax = float(rad[idx].max()) if len(idx) else 0.0
         self.workers = -1  # KD-tree queries on every core (the check is the trajectory stage's largest cost)
@@ -252,10 +268,46 @@ class _BeadSet:
                 break
         return out
 
+    def near(self, x, k_of, reach):
+        """(M,) bool: a bead of the subset printed before ``k_of`` may lie within ``reach`` (M,) of ``x`` (a
+        conservative test: never False where one does). The beads before the block need only the nearest
+        centre (one within ``reach + rmax`` decides), the block's its filtered lower bound."""
+        out = np.zeros(len(x), dtype=bool)
+        if len(x) == 0:
+            return out
+        for tree in (self.pre, self.mid):
+            todo = np.flatnonzero(~out)
+            if tree is None or len(todo) == 0:
+                continue
+            ub = float(reach[todo].max()) + self.rmax
+            d, _ = tree.query(x[todo], k=1, distance_upper_bound=ub,
+                              workers=self.workers if len(todo) > 20_000 else 1)
+            out[todo] = d < reach[todo] + self.rmax
+        if self.blk is not None:
+            todo = np.flatnonzero(~out)
+            if len(todo):  # first unfiltered (no bead of the block near: decided), then filtered by index
+                d, _ = self.blk.query(x[todo], k=1, distance_upper_bound=float(reach[todo].max()) + self.rmax)
+                todo = todo[d < reach[todo] + self.rmax]
+            if len(todo):  # the block's beads just before each row's index, most often the near ones
+                j = np.searchsorted(self.blk_idx, k_of[todo])[:, None] - np.arange(1, 9)[None]  # (t, 8)
+                ok = j >= 0
+                jj = np.maximum(j, 0)
+                gi = self.blk_idx[jj]
+                dd = np.linalg.norm(self.centers[gi] - x[todo][:, None], axis=-1) - self.rad[gi]
+                hit = (ok & (dd < reach[todo][:, None])).any(1)
+                out[todo[hit]] = True
+                todo = todo[~hit]
+            if len(todo):
+                out[todo] = self._query(self.blk, self.blk_idx, x[todo], k_of[todo], float(reach[todo].max())) \
+                    < reach[todo]
+        return out
+
     def clearance(self, x, k_of, reach):
         out = np.full(len(x), np.inf)
         if self.pre is not None:
             out = self._query(self.pre, self.pre_idx, x, None, reach)
+        if self.mid is not None:
+            out = np.minimum(out, self._query(self.mid, self.mid_idx, x, None, reach))
         if self.blk is not None:
             out = np.minimum(out, self._query(self.blk, self.blk_idx, x, k_of, reach))
         return out
@@ -267,13 +319,13 @@ class _EarlierBeads:
     percentile) are a set of their own, so that they do not widen every query's search radius."""
 
     def __init__(self, centers: np.ndarray, rad: np.ndarray, s: int, e: int, ub: float, K: int = 8,
-                 key: str | None = None):
+                 key: str | None = None, m: int | None = None):
         self.s, self.ub = s, ub
         self.rmax = float(rad.max())
         cap = float(np.quantile(rad, 0.999)) if len(rad) else 0.0
         wide = rad > cap + 1e-9
-        self.sets = [_BeadSet(centers, rad, np.flatnonzero(m), s, e, K, None if key is None else (key, j))
-                     for j, m in enumerate((~wide, wide)) if m.any()]
+        self.sets = [_BeadSet(centers, rad, np.flatnonzero(w), s, e, K, None if key is None else (key, j), m)
+                     for j, w in enumerate((~wide, wide)) if w.any()]
 
     def clearance(self, x: np.ndarray, k_of: np.ndarray, ub: float | None = None) -> np.ndarray:
         """Clearance of ``x`` to beads ``< k_of``: exact where it is below ``ub - rmax`` (default ``ub``: the
@@ -286,37 +338,56 @@ class _EarlierBeads:
             out = np.minimum(out, bs.clearance(x, k_of, reach))
         return out
 
+    def near(self, x: np.ndarray, k_of: np.ndarray, reach: np.ndarray) -> np.ndarray:
+        """(M,) bool: a bead printed before ``k_of`` may lie within ``reach`` of ``x`` (conservative)."""
+        out = np.zeros(len(x), dtype=bool)
+        for bs in self.sets:
+            todo = np.flatnonzero(~out)
+            if len(todo) == 0:
+                break
+            out[todo] = bs.near(x[todo], k_of[todo], reach[todo])
+        return out
+
 
 class _PointGrid:
     """For every cell of a voxel grid, the first print index of a bead whose sphere grown by ``report_mm``
-    may reach a point of the cell (box-dilated, so conservative): a point in a cell whose value is >= k is
-    at least ``report_mm`` away from every bead printed before k."""
+    reaches into the cell (the exact sphere-cube test, so only cells that a bead's grown sphere touches are
+    marked): a point in a cell whose value is >= k is at least ``report_mm`` away from every bead printed
+    before k."""
 
     def __init__(self, centers: np.ndarray, rad: np.ndarray, cfg: ClearanceConfig):
-        from scipy.ndimage import minimum_filter
-
         reach = float(rad.max()) + cfg.report_mm
-        lo = centers.min(0) - reach - 1.0
-        hi = centers.max(0) + reach + 1.0
         g = float(cfg.point_grid_mm)
-        g = max(g, float(np.prod(hi - lo) / cfg.point_grid_cells) ** (1 / 3))
+        g = max(g, float(np.prod(np.ptp(centers, 0) + 2 * reach + 2.0) / cfg.point_grid_cells) ** (1 / 3))
+        lo = centers.min(0) - reach - 2 * g  # every cell a grown sphere reaches lies inside the grid
+        hi = centers.max(0) + reach + 2 * g
         self.g, self.lo = g, lo
         self.shape = np.ceil((hi - lo) / g).astype(np.int64) + 1
         big = np.iinfo(np.int32).max
+        flat_T = np.full(int(np.prod(self.shape)), big, dtype=np.int32)
         ijk = np.floor((centers - lo) / g).astype(np.int64)
-        # a point x in cell v and a bead c within r + report_mm of x: |floor((c - lo)/g) - v| <= ceil(reach/g)
-        # per axis; beads grouped by that half-width (a few wide beads must not widen every bead's box)
-        half = np.ceil((rad + cfg.report_mm) / g).astype(np.int64)
-        self.T = np.full(self.shape, big, dtype=np.int32)
+        frac = (centers - lo) / g - ijk  # position of the centre inside its cell, in cells
+        strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], dtype=np.int64)
+        # beads grouped by the half-width of cells their grown sphere can reach (a few wide beads must not
+        # widen every bead's search)
+        grown = (rad + cfg.report_mm) / g  # in cells
+        half = np.ceil(grown).astype(np.int64)
         for hw in np.unique(half):
-            sel = np.flatnonzero(half == hw)
             hw = int(hw)
-            a = np.maximum(ijk[sel].min(0) - hw, 0)  # the group's own box of cells
-            b = np.minimum(ijk[sel].max(0) + hw + 1, self.shape)
-            T0 = np.full(b - a, big, dtype=np.int32)
-            np.minimum.at(T0, tuple((ijk[sel] - a).T), sel.astype(np.int32))
-            box = tuple(slice(int(i), int(j)) for i, j in zip(a, b))
-            np.minimum(self.T[box], minimum_filter(T0, size=2 * hw + 1, mode="constant", cval=big), out=self.T[box])
+            off = np.arange(-hw, hw + 1)
+            for sel in np.array_split(np.flatnonzero(half == hw), max(1, int(np.sum(half == hw)) * len(off) ** 3
+                                                                        // 4_000_000)):
+                if len(sel) == 0:
+                    continue
+                # per axis, the gap between the centre and the cell `off` away (0 inside the centre's own cell)
+                f = frac[sel][:, :, None]  # (n, 3, 1)
+                gap = np.maximum(np.maximum(off[None, None, :] - f, f - (off[None, None, :] + 1)), 0.0)
+                d2 = (gap[:, 0, :, None, None] ** 2 + gap[:, 1, None, :, None] ** 2
+                      + gap[:, 2, None, None, :] ** 2)  # (n, m, m, m)
+                b, ox, oy, oz = np.nonzero(d2 < (grown[sel] ** 2)[:, None, None, None])
+                cell = ijk[sel[b]] + np.column_stack([off[ox], off[oy], off[oz]])
+                np.minimum.at(flat_T, cell @ strides, sel[b].astype(np.int32))
+        self.T = flat_T.reshape(self.shape)
 
     def may_be_near(self, x: np.ndarray, k: np.ndarray) -> np.ndarray:
         """(...,) bool: a bead printed before ``k`` may lie within report_mm of ``x`` (..., 3)."""
@@ -436,26 +507,40 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         if only_bodies is None or any(b != "extruder" for b in only_bodies):
             raise ValueError("with flange_part_mm only the extruder can be checked (only_bodies=('extruder',))")
 
-    # ---- deposit-time grid (first print index within reach of each voxel), then box-dilated for culling
+    # ---- deposit-time grids (first print index within reach of each voxel), box-dilated for culling: one per
+    # class of cluster radius (powers of two), so that the extruder's small clusters cull tightly however large
+    # the links' are
     g = cfg.grid_mm
     rmax = float(rad.max()) if n else 0.0
-    cull = float(bodies.radii.max()) + cfg.report_mm + rmax + g
+    rcls = np.ceil(np.log2(np.maximum(bodies.radii, 1.0))).astype(np.int64)
+    used_cls = np.unique(rcls[use_cluster])
+    cull_of = {int(c): float(bodies.radii[use_cluster & (rcls == c)].max()) + cfg.report_mm + g for c in used_cls}
+    cull = max(cull_of.values()) + rmax
     lo = centers.min(0) - cull - g
     hi = centers.max(0) + cull + g
     shape = np.ceil((hi - lo) / g).astype(int) + 1
     big = np.iinfo(np.int64).max
+    big32 = np.iinfo(np.int32).max  # "no bead" in the grids (print indices are below 2^31)
     if np.prod(shape) > 120e6:
         raise ValueError(f"clearance grid too large ({shape}); raise ClearanceConfig.grid_mm")
+    ijk0 = np.floor((centers - lo) / g).astype(np.int64)
 
-    def build_grid():
-        T0 = np.full(shape, big, dtype=np.int64)
-        ijk = np.floor((centers - lo) / g).astype(np.int64)
-        np.minimum.at(T0, tuple(ijk.T), np.arange(n))
-        half = int(np.ceil(cull / g))
-        return minimum_filter(T0, size=2 * half + 1, mode="constant", cval=big)
+    def build_grid(reach):
+        """First print index of a bead j within ``reach + r_j`` of each voxel (beads grouped by their box's
+        half-width, so a few wide beads do not widen every bead's box)."""
+        T = np.full(shape, big32, dtype=np.int32)
+        half = np.ceil((reach + rad) / g).astype(np.int64)
+        for hw in np.unique(half):
+            sel = np.flatnonzero(half == hw)
+            T0 = np.full(shape, big32, dtype=np.int32)
+            np.minimum.at(T0, tuple(ijk0[sel].T), sel.astype(np.int32))
+            np.minimum(T, minimum_filter(T0, size=2 * int(hw) + 1, mode="constant", cval=big32), out=T)
+        return T
 
     bead_key = _digest(np.concatenate([centers.ravel(), rad]))  # the beads, once per call (hashing costs)
-    Tc = _cached(("grid", bead_key, g, cull), build_grid)
+    Tc = {int(c): _cached(("grid", bead_key, g, cull_of[int(c)], tuple(shape)), lambda c=c: build_grid(cull_of[int(c)]))
+          for c in used_cls}
+    cls_u = rcls[np.flatnonzero(use_cluster)]
     fine = _cached(("fine", bead_key, cfg.point_grid_mm, cfg.point_grid_cells, cfg.report_mm),
                    lambda: _point_grid(centers, rad, cfg)) if n else None
     ub = cfg.report_mm + rmax + float(bodies.radii.max())
@@ -486,7 +571,8 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     while bounds[-1] < M:
         r0 = bounds[-1]
         s2 = (int(k_of[r0]) // PREFIX_BLOCK) * PREFIX_BLOCK
-        r1 = min(M, r0 + cfg.chunk, int(np.searchsorted(k_of, s2 + PREFIX_BLOCK, side="left")))
+        s3 = (int(k_of[r0]) // MID_BLOCK) * MID_BLOCK
+        r1 = min(M, r0 + cfg.chunk, int(np.searchsorted(k_of, min(s2 + PREFIX_BLOCK, s3 + MID_BLOCK), side="left")))
         bounds.append(max(r1, r0 + 1))
     eb_prev = None
     for r0, r1 in zip(bounds[:-1], bounds[1:]):
@@ -510,29 +596,24 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         vox = np.floor((cc - lo) / g).astype(np.int64)
         inside = np.all((vox >= 0) & (vox < shape), axis=-1)
         tfirst = np.full(vox.shape[:2], big, dtype=np.int64)
-        vi = vox[inside]
-        tfirst[inside] = Tc[vi[:, 0], vi[:, 1], vi[:, 2]]
+        for c, Tg in Tc.items():
+            m = inside & (cls_u == c)[None]
+            vi = vox[m]
+            tfirst[m] = Tg[vi[:, 0], vi[:, 1], vi[:, 2]]
         near_mat = (tfirst < kidx) & fin[:, None] & ~all_tip[ucl][None]
         # platform (base_link stands on it)
         near_plat = ((cc[..., 2] - bodies.radii[ucl][None] < cfg.report_mm) & fin[:, None]
                      & (bodies.body[ucl][None] != 0))
         ks = min((int(kq.min()) // PREFIX_BLOCK) * PREFIX_BLOCK, n)
         ke = int(min(n, max(kq.max(), ks + 1)))
-        if eb_prev is None or eb_prev[0] != (ks, ke):  # many rows at one print index (candidate frames)
-            eb_prev = ((ks, ke), _EarlierBeads(centers, rad, ks, ke, ub, key=bead_key))
+        km = min(max((int(kq.min()) // MID_BLOCK) * MID_BLOCK, ks), n)
+        if eb_prev is None or eb_prev[0] != (ks, km, ke):  # many rows at one print index (candidate frames)
+            eb_prev = ((ks, km, ke), _EarlierBeads(centers, rad, ks, ke, ub, key=bead_key, m=km))
         eb = eb_prev[1]
-        # level 2: exact distance of the cluster centre to earlier beads, minus the cluster radius
+        # level 2: may a bead printed before k lie within the cluster's radius + report_mm of its centre?
         rows, cols = np.nonzero(near_mat)
         if len(rows):
-            # clusters grouped by radius (powers of two): each group's search radius is its own largest
-            rc = bodies.radii[ucl[cols]]
-            grp = np.ceil(np.log2(np.maximum(rc, 1.0))).astype(np.int64)
-            keep = np.zeros(len(rows), dtype=bool)
-            for gv in np.unique(grp):
-                sg = np.flatnonzero(grp == gv)
-                dc = eb.clearance(cc[rows[sg], cols[sg]], kq[rows[sg]],
-                                  ub=cfg.report_mm + rmax + float(rc[sg].max())) - rc[sg]
-                keep[sg] = dc < cfg.report_mm
+            keep = eb.near(cc[rows, cols], kq[rows], bodies.radii[ucl[cols]] + cfg.report_mm)
             near_mat[rows[~keep], cols[~keep]] = False
         for j, c in enumerate(ucl):
             rm = near_mat[:, j]
