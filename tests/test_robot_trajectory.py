@@ -537,3 +537,27 @@ def test_a_waypoint_repeated_within_a_run_is_not_a_knot():
     assert _distinct_waypoints(pos, 0, 5).tolist() == [0, 1, 3, 5]  # the run still ends at its last waypoint
     assert _distinct_waypoints(pos, 1, 2).tolist() == [1, 2]
     assert _distinct_waypoints(pos, 0, 3).tolist() == [0, 1, 3]
+
+
+def test_vectorised_profile_evaluation_equals_ruckig():
+    """The timing's vectorised evaluation of a one-DOF ruckig trajectory (states, and the first time at a
+    position) equals ruckig's own per-sample evaluation, rest to rest and between cruise speeds."""
+    from inf3dp_ros.robot.timing import _Eval1D, _ruckig_1dof, _ruckig_to
+
+    rng = np.random.default_rng(0)
+    for trial in range(60):
+        if trial % 2:
+            tr = _ruckig_1dof(rng.uniform(0.01, 50), rng.uniform(0.01, 3), rng.uniform(0.1, 10),
+                              rng.uniform(1, 100))
+        else:
+            v0, v1 = rng.uniform(0, 2, 2)
+            tr = _ruckig_to(rng.uniform(0.5, 50), v0, v1, max(v0, v1) + rng.uniform(0, 1), rng.uniform(0.5, 10),
+                            rng.uniform(1, 100))
+        ev = _Eval1D(tr)
+        assert ev.vectorised
+        t = np.linspace(0, tr.duration, 101)
+        ref = np.array([tr.at_time(float(x)) for x in t]).reshape(-1, 3)
+        np.testing.assert_allclose(ev.at(t), ref, rtol=0, atol=1e-9)
+        xs = np.linspace(0, ref[-1, 0], 23)[1:-1]
+        rt = np.array([tr.get_first_time_at_position(0, float(x)) for x in xs], dtype=float)
+        np.testing.assert_allclose(ev.first_time_at(xs), rt, rtol=0, atol=1e-9)

@@ -124,24 +124,19 @@ def time_segment(s: np.ndarray, q: np.ndarray, v_cmd: float, a_path: float, j_pa
     traj = _ruckig_1dof(L, v_run, a_run, j_run)
     T = float(traj.duration)
     # knot times: first time the profile reaches each s
+    ev = _Eval1D(traj)
     t_k = np.empty(len(s0))
-    for i, si in enumerate(s0):
-        if i == 0:
-            t_k[i] = 0.0
-        elif i == len(s0) - 1:
-            t_k[i] = T
-        else:
-            tt = traj.get_first_time_at_position(0, float(si))
-            t_k[i] = T if tt is None else tt
+    t_k[0], t_k[-1] = 0.0, T
+    t_k[1:-1] = ev.first_time_at(s0[1:-1])
     t_k = np.maximum.accumulate(t_k)
-    st = np.array([traj.at_time(float(t)) for t in t_k])  # (n, 3, 1): pos, vel, acc
-    sd_k, sdd_k = st[:, 1, 0], st[:, 2, 0]
+    st = ev.at(t_k)  # (n, 3): pos, vel, acc
+    sd_k, sdd_k = st[:, 1], st[:, 2]
     qd = sp(s0, 1) * sd_k[:, None]
     qdd = (sp(s0, 2) if len(s) >= 3 else 0.0) * sd_k[:, None] ** 2 + sp(s0, 1) * sdd_k[:, None]
     # dense check samples
     nd = int(min(max(8, np.ceil(T / dense_dt)), 200000))
     td = np.linspace(0.0, T, nd + 1)
-    S = np.array([traj.at_time(float(t)) for t in td])[:, :, 0]
+    S = ev.at(td)
     sdd_fd = np.gradient(S[:, 2], td) if nd > 2 else np.zeros(len(td))
     peaks = _peaks(sp, S[:, 0], S[:, 1], S[:, 2], sdd_fd, len(s))
     return SegmentTiming(t_k, sd_k, q.copy(), qd, qdd, T, v_run, mode, *peaks, td, S[:, 0], S[:, 1], binding)
@@ -177,6 +172,63 @@ def _ruckig_1dof(L: float, v: float, a: float, j: float):
     if res not in (Result.Working, Result.Finished):
         raise RuntimeError(f"ruckig failed on a path segment ({res}); L={L} v={v} a={a} j={j}")
     return traj
+
+
+class _Eval1D:
+    """Vectorised evaluation of a one-DOF ruckig trajectory: its profile's seven constant-jerk phases (the
+    states at each phase's start, integrated as ruckig does). A profile with braking or acceleration
+    pre-phases is evaluated by ruckig sample by sample instead."""
+
+    def __init__(self, traj):
+        pr = traj.profiles[0][0]
+        self.traj, self.T = traj, float(traj.duration)
+        self.vectorised = pr.brake.duration == 0.0 and pr.accel.duration == 0.0
+        self.dur = np.asarray(pr.t, dtype=np.float64)
+        self.tb = np.concatenate([[0.0], np.cumsum(self.dur)])
+        self.j = np.asarray(pr.j, dtype=np.float64)
+        self.a = np.asarray(pr.a, dtype=np.float64)[:7]
+        self.v = np.asarray(pr.v, dtype=np.float64)[:7]
+        self.pb = np.asarray(pr.p, dtype=np.float64)  # positions at the 8 phase boundaries
+        self.p = self.pb[:7]
+
+    def at(self, t: np.ndarray) -> np.ndarray:
+        """(n, 3): position, velocity, acceleration at times ``t`` (clipped to the trajectory)."""
+        t = np.minimum(np.maximum(np.asarray(t, dtype=np.float64), 0.0), self.T)
+        if not self.vectorised:
+            return np.array([self.traj.at_time(float(x)) for x in t]).reshape(len(t), 3)
+        i = np.minimum(np.maximum(np.searchsorted(self.tb, t, side="right") - 1, 0), 6)
+        dt = t - self.tb[i]
+        j, a, v = self.j[i], self.a[i], self.v[i]
+        out = np.empty((len(t), 3))
+        out[:, 0] = self.p[i] + dt * (v + dt * (a / 2 + dt * j / 6))
+        out[:, 1] = v + dt * (a + dt * j / 2)
+        out[:, 2] = a + dt * j
+        return out
+
+    def first_time_at(self, x: np.ndarray) -> np.ndarray:
+        """Earliest times at which the (non-decreasing) position reaches ``x``; ``T`` where it never does: the
+        phase from the positions at the phase boundaries, then its cubic solved by safeguarded Newton steps."""
+        x = np.asarray(x, dtype=np.float64)
+        if not self.vectorised:
+            out = [self.traj.get_first_time_at_position(0, float(xi)) for xi in x]
+            return np.array([self.T if tt is None else tt for tt in out], dtype=np.float64)
+        pb = np.maximum.accumulate(self.pb)
+        i = np.minimum(np.maximum(np.searchsorted(pb, x, side="left") - 1, 0), 6)
+        p0, v, a, j = self.p[i], self.v[i], self.a[i], self.j[i]
+        lo, hi = np.zeros(len(x)), self.dur[i].copy()
+        dt = 0.5 * hi
+        for _ in range(60):
+            f = p0 + dt * (v + dt * (a / 2 + dt * j / 6)) - x
+            fp = v + dt * (a + dt * j / 2)
+            lo, hi = np.where(f <= 0, dt, lo), np.where(f >= 0, dt, hi)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                step = dt - f / fp
+            nxt = np.where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi))
+            if np.all(np.abs(nxt - dt) <= 1e-15 * np.maximum(self.T, 1.0)):
+                dt = nxt
+                break
+            dt = nxt
+        return np.where(x <= pb[-1] + 1e-12 * max(1.0, abs(pb[-1])), self.tb[i] + dt, self.T)
 
 
 def _toppra_segment(s0, q, sp, v_cmd, a_path, lim: JointLimits, dense_dt, safety) -> SegmentTiming:
@@ -287,7 +339,7 @@ class ChainProfile:
             if tr is None:
                 out[m] = np.column_stack([s0 + v * tl, np.full(len(tl), v), np.zeros(len(tl))])
             else:
-                st = np.array([tr.at_time(float(x)) for x in tl])[:, :, 0]
+                st = _Eval1D(tr).at(tl)
                 out[m] = np.column_stack([s0 + st[:, 0], st[:, 1], st[:, 2]])
         return out
 
@@ -296,16 +348,18 @@ class ChainProfile:
         out = np.empty(len(s))
         s0s = np.array([p[1] for p in self.pieces])
         k = np.clip(np.searchsorted(s0s, s, side="right") - 1, 0, len(self.pieces) - 1)
-        for n_, (si, ki) in enumerate(zip(s, k)):
-            t0, s0, T, L, tr, v = self.pieces[ki]
-            x = min(max(si - s0, 0.0), L)
+        for i, (t0, s0, T, L, tr, v) in enumerate(self.pieces):
+            m = np.flatnonzero(k == i)
+            if len(m) == 0:
+                continue
+            x = np.clip(s[m] - s0, 0.0, L)
             if tr is None:
-                out[n_] = t0 + x / v
-            elif x >= L * (1 - 1e-12):
-                out[n_] = t0 + T
-            else:
-                tt = tr.get_first_time_at_position(0, float(x))
-                out[n_] = t0 + (T if tt is None else tt)
+                out[m] = t0 + x / v
+                continue
+            end = x >= L * (1 - 1e-12)
+            out[m[end]] = t0 + T
+            if (~end).any():
+                out[m[~end]] = t0 + _Eval1D(tr).first_time_at(x[~end])
         return np.maximum.accumulate(out)
 
 
