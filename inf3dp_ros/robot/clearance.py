@@ -179,6 +179,32 @@ class _Bodies:
         self.radii = np.asarray(self.radii)
         self.frame = np.asarray(self.frame)
         self.body = np.asarray(self.body)
+        self._pieces()
+
+    PIECE = 128
+    """Most samples of a piece: a cluster's samples are checked in pieces of this many, padded."""
+
+    def _pieces(self) -> None:
+        """Each cluster's samples in pieces of at most :attr:`PIECE` (padded arrays, one row per piece), so
+        that the samples of many (waypoint, cluster) pairs are placed and checked in one batch: ``piece_start``
+        (C + 1,) the first piece of each cluster; ``piece_pts`` (K, PIECE, 3), ``piece_prad`` (K, PIECE),
+        ``piece_valid`` (K, PIECE) (a sample, not padding and outside the nozzle's tip zone)."""
+        P = self.PIECE
+        n_of = [max(1, -(-len(pts) // P)) for pts in self.points]
+        self.piece_start = np.concatenate([[0], np.cumsum(n_of)]).astype(np.int64)
+        K = int(self.piece_start[-1])
+        self.piece_pts = np.zeros((K, P, 3))
+        self.piece_prad = np.zeros((K, P))
+        self.piece_valid = np.zeros((K, P), dtype=bool)
+        for c, (pts, pr, tz) in enumerate(zip(self.points, self.prad, self.tipzone)):
+            for i in range(n_of[c]):
+                k = self.piece_start[c] + i
+                sl = slice(i * P, min(len(pts), (i + 1) * P))
+                m = sl.stop - sl.start
+                self.piece_pts[k, :m] = pts[sl]
+                self.piece_prad[k, :m] = pr[sl]
+                self.piece_valid[k, :m] = ~tz[sl]
+        self.spheres = np.array([bool(np.any(pr > 0)) for pr in self.prad])  # capsule spheres, not surface samples
 
 
 _CACHE: dict = {}
@@ -439,6 +465,60 @@ def _point_grid(centers, rad, cfg):
     return _PointGrid(centers, rad, cfg) if cfg.point_grid_mm > 0 and cfg.report_mm <= 1.0 else None
 
 
+PAIR_POINTS = 262_144
+"""Most samples placed at once by :func:`_check_pairs` (memory)."""
+
+
+def _check_pairs(bodies: _Bodies, ucl, near_mat, near_plat, Rw, tw, kq, r0, eb, fine, cfg: ClearanceConfig,
+                 rmax: float, record, part, plat) -> None:
+    """The samples of every kept (row, cluster) pair of a chunk, placed and checked in batches of pieces:
+    against the platform (``near_plat``) and against the beads printed before the row (``near_mat``; surface
+    samples culled by the ``fine`` grid first). Results go to ``record`` as one value per (row, piece)."""
+    rows, cols = np.nonzero(near_mat | near_plat)
+    if len(rows) == 0:
+        return
+    cl_of = ucl[cols]
+    nps = np.diff(bodies.piece_start)[cl_of]
+    pr_row = np.repeat(rows, nps)
+    pr_col = np.repeat(cols, nps)
+    first = np.repeat(bodies.piece_start[cl_of], nps)
+    piece = first + (np.arange(len(pr_row)) - np.repeat(np.cumsum(nps) - nps, nps))
+    pr_mat = near_mat[pr_row, pr_col]
+    pr_plat = near_plat[pr_row, pr_col]
+    step = max(1, PAIR_POINTS // bodies.PIECE)
+    for a in range(0, len(pr_row), step):
+        r, c, k = pr_row[a:a + step], pr_col[a:a + step], piece[a:a + step]
+        cid = ucl[c]
+        b = bodies.body[cid]
+        f = bodies.frame[cid]
+        X = bodies.piece_pts[k] @ Rw[r, f].transpose(0, 2, 1) + tw[r, f][:, None, :]  # (n, PIECE, 3)
+        valid = bodies.piece_valid[k]
+        prad = bodies.piece_prad[k]
+        kk = r0 + r
+        mp = pr_plat[a:a + step]
+        if mp.any():
+            zz = np.where(valid[mp], X[mp][..., 2] - prad[mp], np.inf).min(1)
+            record(kk[mp], zz, b[mp], c[mp], *plat)
+        mm = np.flatnonzero(pr_mat[a:a + step])
+        if len(mm) == 0:
+            continue
+        Xm, vm, pm = X[mm], valid[mm], prad[mm]
+        kpt = np.broadcast_to(kq[r[mm]][:, None], vm.shape)
+        cl = np.full(vm.shape, cfg.report_mm)
+        sph = bodies.spheres[cid[mm]]
+        for group in (~sph, sph):  # surface samples, then capsule spheres (their own search radius)
+            if not group.any():
+                continue
+            cand = vm & group[:, None]
+            if fine is not None and not sph[group].any():
+                cand &= fine.may_be_near(Xm, kpt)  # surface samples the fine grid finds near earlier beads
+            if cand.any():
+                ubp = cfg.report_mm + rmax + float(pm[cand].max(initial=0.0))
+                cl[cand] = eb.clearance(Xm[cand], kpt[cand], ub=ubp)
+        cl = np.where(vm, cl - pm, np.inf).min(1)
+        record(kk[mm], np.minimum(cl, cfg.report_mm), b[mm], c[mm], *part)
+
+
 def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, position_mm: np.ndarray,
                     direction: np.ndarray, width_mm: np.ndarray, height_mm: np.ndarray,
                     cfg: ClearanceConfig | None = None, extruder_pts_mm: np.ndarray | None = None,
@@ -541,6 +621,7 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     Tc = {int(c): _cached(("grid", bead_key, g, cull_of[int(c)], tuple(shape)), lambda c=c: build_grid(cull_of[int(c)]))
           for c in used_cls}
     cls_u = rcls[np.flatnonzero(use_cluster)]
+    fr_u = bodies.frame[np.flatnonzero(use_cluster)]  # the DH frame each checked cluster is rigid with
     fine = _cached(("fine", bead_key, cfg.point_grid_mm, cfg.point_grid_cells, cfg.report_mm),
                    lambda: _point_grid(centers, rad, cfg)) if n else None
     ub = cfg.report_mm + rmax + float(bodies.radii.max())
@@ -558,12 +639,21 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     if progress is not None:
         progress.stage("clearance", M)
 
-    def record(kk, vals, b, arr, who):
+    def record(kk, vals, b, order, arr, who):
+        """Per-row minimum of ``vals`` (one per (row, cluster) pair, rows ``kk``, bodies ``b``); the closest
+        body of a row is that of the last pair (in cluster ``order``) reaching the minimum."""
         np.minimum.at(arr, kk, vals)
-        hit = vals <= arr[kk] + 1e-12
-        who[kk[hit]] = b
-        per_body[b] = min(per_body[b], float(vals.min()))
-        collide_body[kk[vals < cfg.safety_mm], b] = True
+        hit = np.flatnonzero(vals <= arr[kk] + 1e-12)
+        last = np.full(len(arr), -1, dtype=np.int64)
+        np.maximum.at(last, kk[hit], order[hit])
+        rows_hit = np.flatnonzero(last >= 0)
+        sel = hit[np.argsort(order[hit], kind="stable")]
+        wb = np.full(len(arr), -1, dtype=np.int64)
+        wb[kk[sel]] = b[sel]  # sorted by order: where the same row repeats, the last (largest order) lands last
+        who[rows_hit] = wb[rows_hit]
+        np.minimum.at(per_body, b, vals)
+        col = vals < cfg.safety_mm
+        collide_body[kk[col], b[col]] = True
 
     # chunks of at most `chunk` rows within one PREFIX_BLOCK of print indices: the beads before the block's
     # start are one cached tree, the rest (< PREFIX_BLOCK + chunk beads) a small tree per chunk
@@ -580,7 +670,7 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         qc = q[r0:r1]
         fin = np.isfinite(qc).all(1)
         if flange_part_mm is not None:  # only frame 6 is used (the extruder)
-            Rw = np.repeat(np.eye(3)[None, None], len(qc), 0).repeat(7, 1)
+            Rw = np.zeros((len(qc), 7, 3, 3))
             tw = np.zeros((len(qc), 7, 3))
             Rw[:, 6] = flange_part_mm[r0:r1, :3, :3]
             tw[:, 6] = flange_part_mm[r0:r1, :3, 3]
@@ -588,9 +678,10 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
             F = dh_frames(spec, np.where(fin[:, None], qc, 0.0))  # (m, 7, 4, 4) metres
             Rw = np.einsum("ij,mfjk->mfik", R_pb, F[:, :, :3, :3])  # part-frame rotation of each DH frame
             tw = np.einsum("ij,mfj->mfi", R_pb, F[:, :, :3, 3] * 1e3) + T_pb[:3, 3]
-        Rc = Rw[:, bodies.frame[ucl]]  # (m, C, 3, 3), the clusters checked
-        tc = tw[:, bodies.frame[ucl]]
-        cc = np.einsum("mcij,cj->mci", Rc, bodies.centers[ucl]) + tc  # cluster centres (m, C, 3)
+        cc = np.empty((len(qc), len(ucl), 3))  # cluster centres (m, C, 3), frame by frame
+        for f in np.unique(fr_u):
+            cols_f = np.flatnonzero(fr_u == f)
+            cc[:, cols_f] = bodies.centers[ucl[cols_f]][None] @ Rw[:, f].transpose(0, 2, 1) + tw[:, f][:, None]
         kidx = kq[:, None]
         # level 1: material deposited before k within `cull` of the cluster centre (deposit-time grid)?
         vox = np.floor((cc - lo) / g).astype(np.int64)
@@ -615,42 +706,8 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         if len(rows):
             keep = eb.near(cc[rows, cols], kq[rows], bodies.radii[ucl[cols]] + cfg.report_mm)
             near_mat[rows[~keep], cols[~keep]] = False
-        for j, c in enumerate(ucl):
-            rm = near_mat[:, j]
-            rp = near_plat[:, j]
-            sel = np.flatnonzero(rm | rp)
-            if len(sel) == 0:
-                continue
-            b = bodies.body[c]
-            p = np.einsum("mij,pj->mpi", Rc[sel, j], bodies.points[c]) + tc[sel, j][:, None, :]  # (r, P, 3)
-            kk_all = r0 + sel
-            kb = kq[sel]
-            tz = bodies.tipzone[c]
-            mp = rp[sel]
-            if mp.any():
-                zz = p[mp][..., 2]
-                zz = zz - bodies.prad[c][None]
-                if tz.any():
-                    zz = np.where(tz[None], np.inf, zz)
-                record(kk_all[mp], zz.min(1), b, clear_plat, body_plat)
-            mm = rm[sel]
-            if mm.any():
-                pts = p[mm][:, ~tz] if tz.any() else p[mm]
-                pr = bodies.prad[c][~tz] if tz.any() else bodies.prad[c]
-                kk = kk_all[mm]
-                kpt = np.broadcast_to(kb[mm][:, None], pts.shape[:2])
-                ubp = cfg.report_mm + rmax + float(pr.max(initial=0.0))
-                if fine is not None and not pr.any():
-                    # surface samples: the fine deposit-time grid says which may come within report_mm
-                    cand = fine.may_be_near(pts, kpt)
-                    cl = np.full(pts.shape[:2], cfg.report_mm)
-                    if cand.any():
-                        cl[cand] = eb.clearance(pts[cand], kpt[cand], ub=ubp)
-                else:
-                    # points: beads beyond report_mm + the largest bead radius cannot come within report_mm
-                    cl = eb.clearance(pts.reshape(-1, 3), kpt.reshape(-1), ub=ubp).reshape(pts.shape[:2])
-                cl = cl - pr[None]
-                record(kk, np.minimum(cl.min(1), cfg.report_mm), b, clear_part, body_part)
+        _check_pairs(bodies, ucl, near_mat, near_plat, Rw, tw, kq, r0, eb, fine, cfg, rmax, record,
+                     (clear_part, body_part), (clear_plat, body_plat))
         if progress is not None:
             progress.update(r1 - r0)
     clear_part = np.minimum(clear_part, cfg.report_mm)
