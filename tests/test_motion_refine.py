@@ -97,3 +97,33 @@ def test_repaired_frames_stay_within_the_tilt_limit():
     lim, m = tilts(20.0)
     assert lim.max() <= 20.0 + 1e-3  # the field's frames here are vertical: every tilt is a chosen one
     assert m["repaired_waypoints"] > 0
+
+
+def test_incremental_exact_check_equals_a_fresh_one():
+    """Under an unchanged sequence the stage re-checks only the waypoints whose frames changed; the result
+    (verdicts, counts, platform and foreign flags, near pairs) equals a check of every waypoint."""
+    import torch
+
+    from inf3dp_ros.motion.partition import decompose
+    from inf3dp_ros.motion.pipeline import MotionProblem
+
+    pb = MotionProblem(_inputs(), MotionConfig(**FIXED_Q)).setup()
+    seq, lab = pb.sequence_for(decompose(pb.graph, set(), pb.base), "partition")
+    pb.seq = seq
+    pb.trainer.set_sequence(seq, seq.T(pb.gp, lab), lab, pb.gp)
+    Q = pb.trainer.predict()
+    first = pb.check(Q)
+    assert first.n_colliding > 0
+    rng = np.random.default_rng(0)
+    rows = rng.choice(pb.N, max(3, pb.N // 20), replace=False)
+    Q2 = Q.clone()
+    Q2[rows] = torch.nn.functional.normalize(Q2[rows] + torch.as_tensor(rng.normal(0, 0.4, (len(rows), 4)),
+                                                                          dtype=Q.dtype), dim=1)
+    inc = pb.check(Q2)
+    pb._last_check = None
+    fresh = pb.check(Q2)
+    assert not np.array_equal(inc.collides, first.collides)  # the changed frames were checked again
+    for f in ("collides", "n_points", "platform", "foreign_above"):
+        assert np.array_equal(getattr(inc, f), getattr(fresh, f)), f
+    key = lambda r: sorted(zip(r.near_wp.tolist(), r.near_cluster.tolist(), r.near_colliding.tolist()))  # noqa: E731
+    assert key(inc) == key(fresh)

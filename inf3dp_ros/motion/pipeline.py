@@ -101,6 +101,23 @@ def _angle_rate(order_pos, vec, jump_mm):
     return float(ang[ok].sum() / d[ok].sum())
 
 
+def _merge_check(full: CheckResult, sub: CheckResult, rows: np.ndarray) -> CheckResult:
+    """``full`` with the waypoints ``rows`` replaced by ``sub``, their check (near pairs in waypoint order)."""
+    out = {}
+    for f in ("collides", "n_points", "platform", "foreign_above"):
+        a = getattr(full, f).copy()
+        a[rows] = getattr(sub, f)
+        out[f] = a
+    stale = np.zeros(len(full.collides), dtype=bool)
+    stale[rows] = True
+    keep = ~stale[full.near_wp]
+    wp = np.concatenate([full.near_wp[keep], rows[sub.near_wp]])
+    srt = np.argsort(wp, kind="stable")
+    return CheckResult(out["collides"], out["n_points"], out["platform"], out["foreign_above"], wp[srt],
+                       np.concatenate([full.near_cluster[keep], sub.near_cluster])[srt],
+                       np.concatenate([full.near_colliding[keep], sub.near_colliding])[srt])
+
+
 class MotionProblem:
     """The motion stage's state: :meth:`setup` (head, grid, partition, chain field, q trainer), then
     :meth:`solve` (the refinement loop). Tests use the parts separately."""
@@ -132,11 +149,33 @@ class MotionProblem:
 
     _bead: dict | None = None  # the robot stage's bead model, once the print order is final
 
+    _last_check: dict | None = None  # the previous exact check: its sequence, frames and result
+
     def check(self, Q: torch.Tensor) -> CheckResult:
+        """The exact check of every waypoint with frames ``Q``. A waypoint's verdict depends only on its own
+        frame and the sequence, so under the sequence of the previous check only the waypoints whose frames
+        changed are checked again (the repair rounds change a few); a new sequence checks them all."""
         self.tic()
-        r = exact_check(torch.as_tensor(self.P, dtype=torch.float32), Q, self.trainer.Tp, self.trainer.lp,
-                        self.trainer.gp, self.grid, self.seq, self.head, chunk=self.cfg.check_chunk,
-                        above_slack_g=self.slack_g, progress=self.progress)
+        t, Qn = self.trainer, Q.detach().cpu().numpy()
+        last = self._last_check
+        changed = None
+        if last is not None and last["seq"] is self.seq and last["Tp"] is t.Tp and last["Q"].shape == Qn.shape:
+            changed = np.flatnonzero((Qn != last["Q"]).any(1))
+            if len(changed) > 0.6 * self.N:
+                changed = None
+        if changed is None:
+            r = exact_check(torch.as_tensor(self.P, dtype=torch.float32), Q, t.Tp, t.lp, t.gp, self.grid, self.seq,
+                            self.head, chunk=self.cfg.check_chunk, above_slack_g=self.slack_g,
+                            progress=self.progress)
+        else:
+            r = last["res"]
+            if len(changed):
+                rows_t = torch.as_tensor(changed)
+                sub = exact_check(torch.as_tensor(self.P, dtype=torch.float32)[rows_t], Q[rows_t], t.Tp[rows_t],
+                                  t.lp[rows_t], t.gp[rows_t], self.grid, self.seq, self.head,
+                                  chunk=self.cfg.check_chunk, above_slack_g=self.slack_g, progress=self.progress)
+                r = _merge_check(r, sub, changed)
+        self._last_check = {"seq": self.seq, "Tp": t.Tp, "Q": Qn.copy(), "res": r}
         self.toc("exact_check")
         self.n_checks += 1
         if self._bead is not None:
