@@ -599,7 +599,6 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     lo = centers.min(0) - cull - g
     hi = centers.max(0) + cull + g
     shape = np.ceil((hi - lo) / g).astype(int) + 1
-    big = np.iinfo(np.int64).max
     big32 = np.iinfo(np.int32).max  # "no bead" in the grids (print indices are below 2^31)
     if np.prod(shape) > 120e6:
         raise ValueError(f"clearance grid too large ({shape}); raise ClearanceConfig.grid_mm")
@@ -622,6 +621,8 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
           for c in used_cls}
     cls_u = rcls[np.flatnonzero(use_cluster)]
     fr_u = bodies.frame[np.flatnonzero(use_cluster)]  # the DH frame each checked cluster is rigid with
+    cls_cols = {int(c): np.flatnonzero(cls_u == c) for c in used_cls}
+    strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
     fine = _cached(("fine", bead_key, cfg.point_grid_mm, cfg.point_grid_cells, cfg.report_mm),
                    lambda: _point_grid(centers, rad, cfg)) if n else None
     ub = cfg.report_mm + rmax + float(bodies.radii.max())
@@ -684,13 +685,13 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
             cc[:, cols_f] = bodies.centers[ucl[cols_f]][None] @ Rw[:, f].transpose(0, 2, 1) + tw[:, f][:, None]
         kidx = kq[:, None]
         # level 1: material deposited before k within `cull` of the cluster centre (deposit-time grid)?
-        vox = np.floor((cc - lo) / g).astype(np.int64)
-        inside = np.all((vox >= 0) & (vox < shape), axis=-1)
-        tfirst = np.full(vox.shape[:2], big, dtype=np.int64)
-        for c, Tg in Tc.items():
-            m = inside & (cls_u == c)[None]
-            vi = vox[m]
-            tfirst[m] = Tg[vi[:, 0], vi[:, 1], vi[:, 2]]
+        tfirst = np.empty(cc.shape[:2], dtype=np.int64)
+        for c, Tg in Tc.items():  # each class's columns looked up in its own grid (flat indices)
+            cols = cls_cols[c]
+            vox = np.floor((cc[:, cols] - lo) / g).astype(np.int64)
+            inside = np.all((vox >= 0) & (vox < shape), axis=-1)
+            flat = np.where(inside, vox @ strides, 0)
+            tfirst[:, cols] = np.where(inside, Tg.ravel()[flat], big32)  # int32: "no bead" is big32
         near_mat = (tfirst < kidx) & fin[:, None] & ~all_tip[ucl][None]
         # platform (base_link stands on it)
         near_plat = ((cc[..., 2] - bodies.radii[ucl][None] < cfg.report_mm) & fin[:, None]
