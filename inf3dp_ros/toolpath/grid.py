@@ -226,7 +226,8 @@ class Segments:
 
 
 def contour_segments(verts: np.ndarray, faces: np.ndarray, f: np.ndarray, levels: np.ndarray,
-                     clip: np.ndarray | None = None, tri_keep: np.ndarray | None = None) -> Segments:
+                     clip: np.ndarray | None = None, tri_keep: np.ndarray | None = None,
+                     level_clip: tuple[np.ndarray, np.ndarray] | None = None) -> Segments:
     """Iso-segments of the vertex field ``f`` for every value in sorted ``levels`` (vectorised).
 
     A vertex is "above" a level when ``f > level`` (ties count as below: a symbolic perturbation that
@@ -234,6 +235,8 @@ def contour_segments(verts: np.ndarray, faces: np.ndarray, f: np.ndarray, levels
     With ``clip`` (a vertex field), only the parts where ``clip < 0`` are kept; cut points become new
     nodes flagged in ``node_clip``. ``tri_keep`` (S-level mask, optional callable result) selects
     triangles per (triangle, level) pair: an array of shape (F, K) is too big, so it is a function.
+    ``level_clip`` = (vertex field c, (K,) offsets o): a second clip, per level, keeping the parts where
+    ``c - o[level] < 0``; its cut points are not flagged in ``node_clip``.
     """
     levels = np.asarray(levels, dtype=np.float64)
     empty = Segments(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, np.int64),
@@ -297,29 +300,49 @@ def contour_segments(verts: np.ndarray, faces: np.ndarray, f: np.ndarray, levels
     S = len(tri)
     src, dst = inv[:S].astype(np.int64), inv[S:].astype(np.int64)
     node_clip = np.zeros(len(uniq), dtype=bool)
+    cuts = []  # (node values, flag)
     if clip is not None:
-        cn = clip[lo_all] + t * (clip[hi_all] - clip[lo_all])
-        cs, cd = cn[src], cn[dst]
-        ins, ind = cs < 0, cd < 0
-        keep = ins | ind
-        both = ins & ind
-        cut = keep & ~both
-        # new nodes at the clip crossing of each cut segment
-        cidx = np.nonzero(cut)[0]
-        ps, pd = pos[src[cidx]], pos[dst[cidx]]
-        tt = np.clip(cs[cidx] / np.where(cs[cidx] != cd[cidx], cs[cidx] - cd[cidx], 1.0), 0.0, 1.0)
-        newpos = ps + tt[:, None] * (pd - ps)
-        newid = len(pos) + np.arange(len(cidx))
-        src = src.copy()
-        dst = dst.copy()
-        repl_src = ~ins[cidx]  # source outside: replace the source by the cut node
-        src[cidx[repl_src]] = newid[repl_src]
-        dst[cidx[~repl_src]] = newid[~repl_src]
-        pos = np.concatenate([pos, newpos])
-        node_k = np.concatenate([node_k, k[cidx]])
-        node_clip = np.concatenate([node_clip, np.ones(len(cidx), dtype=bool)])
-        src, dst, tri = src[keep], dst[keep], tri[keep]
+        cuts.append((clip[lo_all] + t * (clip[hi_all] - clip[lo_all]), True))
+    if level_clip is not None:
+        c, off = level_clip
+        cuts.append((c[lo_all] + t * (c[hi_all] - c[lo_all]) - off[node_k], False))
+    if cuts:
+        src, dst, tri, pos, node_k, node_clip = _clip_segments(src, dst, tri, pos, node_k, node_clip, k, cuts)
     return Segments(pos, node_k, node_clip, src, dst, tri)
+
+
+def _clip_segments(src, dst, tri, pos, node_k, node_clip, k, cuts):
+    """Keep the parts of the segments where every cut's node values are negative; a segment with one end
+    outside ends at the first (from its inside end) crossing, a new node flagged with that cut's flag."""
+    cs = np.stack([c[0][src] for c in cuts])  # (C, S)
+    cd = np.stack([c[0][dst] for c in cuts])
+    flags = np.array([c[1] for c in cuts])
+    ins, ind = (cs < 0).all(0), (cd < 0).all(0)
+    keep = ins | ind
+    both = ins & ind
+    cut = keep & ~both
+    # new nodes at the binding crossing of each cut segment
+    cidx = np.nonzero(cut)[0]
+    a, b = cs[:, cidx], cd[:, cidx]
+    tc = np.clip(a / np.where(a != b, a - b, 1.0), 0.0, 1.0)
+    src_in = ins[cidx]
+    viol = np.where(src_in[None, :], b >= 0, a >= 0)  # the cuts the outside end violates
+    # source inside: the exit is the first crossing; destination inside: the entry is the last one
+    key = np.where(viol, np.where(src_in[None, :], tc, -tc), np.inf)
+    which = np.argmin(key, axis=0)
+    tt = tc[which, np.arange(len(cidx))]
+    ps, pd = pos[src[cidx]], pos[dst[cidx]]
+    newpos = ps + tt[:, None] * (pd - ps)
+    newid = len(pos) + np.arange(len(cidx))
+    src = src.copy()
+    dst = dst.copy()
+    repl_src = ~ins[cidx]  # source outside: replace the source by the cut node
+    src[cidx[repl_src]] = newid[repl_src]
+    dst[cidx[~repl_src]] = newid[~repl_src]
+    pos = np.concatenate([pos, newpos])
+    node_k = np.concatenate([node_k, k[cidx]])
+    node_clip = np.concatenate([node_clip, flags[which]])
+    return src[keep], dst[keep], tri[keep], pos, node_k, node_clip
 
 
 # --------------------------------------------------------------------------------------------------
