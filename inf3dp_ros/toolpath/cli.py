@@ -25,6 +25,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="mesh inputs: move the shell waypoints onto the input mesh, keeping their layer (default)")
     p.add_argument("--no-snap", dest="snap", action="store_false",
                    help="leave the shell waypoints on the SDF field's surface φ = 0")
+    p.add_argument("--adaptive-layers", dest="adaptive", action="store_true", default=True,
+                   help="partial layers (extra or merged) where the layers' bead height leaves the printer's range "
+                        "(default)")
+    p.add_argument("--no-adaptive-layers", dest="adaptive", action="store_false",
+                   help="the regular layers everywhere")
     p.add_argument("--csv", action="store_true", help="also write DIR/waypoints.csv (header row)")
     p.add_argument("--max-waypoints", type=int, default=None, metavar="N",
                    help="refuse when the estimated waypoint count is larger (default 5,000,000)")
@@ -53,7 +58,8 @@ def build_config(args, printer=None):
         TOOLPATH_RANGES)
     printer = printer or get_profile(getattr(args, "printer", None))
     cfg = ToolpathConfig.for_printer(printer, infill=args.infill, csv=args.csv, pictures=not args.no_pictures,
-                                     device=args.device, snap_to_mesh=args.snap)
+                                     device=args.device, snap_to_mesh=args.snap,
+                                     adaptive_layers=getattr(args, "adaptive", True))
     for opt, name in (("spacing", "spacing_mm"), ("layer_height", "layer_height_mm"),
                       ("bead_width", "bead_width_mm"), ("infill_spacing", "infill_spacing_mm"),
                       ("max_waypoints", "max_waypoints"),

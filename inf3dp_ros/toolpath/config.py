@@ -22,7 +22,18 @@ class ToolpathConfig:
     """Nominal bead width (mm): the width of shell beads, the default infill line distance and inset."""
     layer_height_range_mm: tuple[float, float] | None = None
     """Bead heights the nozzle prints (mm; the printer profile's [0.25 D, 0.65 D]); the stage reports the
-    fraction of waypoints within it and the layers of those outside (None: not checked)."""
+    fraction of waypoints within it and where those outside are (None: not checked)."""
+    adaptive_layers: bool = True
+    """With ``layer_height_range_mm``: where the regular layers' bead height Δu/‖∇g‖ leaves the range, the
+    layers adapt on a dyadic lattice of iso-values u_i = u_0 + i·Δu/2^``adaptive_max_refine``: extra partial
+    levels between the regular ones where the layers are too thick, only every 2nd, 4th... regular layer
+    where they are too thin, each level printed only where its local rule says (see docs/method.md §3.1).
+    Bead heights then come from the previous level printed at each waypoint. Off, without a range or with
+    explicit ``levels``: the regular layers everywhere."""
+    adaptive_max_refine: int = 2
+    """Adaptive layers: at most 2^this levels per regular layer (the lattice step is Δu / 2^this)."""
+    adaptive_max_merge: int = 2
+    """Adaptive layers: at most 2^this regular layers merged into one printed layer."""
     infill: bool = True
     """Also generate infill curves {g = u, ψ = v, φ < -inset} from the plan's infill fields."""
     infill_spacing_mm: float = 4.0
@@ -137,6 +148,7 @@ def _ranges():
         "max_projection_iters": COUNT, "spacing_tolerance": POSITIVE, "preproject_ratio": NON_NEGATIVE,
         "max_resample_rounds": NON_NEGATIVE_COUNT, "max_waypoints": COUNT, "batch_size": COUNT,
         "singular_threshold": Range(0.0, 1.0),
+        "adaptive_max_refine": Range(0, 6, integer=True), "adaptive_max_merge": Range(0, 6, integer=True),
     }
 
 

@@ -25,6 +25,14 @@ import torch
 
 from ..errors import InputError
 from ..plan import PartTransform
+from .adaptive import (
+    Lattice,
+    dilate_cells,
+    lattice_index_range,
+    level_usage,
+    make_lattice,
+    waypoint_exponents,
+)
 from .config import ToolpathConfig
 from .grid import (
     Grid,
@@ -210,24 +218,16 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
 
     # ---- 3. iso-values -----------------------------------------------------------------------------
     t0 = time.perf_counter()
-    lay = _iso_values(verts, faces, gv, ggv, gphv, gnorm_med, ggrid, iphg, scale, cfg, levels)
-    reg_levels, du, all_levels, all_du, cap_of = lay.regular, lay.du, lay.levels, lay.du_of, lay.cap_of
-    ins_levels, ins_caps, clusters = lay.inserted, lay.caps, lay.clusters
+    lay = _iso_values(verts, faces, gv, ggv, gphv, gnorm_med, ggrid, iphg, scale, cfg, levels, igrid=igrid)
+    du, all_levels = lay.du, lay.levels
+    ins_levels, clusters = lay.inserted, lay.clusters
     T["levels"] = time.perf_counter() - t0
 
     # ---- 4. shell candidates -----------------------------------------------------------------------
     t0 = time.perf_counter()
-    _progress_stage(progress, "toolpath: candidates", 1 + (len(reg_levels) if use_infill else 0))
-
-    def shell_keep(tri, k):
-        keep = np.ones(len(tri), dtype=bool)
-        ci = cap_of[k]
-        for c in np.unique(ci[ci >= 0]):
-            sel = ci == c
-            keep[sel] = ins_caps[c][faces[tri[sel]]].any(axis=1)
-        return keep
-
-    seg = contour_segments(verts, faces, gv, all_levels, tri_keep=shell_keep if len(ins_levels) else None)
+    _progress_stage(progress, "toolpath: candidates", 1 + (int((~lay.inserted_mask).sum()) if use_infill else 0))
+    seg = contour_segments(verts, faces, gv, all_levels, tri_keep=_shell_tri_keep(lay, faces),
+                           level_clip=_level_clip(lay, lay.shell_c))
     shell = chain_segments(seg)
     n_shell_cand = shell.count
     shell = shell.select(shell.lengths() >= min_len_n) if shell.count else shell
@@ -311,7 +311,7 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
                              for c, g in zip(clip_grads, groups)])
         normal[~sh] = GP[index[~sh]]
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-    height = all_du[layer] / np.maximum(gnorm, 1e-12) * scale
+    height, step_q = _bead_heights(lay, layer, gnorm, scale)
     width = np.full(N, float(cfg.bead_width_mm))
     if (~sh).any():
         pn = np.linalg.norm(G[index[~sh], 1], axis=1)
@@ -380,6 +380,7 @@ def generate_toolpath(sdf, guidance, infills: list | None, transform: PartTransf
         "shell_mesh_distance_mean_mm": float(snap_stats.mesh_distance_mm.mean()) if snap_stats is not None else None,
         "shell_mesh_distance_p99_mm": float(np.percentile(snap_stats.mesh_distance_mm, 99))
         if snap_stats is not None and len(snap_stats.mesh_distance_mm) else None,
+        **_adaptive_metrics(lay, layer, step_q, height, gnorm, cfg),
     }
     sing_pts = transform.to_mm(np.array([c["center"] for c in clusters])) if clusters else np.zeros((0, 3))
     return Toolpath(position, direction, normal, tangent, kind, layer, curve.astype(np.int32), width, height,
@@ -391,7 +392,7 @@ class Layers:
     """Iso-values of g (step 3 of :func:`generate_toolpath`), sorted, regular and inserted ones together."""
 
     levels: np.ndarray  # (L,) iso-value of each layer, increasing
-    du_of: np.ndarray  # (L,) g step of each layer (the bead height is du / ‖∇g‖)
+    du_of: np.ndarray  # (L,) g step of each layer (the bead height is du / ‖∇g‖; adaptive: see _bead_heights)
     inserted_mask: np.ndarray  # (L,) bool: a local layer added in a singular cap
     cap_of: np.ndarray  # (L,) index into ``caps`` for inserted layers, -1 for regular ones
     regular: np.ndarray  # (K,) the regular iso-values
@@ -399,14 +400,99 @@ class Layers:
     inserted: list  # iso-values of the inserted layers
     caps: list  # per inserted layer: the shell-mesh vertex mask of its cap
     clusters: list  # singular clusters of the shell mesh (see _singular_clusters)
+    lattice: Lattice | None = None  # adaptive layers: the lattice of the levels (None: regular layers)
+    index: np.ndarray | None = None  # (L,) adaptive: lattice index of each level (0 for inserted ones)
+    rank: np.ndarray | None = None  # (L,) adaptive: printed where q(x) <= rank (inserted: the largest q)
+    partial: np.ndarray | None = None  # (L,) adaptive: the level is skipped on part of the surface or volume
+    shell_c: np.ndarray | None = None  # (V,) adaptive: lattice coordinate c at the shell mesh vertices
+    infill_c: np.ndarray | None = None  # infill grid shape, adaptive: lattice coordinate c at the infill nodes
+
+
+def _grid_gradient_norm(values: np.ndarray, h: float) -> np.ndarray:
+    """‖∇‖ of grid ``values`` (node spacing ``h``) by central differences."""
+    if min(values.shape) < 2:
+        return np.ones(values.shape)
+    return np.sqrt(sum(gd ** 2 for gd in np.gradient(values, h)))
+
+
+def _cap_levels(clusters: list, edges: np.ndarray, nverts: int, gv: np.ndarray,
+                levels_at) -> tuple[list, list, list]:
+    """Local levels in the singular caps (see :func:`_iso_values`). ``levels_at(seed)`` gives the sorted levels
+    printed at a shell vertex and their step there. Returns the inserted iso-values, their caps' g
+    thickness and the caps' shell-vertex masks."""
+    ins_levels, ins_du, ins_caps = [], [], []
+    for cl in clusters:
+        if cl["type"] not in ("max", "min"):
+            continue
+        gs = cl["g"]
+        lv, step = levels_at(cl["seed"])
+        if cl["type"] == "max":
+            below = lv[lv < gs]
+            if len(below) == 0:
+                continue
+            top = below.max() + 0.5 * step
+            cap = gs - top
+            if cap <= 0.25 * step:
+                continue
+            u_ins = top + 0.5 * cap
+        else:
+            above = lv[lv > gs]
+            if len(above) == 0:
+                continue
+            bot = above.min() - 0.5 * step
+            cap = bot - gs
+            if cap <= 0.25 * step:
+                continue
+            u_ins = bot - 0.5 * cap
+        ins_levels.append(u_ins)
+        ins_du.append(cap)
+        ins_caps.append(_cap_component(edges, nverts, gv, u_ins, cl["seed"], cl["type"] == "max"))
+    return ins_levels, ins_du, ins_caps
+
+
+@dataclass
+class _LatticeLevels:
+    """The adaptive lattice's levels that are printed somewhere (see :func:`_lattice_levels`)."""
+
+    lattice: Lattice
+    index: np.ndarray  # (n,) lattice indices, increasing
+    partial: np.ndarray  # (n,) bool: skipped on some element the level crosses
+    shell_c: np.ndarray  # (V,) lattice coordinate c at the shell vertices (see Lattice.coordinate)
+    infill_c: np.ndarray | None  # c at the infill grid nodes
+
+
+def _lattice_levels(lat: Lattice, faces: np.ndarray, gv: np.ndarray, ggv: np.ndarray, gmin: float, gmax: float,
+                    ggrid: np.ndarray | None, iphg: np.ndarray | None, ih: float | None) -> _LatticeLevels:
+    """The lattice coordinates c at the shell vertices (from ∇g there) and the infill grid nodes (central
+    differences of g), and the lattice levels in (gmin, gmax) that some shell triangle (q: the smallest of its
+    vertices') or infill node inside the part prints."""
+    shell_c = lat.coordinate(np.linalg.norm(ggv, axis=1))
+    fg = gv[faces]
+    lo, hi, q = [fg.min(1)], [fg.max(1)], [lat.exponent_of(shell_c)[faces].min(1)]
+    infill_c = None
+    if ggrid is not None and ih is not None:
+        gmag = _grid_gradient_norm(ggrid, ih)
+        infill_c = lat.coordinate(gmag)
+        infill_q = lat.exponent_of(infill_c)
+        inside = iphg < 0
+        reach = gmag[inside] * ih  # a node's g reaches the level surfaces of the cells around it
+        lo.append(ggrid[inside] - reach)
+        hi.append(ggrid[inside] + reach)
+        q.append(infill_q[inside])
+    idx = lattice_index_range(lat, gmin, gmax)
+    used, partial = level_usage(lat, idx, np.concatenate(lo), np.concatenate(hi), np.concatenate(q))
+    return _LatticeLevels(lat, idx[used], partial[used], shell_c, infill_c)
 
 
 def _iso_values(verts, faces, gv, ggv, gphv, gnorm_med: float, ggrid, iphg, scale: float, cfg: ToolpathConfig,
-                levels: np.ndarray | None) -> Layers:
+                levels: np.ndarray | None, igrid: Grid | None = None) -> Layers:
     """The layers' iso-values of g: ``levels`` when given, else evenly spaced by ``cfg.layer_height_mm`` times
     the median ‖∇g‖ over g's range on the part (shell mesh vertices ``verts``/``faces`` with g values ``gv``
-    and gradients ``ggv``; the infill grid ``ggrid`` where ``iphg`` < 0), plus a local layer in every singular
-    cap the regular layers leave uncovered (``cfg.insert_singular_levels``)."""
+    and gradients ``ggv``; the infill grid ``igrid`` with g values ``ggrid``, inside where ``iphg`` < 0), plus a
+    local layer in every singular cap the regular layers leave uncovered (``cfg.insert_singular_levels``).
+    With adaptive layers (``cfg.adaptive_layers`` and ``cfg.layer_height_range_mm``, no ``levels``) the levels
+    are those of the lattice (:mod:`.adaptive`) printed somewhere, and a cap's level follows the levels and
+    step printed at its seed."""
     gmin, gmax = float(gv.min()), float(gv.max())
     if ggrid is not None:
         inside = iphg < 0
@@ -420,7 +506,17 @@ def _iso_values(verts, faces, gv, ggv, gphv, gnorm_med: float, ggrid, iphg, scal
     else:
         reg_levels = np.unique(np.asarray(levels, dtype=np.float64))
         du = float(np.median(np.diff(reg_levels))) if len(reg_levels) > 1 else du0
-    layer_du = np.full(len(reg_levels), du)
+    ll = None
+    if cfg.adaptive_layers and cfg.layer_height_range_mm is not None and levels is None:
+        lat = make_lattice(reg_levels[0], du, scale, cfg.layer_height_mm, cfg.layer_height_range_mm,
+                           cfg.adaptive_max_refine, cfg.adaptive_max_merge)
+        ll = _lattice_levels(lat, faces, gv, ggv, gmin, gmax, ggrid, iphg, None if igrid is None else igrid.h)
+        base_levels = lat.values(ll.index)
+        base_rank = lat.rank(ll.index)
+        layer_du = lat.delta * 2.0 ** np.minimum(base_rank, lat.refine)
+    else:
+        base_levels = reg_levels
+        layer_du = np.full(len(reg_levels), du)
     nrm = gphv / np.maximum(np.linalg.norm(gphv, axis=1, keepdims=True), 1e-12)
     tang = ggv - (ggv * nrm).sum(1, keepdims=True) * nrm
     ratio = np.linalg.norm(tang, axis=1) / np.maximum(np.linalg.norm(ggv, axis=1), 1e-12)
@@ -428,39 +524,106 @@ def _iso_values(verts, faces, gv, ggv, gphv, gnorm_med: float, ggrid, iphg, scal
     clusters = _singular_clusters(verts, edges, gv, ratio < cfg.singular_threshold)
     ins_levels, ins_du, ins_caps = [], [], []
     if cfg.insert_singular_levels and levels is None and len(reg_levels):
-        for cl in clusters:
-            if cl["type"] not in ("max", "min"):
-                continue
-            gs = cl["g"]
-            if cl["type"] == "max":
-                below = reg_levels[reg_levels < gs]
-                if len(below) == 0:
-                    continue
-                top = below.max() + 0.5 * du
-                cap = gs - top
-                if cap <= 0.25 * du:
-                    continue
-                u_ins = top + 0.5 * cap
-            else:
-                above = reg_levels[reg_levels > gs]
-                if len(above) == 0:
-                    continue
-                bot = above.min() - 0.5 * du
-                cap = bot - gs
-                if cap <= 0.25 * du:
-                    continue
-                u_ins = bot - 0.5 * cap
-            capmask = _cap_component(edges, len(verts), gv, u_ins, cl["seed"], cl["type"] == "max")
-            ins_levels.append(u_ins)
-            ins_du.append(cap)
-            ins_caps.append(capmask)
-    all_levels = np.concatenate([reg_levels, np.array(ins_levels, dtype=np.float64)])
+        if ll is None:
+            def levels_at(seed):
+                return reg_levels, du
+        else:
+            def levels_at(seed):
+                qs = int(ll.lattice.exponent_of(ll.shell_c[seed]))
+                return base_levels[base_rank >= qs], ll.lattice.delta * 2.0 ** qs
+        ins_levels, ins_du, ins_caps = _cap_levels(clusters, edges, len(verts), gv, levels_at)
+    nb, ni = len(base_levels), len(ins_levels)
+    all_levels = np.concatenate([base_levels, np.array(ins_levels, dtype=np.float64)])
     all_du = np.concatenate([layer_du, np.array(ins_du, dtype=np.float64)])
-    is_ins = np.concatenate([np.zeros(len(reg_levels), bool), np.ones(len(ins_levels), bool)])
-    cap_of = np.concatenate([np.full(len(reg_levels), -1), np.arange(len(ins_levels))])
+    is_ins = np.concatenate([np.zeros(nb, bool), np.ones(ni, bool)])
+    cap_of = np.concatenate([np.full(nb, -1), np.arange(ni)])
     srt = np.argsort(all_levels, kind="stable")
     all_levels, all_du, is_ins, cap_of = all_levels[srt], all_du[srt], is_ins[srt], cap_of[srt]
-    return Layers(all_levels, all_du, is_ins, cap_of, reg_levels, float(du), ins_levels, ins_caps, clusters)
+    lay = Layers(all_levels, all_du, is_ins, cap_of, reg_levels, float(du), ins_levels, ins_caps, clusters)
+    if ll is not None:
+        lat = ll.lattice
+        lay.lattice, lay.shell_c, lay.infill_c = lat, ll.shell_c, ll.infill_c
+        lay.index = np.concatenate([ll.index, np.zeros(ni, np.int64)])[srt]
+        lay.rank = np.concatenate([base_rank, np.full(ni, lat.top)])[srt]
+        lay.partial = np.concatenate([ll.partial, np.zeros(ni, bool)])[srt]
+    return lay
+
+
+def _level_clip(lay: Layers, c: np.ndarray, layers: np.ndarray | None = None,
+                per_layer: int = 1) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ``level_clip`` of :func:`.grid.contour_segments` that keeps a lattice level where it is printed,
+    c < rank + 1 (``c``: the lattice coordinate at the contoured mesh's vertices), for contour levels that are
+    ``per_layer`` consecutive values per layer of ``layers`` (default: every layer of ``lay`` once); ``None``
+    without adaptive layers."""
+    if lay.lattice is None:
+        return None
+    off = lay.lattice.clip_offsets(lay.rank if layers is None else lay.rank[layers])
+    return c, np.repeat(off, per_layer)
+
+
+def _shell_tri_keep(lay: Layers, faces: np.ndarray):
+    """The ``tri_keep`` of the shell's marching triangles: an inserted level only on the triangles touching its
+    cap; with adaptive layers, a lattice level only on the triangles with a vertex that prints it (q <= its
+    rank; the level clip then cuts the level at its zone's border). ``None`` when every level is printed
+    everywhere."""
+    if not len(lay.inserted) and lay.lattice is None:
+        return None
+    tri_q = lay.lattice.exponent_of(lay.shell_c)[faces].min(1) if lay.lattice is not None else None
+
+    def keep_fn(tri, k):
+        keep = np.ones(len(tri), dtype=bool)
+        ci = lay.cap_of[k]
+        for c in np.unique(ci[ci >= 0]):
+            sel = ci == c
+            keep[sel] = lay.caps[c][faces[tri[sel]]].any(axis=1)
+        if tri_q is not None:
+            keep &= lay.rank[k] >= tri_q[tri]
+        return keep
+
+    return keep_fn
+
+
+def _bead_heights(lay: Layers, layer: np.ndarray, gnorm: np.ndarray,
+                  scale: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """Bead height (mm) of each waypoint from its layer index ``layer`` and ‖∇g‖ = ``gnorm``: the layer's step
+    Δu / ‖∇g‖ for regular layers and inserted ones (its cap's thickness). Adaptive lattice levels: the step to
+    the previous level printed at the waypoint, 2^q·δ with q from :func:`.adaptive.waypoint_exponents`.
+    Returns the heights and (adaptive) the exponents q."""
+    if lay.lattice is None:
+        return lay.du_of[layer] / np.maximum(gnorm, 1e-12) * scale, None
+    q = waypoint_exponents(lay.lattice, lay.rank[layer], gnorm)
+    step = np.where(lay.inserted_mask[layer], lay.du_of[layer], lay.lattice.delta * 2.0 ** q)
+    return step / np.maximum(gnorm, 1e-12) * scale, q
+
+
+def _adaptive_metrics(lay: Layers, layer: np.ndarray, q: np.ndarray | None, height: np.ndarray,
+                      gnorm: np.ndarray, cfg: ToolpathConfig) -> dict:
+    """Metrics of the adaptive layers: the fractions of waypoints on refined / merged steps, the extra and
+    partial levels, and why the waypoints outside ``cfg.layer_height_range_mm`` are outside."""
+    lat = lay.lattice
+    if lat is None:
+        return {"adaptive_layers": False}
+    N = len(layer)
+    ins = lay.inserted_mask[layer]
+    used = np.unique(layer)
+    used_lat = used[~lay.inserted_mask[used]]
+    m = {"adaptive_layers": True, "adaptive_lattice_step_g": float(lat.delta),
+         "adaptive_height_band_mm": [0.5 * lat.band_hi_mm, lat.band_hi_mm],
+         "adaptive_refined_fraction": float((~ins & (q < lat.refine)).mean()) if N else 0.0,
+         "adaptive_merged_fraction": float((~ins & (q > lat.refine)).mean()) if N else 0.0,
+         "adaptive_extra_levels": int((lay.rank[used_lat] < lat.refine).sum()),
+         "adaptive_partial_levels": int(lay.partial[used_lat].sum())}
+    lo, hi = cfg.layer_height_range_mm
+    out = (height < lo * (1 - 1e-9)) | (height > hi * (1 + 1e-9))
+    qu = lat.exponent_unclamped(gnorm)
+    fine = out & ~ins & (qu < 0)  # the finest lattice step is still too thick: ‖∇g‖ too small
+    coarse = out & ~ins & ~fine & (qu > lat.top)  # the widest merge is still too thin: ‖∇g‖ too large
+    border = out & ~ins & ~fine & ~coarse & (lay.rank[layer] < lat.exponent(gnorm))
+    m["height_out_of_range_causes"] = {
+        "gradient_too_small_for_finest_level": int(fine.sum()), "gradient_too_large_for_widest_merge":
+        int(coarse.sum()), "zone_border": int(border.sum()), "singular_cap_level": int((out & ins).sum()),
+        "other": int((out & ~ins & ~fine & ~coarse & ~border).sum())}
+    return m
 
 
 def _infill_candidates(psis: list, gf, phi, grid: Grid, phg: np.ndarray, igrid: Grid, ggrid: np.ndarray,
@@ -490,7 +653,7 @@ def _infill_candidates(psis: list, gf, phi, grid: Grid, phg: np.ndarray, igrid: 
         m0, m1 = int(np.floor(pv.min() / dv)) - 2, int(np.ceil(pv.max() / dv)) + 2
         vinfo.append((dv, (np.arange(m0, m1 + 1) + 0.5) * dv))
     ih = igrid.h
-    gmag = np.sqrt(sum(gd ** 2 for gd in np.gradient(ggrid, ih))) if min(ggrid.shape) > 1 else np.ones(1)
+    gmag = _grid_gradient_norm(ggrid, ih)
     band = 1.5 * ih * max(float(gmag.max()), 1e-6)
     phi_ok = iphg < -inset_n + 2 * ih
     # per infill field: the layers' g-surfaces (marching cubes, one per layer), contoured in ψ all
@@ -501,24 +664,28 @@ def _infill_candidates(psis: list, gf, phi, grid: Grid, phg: np.ndarray, igrid: 
     ok_g = ggrid[phi_ok]
     g_order = np.argsort(ok_g, kind="stable")
     ok_idx, ok_g = ok_idx[g_order], ok_g[g_order]
+    node_q = lay.lattice.exponent_of(lay.infill_c) if lay.lattice is not None else None
+    ok_q = node_q[phi_ok][g_order] if node_q is not None else None
     for k in np.nonzero(~is_ins)[0]:
         u = all_levels[k]
-        which = [int(k) % len(psis)] if cfg.infill_alternate else list(range(len(psis)))
         i0, i1 = np.searchsorted(ok_g, u - band, side="right"), np.searchsorted(ok_g, u + band, side="left")
-        if i1 <= i0:
+        idx = ok_idx[i0:i1]
+        if ok_q is not None:
+            idx = idx[ok_q[i0:i1] <= lay.rank[k]]  # the nodes that print the level
+        if len(idx) == 0:
             _progress_update(progress, 1)
             continue
-        idx = ok_idx[i0:i1]
         a = np.maximum(idx.min(0) - 1, 0)
         b = np.minimum(idx.max(0) + 2, np.array(igrid.shape))
         sub = Grid(igrid.lo + ih * a, ih, tuple(int(v) for v in (b - a)))
-        gsub = ggrid[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
-        msk = phi_ok[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
-        lv, lf = marching_cubes(gsub, float(u), sub, mask=msk)
-        if len(lf):
-            for j in which:
-                if vinfo[j] is not None:
-                    meshes[j].append((int(k), lv, lf))
+        box = (slice(a[0], b[0]), slice(a[1], b[1]), slice(a[2], b[2]))
+        for which, msk in _infill_level_masks(lay, int(k), phi_ok[box], None if node_q is None else node_q[box],
+                                              len(psis), cfg.infill_alternate):
+            lv, lf = marching_cubes(ggrid[box], float(u), sub, mask=msk)
+            if len(lf):
+                for j in which:
+                    if vinfo[j] is not None:
+                        meshes[j].append((int(k), lv, lf))
         _progress_update(progress, 1)
     for j, parts in meshes.items():
         if not parts:
@@ -532,7 +699,10 @@ def _infill_candidates(psis: list, gf, phi, grid: Grid, phg: np.ndarray, igrid: 
         clipv = grid.interpolate(phg, lv) + inset_n
         span = float(vlev[-1] - vlev[0]) + float(np.ptp(pv)) + 1.0
         levels_all = (vlev[None, :] + span * np.arange(len(parts))[:, None]).ravel()
-        seg = contour_segments(lv, lf, pv + span * slot, levels_all, clip=clipv)
+        # adaptive: each lattice level cut at its zone's border
+        zone = None if lay.lattice is None else _level_clip(lay, igrid.interpolate(lay.infill_c, lv),
+                                                            np.array([q[0] for q in parts]), len(vlev))
+        seg = contour_segments(lv, lf, pv + span * slot, levels_all, clip=clipv, level_clip=zone)
         pl = chain_segments(seg)
         if pl.count == 0:
             continue
@@ -547,6 +717,23 @@ def _infill_candidates(psis: list, gf, phi, grid: Grid, phg: np.ndarray, igrid: 
         out.append(_Group(pl, 1, [gf, psis[j]], np.column_stack([all_levels[layer_k], vl]), field3=phi,
                              target3=-inset_n, level=layer_k, dv=np.full(pl.count, dv)))
     return out, n_infill_cand
+
+
+def _infill_level_masks(lay: Layers, k: int, msk: np.ndarray, node_q: np.ndarray | None, nfields: int,
+                        alternate: bool) -> list[tuple[list[int], np.ndarray]]:
+    """The infill fields of layer ``k`` and the marching-cubes cell mask of each (``msk``: the cells inside the
+    infill region of a sub-grid). Regular layers: field k mod K (``alternate``) or all fields, on ``msk``.
+    Adaptive lattice levels (``node_q``: the sub-grid nodes' exponents): only the cells with a node that
+    prints the level; alternating, the field of a cell is its lowest node's count of printed levels below,
+    i >> q, mod K (the crossing pattern holds in every zone)."""
+    if node_q is None:
+        return [([k % nfields] if alternate else list(range(nfields)), msk)]
+    rk = int(lay.rank[k])
+    cells = msk & dilate_cells(node_q <= rk)
+    if not alternate or nfields == 1:
+        return [(list(range(nfields)), cells)]
+    fld = (int(lay.index[k]) >> np.minimum(node_q, rk)) % nfields
+    return [([int(j)], cells & (fld == j)) for j in np.unique(fld[cells])]
 
 
 @dataclass
