@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from inf3dp_ros.errors import InputError
-from inf3dp_ros.fields.analytic import CylinderSDF, LinearField, RadialField, SphereSDF
+from inf3dp_ros.fields.analytic import CylinderSDF, LinearField, QuadraticField, RadialField, SphereSDF
 from inf3dp_ros.fields.siren import ScalarField
 from inf3dp_ros.plan import PartTransform
 from inf3dp_ros.toolpath import ToolpathConfig, generate_toolpath
@@ -345,3 +345,138 @@ def test_fast_siren_gradient_in_chunks():
     v1, g1 = fast.value_and_grad(x)
     assert v1.shape == (2500,) and g1.shape == (2500, 3)
     assert torch.allclose(v0, v1, atol=1e-13) and torch.allclose(g0, g1, atol=1e-13)
+
+
+# --------------------------------------------------------------------------------------------------
+# adaptive layers
+# --------------------------------------------------------------------------------------------------
+FAN_K = 1.4
+ADAPTIVE_RANGE = (0.6, 1.6)
+
+
+def _fan():
+    """g = z + k·x·z: planes fanning out about x = -1/k; ‖∇g‖ = ‖(k z, 0, 1 + k x)‖ varies by more than 5× on
+    the sphere of radius 0.5."""
+    A = np.zeros((3, 3))
+    A[0, 2] = A[2, 0] = FAN_K
+    return QuadraticField(A, (0.0, 0.0, 1.0))
+
+
+def _fan_grad(p):
+    return np.column_stack([FAN_K * p[:, 2], np.zeros(len(p)), 1 + FAN_K * p[:, 0]])
+
+
+def _fan_cfg(**kw):
+    return _cfg(**{"infill": True, "bead_width_mm": 1.0, "infill_spacing_mm": 3.0,
+                   "layer_height_range_mm": ADAPTIVE_RANGE, **kw})
+
+
+@pytest.fixture(scope="module")
+def fan_tps():
+    psi = [LinearField((1, 0, 0)), LinearField((0, 1, 0))]
+    return {ad: generate_toolpath(SphereSDF(0.5), _fan(), psi, TR, _fan_cfg(adaptive_layers=ad))
+            for ad in (False, True)}
+
+
+def _lattice_of(tp, cfg):
+    """The lattice index, rank and coordinate c of every waypoint, from the documented rule (not the code's)."""
+    m = tp.metrics
+    b, d, base = m["adaptive_height_band_mm"][1], m["adaptive_lattice_step_g"], m["adaptive_lattice_base_g"]
+    top = cfg.adaptive_max_refine + cfg.adaptive_max_merge
+    u = tp.levels[tp.layer]
+    i = np.rint((u - base) / d).astype(np.int64)
+    assert np.abs(u - base - i * d).max() < 1e-9 * max(1.0, abs(base))  # every level on the lattice
+    rank = sum(((i % (1 << t)) == 0).astype(np.int64) for t in range(1, top + 1))
+    gn = np.linalg.norm(_fan_grad(TR.to_normalized(tp.position)), axis=1)
+    c = np.log2(b * gn / (d * SCALE))
+    return i, rank, c, gn, d, top
+
+
+def test_adaptive_layers_hold_the_height_range(fan_tps):
+    off, on = fan_tps[False], fan_tps[True]
+    lo, hi = ADAPTIVE_RANGE
+    gn = np.linalg.norm(_fan_grad(TR.to_normalized(off.position)), axis=1)
+    assert gn.max() / gn.min() > 3
+    assert ((off.height >= lo) & (off.height <= hi)).mean() < 0.95  # the regular layers leave the range
+    assert on.metrics["inserted_singular_levels"] == 0
+    assert (on.height >= lo).all() and (on.height <= hi).all()
+    m = on.metrics
+    assert m["adaptive_layers"] and not off.metrics["adaptive_layers"]
+    assert m["adaptive_refined_fraction"] > 0.05 and m["adaptive_merged_fraction"] > 0.01
+    assert m["adaptive_extra_levels"] > 0 and m["adaptive_partial_levels"] > 0
+    assert sum(m["height_out_of_range_causes"].values()) == 0
+    # both kinds, layer by layer in increasing g
+    assert (on.kind == 1).sum() > 1000 and (on.kind == 0).sum() > 1000
+    assert np.all(np.diff(on.levels) > 0) and np.all(np.diff(on.layer) >= 0) and np.all(np.diff(on.g) >= 0)
+    p = TR.to_normalized(on.position)
+    assert np.abs(p[:, 2] + FAN_K * p[:, 0] * p[:, 2] - on.g).max() < 1e-6
+
+
+def test_adaptive_levels_printed_where_their_rule_says(fan_tps):
+    tp = fan_tps[True]
+    cfg = _fan_cfg()
+    i, rank, c, gn, d, top = _lattice_of(tp, cfg)
+    assert len(np.unique(rank)) >= 3  # refined, regular and merged levels
+    # level i is printed where c < rank(i) + 1 (up to the linear interpolation of c on the contoured meshes)
+    part = rank < top
+    assert (c[part] < rank[part] + 1 + 0.02).all()
+    assert (c[part] >= rank[part] + 1 - 0.5).any()  # a level stops at its zone's border, not before
+    # the bead height is the step to the previous level printed there, i - 2^q, q = min(floor(c), rank)
+    q = np.minimum(np.clip(np.floor(c), 0, top), rank)
+    expect = 2.0 ** q * d * SCALE / gn
+    away = np.abs(c - np.rint(c)) > 0.01  # not on a border, where the floor flips within the gradients' error
+    assert away.mean() > 0.9
+    np.testing.assert_allclose(tp.height[away], expect[away], rtol=1e-2)
+    # ... and that level is printed there: a shell waypoint of it lies just below, on steep walls (off the
+    # borders by more than c changes over a layer)
+    from scipy.spatial import cKDTree
+
+    p = tp.position
+    nrm = TR.to_normalized(p) / 0.5
+    sin_t = np.sqrt(np.maximum(1 - np.einsum("ij,ij->i", nrm, _fan_grad(TR.to_normalized(p)) / gn[:, None]) ** 2, 0))
+    sh = (tp.kind == 0) & (np.abs(c - np.rint(c)) > 0.05) & (sin_t > 0.7)
+    trees = {L: cKDTree(p[(tp.kind == 0) & (tp.layer == L)]) for L in np.unique(tp.layer[tp.kind == 0])}
+    index_of = {int(v): L for v, L in zip(i[tp.kind == 0], tp.layer[tp.kind == 0])}
+    checked = 0
+    for w in np.nonzero(sh)[0]:
+        prev = int(i[w] - 2 ** q[w])
+        if prev not in index_of:  # below the part's lowest level there
+            continue
+        dist, _ = trees[index_of[prev]].query(p[w])
+        assert dist < 2.0 * tp.height[w] / sin_t[w] + 1.0
+        checked += 1
+    assert checked > 1000
+
+
+def test_adaptive_off_is_the_regular_layers(fan_tps):
+    off = fan_tps[False]
+    psi = [LinearField((1, 0, 0)), LinearField((0, 1, 0))]
+    plain = generate_toolpath(SphereSDF(0.5), _fan(), psi, TR, _fan_cfg(layer_height_range_mm=None))
+    for k, v in plain.arrays().items():
+        assert np.array_equal(v, off.arrays()[k]), k
+    du = off.metrics["layer_step_g"]
+    np.testing.assert_allclose(np.diff(off.levels), du, rtol=1e-9)
+    gn = np.linalg.norm(_fan_grad(TR.to_normalized(off.position)), axis=1)
+    np.testing.assert_allclose(off.height, du * SCALE / gn, rtol=1e-2)
+
+
+def test_contour_level_clip_cuts_each_level_at_its_offset():
+    from inf3dp_ros.toolpath.grid import contour_segments
+
+    n = 21
+    X, Y = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij")
+    verts = np.column_stack([X.ravel(), Y.ravel(), np.zeros(n * n)])
+    ids = np.arange(n * n).reshape(n, n)
+    a, b, c_, d_ = ids[:-1, :-1].ravel(), ids[1:, :-1].ravel(), ids[1:, 1:].ravel(), ids[:-1, 1:].ravel()
+    faces = np.concatenate([np.column_stack([a, b, c_]), np.column_stack([a, c_, d_])])
+    levels = np.array([0.23, 0.61])
+    clip = verts[:, 0] + verts[:, 1] - 1.6  # x + y < 1.6, flagged
+    seg = contour_segments(verts, faces, verts[:, 0], levels, clip=clip,
+                           level_clip=(verts[:, 1], np.array([0.37, 2.0])))
+    used = np.unique(np.concatenate([seg.src, seg.dst]))  # the nodes of the kept segments
+    y, lev, flag = seg.node_pos[used, 1], seg.node_level[used], seg.node_clip[used]
+    assert np.isclose(y[lev == 0].max(), 0.37) and np.isclose(y[lev == 1].max(), 1.6 - 0.61)
+    assert not flag[lev == 0].any()  # level 0 ends at its level clip: not flagged
+    assert flag[(lev == 1) & np.isclose(y, 0.99)].all() and flag[lev == 1].sum() == 1  # the clip's end: flagged
+    assert np.isclose(y[lev == 0].min(), 0.0) and np.isclose(y[lev == 1].min(), 0.0)
+    assert len(chain_segments(seg).offsets) == 3  # one line per level

@@ -607,7 +607,8 @@ def _adaptive_metrics(lay: Layers, layer: np.ndarray, q: np.ndarray | None, heig
     ins = lay.inserted_mask[layer]
     used = np.unique(layer)
     used_lat = used[~lay.inserted_mask[used]]
-    m = {"adaptive_layers": True, "adaptive_lattice_step_g": float(lat.delta),
+    m = {"adaptive_layers": True, "adaptive_lattice_base_g": float(lat.base),
+         "adaptive_lattice_step_g": float(lat.delta),
          "adaptive_height_band_mm": [0.5 * lat.band_hi_mm, lat.band_hi_mm],
          "adaptive_refined_fraction": float((~ins & (q < lat.refine)).mean()) if N else 0.0,
          "adaptive_merged_fraction": float((~ins & (q > lat.refine)).mean()) if N else 0.0,

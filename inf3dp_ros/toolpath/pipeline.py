@@ -111,7 +111,8 @@ def run_toolpath(plan: Plan, cfg: ToolpathConfig | None = None, progress=None) -
     metrics = dict(tp.metrics)
     metrics["infill_fields"] = len(infills)
     if cfg.layer_height_range_mm is not None:
-        height_range_metrics(arrays["height"], arrays["layer"], cfg.layer_height_range_mm, metrics, notes)
+        height_range_metrics(arrays["height"], arrays["layer"], cfg.layer_height_range_mm, metrics, notes,
+                             position=arrays["position"])
     if notes:
         metrics["notes"] = notes
     plan.record_stage("toolpath", config=asdict(cfg), metrics=metrics, timings=timings, files=files)
@@ -119,8 +120,9 @@ def run_toolpath(plan: Plan, cfg: ToolpathConfig | None = None, progress=None) -
 
 
 def height_range_metrics(height: np.ndarray, layer: np.ndarray, rng: tuple[float, float], metrics: dict,
-                         notes: list[str]) -> None:
-    """Add to ``metrics`` the fraction of waypoints whose bead height lies in ``rng`` (mm), and to ``notes``
+                         notes: list[str], position: np.ndarray | None = None) -> None:
+    """Add to ``metrics`` the fraction of waypoints whose bead height lies in ``rng`` (mm) and, given the
+    waypoints' ``position`` (mm), the regions of those outside (:func:`out_of_range_regions`); add to ``notes``
     where the others are (the layers holding most of them) when fewer than 99 % do."""
     lo, hi = float(rng[0]), float(rng[1])
     n = len(height)
@@ -128,6 +130,8 @@ def height_range_metrics(height: np.ndarray, layer: np.ndarray, rng: tuple[float
     frac = float(1.0 - (thin | thick).mean()) if n else 1.0
     metrics.update(height_range_mm=[lo, hi], height_in_range_fraction=frac,
                    height_below_range=int(thin.sum()), height_above_range=int(thick.sum()))
+    if position is not None:
+        metrics["height_out_of_range_regions"] = out_of_range_regions(position, layer, thin | thick)
     if n and frac < 0.99:
         parts = []
         for what, m in (("thinner", thin), ("thicker", thick)):
@@ -138,6 +142,30 @@ def height_range_metrics(height: np.ndarray, layer: np.ndarray, rng: tuple[float
         notes.append(f"{100 * (1 - frac):.1f} % of the waypoints have bead heights outside the printer's layer-height "
                      f"range [{lo:g}, {hi:g}] mm: {'; '.join(parts)}; the guidance field's spacing of layers varies "
                      "more than the nozzle prints there")
+
+
+def out_of_range_regions(position: np.ndarray, layer: np.ndarray, out: np.ndarray, cell_mm: float = 10.0,
+                         count: int = 5) -> list[dict]:
+    """The ``count`` largest clusters of the waypoints flagged in ``out``: connected groups of the ``cell_mm``
+    cubes they occupy, each with its waypoint count, bounding box (mm) and range of layers."""
+    from scipy.ndimage import label
+
+    if not out.any():
+        return []
+    p, lay = position[out], layer[out]
+    ijk = np.floor((p - p.min(0)) / cell_mm).astype(np.int64)
+    occ = np.zeros(tuple(ijk.max(0) + 1), dtype=bool)
+    occ[tuple(ijk.T)] = True
+    lab, n = label(occ, structure=np.ones((3, 3, 3)))
+    which = lab[tuple(ijk.T)] - 1
+    cnt = np.bincount(which, minlength=n)
+    regions = []
+    for r in np.argsort(-cnt, kind="stable")[:count]:
+        m = which == r
+        regions.append({"waypoints": int(cnt[r]), "bbox_mm": [np.round(p[m].min(0), 1).tolist(),
+                                                               np.round(p[m].max(0), 1).tolist()],
+                        "layers": [int(lay[m].min()), int(lay[m].max())]})
+    return regions
 
 
 def load_waypoints(plan: Plan) -> dict[str, np.ndarray]:
