@@ -480,3 +480,22 @@ def test_contour_level_clip_cuts_each_level_at_its_offset():
     assert flag[(lev == 1) & np.isclose(y, 0.99)].all() and flag[lev == 1].sum() == 1  # the clip's end: flagged
     assert np.isclose(y[lev == 0].min(), 0.0) and np.isclose(y[lev == 1].min(), 0.0)
     assert len(chain_segments(seg).offsets) == 3  # one line per level
+
+
+def test_out_of_range_regions_cluster_the_waypoints():
+    from inf3dp_ros.toolpath.pipeline import height_range_metrics
+
+    ax = np.arange(0.0, 101.0, 5.0)
+    pos = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
+    height = np.full(len(pos), 1.0)
+    a = np.linalg.norm(pos - [20, 20, 20], axis=1) < 7.5  # a thin patch (19 points)
+    b = np.linalg.norm(pos - [80, 70, 60], axis=1) < 6  # a thick one (7 points)
+    height[a], height[b] = 0.3, 2.0
+    layer = np.rint(pos[:, 2]).astype(int)
+    metrics, notes = {}, []
+    height_range_metrics(height, layer, (0.625, 1.625), metrics, notes, position=pos)
+    reg = metrics["height_out_of_range_regions"]
+    assert [r["waypoints"] for r in reg] == [int(a.sum()), int(b.sum())]
+    lo, hi = np.array(reg[0]["bbox_mm"])
+    np.testing.assert_allclose([lo, hi], [[15, 15, 15], [25, 25, 25]])
+    assert reg[1]["layers"] == [int(layer[b].min()), int(layer[b].max())]

@@ -139,9 +139,14 @@ def height_range_metrics(height: np.ndarray, layer: np.ndarray, rng: tuple[float
                 ls, cnt = np.unique(layer[m], return_counts=True)
                 top = ls[np.argsort(-cnt)[:5]]
                 parts.append(f"{int(m.sum())} {what} (most in layers {', '.join(str(int(v)) for v in sorted(top))})")
+        where = ""
+        if metrics.get("height_out_of_range_regions"):
+            r = metrics["height_out_of_range_regions"][0]
+            where = (f"; the largest region: {r['waypoints']} waypoints within {r['bbox_mm'][0]} - "
+                     f"{r['bbox_mm'][1]} mm, layers {r['layers'][0]}-{r['layers'][1]}")
         notes.append(f"{100 * (1 - frac):.1f} % of the waypoints have bead heights outside the printer's layer-height "
-                     f"range [{lo:g}, {hi:g}] mm: {'; '.join(parts)}; the guidance field's spacing of layers varies "
-                     "more than the nozzle prints there")
+                     f"range [{lo:g}, {hi:g}] mm: {'; '.join(parts)}{where}; the guidance field's spacing of layers "
+                     "varies more than the nozzle prints there")
 
 
 def out_of_range_regions(position: np.ndarray, layer: np.ndarray, out: np.ndarray, cell_mm: float = 10.0,
