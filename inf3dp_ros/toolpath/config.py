@@ -102,8 +102,9 @@ class ToolpathConfig:
 
     @classmethod
     def for_printer(cls, printer, **overrides) -> ToolpathConfig:
-        """The config with the printer profile's bead width, layer height, waypoint spacing and infill line
-        distance as defaults (``overrides``: explicit settings, which win)."""
+        """The config with the printer profile's bead width, layer height and its range (which the adaptive
+        layers hold), waypoint spacing and infill line distance as defaults (``overrides``: explicit settings,
+        which win)."""
         base = {"spacing_mm": printer.spacing_mm, "layer_height_mm": printer.layer_height_mm,
                 "bead_width_mm": printer.bead_width_mm, "infill_spacing_mm": printer.infill_spacing,
                 "layer_height_range_mm": tuple(printer.layer_range)}
