@@ -144,3 +144,55 @@ def test_links_reported_by_the_trajectory_stage_join_the_head_model(tmp_path):
     assert m2["head_extra_links"] == [] and m2["head_points"] == m0["head_points"]
     with pytest.raises(InputError, match="unknown head link"):
         run_motion(plan, replace(cfg, head_extra_links=("elbow",)))
+
+
+def test_partial_layers_are_supported_by_the_layer_printed_below():
+    """A layer printed only on part of the print (the toolpath's adaptive partial layers): the next layer's
+    waypoints above the part where it is missing stand on the layer below it. With the support window they
+    get that layer as support (one connected stack, one chain); with the next layer only they would start
+    regions of their own, unsupported."""
+    xs = np.arange(0.0, 40.0, 1.0)
+    pos, layer = [], []
+    for k in range(4):
+        x = xs if k != 2 else xs[xs < 20.0]  # layer 2 only on x < 20
+        pos.append(np.column_stack([x, np.zeros_like(x), np.full_like(x, float(k))]))
+        layer.append(np.full(len(x), k))
+    pos, layer = np.concatenate(pos), np.concatenate(layer)
+    g = pos[:, 2].copy()
+    h = np.ones(len(pos))
+    h[(layer == 3) & (pos[:, 0] >= 20.0)] = 2.0  # two layers' height where layer 2 is missing
+    narrow = build_graph(pos, layer, g, h, np.ones(len(pos)), edge_factor=1.2, connect_radius_mm=1.5)
+    wide = build_graph(pos, layer, g, h, np.ones(len(pos)), edge_factor=1.2, connect_radius_mm=1.5,
+                       support_window=2)
+    top = int(wide.node[np.flatnonzero(layer == 3)[0]])
+    assert wide.node[layer == 3].min() == wide.node[layer == 3].max() == top  # layer 3 is one region
+    below = {int(wide.node[np.flatnonzero(layer == k)[0]]) for k in (1, 2)}
+    assert below <= set(wide.preds[top])  # stands on layer 2 where it is printed, on layer 1 elsewhere
+    assert int(narrow.node[np.flatnonzero(layer == 1)[0]]) not in narrow.preds[top]
+    assert len(chains(wide)[1]) == 1
+
+
+def test_adaptive_lattice_levels_join_the_regular_layer_they_subdivide():
+    """With the toolpath's adaptive layers the partition's layer of a waypoint is its regular layer (lattice
+    index // 2^refine) and its support may lie 2^merge of those below; without them, the toolpath's layers."""
+    from inf3dp_ros.motion.pipeline import partition_layers
+
+    class _Plan:
+        def __init__(self, meta):
+            self.meta = meta
+
+        def has_stage(self, name):
+            return name in self.meta
+
+        def stage(self, name):
+            return self.meta[name]
+
+    base, step = -0.5, 0.01
+    i = np.array([0, 1, 2, 3, 4, 6, 8, 16, 17])  # refined sub-levels of layers 0 and 4, merged levels 1, 2
+    wp = {"g": base + i * step}
+    tp = {"config": {"adaptive_max_refine": 2, "adaptive_max_merge": 1},
+          "metrics": {"adaptive_layers": True, "adaptive_lattice_base_g": base, "adaptive_lattice_step_g": step}}
+    window, group = partition_layers(_Plan({"toolpath": tp}), wp)
+    assert window == 2
+    assert group.tolist() == [0, 0, 0, 0, 1, 1, 2, 4, 4]
+    assert partition_layers(_Plan({"toolpath": {"config": {}, "metrics": {"adaptive_layers": False}}}), wp) == (1, None)

@@ -66,9 +66,10 @@ class Decomposition:
 
 def build_graph(pos: np.ndarray, layer: np.ndarray, g: np.ndarray, height_mm: np.ndarray,
                 width_mm: np.ndarray | None = None, edge_factor: float = 2.0,
-                connect_radius_mm: float | None = None) -> PartitionGraph:
+                connect_radius_mm: float | None = None, support_window: int = 1) -> PartitionGraph:
     """Layer regions and their adjacency. ``layer`` ids need not be contiguous; layers are ranked by
-    their median g."""
+    their median g. A waypoint with no waypoint of the next lower layer within reach is supported by the
+    highest of the ``support_window`` layers below that has one (partial layers: 1 = the next layer only)."""
     pos = np.asarray(pos, dtype=np.float64)
     N = len(pos)
     ids, inv = np.unique(np.asarray(layer), return_inverse=True)
@@ -114,6 +115,7 @@ def build_graph(pos: np.ndarray, layer: np.ndarray, g: np.ndarray, height_mm: np
     # spacing is added so that sparse sampling along the curves does not break an edge
     thr_pts = max(thr, 0.5 * connect_radius_mm + h_mean)
     preds: list[set] = [set() for _ in range(M)]
+    trees = [cKDTree(pos[idx]) if len(idx) else None for idx in by_layer]
     for r in range(len(ids) - 1):
         lo, up = by_layer[r], by_layer[r + 1]
         nodes_lo = np.unique(node[lo])
@@ -126,12 +128,20 @@ def build_graph(pos: np.ndarray, layer: np.ndarray, g: np.ndarray, height_mm: np
         # local layer height: a waypoint's own height (distance to the layer below) where it is larger
         hup = np.asarray(height_mm)[up] if height_mm is not None else np.zeros(len(up))
         lim = np.maximum(thr_pts, edge_factor * hup)
-        d, j = cKDTree(pos[lo]).query(pos[up], k=1, distance_upper_bound=float(lim.max()))
-        ok = np.isfinite(d) & (d < lim)
-        if ok.any():
-            pr = np.unique(np.stack([node[lo][j[ok]], node[up][ok]], 1), axis=0)
-            for a, b in pr:
-                preds[int(b)].add(int(a))
+        # the layer below a waypoint is the highest one with a waypoint within reach: the next rank, or, where
+        # a partial layer is not printed (the toolpath's adaptive layers), a lower one (up to support_window)
+        todo = np.arange(len(up))
+        for r_lo in range(r, max(-1, r - support_window), -1):
+            lo_r = by_layer[r_lo]
+            if len(todo) == 0 or len(lo_r) == 0:
+                continue
+            d, j = trees[r_lo].query(pos[up[todo]], k=1, distance_upper_bound=float(lim[todo].max()))
+            ok = np.isfinite(d) & (d < lim[todo])
+            if ok.any():
+                pr = np.unique(np.stack([node[lo_r][j[ok]], node[up[todo[ok]]]], 1), axis=0)
+                for a, b in pr:
+                    preds[int(b)].add(int(a))
+            todo = todo[~ok]
     succs: list[list[int]] = [[] for _ in range(M)]
     for b in range(M):
         for a in preds[b]:

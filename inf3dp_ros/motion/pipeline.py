@@ -53,6 +53,8 @@ class MotionInputs:
     waypoints: dict[str, np.ndarray]
     head_points_mm: np.ndarray | None = None  # tool frame; None: the shared head model
     head_source: str = ""
+    support_window: int = 1  # layers below a waypoint searched for its support (partial layers: more than 1)
+    layer_group: np.ndarray | None = None  # (N,) the partition's layer of each waypoint; None: its toolpath layer
 
 
 @dataclass
@@ -437,8 +439,9 @@ class MotionProblem:
         self.toc("grid")
         # partition graph
         self.tic()
-        self.graph = build_graph(self.P, wp["layer"], self.gp, wp["height"], wp["width"], cfg.edge_factor,
-                                 cfg.connect_radius_mm)
+        layers = wp["layer"] if inp.layer_group is None else np.asarray(inp.layer_group)
+        self.graph = build_graph(self.P, layers, self.gp, wp["height"], wp["width"], cfg.edge_factor,
+                                 cfg.connect_radius_mm, support_window=max(1, int(inp.support_window)))
         lg = self.graph.layer_g
         self.slack_g = 0.5 * float(np.median(np.diff(lg))) if len(lg) > 1 else 1e-3
         self.base = chains(self.graph)
@@ -655,8 +658,25 @@ def load_inputs(plan: Plan) -> MotionInputs:
     from ..planfiles import load_waypoints_file
 
     wp = load_waypoints_file(f)
+    window, group = partition_layers(plan, wp)
     return MotionInputs(sdf=plan.field("sdf"), guidance=plan.field("guidance"), transform=plan.transform,
-                        waypoints=wp)
+                        waypoints=wp, support_window=window, layer_group=group)
+
+
+def partition_layers(plan: Plan, wp: dict) -> tuple[int, np.ndarray | None]:
+    """The partition's layers for the toolpath's layers: with adaptive partial layers (a lattice of iso-values
+    refining the regular step 2^r times and merging up to 2^m regular layers) each waypoint's layer is its
+    regular layer (lattice index // 2^r, so a refined zone's sub-levels join the layer they subdivide), and
+    the support of a waypoint may lie up to 2^m of those layers below (where a zone prints every 2^m-th).
+    Otherwise the toolpath's layers and the next layer below. Returns (support window, layer per waypoint)."""
+    tp = plan.stage("toolpath") if plan.has_stage("toolpath") else {}
+    cfg, met = tp.get("config", {}) or {}, tp.get("metrics", {}) or {}
+    if not met.get("adaptive_layers") or not met.get("adaptive_lattice_step_g"):
+        return 1, None
+    r, m = int(cfg.get("adaptive_max_refine", 0)), int(cfg.get("adaptive_max_merge", 0))
+    i = np.rint((np.asarray(wp["g"], dtype=np.float64) - float(met["adaptive_lattice_base_g"]))
+                / float(met["adaptive_lattice_step_g"])).astype(np.int64)
+    return 2 ** m, np.floor_divide(i, 2 ** r)
 
 
 def run_motion(plan: Plan, cfg: MotionConfig | None = None, progress: Progress | None = None) -> dict:
