@@ -126,8 +126,9 @@ def time_segment(s: np.ndarray, q: np.ndarray, v_cmd: float, a_path: float, j_pa
     # knot times: first time the profile reaches each s
     ev = _Eval1D(traj)
     t_k = np.empty(len(s0))
-    t_k[0], t_k[-1] = 0.0, T
+    t_k[-1] = T
     t_k[1:-1] = ev.first_time_at(s0[1:-1])
+    t_k[0] = 0.0  # a single knot is the start
     t_k = np.maximum.accumulate(t_k)
     st = ev.at(t_k)  # (n, 3): pos, vel, acc
     sd_k, sdd_k = st[:, 1], st[:, 2]
