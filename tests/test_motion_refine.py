@@ -127,3 +127,37 @@ def test_incremental_exact_check_equals_a_fresh_one():
         assert np.array_equal(getattr(inc, f), getattr(fresh, f)), f
     key = lambda r: sorted(zip(r.near_wp.tolist(), r.near_cluster.tolist(), r.near_colliding.tolist()))  # noqa: E731
     assert key(inc) == key(fresh)
+
+
+def test_a_search_that_found_nothing_is_not_repeated(monkeypatch):
+    """A waypoint's verdict depends only on its own frame and the check, so once a search level has tried
+    every candidate around a frame in vain, later repair rounds do not search that level around that frame
+    again (they go on to the next level, and after the dense one stop)."""
+    import inf3dp_ros.motion.pipeline as mp
+
+    stuck = np.arange(0, 40, 8)  # waypoints no frame clears (whatever the check would say)
+    calls = []
+    orig_check, orig_rows, orig_search = mp.MotionProblem.check, mp.MotionProblem.check_rows, mp.repair_orientations
+
+    def check(self, Q):
+        r = orig_check(self, Q)
+        r.collides[stuck] = True
+        return r
+
+    def check_rows(self, rows, Q):
+        return orig_rows(self, rows, Q) | np.isin(rows, stuck)
+
+    def search(rows, Q, *a, **kw):
+        calls.extend((int(r), len(kw["tilts_deg"]), Q[r].tobytes()) for r in rows if r in stuck)
+        return orig_search(rows, Q, *a, **kw)
+
+    monkeypatch.setattr(mp.MotionProblem, "check", check)
+    monkeypatch.setattr(mp.MotionProblem, "check_rows", check_rows)
+    monkeypatch.setattr(mp, "repair_orientations", search)
+    cfg = MotionConfig(**{**FIXED_Q, "repair_rounds": 5, "max_refinements": 0, "path_smooth_mm": 0.0,
+                          "verify_beads": False, "repair_dense_azimuths": 6, "repair_dense_spins_deg": (0.0, 90.0)})
+    res = plan_motion(_inputs(), cfg)
+    assert res.metrics["colliding_after"] >= len(stuck)
+    levels = {len(cfg.repair_tilts_deg), len(cfg.repair_wide_tilts_deg), len(cfg.repair_dense_tilts_deg)}
+    assert {c[1] for c in calls} == levels  # every level was tried for the stuck waypoints...
+    assert len(calls) == len(set(calls))  # ...each once around a frame (the T = g iteration has new frames)

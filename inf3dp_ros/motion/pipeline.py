@@ -301,6 +301,7 @@ class MotionProblem:
                 (cfg.repair_wide_tilts_deg, cfg.repair_wide_azimuths, cfg.repair_wide_spins_deg),
                 (cfg.repair_dense_tilts_deg, cfg.repair_dense_azimuths, cfg.repair_dense_spins_deg))
         normal_frames = frames_from_directions(self.wp["direction"])
+        memo = self._fruitless_memo()
         for rnd in range(cfg.repair_rounds):
             bad = chk.collides.copy()
             if cfg.repair_support_free:
@@ -311,9 +312,14 @@ class MotionProblem:
             self.progress.stage(f"motion: repair (round {rnd + 1}, {int(chk.collides.sum())} colliding, "
                                 f"{len(rows) - int(chk.collides.sum())} not support-free)", 1)
             self.tic()
-            fixed_rows, checked = [], 0
+            fixed_rows, checked, skipped_dense = [], 0, []
             for lv, (tilts, az, spins) in enumerate(sets):
                 rs_all = rows[level[rows] == lv]
+                # a search that found nothing finds nothing again around the same frame under the same check
+                known = (memo[lv][rs_all] == Qn[rs_all]).all(1)
+                if lv == 2:
+                    skipped_dense.append(rs_all[known])
+                rs_all = rs_all[~known]
                 if lv == 2:
                     rs_all = rs_all[:cfg.repair_dense_max_rows]
                 if len(rs_all) == 0:
@@ -330,6 +336,8 @@ class MotionProblem:
                                              centres=normal_frames[rs] if lv == 2 else None,
                                              stop=self.out_of_time, progress=self.progress)
                     checked += rr.candidates_checked
+                    dry = rr.exhausted & ~rr.fixed
+                    memo[lv][rs[dry]] = Qn[rs[dry]]
                     Qn[rs[rr.fixed]] = rr.quaternion[rr.fixed]
                     fixed_rows.append(rs[rr.fixed])
             self.toc("repair")
@@ -357,6 +365,7 @@ class MotionProblem:
                 self.repair_stats["smooth_checked"] += sm.candidates_checked
             was, searched_dense = chk.collides, np.zeros(self.N, dtype=bool)
             searched_dense[rows[level[rows] == len(sets) - 1]] = True
+            searched_dense[np.concatenate(skipped_dense + [np.zeros(0, dtype=np.int64)])] = True
             chk = self.check(torch.as_tensor(Qn, dtype=torch.float32))
             # a waypoint left colliding by this round is searched with the next larger set next round
             up = chk.collides & was
@@ -364,6 +373,17 @@ class MotionProblem:
             if len(fixed_rows) == 0 and not (chk.collides & ~searched_dense).any():
                 break  # nothing found, and every waypoint left colliding had the dense search already
         return torch.as_tensor(Qn, dtype=torch.float32), chk
+
+    def _fruitless_memo(self) -> np.ndarray:
+        """(3, N, 4) per search level, the frame around which each waypoint's search checked every candidate
+        and found none (NaN: none such). A waypoint's verdict depends only on its own frame and the check
+        (the sequence, and the bead model once set up), so the memo holds while both stay the same."""
+        key = (self.seq, self._bead is not None and self._bead["rank"])
+        m = getattr(self, "_memo", None)
+        if m is None or m[0][0] is not key[0] or m[0][1] is not key[1]:
+            m = (key, np.full((3, self.N, 4), np.nan))
+            self._memo = m
+        return m[1]
 
     def _tree(self):
         """KD-tree of the waypoint positions (built once)."""

@@ -62,6 +62,7 @@ class RepairResult:
     support_free: np.ndarray  # (C,) the chosen candidate's LPD is support-free (shell) or the row is infill
     angle_deg: np.ndarray  # (C,) rotation from the current frame
     candidates_checked: int
+    exhausted: np.ndarray | None = None  # (C,) every candidate of the row was checked (not cut short)
 
 
 def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.ndarray, normal: np.ndarray,
@@ -109,6 +110,7 @@ def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.n
     need = np.zeros(C, dtype=bool) if need_sf is None else np.asarray(need_sf, dtype=bool)
     step = max(1, min(K, 16))
     open_rows = np.ones(C, dtype=bool)
+    n_checked = np.zeros(C, dtype=np.int64)  # candidates checked per row
     for k0 in range(0, K, step):
         live = np.flatnonzero(open_rows)
         if len(live) == 0 or done >= budget or (stop is not None and stop()):
@@ -123,6 +125,7 @@ def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.n
         rr = np.repeat(rows[live], s)
         col = np.asarray(check_rows(rr, qc)).reshape(L, s)
         done += L * s
+        n_checked[live] += s
         z = Rc[:, :, 2].reshape(L, s, 3)
         sf = support_free_lpd(z, shell[rows[live]][:, None], normal[rows[live]][:, None], sin_a)
         a = cang[live[:, None], ks]
@@ -141,7 +144,8 @@ def repair_orientations(rows: np.ndarray, Q: np.ndarray, check_rows, shell: np.n
     if fixed.any():
         out[fixed] = matrix_to_quat(cand[np.flatnonzero(fixed), best[fixed]])
     return RepairResult(quaternion=out, fixed=fixed, support_free=best_sf & fixed,
-                        angle_deg=np.degrees(np.where(fixed, best_ang, 0.0)), candidates_checked=int(done))
+                        angle_deg=np.degrees(np.where(fixed, best_ang, 0.0)), candidates_checked=int(done),
+                        exhausted=n_checked >= K)
 
 
 @dataclass
