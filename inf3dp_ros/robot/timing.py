@@ -217,7 +217,10 @@ class _Eval1D:
         i = np.minimum(np.maximum(np.searchsorted(pb, x, side="left") - 1, 0), 6)
         p0, v, a, j = self.p[i], self.v[i], self.a[i], self.j[i]
         lo, hi = np.zeros(len(x)), self.dur[i].copy()
-        dt = 0.5 * hi
+        # start from the chord of the phase (exact in the cruise phase, close in the others)
+        span = pb[i + 1] - pb[i]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dt = np.where(span > 0, np.clip((x - pb[i]) / span, 0.0, 1.0) * hi, 0.5 * hi)
         for _ in range(60):
             f = p0 + dt * (v + dt * (a / 2 + dt * j / 6)) - x
             fp = v + dt * (a + dt * j / 2)
