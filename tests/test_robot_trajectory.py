@@ -561,3 +561,61 @@ def test_vectorised_profile_evaluation_equals_ruckig():
         xs = np.linspace(0, ref[-1, 0], 23)[1:-1]
         rt = np.array([tr.get_first_time_at_position(0, float(x)) for x in xs], dtype=float)
         np.testing.assert_allclose(ev.first_time_at(xs), rt, rtol=0, atol=1e-9)
+
+
+def test_whole_arm_clearance_equals_brute_force():
+    """The culled clearance of every body (the still base, the links grouped for culling, the extruder) to the
+    beads printed before each row, and to the platform, equals the brute-force minimum over every sample of
+    every body, capped at the reporting distance -- with beads placed beside links of some rows and rows far
+    from every bead."""
+    import inf3dp_ros.robot.clearance as clearance
+    from inf3dp_ros.robot.kinematics import dh_frames
+
+    spec = get_robot("ur5e")
+    cfg = ClearanceConfig(report_mm=5.0, extruder_report_mm=5.0, grid_mm=5.0)  # beads across the workspace
+    ext = clearance.extruder_samples(spec.name, cfg)
+    bodies = clearance._Bodies(spec, cfg, ext, ext[:, 2] < cfg.tip_exclude_mm)
+    rng = np.random.default_rng(3)
+    m = 14
+    q = rng.uniform(-np.pi, np.pi, (m, 6))
+    q[:, 1] = rng.uniform(-2.6, -0.5, m)  # mostly above the platform
+    T_bp = np.eye(4)
+    T_bp[:3, 3] = [0.35, 0.1, 0.02]
+    T_pb = np.linalg.inv(T_bp)
+    F = dh_frames(spec, q)
+    # every sample of every cluster in the part frame (mm), per row
+    X, PR, B, V = [], [], [], []
+    for c in range(len(bodies.radii)):
+        f = bodies.frame[c]
+        Rw = np.einsum("ij,mjk->mik", T_pb[:3, :3], F[:, f, :3, :3])
+        tw = (np.einsum("ij,mj->mi", T_pb[:3, :3], F[:, f, :3, 3]) + T_pb[:3, 3]) * 1e3
+        X.append(np.einsum("mij,pj->mpi", Rw, bodies.points[c]) + tw[:, None])
+        PR.append(bodies.prad[c])
+        B.append(np.full(len(bodies.prad[c]), bodies.body[c]))
+        V.append(~bodies.tipzone[c])
+    X, PR, B, V = np.concatenate(X, 1), np.concatenate(PR), np.concatenate(B), np.concatenate(V)
+    # beads beside random samples of some rows (links and extruder alike), in print order
+    near_rows = rng.choice(m, 8, replace=False)
+    pick = [X[r, rng.choice(np.flatnonzero(V & (B > 0)), 25)] for r in near_rows]
+    beads = np.concatenate(pick) + rng.normal(0.0, 6.0, (25 * len(near_rows), 3))
+    n = len(beads)
+    d = rng.normal(size=(n, 3))
+    w = rng.uniform(0.8, 2.4, n)
+    h = np.full(n, 0.6)
+    k_of = np.sort(rng.integers(0, n + 1, m))
+    r = check_clearance(spec, q, T_bp, beads, d, w, h, cfg, k_of=k_of)
+    dn = d / np.linalg.norm(d, axis=1, keepdims=True)
+    rad = 0.5 * np.maximum(w, h)
+    cen = beads - rad[:, None] * dn
+    part = np.full(m, cfg.report_mm)
+    plat = np.full(m, cfg.report_mm)
+    for i in range(m):
+        if k_of[i]:
+            dist = np.linalg.norm(X[i][V][:, None] - cen[None, :k_of[i]], axis=-1) - rad[None, :k_of[i]]
+            part[i] = min(part[i], float((dist.min(1) - PR[V]).min()))
+        s = V & (B != 0)
+        plat[i] = min(plat[i], float((X[i][s, 2] - PR[s]).min()))
+    np.testing.assert_allclose(r.part_clearance_mm, part, atol=1e-9)
+    np.testing.assert_allclose(r.platform_clearance_mm, plat, atol=1e-9)
+    assert (part < 0).any() and (part >= cfg.report_mm).any()  # contacts, and rows far from every bead
+    assert np.array_equal(r.collides, (part < 0) | (plat < 0))

@@ -215,6 +215,11 @@ beads before that multiple is built once and kept (so many small calls at scatte
 motion stage's repair makes, do not rebuild it), the beads from there on are a small tree per group."""
 
 
+GROUP_MM = 48.0
+"""Level 0 of the check: the moving clusters of each DH frame are grouped by cells of this size (mm), and a
+group's clusters are looked at only where material or the platform may lie within the group's sphere."""
+
+
 MID_BLOCK = 1024
 """Within a prefix block, rows are grouped by this multiple of print indices below them as well: the beads
 from the block's start up to it are a small unfiltered tree, and only the last few (fewer than 2 x this) are
@@ -461,6 +466,42 @@ def extruder_samples(robot: str, cfg: ClearanceConfig) -> np.ndarray:
     return np.concatenate(parts)
 
 
+@dataclass
+class _Groups:
+    frame: np.ndarray  # (G,) DH frame of each group
+    center: np.ndarray  # (G, 3) in that frame (mm)
+    radius: np.ndarray  # (G,) a sphere holding every member cluster's sphere
+    cls: np.ndarray  # (G,) radius class whose deposit-time grid culls the group (-1: none, always looked at)
+    start: np.ndarray  # (G + 1,) members of group g: cols[start[g]:start[g + 1]]
+    cols: np.ndarray  # columns (indices into the checked clusters)
+
+
+def _cluster_groups(bodies, ucl, moving, fr_u, class_radius: dict) -> _Groups:
+    """The moving clusters grouped per DH frame by cells of :data:`GROUP_MM`. A group is culled with the grid
+    of the smallest radius class whose clusters' largest radius (``class_radius``) holds the group's sphere; a
+    group larger than every class is always looked at."""
+    cen = bodies.centers[ucl[moving]]
+    key = np.column_stack([fr_u[moving], np.floor(cen / GROUP_MM).astype(np.int64)])
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    order = np.argsort(inv, kind="stable")
+    G = int(inv.max()) + 1 if len(inv) else 0
+    start = np.searchsorted(inv[order], np.arange(G + 1))
+    frame = np.zeros(G, dtype=np.int64)
+    center = np.zeros((G, 3))
+    radius = np.zeros(G)
+    for gi in range(G):
+        mem = order[start[gi]:start[gi + 1]]
+        c = cen[mem]
+        frame[gi] = fr_u[moving[mem[0]]]
+        center[gi] = 0.5 * (c.min(0) + c.max(0))
+        radius[gi] = float((np.linalg.norm(c - center[gi], axis=1) + bodies.radii[ucl[moving[mem]]]).max())
+    cls = np.full(G, -1, dtype=np.int64)
+    for c, r in sorted(class_radius.items(), key=lambda cr: cr[1], reverse=True):  # the smallest last
+        cls[radius <= r] = c
+    return _Groups(frame, center, radius, cls, start, moving[order])
+
+
 def _point_grid(centers, rad, cfg):
     return _PointGrid(centers, rad, cfg) if cfg.point_grid_mm > 0 and cfg.report_mm <= 1.0 else None
 
@@ -621,7 +662,6 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
           for c in used_cls}
     cls_u = rcls[np.flatnonzero(use_cluster)]
     fr_u = bodies.frame[np.flatnonzero(use_cluster)]  # the DH frame each checked cluster is rigid with
-    cls_cols = {int(c): np.flatnonzero(cls_u == c) for c in used_cls}
     strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
     fine = _cached(("fine", bead_key, cfg.point_grid_mm, cfg.point_grid_cells, cfg.report_mm),
                    lambda: _point_grid(centers, rad, cfg)) if n else None
@@ -637,6 +677,36 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     R_pb = T_pb[:3, :3]
     ucl = np.flatnonzero(use_cluster)
     all_tip = np.array([tz.all() for tz in bodies.tipzone])
+    shape_hi = shape - 1
+
+    def first_index(pts, Tg):
+        """The grid value at points ``pts (..., 3)``; outside the grid that of the nearest border voxel (no
+        bead nearer, or one that the finer levels then rule out: this level only culls)."""
+        v = np.floor((pts - lo) / g)
+        np.clip(v, 0, shape_hi, out=v)
+        return Tg.ravel()[(v[..., 0] * strides[0] + v[..., 1] * strides[1] + v[..., 2]).astype(np.int64)]
+
+    # the clusters rigid with the base (DH frame 0) stand still: placed and looked up once
+    static = np.flatnonzero(fr_u == 0) if flange_part_mm is None else np.zeros(0, dtype=np.int64)
+    moving = np.setdiff1d(np.arange(len(ucl)), static)
+    cc_static = bodies.centers[ucl[static]] @ R_pb.T + T_pb[:3, 3]
+    tf_static = np.empty(len(static), dtype=np.int64)
+    for c, Tg in Tc.items():
+        in_c = cls_u[static] == c
+        tf_static[in_c] = first_index(cc_static[in_c], Tg)
+    if len(static) and M:
+        # a still cluster that no row's earlier beads come near (nor the platform: the base stands on it) is
+        # not looked at again
+        live = np.ones(len(ucl), dtype=bool)
+        live[static[tf_static >= int(k_of.max())]] = False
+        if not live.all():
+            keep_s = live[static]
+            ucl, cls_u, fr_u = ucl[live], cls_u[live], fr_u[live]
+            new_col = np.cumsum(live) - 1
+            static, cc_static, tf_static = new_col[static[keep_s]], cc_static[keep_s], tf_static[keep_s]
+            moving = new_col[moving]
+    # a class's grid culls a group when it reaches as far around the group's centre as the group's sphere
+    grp = _cluster_groups(bodies, ucl, moving, fr_u, {c: r - cfg.report_mm - g for c, r in cull_of.items()})
     if progress is not None:
         progress.stage("clearance", M)
 
@@ -679,23 +749,38 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
             F = dh_frames(spec, np.where(fin[:, None], qc, 0.0))  # (m, 7, 4, 4) metres
             Rw = np.einsum("ij,mfjk->mfik", R_pb, F[:, :, :3, :3])  # part-frame rotation of each DH frame
             tw = np.einsum("ij,mfj->mfi", R_pb, F[:, :, :3, 3] * 1e3) + T_pb[:3, 3]
-        cc = np.empty((len(qc), len(ucl), 3))  # cluster centres (m, C, 3), frame by frame
-        for f in np.unique(fr_u):
-            cols_f = np.flatnonzero(fr_u == f)
-            cc[:, cols_f] = bodies.centers[ucl[cols_f]][None] @ Rw[:, f].transpose(0, 2, 1) + tw[:, f][:, None]
+        m_rows = len(qc)
         kidx = kq[:, None]
+        # level 0: the groups of moving clusters that may be near material or the platform
+        gc = np.einsum("mij,mj->mi", Rw[:, grp.frame].reshape(-1, 3, 3),
+                       np.broadcast_to(grp.center, (m_rows,) + grp.center.shape).reshape(-1, 3))
+        gc = gc.reshape(m_rows, -1, 3) + tw[:, grp.frame]
+        g_near = np.ones(gc.shape[:2], dtype=bool)
+        for c in np.unique(grp.cls[grp.cls >= 0]):
+            cols = np.flatnonzero(grp.cls == c)
+            g_near[:, cols] = first_index(gc[:, cols], Tc[int(c)]) < kidx
+        g_near |= gc[..., 2] - grp.radius[None] < cfg.report_mm
+        g_near &= fin[:, None]
+        gr, gg = np.nonzero(g_near)
+        cnt = grp.start[gg + 1] - grp.start[gg]
+        pr = np.repeat(gr, cnt)  # candidate (row, moving cluster) pairs
+        pc = grp.cols[np.repeat(grp.start[gg] - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))]
+        cc = np.empty((m_rows, len(ucl), 3))  # cluster centres (m, C, 3); set for the static and the pairs
+        cc[:, static] = cc_static
+        fp = fr_u[pc]
+        cc[pr, pc] = np.einsum("pij,pj->pi", Rw[pr, fp], bodies.centers[ucl[pc]]) + tw[pr, fp]
         # level 1: material deposited before k within `cull` of the cluster centre (deposit-time grid)?
-        tfirst = np.empty(cc.shape[:2], dtype=np.int64)
-        for c, Tg in Tc.items():  # each class's columns looked up in its own grid (flat indices)
-            cols = cls_cols[c]
-            vox = np.floor((cc[:, cols] - lo) / g).astype(np.int64)
-            inside = np.all((vox >= 0) & (vox < shape), axis=-1)
-            flat = np.where(inside, vox @ strides, 0)
-            tfirst[:, cols] = np.where(inside, Tg.ravel()[flat], big32)  # int32: "no bead" is big32
+        tfirst = np.full(cc.shape[:2], big32, dtype=np.int64)
+        tfirst[:, static] = tf_static
+        cls_p = cls_u[pc]
+        for c, Tg in Tc.items():  # each class's pairs looked up in its own grid
+            sel = np.flatnonzero(cls_p == c)
+            tfirst[pr[sel], pc[sel]] = first_index(cc[pr[sel], pc[sel]], Tg)
         near_mat = (tfirst < kidx) & fin[:, None] & ~all_tip[ucl][None]
-        # platform (base_link stands on it)
-        near_plat = ((cc[..., 2] - bodies.radii[ucl][None] < cfg.report_mm) & fin[:, None]
-                     & (bodies.body[ucl][None] != 0))
+        # platform (base_link stands on it; only the pairs' clusters can be near it)
+        near_plat = np.zeros(cc.shape[:2], dtype=bool)
+        near_plat[pr, pc] = ((cc[pr, pc, 2] - bodies.radii[ucl[pc]] < cfg.report_mm)
+                             & (bodies.body[ucl[pc]] != 0))
         ks = min((int(kq.min()) // PREFIX_BLOCK) * PREFIX_BLOCK, n)
         ke = int(min(n, max(kq.max(), ks + 1)))
         km = min(max((int(kq.min()) // MID_BLOCK) * MID_BLOCK, ks), n)
