@@ -147,6 +147,9 @@ class MotionConfig:
     """Nearest waypoints (within the radius) whose frames a frame is smoothed towards."""
     smooth_step: float = 0.7
     """Fraction of the way to the neighbours' mean frame moved per iteration (half of it when rejected)."""
+    smooth_tol_deg: float = 0.5
+    """A frame whose smoothing move is smaller than this (degrees) stays as it is (not checked): the moves
+    shrink geometrically as the smoothing settles, and the last fractions of a degree cost most of the checks."""
     smooth_anchor: float = 0.03
     """Weight of the field's own frame in that mean (frames relax back to the field where unconstrained)."""
     path_smooth_mm: float = 20.0
@@ -220,7 +223,8 @@ def _ranges():
         "repair_rounds": NON_NEGATIVE_COUNT, "repair_azimuths": COUNT, "repair_wide_azimuths": COUNT,
         "repair_dense_azimuths": COUNT, "repair_dense_max_rows": COUNT, "repair_budget": COUNT,
         "smooth_radius_mm": mm, "smooth_neighbours": COUNT, "smooth_step": Range(0.0, 1.0, lo_open=True),
-        "smooth_anchor": FRACTION, "path_smooth_mm": mm0, "bead_smooth_radius_mm": mm0,
+        "smooth_anchor": FRACTION, "smooth_tol_deg": Range(0.0, 90.0, unit="degrees"), "path_smooth_mm": mm0,
+        "bead_smooth_radius_mm": mm0,
         "path_smooth_rounds": NON_NEGATIVE_COUNT, "path_smooth_gap_mm": mm, "path_smooth_turn_deg": POSITIVE,
         "max_refinements": NON_NEGATIVE_COUNT, "time_limit_s": Range(0.0, None, unit="s"),
         "check_chunk": COUNT, "seed": Range(0, 2**32 - 1, integer=True), "min_epochs": NON_NEGATIVE_COUNT,

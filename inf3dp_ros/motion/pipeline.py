@@ -357,7 +357,8 @@ class MotionProblem:
                 sm = smooth_frames(Qn, self.P, base, fixed_rows, self.check_rows, self.shell, self.normal, sin_a,
                                    radius_mm=self.smooth_radius_mm, neighbours=cfg.smooth_neighbours,
                                    iterations=cfg.smooth_iterations, step=cfg.smooth_step,
-                                   anchor=cfg.smooth_anchor, stop=self.out_of_time, progress=self.progress,
+                                   anchor=cfg.smooth_anchor, tol_deg=cfg.smooth_tol_deg, stop=self.out_of_time,
+                                   progress=self.progress,
                                    movable=movable)
                 self.toc("smooth")
                 Qn = sm.quaternion
