@@ -132,7 +132,8 @@ def test_incremental_exact_check_equals_a_fresh_one():
 def test_a_search_that_found_nothing_is_not_repeated(monkeypatch):
     """A waypoint's verdict depends only on its own frame and the check, so once a search level has tried
     every candidate around a frame in vain, later repair rounds do not search that level around that frame
-    again (they go on to the next level, and after the dense one stop)."""
+    again (they go on to the next level, and after the dense one stop); and a print order in which the
+    waypoints left colliding stay stuck is not trained."""
     import inf3dp_ros.motion.pipeline as mp
 
     stuck = np.arange(0, 40, 8)  # waypoints no frame clears (whatever the check would say)
@@ -147,9 +148,12 @@ def test_a_search_that_found_nothing_is_not_repeated(monkeypatch):
     def check_rows(self, rows, Q):
         return orig_rows(self, rows, Q) | np.isin(rows, stuck)
 
-    def search(rows, Q, *a, **kw):
-        calls.extend((int(r), len(kw["tilts_deg"]), Q[r].tobytes()) for r in rows if r in stuck)
-        return orig_search(rows, Q, *a, **kw)
+    seqs = []  # the checks searched under (kept alive: their ids stay distinct)
+
+    def search(rows, Q, check_rows, *a, **kw):
+        seqs.append(check_rows.__self__.seq)
+        calls.extend((int(r), len(kw["tilts_deg"]), Q[r].tobytes(), id(seqs[-1])) for r in rows if r in stuck)
+        return orig_search(rows, Q, check_rows, *a, **kw)
 
     monkeypatch.setattr(mp.MotionProblem, "check", check)
     monkeypatch.setattr(mp.MotionProblem, "check_rows", check_rows)
@@ -160,4 +164,8 @@ def test_a_search_that_found_nothing_is_not_repeated(monkeypatch):
     assert res.metrics["colliding_after"] >= len(stuck)
     levels = {len(cfg.repair_tilts_deg), len(cfg.repair_wide_tilts_deg), len(cfg.repair_dense_tilts_deg)}
     assert {c[1] for c in calls} == levels  # every level was tried for the stuck waypoints...
-    assert len(calls) == len(set(calls))  # ...each once around a frame (the T = g iteration has new frames)
+    assert len(calls) == len(set(calls))  # ...each once around a frame under one check
+    # the probe of the order T = g searched them under its sequence too, found them stuck, and so that order
+    # was not trained (one iteration's epochs only)
+    assert res.metrics["futile_orders_skipped"] == 1 and res.metrics["tried_height_order"]
+    assert res.metrics["epochs"] <= cfg.epochs

@@ -375,6 +375,47 @@ class MotionProblem:
                 break  # nothing found, and every waypoint left colliding had the dense search already
         return torch.as_tensor(Qn, dtype=torch.float32), chk
 
+    futile_orders = 0  # print orders a probe showed could not do better (not trained)
+
+    def probe_order(self, dec: Decomposition, mode: str, colliding: np.ndarray, Q: torch.Tensor,
+                    best_n: int) -> tuple[bool, tuple | None]:
+        """Whether the print order of ``dec`` may leave fewer than ``best_n`` waypoints colliding: under its
+        sequence the waypoints ``colliding`` now (frames ``Q``) are checked and searched with every repair
+        level; if as many as ``best_n`` of them still collide, a whole iteration (training, repair) in that
+        order cannot do better. Returns (worth trying, the order's (sequence, labels) for reuse). Too many
+        colliding waypoints, or no repair, are not probed (worth trying)."""
+        cfg = self.cfg
+        rows = np.flatnonzero(colliding)
+        if cfg.repair_rounds == 0 or len(rows) == 0 or len(rows) > cfg.repair_dense_max_rows:
+            return True, None
+        self.progress.stage(f"motion: probe of the order {mode} ({len(rows)} colliding)", 1)
+        self.tic()
+        seq_lab = self.sequence_for(dec, mode)
+        keep = (self.seq, self.trainer.Tp, self.trainer.lp)
+        self.seq = seq_lab[0]
+        self.trainer.set_sequence(seq_lab[0], seq_lab[0].T(self.gp, seq_lab[1]), seq_lab[1], self.gp)
+        Qn = Q.numpy().astype(np.float64)
+        left = rows[self.check_rows(rows, Qn[rows])]
+        sin_a = float(np.sin(np.radians(cfg.sf_angle_deg)))
+        sets = ((cfg.repair_tilts_deg, cfg.repair_azimuths, cfg.repair_spins_deg),
+                (cfg.repair_wide_tilts_deg, cfg.repair_wide_azimuths, cfg.repair_wide_spins_deg),
+                (cfg.repair_dense_tilts_deg, cfg.repair_dense_azimuths, cfg.repair_dense_spins_deg))
+        for lv, (tilts, az, spins) in enumerate(sets):
+            if len(left) < best_n or self.out_of_time():
+                break
+            centres = frames_from_directions(self.wp["direction"][left]) if lv == 2 else None
+            rr = repair_orientations(left, Qn, self.check_rows, self.shell, self.normal, sin_a, tilts_deg=tilts,
+                                     azimuths=az, spins_deg=spins, budget=cfg.repair_budget,
+                                     need_sf=np.zeros(len(left), dtype=bool), centres=centres,
+                                     stop=self.out_of_time, progress=self.progress)
+            self.repair_stats["candidates_checked"] += rr.candidates_checked
+            left = left[~rr.fixed]
+        self.seq = keep[0]
+        self.trainer.set_sequence(keep[0], keep[1], keep[2], self.gp)
+        self.toc("probe")
+        self.progress.update(1, still_colliding=len(left))
+        return len(left) < best_n, seq_lab
+
     def _fruitless_memo(self) -> np.ndarray:
         """(3, N, 4) per search level, the frame around which each waypoint's search checked every candidate
         and found none (NaN: none such). A waypoint's verdict depends only on its own frame and the check
@@ -511,10 +552,11 @@ class MotionProblem:
         seq_acc = []
         total_epochs = 0
         frames = None  # the per-waypoint frames of the previous iteration (field + repairs)
+        probed = None  # the next iteration's sequence, when a probe built it already
         while True:
             progress.stage(f"motion: sequence (iteration {iteration}, {mode})", 1)
             self.tic()
-            self.seq, lab = self.sequence_for(dec, mode)
+            self.seq, lab = probed if probed is not None else self.sequence_for(dec, mode)
             seq_acc.append(self.seq.accuracy)
             self.toc("sequence")
             progress.update(1, regions=self.seq.n_regions, accuracy=self.seq.accuracy)
@@ -570,23 +612,33 @@ class MotionProblem:
                         "Tp": Tp, "override": override}
             if n_col == 0 or self.out_of_time():
                 break
-            # refinement
+            # refinement: a refined partition, else the order T = g -- each only if a probe of the waypoints
+            # left colliding does not show that it cannot do better
             new_cuts = set(cuts)
             if mode == "partition":
                 rows = np.flatnonzero(chk.collides & chk.foreign_above)
                 new_cuts |= set((self.graph.layer_rank[rows] + 1).tolist())
                 new_cuts = {c for c in new_cuts if 0 < c < self.graph.n_layers}
             iteration += 1
+            nxt = []
             if mode == "partition" and new_cuts != cuts and iteration <= cfg.max_refinements:
-                cuts = new_cuts
-                dec = decompose(self.graph, cuts, self.base)
-                continue
+                nxt.append((new_cuts, "partition"))
             if mode == "partition":
-                mode = "height"
-                tried_height = True
-                dec = decompose(self.graph, range(1, self.graph.n_layers), self.base)
-                continue
-            break  # T = g still collides: report and mark
+                nxt.append((set(range(1, self.graph.n_layers)), "height"))
+            chosen = None
+            for cuts_n, mode_n in nxt:
+                dec_n = decompose(self.graph, cuts_n, self.base)
+                tried_height |= mode_n == "height"
+                worth, probed = self.probe_order(dec_n, mode_n, chk.collides, Q, best["n"])
+                if worth:
+                    chosen = (cuts_n, dec_n, mode_n)
+                    break
+                self.futile_orders += 1
+            if chosen is None:
+                break  # nothing left that can do better: report and mark
+            dec, mode = chosen[1], chosen[2]
+            if mode == "partition":
+                cuts = chosen[0]
         # final state
         Q, chk, dec, mode = best["Q"], best["chk"], best["dec"], best["mode"]
         node_region = dec.node_region[self.graph.node]
@@ -634,6 +686,7 @@ class MotionProblem:
             "smooth_radius_mm": float(self.smooth_radius_mm),
             "final_order": "partition" if mode == "partition" else "T = g (layer by layer)",
             "tried_height_order": bool(tried_height),
+            "futile_orders_skipped": int(self.futile_orders),
             "stopped_by_time_limit": bool(getattr(self, "time_limited", False)),
             "cuts": int(len(dec.cuts)),
             "regions_initial": int(initial_regions),
