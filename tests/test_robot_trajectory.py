@@ -619,3 +619,20 @@ def test_whole_arm_clearance_equals_brute_force():
     np.testing.assert_allclose(r.platform_clearance_mm, plat, atol=1e-9)
     assert (part < 0).any() and (part >= cfg.report_mm).any()  # contacts, and rows far from every bead
     assert np.array_equal(r.collides, (part < 0) | (plat < 0))
+
+
+def test_joint_spline_equals_scipys_natural_cubic_spline():
+    """The timing's directly built natural cubic spline equals scipy's CubicSpline (values and derivatives,
+    inside and beyond the knots)."""
+    from scipy.interpolate import CubicSpline
+
+    from inf3dp_ros.robot.timing import _spline
+
+    rng = np.random.default_rng(1)
+    for n in (4, 5, 17, 300):
+        s = np.cumsum(rng.uniform(0.05, 3.0, n))
+        q = rng.normal(size=(n, 6))
+        ref, sp = CubicSpline(s, q, axis=0, bc_type="natural"), _spline(s, q)
+        x = np.linspace(s[0] - 0.5, s[-1] + 0.5, 777)
+        for nu in range(4):
+            np.testing.assert_allclose(sp(x, nu), ref(x, nu), atol=1e-9 * max(1.0, np.abs(ref(x, nu)).max()))

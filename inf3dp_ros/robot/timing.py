@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from scipy.interpolate import CubicSpline, make_interp_spline
+from scipy.interpolate import PPoly, make_interp_spline
+from scipy.linalg import solve_banded
 
 
 @dataclass
@@ -58,10 +59,32 @@ class SegmentTiming:
 
 
 def _spline(s: np.ndarray, q: np.ndarray):
+    """The joint spline through the knots: natural cubic from 4 knots (fewer: the interpolating polynomial)."""
     if len(s) >= 4:
-        return CubicSpline(s, q, axis=0, bc_type="natural")
+        return _natural_cubic(s, q)
     k = min(len(s) - 1, 3)
     return make_interp_spline(s, q, k=k, axis=0)
+
+
+def _natural_cubic(x: np.ndarray, y: np.ndarray) -> PPoly:
+    """The natural cubic spline through ``(x, y)`` (x strictly increasing, y (n, d)), as scipy's
+    ``CubicSpline(bc_type="natural")`` but built directly (the timing builds tens of thousands of them): the
+    knots' second derivatives from the tridiagonal system, then each piece's polynomial."""
+    h = np.diff(x)
+    dy = np.diff(y, axis=0) / h[:, None]
+    n = len(x)
+    M = np.zeros((n,) + y.shape[1:])
+    ab = np.zeros((3, n - 2))
+    ab[0, 1:] = h[1:-1]
+    ab[1] = 2.0 * (h[:-1] + h[1:])
+    ab[2, :-1] = h[1:-1]
+    M[1:-1] = solve_banded((1, 1), ab, 6.0 * (dy[1:] - dy[:-1]), check_finite=False)
+    c = np.empty((4, n - 1) + y.shape[1:])
+    c[0] = (M[1:] - M[:-1]) / (6.0 * h[:, None])
+    c[1] = 0.5 * M[:-1]
+    c[2] = dy - h[:, None] * (2.0 * M[:-1] + M[1:]) / 6.0
+    c[3] = y[:-1]
+    return PPoly.construct_fast(c, x)
 
 
 def _eval_sample_points(s: np.ndarray) -> np.ndarray:
