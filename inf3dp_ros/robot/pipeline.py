@@ -19,7 +19,6 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Literal
 
 import numpy as np
-from scipy.interpolate import CubicSpline, make_interp_spline
 
 from ..errors import PlanError
 from ..plan import Plan, atomic_savez
@@ -41,7 +40,7 @@ from .ik import (
     summarize_reasons,
 )
 from .kinematics import dh_frames, fk, ik_closed_form
-from .timing import JointLimits, time_segment
+from .timing import JointLimits, _natural_cubic, _spline, time_segment
 from .travel import TravelConfig, plan_travels, slerp
 
 HEAD_FEEDBACK_LINKS = ("wrist_1_link",)
@@ -818,8 +817,7 @@ def _tip_speed(spec, T_pb, Mm, ss, qq, st):
     """The nozzle tip's speed along a timed run (forward kinematics of the joint spline through the knots
     ``qq`` at arc lengths ``ss``, at the timing's dense samples, at most ~20k of them): ``(t, s, s_dot, tip
     positions mm, speed between consecutive samples mm/s)``."""
-    sp = CubicSpline(ss, qq, axis=0, bc_type="natural") if len(ss) >= 4 else make_interp_spline(
-        ss, qq, k=min(len(ss) - 1, 3), axis=0)
+    sp = _spline(ss, qq)  # the timing's joint spline
     step = max(1, len(st.dense_t) // 20000)
     td, sdn, sdd = st.dense_t[::step], st.dense_s[::step], st.dense_sd[::step]
     tip = (T_pb @ fk(spec, sp(np.clip(sdn, 0, ss[-1]))) @ Mm)[:, :3, 3] * 1e3
@@ -893,35 +891,41 @@ def _densify(spec, branch, pos, quat, q, wh, wpi, T_bp, max_angle, max_step_mm=0
         a, b = cuts[k], cuts[k + 1]
         use = np.arange(a, b + 1)[apart[a:b + 1] | (np.arange(a, b + 1) == a)]
         if len(use) >= 3 and corner_angle > 0:
-            psp[k] = CubicSpline(s_w[use], pos[use], axis=0, bc_type="natural")
+            psp[k] = _natural_cubic(s_w[use], pos[use])
     # orientation between waypoints: a C2 cubic spline of the (sign-aligned) quaternions in arc length,
     # renormalised (slerp would make the angular velocity jump at every waypoint, i.e. joint jerk spikes)
     qa_ = quat.copy()
     for i in range(1, n):
         if np.dot(qa_[i], qa_[i - 1]) < 0:
             qa_[i] = -qa_[i]
-    qsp = CubicSpline(s_w[apart], qa_[apart], axis=0, bc_type="natural") if apart.sum() >= 3 else None
-    P, Qt, WH, WI = [pos[:1]], [quat[:1]], [wh[:1]], [wpi[:1]]
-    for i in range(n - 1):
-        m = nsub[i]
-        if m > 1:
-            u = np.arange(1, m) / m
-            si = s_w[i] + u * (s_w[i + 1] - s_w[i])
-            sp_i = psp.get(piece_of_seg[i])
-            P.append(sp_i(si) if sp_i is not None else pos[i][None] + u[:, None] * (pos[i + 1] - pos[i])[None])
-            if qsp is not None:
-                qi = qsp(si)
-                Qt.append(qi / np.linalg.norm(qi, axis=1, keepdims=True))
-            else:
-                Qt.append(slerp(quat[i], quat[i + 1], u))
-            WH.append(wh[i] + u * (wh[i + 1] - wh[i]))
-            WI.append(np.full(m - 1, -2, dtype=wpi.dtype))
-        P.append(pos[i + 1][None])
-        Qt.append(quat[i + 1][None])
-        WH.append(wh[i + 1:i + 2])
-        WI.append(wpi[i + 1:i + 2])
-    P, Qt, WH, WI = np.concatenate(P), np.concatenate(Qt), np.concatenate(WH), np.concatenate(WI)
-    ins = WI == -2
+    qsp = _natural_cubic(s_w[apart], qa_[apart]) if apart.sum() >= 3 else None
+    # the inserted knots of every segment at once: segment i gets nsub[i] - 1 of them at u = 1/m .. (m-1)/m
+    cnt = nsub - 1
+    seg = np.repeat(np.arange(n - 1), cnt)
+    u = (np.arange(len(seg)) - np.repeat(np.cumsum(cnt) - cnt, cnt) + 1) / nsub[seg]
+    si = s_w[seg] + u * (s_w[seg + 1] - s_w[seg])
+    wp_row = np.arange(n) + np.r_[0, np.cumsum(cnt)]  # the waypoints' rows in the densified run
+    ins = np.ones(n + len(seg), dtype=bool)
+    ins[wp_row] = False
+    P = np.empty((len(ins), 3))
+    Qt = np.empty((len(ins), 4))
+    P[wp_row], Qt[wp_row] = pos, quat
+    Pi = pos[seg] + u[:, None] * (pos[seg + 1] - pos[seg])
+    pk = piece_of_seg[seg]
+    for k, sp_k in psp.items():
+        sel = pk == k
+        if sel.any():
+            Pi[sel] = sp_k(si[sel])
+    P[ins] = Pi
+    if qsp is not None:
+        qi = qsp(si)
+        Qt[ins] = qi / np.linalg.norm(qi, axis=1, keepdims=True)
+    else:
+        Qt[ins] = np.concatenate([slerp(quat[i], quat[i + 1], u[seg == i]) for i in np.unique(seg)])
+    WH = np.empty(len(ins))
+    WH[wp_row], WH[ins] = wh, wh[seg] + u * (wh[seg + 1] - wh[seg])
+    WI = np.full(len(ins), -2, dtype=wpi.dtype)
+    WI[wp_row] = wpi
     Tf = flange_targets(P[ins], Qt[ins], T_bp)
     Qc, V = ik_closed_form(spec, Tf, [branch])
     if not V[:, 0].all():
