@@ -982,11 +982,20 @@ def _fill_nan(q: np.ndarray) -> np.ndarray:
 def _legs_ik(spec, legs, T_bp, branch: int, q_start: np.ndarray) -> list | None:
     """Joint knots of every leg in ``branch``, continuous from ``q_start``; None where the branch has no
     solution along them."""
-    out, q_prev = [], q_start
-    for LP, LQ in legs:
-        ql = _ik_branch_along(spec, flange_targets(LP, LQ, T_bp), branch, q_prev)
-        if not np.isfinite(ql).all():
-            return None
+    if not legs:
+        return []
+    # one IK call for the knots of every leg, then each leg unwrapped from where the one before ends
+    Q, V = ik_closed_form(spec, flange_targets(np.concatenate([LP for LP, _ in legs]),
+                                               np.concatenate([LQ for _, LQ in legs]), T_bp), [branch])
+    if not V[:, 0].all():
+        return None
+    out, q_prev, i0 = [], q_start, 0
+    for LP, _ in legs:
+        seq = np.vstack([q_prev[None], Q[i0:i0 + len(LP), 0]])
+        i0 += len(LP)
+        for j in (0, 1, 3, 5):
+            seq[:, j] = np.unwrap(seq[:, j])
+        ql = seq[1:]
         ql[0] = q_prev
         out.append(ql)
         q_prev = ql[-1]

@@ -244,6 +244,12 @@ class _Eval1D:
         span = pb[i + 1] - pb[i]
         with np.errstate(divide="ignore", invalid="ignore"):
             dt = np.where(span > 0, np.clip((x - pb[i]) / span, 0.0, 1.0) * hi, 0.5 * hi)
+        out = np.where(x <= pb[-1] + 1e-12 * max(1.0, abs(pb[-1])), self.tb[i] + dt, self.T)
+        # only the knots in phases of nonzero jerk or acceleration need the Newton steps
+        bent = np.flatnonzero((j != 0.0) | (a != 0.0))
+        if len(bent) == 0:
+            return out
+        x, i, p0, v, a, j, lo, hi, dt = (w[bent] for w in (x, i, p0, v, a, j, lo, hi, dt))
         for _ in range(60):
             f = p0 + dt * (v + dt * (a / 2 + dt * j / 6)) - x
             fp = v + dt * (a + dt * j / 2)
@@ -255,7 +261,8 @@ class _Eval1D:
                 dt = nxt
                 break
             dt = nxt
-        return np.where(x <= pb[-1] + 1e-12 * max(1.0, abs(pb[-1])), self.tb[i] + dt, self.T)
+        out[bent] = np.where(x <= pb[-1] + 1e-12 * max(1.0, abs(pb[-1])), self.tb[i] + dt, self.T)
+        return out
 
 
 def _toppra_segment(s0, q, sp, v_cmd, a_path, lim: JointLimits, dense_dt, safety) -> SegmentTiming:
