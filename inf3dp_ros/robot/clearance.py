@@ -510,12 +510,12 @@ PAIR_POINTS = 262_144
 """Most samples placed at once by :func:`_check_pairs` (memory)."""
 
 
-def _check_pairs(bodies: _Bodies, ucl, near_mat, near_plat, Rw, tw, kq, r0, eb, fine, cfg: ClearanceConfig,
-                 rmax: float, record, part, plat) -> None:
-    """The samples of every kept (row, cluster) pair of a chunk, placed and checked in batches of pieces:
-    against the platform (``near_plat``) and against the beads printed before the row (``near_mat``; surface
-    samples culled by the ``fine`` grid first). Results go to ``record`` as one value per (row, piece)."""
-    rows, cols = np.nonzero(near_mat | near_plat)
+def _check_pairs(bodies: _Bodies, ucl, rows, cols, near_mat, near_plat, Rw, tw, kq, r0, eb, fine,
+                 cfg: ClearanceConfig, rmax: float, record, part, plat) -> None:
+    """The samples of every kept (row, cluster) pair of a chunk (``rows``, ``cols``), placed and checked in
+    batches of pieces: against the platform (where ``near_plat``) and against the beads printed before the row
+    (where ``near_mat``; surface samples culled by the ``fine`` grid first). Results go to ``record`` as one
+    value per (row, piece)."""
     if len(rows) == 0:
         return
     cl_of = ucl[cols]
@@ -524,8 +524,8 @@ def _check_pairs(bodies: _Bodies, ucl, near_mat, near_plat, Rw, tw, kq, r0, eb, 
     pr_col = np.repeat(cols, nps)
     first = np.repeat(bodies.piece_start[cl_of], nps)
     piece = first + (np.arange(len(pr_row)) - np.repeat(np.cumsum(nps) - nps, nps))
-    pr_mat = near_mat[pr_row, pr_col]
-    pr_plat = near_plat[pr_row, pr_col]
+    pr_mat = np.repeat(near_mat, nps)
+    pr_plat = np.repeat(near_plat, nps)
     step = max(1, PAIR_POINTS // bodies.PIECE)
     for a in range(0, len(pr_row), step):
         r, c, k = pr_row[a:a + step], pr_col[a:a + step], piece[a:a + step]
@@ -765,22 +765,23 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
         cnt = grp.start[gg + 1] - grp.start[gg]
         pr = np.repeat(gr, cnt)  # candidate (row, moving cluster) pairs
         pc = grp.cols[np.repeat(grp.start[gg] - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))]
-        cc = np.empty((m_rows, len(ucl), 3))  # cluster centres (m, C, 3); set for the static and the pairs
-        cc[:, static] = cc_static
         fp = fr_u[pc]
-        cc[pr, pc] = np.einsum("pij,pj->pi", Rw[pr, fp], bodies.centers[ucl[pc]]) + tw[pr, fp]
+        ccp = np.einsum("pij,pj->pi", Rw[pr, fp], bodies.centers[ucl[pc]]) + tw[pr, fp]  # their centres
         # level 1: material deposited before k within `cull` of the cluster centre (deposit-time grid)?
-        tfirst = np.full(cc.shape[:2], big32, dtype=np.int64)
-        tfirst[:, static] = tf_static
+        tfp = np.empty(len(pr), dtype=np.int64)
         cls_p = cls_u[pc]
         for c, Tg in Tc.items():  # each class's pairs looked up in its own grid
             sel = np.flatnonzero(cls_p == c)
-            tfirst[pr[sel], pc[sel]] = first_index(cc[pr[sel], pc[sel]], Tg)
-        near_mat = (tfirst < kidx) & fin[:, None] & ~all_tip[ucl][None]
+            tfp[sel] = first_index(ccp[sel], Tg)
+        mat = (tfp < kq[pr]) & ~all_tip[ucl[pc]]
         # platform (base_link stands on it; only the pairs' clusters can be near it)
-        near_plat = np.zeros(cc.shape[:2], dtype=bool)
-        near_plat[pr, pc] = ((cc[pr, pc, 2] - bodies.radii[ucl[pc]] < cfg.report_mm)
-                             & (bodies.body[ucl[pc]] != 0))
+        plat = (ccp[:, 2] - bodies.radii[ucl[pc]] < cfg.report_mm) & (bodies.body[ucl[pc]] != 0)
+        # the still clusters near material (never the platform)
+        sr, si = np.nonzero((tf_static[None] < kidx) & fin[:, None] & ~all_tip[ucl[static]][None])
+        if len(sr):
+            pr, pc = np.r_[pr, sr], np.r_[pc, static[si]]
+            ccp = np.concatenate([ccp, cc_static[si]])
+            mat, plat = np.r_[mat, np.ones(len(sr), bool)], np.r_[plat, np.zeros(len(sr), bool)]
         ks = min((int(kq.min()) // PREFIX_BLOCK) * PREFIX_BLOCK, n)
         ke = int(min(n, max(kq.max(), ks + 1)))
         km = min(max((int(kq.min()) // MID_BLOCK) * MID_BLOCK, ks), n)
@@ -788,12 +789,12 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
             eb_prev = ((ks, km, ke), _EarlierBeads(centers, rad, ks, ke, ub, key=bead_key, m=km))
         eb = eb_prev[1]
         # level 2: may a bead printed before k lie within the cluster's radius + report_mm of its centre?
-        rows, cols = np.nonzero(near_mat)
-        if len(rows):
-            keep = eb.near(cc[rows, cols], kq[rows], bodies.radii[ucl[cols]] + cfg.report_mm)
-            near_mat[rows[~keep], cols[~keep]] = False
-        _check_pairs(bodies, ucl, near_mat, near_plat, Rw, tw, kq, r0, eb, fine, cfg, rmax, record,
-                     (clear_part, body_part), (clear_plat, body_plat))
+        im = np.flatnonzero(mat)
+        if len(im):
+            mat[im] = eb.near(ccp[im], kq[pr[im]], bodies.radii[ucl[pc[im]]] + cfg.report_mm)
+        live = mat | plat
+        _check_pairs(bodies, ucl, pr[live], pc[live], mat[live], plat[live], Rw, tw, kq, r0, eb, fine, cfg, rmax,
+                     record, (clear_part, body_part), (clear_plat, body_plat))
         if progress is not None:
             progress.update(r1 - r0)
     clear_part = np.minimum(clear_part, cfg.report_mm)
