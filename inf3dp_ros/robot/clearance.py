@@ -180,6 +180,7 @@ class _Bodies:
         self.frame = np.asarray(self.frame)
         self.body = np.asarray(self.body)
         self._pieces()
+        self.all_tip = np.array([bool(tz.all()) for tz in self.tipzone])  # clusters wholly in the tip zone
 
     PIECE = 128
     """Most samples of a piece: a cluster's samples are checked in pieces of this many, padded."""
@@ -610,7 +611,8 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     rad = 0.5 * np.maximum(w, h)
     centers = pos - rad[:, None] * d
     if extruder_pts_mm is None:
-        extruder_pts_mm = extruder_samples(spec.name, cfg)
+        extruder_pts_mm = _cached(("extruder", spec.name, cfg.nozzle_spacing_mm, cfg.tip_spacing_mm, cfg.tip_zone_mm,
+                                   cfg.interior_spacing_mm), lambda: extruder_samples(spec.name, cfg))
     ext = np.asarray(extruder_pts_mm, dtype=np.float64)
     bkey = ("bodies", spec.name, cfg.link_spacing_mm, cfg.cluster_mm, cfg.tip_exclude_mm, _digest(ext))
     bodies = _cached(bkey, lambda: _Bodies(spec, cfg, ext, ext[:, 2] < cfg.tip_exclude_mm))
@@ -676,7 +678,7 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
     T_pb[:3, 3] *= 1e3  # base (m) -> part (mm) for points given in mm
     R_pb = T_pb[:3, :3]
     ucl = np.flatnonzero(use_cluster)
-    all_tip = np.array([tz.all() for tz in bodies.tipzone])
+    all_tip = bodies.all_tip
     shape_hi = shape - 1
 
     def first_index(pts, Tg):
@@ -706,7 +708,9 @@ def check_clearance(spec: RobotSpec, q: np.ndarray, T_base_part: np.ndarray, pos
             static, cc_static, tf_static = new_col[static[keep_s]], cc_static[keep_s], tf_static[keep_s]
             moving = new_col[moving]
     # a class's grid culls a group when it reaches as far around the group's centre as the group's sphere
-    grp = _cluster_groups(bodies, ucl, moving, fr_u, {c: r - cfg.report_mm - g for c, r in cull_of.items()})
+    class_radius = {c: r - cfg.report_mm - g for c, r in cull_of.items()}
+    grp = _cached(("groups", bkey, ucl.tobytes(), moving.tobytes(), tuple(sorted(class_radius.items()))),
+                  lambda: _cluster_groups(bodies, ucl, moving, fr_u, class_radius))
     if progress is not None:
         progress.stage("clearance", M)
 
