@@ -297,9 +297,7 @@ class MotionProblem:
         sin_a = float(np.sin(np.radians(cfg.sf_angle_deg)))
         Qn = Q.numpy().astype(np.float64)
         level = np.zeros(self.N, dtype=np.int64)  # search level of each waypoint: 0 standard, 1 wide, 2 dense
-        sets = ((cfg.repair_tilts_deg, cfg.repair_azimuths, cfg.repair_spins_deg),
-                (cfg.repair_wide_tilts_deg, cfg.repair_wide_azimuths, cfg.repair_wide_spins_deg),
-                (cfg.repair_dense_tilts_deg, cfg.repair_dense_azimuths, cfg.repair_dense_spins_deg))
+        sets = self.search_levels()
         normal_frames = frames_from_directions(self.wp["direction"])
         memo = self._fruitless_memo()
         for rnd in range(cfg.repair_rounds):
@@ -375,6 +373,13 @@ class MotionProblem:
                 break  # nothing found, and every waypoint left colliding had the dense search already
         return torch.as_tensor(Qn, dtype=torch.float32), chk
 
+    def search_levels(self) -> tuple:
+        """The repair's candidate sets (tilts, azimuths, spins): standard, wide, dense."""
+        cfg = self.cfg
+        return ((cfg.repair_tilts_deg, cfg.repair_azimuths, cfg.repair_spins_deg),
+                (cfg.repair_wide_tilts_deg, cfg.repair_wide_azimuths, cfg.repair_wide_spins_deg),
+                (cfg.repair_dense_tilts_deg, cfg.repair_dense_azimuths, cfg.repair_dense_spins_deg))
+
     futile_orders = 0  # print orders a probe showed could not do better (not trained)
 
     def probe_order(self, dec: Decomposition, mode: str, colliding: np.ndarray, Q: torch.Tensor,
@@ -397,9 +402,7 @@ class MotionProblem:
         Qn = Q.numpy().astype(np.float64)
         left = rows[self.check_rows(rows, Qn[rows])]
         sin_a = float(np.sin(np.radians(cfg.sf_angle_deg)))
-        sets = ((cfg.repair_tilts_deg, cfg.repair_azimuths, cfg.repair_spins_deg),
-                (cfg.repair_wide_tilts_deg, cfg.repair_wide_azimuths, cfg.repair_wide_spins_deg),
-                (cfg.repair_dense_tilts_deg, cfg.repair_dense_azimuths, cfg.repair_dense_spins_deg))
+        sets = self.search_levels()
         for lv, (tilts, az, spins) in enumerate(sets):
             if len(left) < best_n or self.out_of_time():
                 break

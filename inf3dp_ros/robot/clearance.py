@@ -245,9 +245,10 @@ def _digest(a: np.ndarray) -> str:
 
 
 def _cached(key, make):
-    """A tiny cache (the placement search checks the same beads many times)."""
+    """A small cache (the placement search and the motion stage's bead check check the same beads many times:
+    their grids, the bodies, the extruder samples and the cluster groups; the oldest entry goes first)."""
     if key not in _CACHE:
-        if len(_CACHE) > 15:
+        if len(_CACHE) > 23:
             _CACHE.pop(next(iter(_CACHE)))
         _CACHE[key] = make()
     return _CACHE[key]
