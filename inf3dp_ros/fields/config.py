@@ -108,11 +108,12 @@ class GuidanceConfig:
     """Stage 2: (|∇g| - 1)^2 on surface and interior samples (uniform layer thickness; 0 disables)."""
     w_sf_stage2: float = 3.0
     """Stage 2: support-free term on the surface (0 disables, as in the authors' code)."""
-    w_upward: float = 5.0
+    w_upward: float = 20.0
     """Stages 1 and 2: mean relu(-ĝ·z)^2, i.e. ∇g (the initial printing direction) should not point down.
     The print grows from the platform and the head comes from above: where g decreases upwards, material
-    printed early hangs above material printed later, which no head orientation clears. Not in the paper
-    (its support-free condition is sign-free); 0 disables."""
+    printed early hangs above material printed later, which no head orientation clears (at a weaker weight,
+    such pockets stay where the support-free term pulls the other way, e.g. under a bunny's chin). Not in
+    the paper (its support-free condition is sign-free); 0 disables."""
     w_grow: float = 5.0
     """Warm-up and stages 1 and 2: mean relu(-ĝ·∇̂d_b)^2 with d_b the distance through the part from its base
     band (``inf3dp_ros.fields.growth``): the layers sweep away from the base through the part, so none starts
