@@ -168,4 +168,4 @@ def test_a_search_that_found_nothing_is_not_repeated(monkeypatch):
     # the probe of the order T = g searched them under its sequence too, found them stuck, and so that order
     # was not trained (one iteration's epochs only)
     assert res.metrics["futile_orders_skipped"] == 1 and res.metrics["tried_height_order"]
-    assert res.metrics["epochs"] <= cfg.epochs
+    assert {h[0] for h in res.history} == {0}

@@ -471,6 +471,11 @@ def _ik_branch_along(spec, T: np.ndarray, branch: int, q_ref: np.ndarray) -> np.
     q = Q[:, 0].copy()
     if not V[:, 0].all():
         return np.full_like(q, np.nan)
+    return _unwrap_from(q_ref, q)
+
+
+def _unwrap_from(q_ref: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The joint path ``q`` (n, 6) with its revolute wrap joints unwrapped continuously from ``q_ref``."""
     seq = np.vstack([q_ref[None], q])
     for j in (0, 1, 3, 5):
         seq[:, j] = np.unwrap(seq[:, j])
@@ -991,11 +996,8 @@ def _legs_ik(spec, legs, T_bp, branch: int, q_start: np.ndarray) -> list | None:
         return None
     out, q_prev, i0 = [], q_start, 0
     for LP, _ in legs:
-        seq = np.vstack([q_prev[None], Q[i0:i0 + len(LP), 0]])
+        ql = _unwrap_from(q_prev, Q[i0:i0 + len(LP), 0])
         i0 += len(LP)
-        for j in (0, 1, 3, 5):
-            seq[:, j] = np.unwrap(seq[:, j])
-        ql = seq[1:]
         ql[0] = q_prev
         out.append(ql)
         q_prev = ql[-1]
